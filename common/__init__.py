@@ -1,0 +1,1 @@
+"""What both farside sites share: wire format, keys, transforms, camera models, sessions."""

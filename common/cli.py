@@ -1,0 +1,101 @@
+"""The ``farside`` command: run the remote site, the local site, or both with a check."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from common.service_main import setup_logging
+from common.supervisor import DEPLOY_DIR, Supervisor, load_site
+from common.zenoh_session import ZenohConfig, open_session
+
+log = logging.getLogger("farside")
+
+DEFAULT_REMOTE_LISTEN = "tcp/0.0.0.0:7447"
+DEFAULT_LOCAL_LISTEN = "tcp/127.0.0.1:7448"
+
+
+def local_endpoint(listen: str) -> str:
+    """The endpoint a process on the same host uses to reach a router listening on ``listen``."""
+    for wildcard in ("0.0.0.0", "[::]"):
+        listen = listen.replace(f"/{wildcard}:", "/127.0.0.1:")
+    return listen
+
+
+def stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("%s received: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return stop
+
+
+def run_site(site: str, args: argparse.Namespace) -> int:
+    """Open this site's router, then supervise its services until stopped."""
+    spec = load_site(Path(args.config) if args.config else DEPLOY_DIR / f"{site}_site.toml")
+    listen = tuple(args.listen) if args.listen else spec.listen
+    connect = tuple(args.connect) if getattr(args, "connect", None) else spec.connect
+    if site == "local" and not connect:
+        raise SystemExit("farside local needs --connect ENDPOINT (the remote site's router)")
+    if not listen:
+        raise SystemExit(f"farside {site} needs a --listen endpoint for its services")
+    zconf = ZenohConfig(
+        mode="router",
+        listen=listen,
+        connect=connect,
+        config_file=Path(args.zenoh_config) if args.zenoh_config else spec.zenoh_config,
+    )
+    stop = stop_on_signals()
+    with open_session(zconf):
+        log.info("%s site: router listening on %s%s", site, ", ".join(listen),
+                 f", connected to {', '.join(connect)}" if connect else "")
+        Supervisor(spec, router_endpoint=local_endpoint(listen[0]), seed=args.seed, log_level=args.log_level).run(stop)
+    return 0
+
+
+def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
+    p.add_argument("--listen", action="append", help=listen_help)
+    p.add_argument("--config", help="site file (default deploy/<site>_site.toml)")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 file for this site's router (overrides the site file)")
+    p.add_argument("--seed", type=int, default=0, help="seed for everything random (depth noise)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="farside", description="Teleoperate a robot across a network.")
+    parser.add_argument("--log-level", default="info")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    remote = sub.add_parser("remote", help="run the remote site (robot, simulator, cameras)")
+    _site_flags(remote, listen_help=f"router endpoint to listen on (default from the site file, {DEFAULT_REMOTE_LISTEN})")
+
+    local = sub.add_parser("local", help="run the local site (operator side)")
+    local.add_argument("--connect", action="append", help="the remote site's router endpoint, e.g. tcp/10.0.0.2:7447")
+    _site_flags(local, listen_help=f"endpoint for this site's services (default {DEFAULT_LOCAL_LISTEN})")
+
+    demo = sub.add_parser("demo", help="both sites on this machine, then a scripted check and a report")
+    demo.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--report", help="write the JSON report here")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    if args.command in ("remote", "local"):
+        return run_site(args.command, args)
+    from common.demo import run_demo  # only the demo needs it
+
+    return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""``farside demo``: both sites on this machine, the same way as on two hosts, plus a check.
+
+The remote and the local site each run as their own ``farside remote`` / ``farside local``
+process tree with their own Zenoh router; the local router connects to the remote one over
+loopback TCP. The scripted check then drives the robot from the local site and reports.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common.cli import stop_on_signals
+
+log = logging.getLogger("farside.demo")
+
+CHECK_MODULE = "local_site.demo_check"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _farside(*args: str, log_level: str) -> list[str]:
+    return [sys.executable, "-m", "common.cli", "--log-level", log_level, *args]
+
+
+def _stop(process: subprocess.Popen, name: str, timeout_s: float = 15.0) -> None:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            log.error("%s did not stop in %.0f s: killing it", name, timeout_s)
+            process.kill()
+            process.wait()
+
+
+def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info") -> int:
+    stop = stop_on_signals()
+    remote_ep = f"tcp/127.0.0.1:{free_port()}"
+    local_ep = f"tcp/127.0.0.1:{free_port()}"
+    start_s = time.monotonic()
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    remote = subprocess.Popen(_farside("remote", "--listen", remote_ep, "--seed", str(seed), log_level=log_level), env=env)
+    local = subprocess.Popen(_farside("local", "--connect", remote_ep, "--listen", local_ep, "--seed", str(seed), log_level=log_level), env=env)
+    log.info("demo: remote site router on %s, local site router on %s", remote_ep, local_ep)
+    with tempfile.TemporaryDirectory() as tmp:
+        check_report = Path(tmp) / "check.json"
+        check = subprocess.Popen([
+            sys.executable, "-m", CHECK_MODULE, "--connect", local_ep, "--site", "local", "--name", "demo_check",
+            "--seed", str(seed), "--log-level", log_level, "--settings", json.dumps({"report_path": str(check_report)}),
+        ], env=env)  # fmt: skip
+        try:
+            while check.poll() is None and not stop.wait(0.2):
+                pass
+            if duration_s is None:
+                log.info("demo: check finished; both sites keep running until Ctrl-C")
+                stop.wait()
+            else:
+                stop.wait(max(0.0, duration_s - (time.monotonic() - start_s)))
+        finally:
+            _stop(check, "check")
+            _stop(local, "local site")
+            _stop(remote, "remote site")
+        report = json.loads(check_report.read_text()) if check_report.exists() else {"success": False, "error": "the check wrote no report"}
+    report["duration_s"] = round(time.monotonic() - start_s, 1)
+    report["seed"] = seed
+    text = json.dumps(report, indent=2)
+    if report_path:
+        Path(report_path).write_text(text + "\n")
+        log.info("demo: report written to %s", report_path)
+    print(text)
+    return 0 if report.get("success") else 1

@@ -1,0 +1,157 @@
+"""The one place images are encoded and decoded for the wire (OpenCV codecs).
+
+Colour travels as JPEG (RGB in, RGB out; OpenCV works in BGR internally). Depth travels as
+a lossless 16-bit grayscale PNG of millimetres (0 = invalid). Decoders check the container
+header before handing bytes to OpenCV, so malformed, truncated, oversized or wrong-kind
+images are rejected with ``WireError`` and never reach a decoder that might allocate
+gigabytes or return a half-decoded picture.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import cv2
+import numpy as np
+
+from common.errors import WireError
+
+# Measured here on a 640x480 depth frame: levels 1/2/3 encode a noisy frame in ~8/8.4/12 ms
+# (171/171/164 KiB) and a clean one in 3.5/3.6/3.9 ms (21/20/19 KiB); decode ~1.5-2.8 ms.
+# Size barely changes, so the fastest level wins.
+PNG_COMPRESSION_LEVEL = 1
+MAX_IMAGE_PIXELS = 4096 * 4096  # refuse headers that ask for more (decompression bombs)
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+# Start-of-frame markers (all SOFn except DHT C4, JPG C8, DAC CC) carry the image size.
+_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def encode_color_jpeg(rgb: np.ndarray, quality: int = 85) -> bytes:
+    """(H, W, 3) uint8 RGB -> JPEG bytes."""
+    if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) uint8 RGB array, got {_describe(rgb)}")
+    if not 1 <= quality <= 100:
+        raise ValueError(f"quality must be in [1, 100], got {quality}")
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("OpenCV failed to encode the JPEG")
+    return buf.tobytes()
+
+
+def decode_color_jpeg(data: bytes, expected_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """JPEG bytes -> (H, W, 3) uint8 RGB. Raises WireError on anything else."""
+    data = _as_bytes(data, "jpeg")
+    if not (data.startswith(_JPEG_SOI) and data.endswith(_JPEG_EOI)):
+        raise WireError("not a complete JPEG (missing start or end marker)", cause="jpeg")
+    height, width, channels = _jpeg_header(data)
+    if channels != 3:
+        raise WireError(f"JPEG has {channels} components, expected 3 (colour)", cause="channels")
+    _check_size(height, width, expected_hw)
+    # Ignore EXIF orientation: the decoded size must be the size the header states.
+    bgr = _imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION, "jpeg")
+    if bgr.dtype != np.uint8 or bgr.shape != (height, width, 3):
+        raise WireError(f"JPEG decoded to {_describe(bgr)}, expected ({height}, {width}, 3) uint8",
+                        cause="shape")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def encode_depth_png(depth_mm: np.ndarray) -> bytes:
+    """(H, W) uint16 millimetres -> lossless 16-bit grayscale PNG bytes."""
+    if not isinstance(depth_mm, np.ndarray) or depth_mm.dtype != np.uint16 or depth_mm.ndim != 2:
+        raise ValueError(f"expected an (H, W) uint16 array, got {_describe(depth_mm)}")
+    ok, buf = cv2.imencode(".png", depth_mm, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION_LEVEL])
+    if not ok:
+        raise ValueError("OpenCV failed to encode the PNG")
+    return buf.tobytes()
+
+
+def decode_depth_png(data: bytes, expected_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """16-bit grayscale PNG bytes -> (H, W) uint16. Raises WireError on anything else."""
+    data = _as_bytes(data, "png")
+    if len(data) < 33 or not data.startswith(_PNG_MAGIC) or data[12:16] != b"IHDR":
+        raise WireError("not a PNG (bad signature or header)", cause="png")
+    if not data.endswith(_PNG_IEND):
+        raise WireError("PNG is truncated (no IEND chunk at the end)", cause="png")
+    width, height, bit_depth, colour_type = struct.unpack(">IIBB", data[16:26])
+    if bit_depth != 16 or colour_type != 0:
+        raise WireError(f"PNG is bit depth {bit_depth}, colour type {colour_type}; "
+                        "expected 16-bit grayscale (type 0)", cause="dtype")
+    _check_size(height, width, expected_hw)
+    depth = _imdecode(data, cv2.IMREAD_UNCHANGED, "png")
+    if depth.dtype != np.uint16 or depth.shape != (height, width):
+        raise WireError(f"PNG decoded to {_describe(depth)}, expected ({height}, {width}) uint16",
+                        cause="dtype")
+    return depth
+
+
+def depth_m_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """Metres -> uint16 millimetres: rounded, clipped to 0..65535, NaN/inf/negative -> 0."""
+    mm = np.asarray(depth_m, dtype=np.float64) * 1000.0
+    mm[~np.isfinite(mm)] = 0.0
+    return np.rint(np.clip(mm, 0.0, 65535.0)).astype(np.uint16)
+
+
+def depth_mm_to_m(depth_mm: np.ndarray) -> np.ndarray:
+    """uint16 millimetres -> float32 metres (0 stays 0 = invalid)."""
+    return np.asarray(depth_mm).astype(np.float32) * np.float32(0.001)
+
+
+def _as_bytes(data: object, cause: str) -> bytes:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError(f"expected bytes, got {type(data).__name__}", cause="type")
+    data = bytes(data)  # no-op for bytes; gives memoryview/bytearray the bytes methods
+    if not data:
+        raise WireError(f"empty {cause} payload", cause=cause)
+    return data
+
+
+def _check_size(height: int, width: int, expected_hw: tuple[int, int] | None) -> None:
+    if height <= 0 or width <= 0 or height * width > MAX_IMAGE_PIXELS:
+        raise WireError(f"image size {width}x{height} is empty or above {MAX_IMAGE_PIXELS} px",
+                        cause="shape")
+    if expected_hw is not None and (height, width) != tuple(expected_hw):
+        raise WireError(f"image is (h, w) = {(height, width)}, expected {tuple(expected_hw)}",
+                        cause="shape")
+
+
+def _jpeg_header(data: bytes) -> tuple[int, int, int]:
+    """(height, width, components) from the first SOF segment; WireError if there is none."""
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            raise WireError(f"corrupt JPEG marker at byte {i}", cause="jpeg")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # standalone markers
+            i += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
+            break
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if marker in _JPEG_SOF and length >= 8 and i + 10 <= len(data):
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return height, width, data[i + 9]
+        if length < 2:
+            raise WireError(f"corrupt JPEG segment length at byte {i}", cause="jpeg")
+        i += 2 + length
+    raise WireError("JPEG has no frame header", cause="jpeg")
+
+
+def _imdecode(data: bytes, flags: int, cause: str) -> np.ndarray:
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    except cv2.error as exc:
+        raise WireError(f"OpenCV could not decode the {cause}: {exc}", cause=cause) from exc
+    if image is None:
+        raise WireError(f"OpenCV could not decode the {cause}", cause=cause)
+    return image
+
+
+def _describe(a: object) -> str:
+    return f"{a.shape} {a.dtype}" if isinstance(a, np.ndarray) else type(a).__name__

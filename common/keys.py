@@ -1,0 +1,136 @@
+"""Every Zenoh key farside uses is built here, so the key space is one readable list.
+
+    farside/<robot>/camera/<cam>/{color,depth,info}   remote → local   frames, intrinsics
+    farside/<robot>/arm/state                        remote → local   ArmState
+    farside/<robot>/arm/target                       local → remote   JointTarget (stream)
+    farside/<robot>/arm/program                      local → remote   JointTrajectory (query)
+    farside/<robot>/arm/program/status               remote → local   ProgramStatus
+    farside/<robot>/arm/gripper                      local → remote   GripperCommand (query)
+    farside/<robot>/stop                             local → remote   StopRequest (query)
+    farside/<robot>/base/cmd_vel                     local → remote   Twist (stream)
+    farside/<robot>/base/odom                        remote → local   Odometry
+    farside/<robot>/base/wheel/{cmd,state}           remote only      wheel speeds ↔ simulator
+    farside/<robot>/sim/world                        remote only      SimWorld (simulated sensors)
+    farside/<robot>/sim/truth                        scoring only     SimTruth (no service reads it)
+    farside/<robot>/health/<site>/<service>          both             ServiceHealth
+    farside/<robot>/alive/<site>/<service>           both             liveliness tokens
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+SITES = ("remote", "local")
+
+
+def _checked(kind: str, name: str) -> str:
+    if not _NAME.match(name):
+        raise ValueError(f"{kind} name {name!r} must be letters, digits, '_' or '-'")
+    return name
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key space of one robot."""
+
+    robot: str = "youbot"
+
+    def __post_init__(self) -> None:
+        _checked("robot", self.robot)
+
+    @property
+    def root(self) -> str:
+        return f"farside/{self.robot}"
+
+    def camera_color(self, camera: str) -> str:
+        return f"{self.root}/camera/{_checked('camera', camera)}/color"
+
+    def camera_depth(self, camera: str) -> str:
+        return f"{self.root}/camera/{_checked('camera', camera)}/depth"
+
+    def camera_info(self, camera: str) -> str:
+        return f"{self.root}/camera/{_checked('camera', camera)}/info"
+
+    @property
+    def arm_state(self) -> str:
+        return f"{self.root}/arm/state"
+
+    @property
+    def arm_target(self) -> str:
+        return f"{self.root}/arm/target"
+
+    @property
+    def arm_program(self) -> str:
+        return f"{self.root}/arm/program"
+
+    @property
+    def arm_program_status(self) -> str:
+        return f"{self.root}/arm/program/status"
+
+    @property
+    def arm_gripper(self) -> str:
+        return f"{self.root}/arm/gripper"
+
+    @property
+    def stop(self) -> str:
+        return f"{self.root}/stop"
+
+    @property
+    def base_cmd_vel(self) -> str:
+        return f"{self.root}/base/cmd_vel"
+
+    @property
+    def base_odom(self) -> str:
+        return f"{self.root}/base/odom"
+
+    @property
+    def base_wheel_cmd(self) -> str:
+        return f"{self.root}/base/wheel/cmd"
+
+    @property
+    def base_wheel_state(self) -> str:
+        return f"{self.root}/base/wheel/state"
+
+    @property
+    def sim_world(self) -> str:
+        return f"{self.root}/sim/world"
+
+    @property
+    def sim_truth(self) -> str:
+        return f"{self.root}/sim/truth"
+
+    def health(self, site: str, service: str) -> str:
+        return f"{self.root}/health/{_site(site)}/{_checked('service', service)}"
+
+    def alive(self, site: str, service: str) -> str:
+        return f"{self.root}/alive/{_site(site)}/{_checked('service', service)}"
+
+    def alive_pattern(self, site: str = "*") -> str:
+        """Key expression matching the liveliness tokens of one site (or both)."""
+        return f"{self.root}/alive/{site if site == '*' else _site(site)}/*"
+
+    def command_keys(self) -> dict[str, str]:
+        """Keys the local site writes to the remote robot, by name (used by robustness tests)."""
+        return {
+            "arm_target": self.arm_target,
+            "arm_program": self.arm_program,
+            "arm_gripper": self.arm_gripper,
+            "stop": self.stop,
+            "base_cmd_vel": self.base_cmd_vel,
+        }
+
+
+def _site(site: str) -> str:
+    if site not in SITES:
+        raise ValueError(f"site must be one of {SITES}, not {site!r}")
+    return site
+
+
+def parse_alive_key(key: str) -> tuple[str, str]:
+    """(site, service) of a liveliness token key."""
+    parts = key.split("/")
+    if len(parts) < 5 or parts[-3] != "alive":
+        raise ValueError(f"{key!r} is not a liveliness key")
+    return parts[-2], parts[-1]

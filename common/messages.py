@@ -1,0 +1,408 @@
+"""Every message that crosses a Zenoh key in farside, and their validation.
+
+Each message is a dataclass with a schema name and version; on the wire it is a msgpack
+map ``{"schema", "v", "t" (stamp_ns), "n" (seq), "b" (body)}``. ``decode`` checks the
+schema, every field's type, array dtype/shape/finiteness, then the message's own
+``check()`` for ranges, and raises ``WireError`` (with a cause tag) for the first problem.
+
+Quaternions are (w, x, y, z); poses travel as position (3,) + quaternion (4,).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+
+from common.codec import pack, unpack
+from common.errors import WireError
+
+M = TypeVar("M", bound="Message")
+
+_INT64_MAX = 2**63 - 1
+
+
+def array(shape: tuple[int | None, ...], *, dtype: str = "f8", finite: bool = True, max_elems: int = 1_000_000) -> Any:
+    """Declare an ndarray field: dtype, shape (None = any length), finiteness."""
+    return field(metadata={"shape": shape, "dtype": np.dtype(dtype), "finite": finite, "max_elems": max_elems})
+
+
+def text(default: str | None = None, *, max_len: int = 256) -> Any:
+    """Declare a bounded string field."""
+    meta = {"max_len": max_len}
+    return field(metadata=meta) if default is None else field(default=default, metadata=meta)
+
+
+def blob(*, max_len: int) -> Any:
+    """Declare a bounded bytes field (encoded images)."""
+    return field(metadata={"max_len": max_len})
+
+
+@dataclass(kw_only=True)
+class Message:
+    """Header shared by every message: stamp (wall clock, ns) and a per-publisher sequence."""
+
+    SCHEMA: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    MAX_BYTES: ClassVar[int] = 64 * 1024
+
+    stamp_ns: int = 0
+    seq: int = 0
+
+    def check(self) -> None:
+        """Range checks beyond types; raise WireError. Overridden where ranges matter."""
+
+
+def _fail(cls: type, name: str, problem: str, cause: str) -> typing.NoReturn:
+    raise WireError(f"{cls.SCHEMA}.{name}: {problem}", cause=cause)
+
+
+def _convert(cls: type, f: dataclasses.Field, hint: Any, value: Any) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType")):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return None if value is None else _convert(cls, f, args[0], value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            _fail(cls, f.name, f"expected bool, got {type(value).__name__}", "type")
+        return value
+    if hint is int:
+        if not isinstance(value, int) or isinstance(value, bool) or abs(value) > _INT64_MAX:
+            _fail(cls, f.name, f"expected int, got {type(value).__name__}", "type")
+        return value
+    if hint is float:
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            _fail(cls, f.name, f"expected number, got {type(value).__name__}", "type")
+        if not math.isfinite(value):
+            _fail(cls, f.name, f"{value} is not finite", "nan")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            _fail(cls, f.name, f"expected str, got {type(value).__name__}", "type")
+        if len(value) > f.metadata.get("max_len", 256):
+            _fail(cls, f.name, f"string of {len(value)} chars is too long", "size")
+        return value
+    if hint is bytes:
+        if not isinstance(value, bytes):
+            _fail(cls, f.name, f"expected bytes, got {type(value).__name__}", "type")
+        if len(value) > f.metadata["max_len"]:
+            _fail(cls, f.name, f"{len(value)} bytes exceed {f.metadata['max_len']}", "size")
+        return value
+    if hint is np.ndarray:
+        return _convert_array(cls, f, value)
+    if origin is list:
+        (item,) = typing.get_args(hint)
+        if not isinstance(value, list) or len(value) > 4096:
+            _fail(cls, f.name, "expected a list (at most 4096 items)", "type")
+        return [_convert(cls, f, item, v) for v in value]
+    if origin is dict:
+        key_t, val_t = typing.get_args(hint)
+        if not isinstance(value, dict) or len(value) > 4096:
+            _fail(cls, f.name, "expected a map (at most 4096 items)", "type")
+        return {_convert(cls, f, key_t, k): _convert(cls, f, val_t, v) for k, v in value.items()}
+    raise TypeError(f"{cls.__name__}.{f.name}: unsupported field type {hint}")  # a bug in this module
+
+
+def _convert_array(cls: type, f: dataclasses.Field, value: Any) -> np.ndarray:
+    meta = f.metadata
+    if not isinstance(value, np.ndarray):
+        _fail(cls, f.name, f"expected an array, got {type(value).__name__}", "type")
+    want: np.dtype = meta["dtype"]
+    if want.kind == "f" and value.dtype.kind in "fiu":
+        value = value.astype(want)
+    elif value.dtype != want:
+        _fail(cls, f.name, f"dtype {value.dtype} is not {want}", "dtype")
+    shape = meta["shape"]
+    if value.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, value.shape)):
+        _fail(cls, f.name, f"shape {value.shape} is not {shape}", "shape")
+    if value.size > meta["max_elems"]:
+        _fail(cls, f.name, f"{value.size} elements exceed {meta['max_elems']}", "size")
+    if meta["finite"] and want.kind == "f" and not np.all(np.isfinite(value)):
+        _fail(cls, f.name, "contains NaN or infinity", "nan")
+    return value
+
+
+def _body_fields(cls: type[Message]) -> list[tuple[dataclasses.Field, Any]]:
+    cached = cls.__dict__.get("_wire_fields")
+    if cached is None:
+        hints = typing.get_type_hints(cls)
+        cached = [(f, hints[f.name]) for f in dataclasses.fields(cls) if f.name not in ("stamp_ns", "seq")]
+        setattr(cls, "_wire_fields", cached)
+    return cached
+
+
+def encode(msg: Message) -> bytes:
+    """Bytes for the wire. Stamps the message now if it has no stamp yet."""
+    if msg.stamp_ns == 0:
+        msg.stamp_ns = time.time_ns()
+    body = {f.name: getattr(msg, f.name) for f, _ in _body_fields(type(msg))}
+    return pack({"schema": msg.SCHEMA, "v": msg.VERSION, "t": msg.stamp_ns, "n": msg.seq, "b": body})
+
+
+def decode(data: bytes, cls: type[M]) -> M:
+    """Parse and validate one message of type ``cls``; raise WireError on any problem."""
+    raw = unpack(data, max_bytes=cls.MAX_BYTES)
+    if not isinstance(raw, dict) or set(raw) != {"schema", "v", "t", "n", "b"}:
+        raise WireError(f"{cls.SCHEMA}: not a farside message envelope", cause="envelope")
+    if raw["schema"] != cls.SCHEMA:
+        raise WireError(f"expected schema {cls.SCHEMA}, got {str(raw['schema'])[:64]!r}", cause="schema")
+    if raw["v"] != cls.VERSION:
+        raise WireError(f"{cls.SCHEMA}: version {raw['v']!r} is not {cls.VERSION}", cause="version")
+    for name in ("t", "n"):
+        if not isinstance(raw[name], int) or isinstance(raw[name], bool) or not 0 <= raw[name] <= _INT64_MAX:
+            raise WireError(f"{cls.SCHEMA}: header field {name} is not a non-negative int", cause="envelope")
+    body = raw["b"]
+    fields = _body_fields(cls)
+    if not isinstance(body, dict) or set(body) != {f.name for f, _ in fields}:
+        got = sorted(map(str, body)) if isinstance(body, dict) else type(body).__name__
+        raise WireError(f"{cls.SCHEMA}: fields {got} are not {sorted(f.name for f, _ in fields)}", cause="fields")
+    values = {f.name: _convert(cls, f, hint, body[f.name]) for f, hint in fields}
+    msg = cls(stamp_ns=raw["t"], seq=raw["n"], **values)
+    msg.check()
+    return msg
+
+
+def _require(cls: type, ok: bool, name: str, problem: str) -> None:
+    if not ok:
+        _fail(cls, name, problem, "range")
+
+
+# --- replies to requests --------------------------------------------------------------
+
+
+@dataclass(kw_only=True)
+class Reply(Message):
+    """The answer to every request: accepted, or rejected with the reason."""
+
+    SCHEMA: ClassVar[str] = "farside.Reply"
+    ok: bool
+    reason: str = text("", max_len=1024)
+    request_id: str = text("")
+
+
+# --- arm ------------------------------------------------------------------------------
+
+ARM_DOF = 5
+
+
+@dataclass(kw_only=True)
+class ArmState(Message):
+    """What the arm is doing, published by the driver at >= 100 Hz."""
+
+    SCHEMA: ClassVar[str] = "farside.ArmState"
+    sim_time_s: float
+    position_rad: np.ndarray = array((ARM_DOF,))
+    velocity_rad_s: np.ndarray = array((ARM_DOF,))
+    target_rad: np.ndarray = array((ARM_DOF,))
+    gripper_width_m: float
+    gripper_target_m: float
+    ee_position_in_base_m: np.ndarray = array((3,))
+    ee_quat_in_base_wxyz: np.ndarray = array((4,))
+    mode: str = text()  # "hold" | "streaming" | "program"
+    program_id: str = text("")
+
+
+@dataclass(kw_only=True)
+class JointTarget(Message):
+    """A streaming joint target (newest wins); the driver holds if they stop coming."""
+
+    SCHEMA: ClassVar[str] = "farside.JointTarget"
+    position_rad: np.ndarray = array((ARM_DOF,))
+
+
+@dataclass(kw_only=True)
+class JointTrajectory(Message):
+    """A whole arm program: waypoints reached at times from the program's start."""
+
+    SCHEMA: ClassVar[str] = "farside.JointTrajectory"
+    MAX_BYTES: ClassVar[int] = 1024 * 1024
+    program_id: str = text(max_len=128)
+    time_from_start_s: np.ndarray = array((None,), max_elems=10_000)
+    position_rad: np.ndarray = array((None, ARM_DOF), max_elems=50_000)
+
+    def check(self) -> None:
+        n = len(self.time_from_start_s)
+        _require(type(self), len(self.program_id) > 0, "program_id", "must not be empty")
+        _require(type(self), n > 0, "time_from_start_s", "a program needs at least one waypoint")
+        _require(type(self), self.position_rad.shape[0] == n, "position_rad", f"has {self.position_rad.shape[0]} rows for {n} times")
+        _require(type(self), bool(self.time_from_start_s[0] >= 0), "time_from_start_s", "must start at or after 0")
+        _require(type(self), bool(np.all(np.diff(self.time_from_start_s) > 0)), "time_from_start_s", "must increase strictly")
+
+
+@dataclass(kw_only=True)
+class ProgramStatus(Message):
+    """Progress of the running program, then its end."""
+
+    SCHEMA: ClassVar[str] = "farside.ProgramStatus"
+    program_id: str = text(max_len=128)
+    state: str = text()  # "running" | "done" | "aborted"
+    progress: float
+    reason: str = text("", max_len=1024)
+
+
+GRIPPER_COMMANDS = ("open", "close")
+
+
+@dataclass(kw_only=True)
+class GripperCommand(Message):
+    SCHEMA: ClassVar[str] = "farside.GripperCommand"
+    command: str = text()
+
+    def check(self) -> None:
+        _require(type(self), self.command in GRIPPER_COMMANDS, "command", f"{self.command!r} is not one of {GRIPPER_COMMANDS}")
+
+
+@dataclass(kw_only=True)
+class StopRequest(Message):
+    """Stop the arm (abort any program, hold) and the base."""
+
+    SCHEMA: ClassVar[str] = "farside.StopRequest"
+    reason: str = text("", max_len=256)
+
+
+# --- base -----------------------------------------------------------------------------
+
+WHEELS = 4
+
+
+@dataclass(kw_only=True)
+class Twist(Message):
+    """Base velocity command in the base frame (x forward, y left, z up)."""
+
+    SCHEMA: ClassVar[str] = "farside.Twist"
+    vx_m_s: float
+    vy_m_s: float
+    wz_rad_s: float
+
+
+@dataclass(kw_only=True)
+class Odometry(Message):
+    """Base pose in the odometry frame (where it started) and its velocity in the base frame."""
+
+    SCHEMA: ClassVar[str] = "farside.Odometry"
+    sim_time_s: float
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vx_m_s: float
+    vy_m_s: float
+    wz_rad_s: float
+    commanded: np.ndarray = array((3,))  # the limited twist being applied
+
+
+@dataclass(kw_only=True)
+class WheelCommand(Message):
+    """Remote-internal: wheel speeds from the base service to the simulated hardware."""
+
+    SCHEMA: ClassVar[str] = "farside.WheelCommand"
+    wheel_rad_s: np.ndarray = array((WHEELS,))
+
+
+@dataclass(kw_only=True)
+class WheelState(Message):
+    """Remote-internal: the simulated wheel encoders."""
+
+    SCHEMA: ClassVar[str] = "farside.WheelState"
+    sim_time_s: float
+    wheel_rad_s: np.ndarray = array((WHEELS,))
+
+
+# --- cameras --------------------------------------------------------------------------
+
+MAX_IMAGE_BYTES = 8 * 1024 * 1024
+
+
+@dataclass(kw_only=True)
+class CameraInfo(Message):
+    """Pinhole intrinsics of one camera; colour and depth are aligned (same pixel grid)."""
+
+    SCHEMA: ClassVar[str] = "farside.CameraInfo"
+    camera: str = text(max_len=64)
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    depth_scale_m: float  # metres per depth unit
+
+    def check(self) -> None:
+        cls = type(self)
+        _require(cls, 0 < self.width <= 8192 and 0 < self.height <= 8192, "width", "image size out of range")
+        _require(cls, self.fx > 0 and self.fy > 0, "fx", "focal lengths must be positive")
+        _require(cls, self.depth_scale_m > 0, "depth_scale_m", "must be positive")
+
+
+@dataclass(kw_only=True)
+class ColorFrame(Message):
+    """A JPEG colour image, stamped with the sim time of the state it shows."""
+
+    SCHEMA: ClassVar[str] = "farside.ColorFrame"
+    MAX_BYTES: ClassVar[int] = MAX_IMAGE_BYTES + 4096
+    camera: str = text(max_len=64)
+    frame_index: int
+    sim_time_s: float
+    capture_ns: int  # wall clock when the rendered state was taken
+    jpeg: bytes = blob(max_len=MAX_IMAGE_BYTES)
+
+
+@dataclass(kw_only=True)
+class DepthFrame(Message):
+    """A 16-bit PNG depth image (units of CameraInfo.depth_scale_m, 0 = no reading)."""
+
+    SCHEMA: ClassVar[str] = "farside.DepthFrame"
+    MAX_BYTES: ClassVar[int] = MAX_IMAGE_BYTES + 4096
+    camera: str = text(max_len=64)
+    frame_index: int
+    sim_time_s: float
+    capture_ns: int
+    png: bytes = blob(max_len=MAX_IMAGE_BYTES)
+
+
+# --- simulation (remote site internal) ------------------------------------------------
+
+
+@dataclass(kw_only=True)
+class SimWorld(Message):
+    """The full simulator state, for the remote site's simulated sensors (the cameras) only."""
+
+    SCHEMA: ClassVar[str] = "farside.SimWorld"
+    MAX_BYTES: ClassVar[int] = 256 * 1024
+    sim_time_s: float
+    qpos: np.ndarray = array((None,), max_elems=10_000)
+    realtime_factor: float
+
+
+@dataclass(kw_only=True)
+class SimTruth(Message):
+    """Ground truth for scoring and the scenarios' simulated operator; no service reads it."""
+
+    SCHEMA: ClassVar[str] = "farside.SimTruth"
+    MAX_BYTES: ClassVar[int] = 256 * 1024
+    sim_time_s: float
+    base_pose: np.ndarray = array((3,))  # world x, y, yaw
+    body_names: list[str] = field(default_factory=list)
+    body_positions_m: np.ndarray = array((None, 3))
+    body_quats_wxyz: np.ndarray = array((None, 4))
+    camera_names: list[str] = field(default_factory=list)
+    world_from_cameras: np.ndarray = array((None, 4, 4))  # OpenCV camera convention
+    robot_obstacle_contacts: int = 0
+
+
+# --- diagnostics ----------------------------------------------------------------------
+
+
+@dataclass(kw_only=True)
+class ServiceHealth(Message):
+    """Per-service counters, published about once a second."""
+
+    SCHEMA: ClassVar[str] = "farside.ServiceHealth"
+    site: str = text(max_len=32)
+    service: str = text(max_len=64)
+    rejected: dict[str, int] = field(default_factory=dict)  # "<key>: <cause>" -> count
+    stats: dict[str, float] = field(default_factory=dict)

@@ -1,0 +1,108 @@
+"""The shared entry point of every farside service process.
+
+``farside remote`` / ``farside local`` start each service as
+``python -m <module> --connect <site router> --robot R --site S --name N --settings JSON``;
+this module parses those flags once, builds the service's typed config, opens the Zenoh
+session and the Node, turns SIGTERM/SIGINT into a stop event, and closes all on the way out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from common.keys import Keys
+from common.node import Node
+from common.settings import from_settings
+from common.zenoh_session import ZenohConfig, open_session
+
+C = TypeVar("C")
+
+ServiceBody = Callable[[Node, Any, threading.Event], None]
+
+
+def setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def service_args(argv: list[str] | None, *, default_name: str, default_site: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=f"farside {default_site} service {default_name}")
+    parser.add_argument("--connect", action="append", required=True, help="Zenoh endpoint of this site's router")
+    parser.add_argument("--robot", default="youbot")
+    parser.add_argument("--site", default=default_site, choices=("remote", "local"))
+    parser.add_argument("--name", default=default_name)
+    parser.add_argument("--settings", default="{}", help="JSON table of this service's settings")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--log-level", default="info")
+    return parser.parse_args(argv)
+
+
+def run_service(
+    argv: list[str] | None,
+    *,
+    config_type: type[C],
+    body: Callable[[Node, C, threading.Event], None],
+    default_name: str,
+    default_site: str,
+) -> int:
+    """Parse flags, build the config, open Zenoh, run ``body`` until stopped."""
+    args = service_args(argv, default_name=default_name, default_site=default_site)
+    setup_logging(args.log_level)
+    settings = json.loads(args.settings)
+    if "seed" in {f for f in getattr(config_type, "__dataclass_fields__", {})}:
+        settings.setdefault("seed", args.seed)
+    config = from_settings(config_type, settings)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        logging.getLogger("farside").info("%s: %s received, stopping", args.name, signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    zconf = ZenohConfig(mode="client", connect=tuple(args.connect))
+    with open_session(zconf) as session, Node(session, keys=Keys(args.robot), site=args.site, name=args.name) as node:
+        node.log.info("started")
+        body(node, config, stop)
+        node.log.info("stopped")
+    return 0
+
+
+class ServiceThreadFailed(RuntimeError):
+    """A worker thread of a service died; the process exits so its supervisor restarts it."""
+
+
+def start_workers(stop: threading.Event, *targets: Callable[[threading.Event], None]) -> Callable[[], None]:
+    """Start each ``target(stop)`` in a thread; a crash in one stops all. Returns ``join``,
+    which waits for them and raises ServiceThreadFailed if any crashed."""
+    failures: list[str] = []
+
+    def guarded(target: Callable[[threading.Event], None]) -> None:
+        try:
+            target(stop)
+        except Exception:
+            logging.getLogger("farside").exception("worker %s crashed", target.__name__)
+            failures.append(target.__name__)
+            stop.set()
+
+    threads = [threading.Thread(target=guarded, args=(t,), name=t.__name__, daemon=True) for t in targets]
+    for t in threads:
+        t.start()
+
+    def join() -> None:
+        for t in threads:
+            t.join()
+        if failures:
+            raise ServiceThreadFailed(f"worker(s) {', '.join(failures)} crashed")
+
+    return join

@@ -1,0 +1,153 @@
+"""Runs one site: its Zenoh router in this process, each service as a supervised child.
+
+A service that exits unexpectedly is reported and restarted (with a growing delay); a
+stop (Ctrl-C, SIGTERM) terminates every child, then kills what did not stop in time.
+Children get SIGTERM from the kernel if this process dies abruptly, so none is orphaned.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.keys import SITES
+
+log = logging.getLogger("farside.supervisor")
+
+DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy"
+_PR_SET_PDEATHSIG = 1
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    module: str
+    settings: dict[str, Any] = field(default_factory=dict)
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class SiteSpec:
+    """One site as data: deploy/<site>_site.toml."""
+
+    site: str
+    robot: str
+    services: tuple[ServiceSpec, ...]
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    zenoh_config: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.site not in SITES:
+            raise ValueError(f"site must be one of {SITES}")
+        names = [s.name for s in self.services]
+        if len(set(names)) != len(names):
+            raise ValueError(f"service names must be unique, got {names}")
+
+
+def load_site(path: Path) -> SiteSpec:
+    with open(path, "rb") as f:
+        raw = tomllib.load(f)
+    router = raw.get("router", {})
+    zconf = router.get("zenoh_config")
+    services = tuple(
+        ServiceSpec(name=s["name"], module=s["module"], settings=s.get("settings", {}), enabled=s.get("enabled", True))
+        for s in raw.get("service", [])
+    )
+    return SiteSpec(
+        site=raw["site"],
+        robot=raw.get("robot", "youbot"),
+        services=services,
+        listen=tuple(router.get("listen", ())),
+        connect=tuple(router.get("connect", ())),
+        zenoh_config=(path.parent / zconf).resolve() if zconf else None,
+    )
+
+
+def _die_with_parent() -> None:
+    libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class _Child:
+    spec: ServiceSpec
+    process: subprocess.Popen | None = None
+    restarts: int = 0
+    next_start_s: float = 0.0
+
+
+class Supervisor:
+    """Starts, watches and stops the services of one site."""
+
+    def __init__(self, spec: SiteSpec, *, router_endpoint: str, seed: int = 0, log_level: str = "info",
+                 extra_args: tuple[str, ...] = ()) -> None:
+        self.spec, self.router_endpoint, self.seed, self.log_level = spec, router_endpoint, seed, log_level
+        self.extra_args = extra_args
+        self.children = [_Child(s) for s in spec.services if s.enabled]
+
+    def command(self, spec: ServiceSpec) -> list[str]:
+        return [
+            sys.executable, "-m", spec.module,
+            "--connect", self.router_endpoint,
+            "--robot", self.spec.robot,
+            "--site", self.spec.site,
+            "--name", spec.name,
+            "--settings", json.dumps(spec.settings),
+            "--seed", str(self.seed),
+            "--log-level", self.log_level,
+            *self.extra_args,
+        ]  # fmt: skip
+
+    def _start(self, child: _Child) -> None:
+        child.process = subprocess.Popen(self.command(child.spec), preexec_fn=_die_with_parent)
+        log.info("%s site: started %s (pid %d)", self.spec.site, child.spec.name, child.process.pid)
+
+    def run(self, stop: threading.Event) -> None:
+        for child in self.children:
+            self._start(child)
+        try:
+            while not stop.wait(0.2):
+                self._watch()
+        finally:
+            self.shutdown()
+
+    def _watch(self) -> None:
+        now = time.monotonic()
+        for child in self.children:
+            if child.process is None:
+                if now >= child.next_start_s:
+                    self._start(child)
+                continue
+            code = child.process.poll()
+            if code is None:
+                continue
+            child.restarts += 1
+            delay_s = min(0.5 * 2 ** min(child.restarts - 1, 4), 5.0)
+            log.error("%s site: service %s exited with code %s; restarting in %.1f s (restart %d)",
+                      self.spec.site, child.spec.name, code, delay_s, child.restarts)
+            child.process, child.next_start_s = None, now + delay_s
+
+    def shutdown(self, timeout_s: float = 5.0) -> None:
+        running = [c.process for c in self.children if c.process is not None and c.process.poll() is None]
+        for p in running:
+            p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for p in running:
+            try:
+                p.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s site: pid %d did not stop in %.0f s; killing it", self.spec.site, p.pid, timeout_s)
+                p.kill()
+                p.wait()
+        log.info("%s site: all services stopped", self.spec.site)

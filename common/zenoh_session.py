@@ -1,0 +1,86 @@
+"""Opening Zenoh sessions the way farside needs them.
+
+Each site runs one Zenoh *router* inside its supervisor process; the site's services are
+*clients* of that router, so everything that crosses between sites goes router to router
+(one link to secure, impair and watch). The local router connects to the remote one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+MODES = ("peer", "client", "router")
+
+# Why these defaults (see shared LIBRARY-FACTS): a short lease makes a silent link or a hung
+# process visible in ~1 s instead of ~10 s; a short connect retry lets sessions resume
+# ~10 ms after a router comes back instead of up to 4 s; large frames under DROP
+# congestion control need more than the 1 ms default wait, or they are silently lost.
+LEASE_MS = 1000
+RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
+WAIT_BEFORE_DROP_US = 50_000
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """How one process joins the Zenoh network."""
+
+    mode: str = "client"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    config_file: Path | None = None  # a Zenoh JSON5 file; the fields above override it
+    lease_ms: int = LEASE_MS
+    extra: dict[str, object] = field(default_factory=dict)  # raw "path": value overrides
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"zenoh mode must be one of {MODES}, not {self.mode!r}")
+        if self.mode == "client" and not self.connect and self.config_file is None:
+            raise ValueError("a zenoh client needs at least one --connect endpoint")
+        if self.config_file is not None and not Path(self.config_file).is_file():
+            raise ValueError(f"zenoh config file {self.config_file} does not exist")
+        if self.lease_ms <= 0:
+            raise ValueError("lease_ms must be positive")
+
+    def to_zenoh(self) -> zenoh.Config:
+        conf = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
+        settings: dict[str, object] = {
+            "mode": self.mode,
+            "scouting/multicast/enabled": self.multicast_scouting,
+            "scouting/delay": 0,
+            "transport/link/tx/lease": self.lease_ms,
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop": WAIT_BEFORE_DROP_US,
+            "connect/retry": RETRY,
+            "listen/retry": RETRY,
+        }
+        if self.listen:
+            settings["listen/endpoints"] = list(self.listen)
+        elif self.mode != "router":
+            settings["listen/endpoints"] = []  # clients and peers accept no connections
+        if self.connect:
+            settings["connect/endpoints"] = list(self.connect)
+        settings.update(self.extra)
+        for path, value in settings.items():
+            conf.insert_json5(path, json.dumps(value))
+        return conf
+
+
+def open_session(config: ZenohConfig, *, wait_s: float = 30.0) -> zenoh.Session:
+    """Open a session; the caller closes it (use ``with``).
+
+    A client whose router is not up yet (a site starting, a router restarting) keeps
+    trying for ``wait_s`` instead of failing at once; after that the ZError propagates.
+    """
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return zenoh.open(config.to_zenoh())
+        except zenoh.ZError:
+            if config.mode != "client" or time.monotonic() >= deadline:
+                raise
+            time.sleep(0.1)

@@ -1,0 +1,1 @@
+"""The local site: where the operator is."""

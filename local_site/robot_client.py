@@ -1,0 +1,103 @@
+"""The local site's handle on the remote robot: every command goes out as a Zenoh message.
+
+Scripts, the scenario operators and (later) the console use this one class, so there is
+exactly one way to drive the arm and the base from the local site.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import zenoh
+
+from common.messages import (
+    ArmState,
+    GripperCommand,
+    JointTarget,
+    JointTrajectory,
+    Odometry,
+    ProgramStatus,
+    Reply,
+    StopRequest,
+    Twist,
+)
+from common.node import Node, new_request_id, wait_for
+
+
+class RobotClient:
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        keys = node.keys
+        self._lock = threading.Lock()
+        self.arm_state: ArmState | None = None
+        self.odom: Odometry | None = None
+        self.program_status: dict[str, ProgramStatus] = {}
+        self.arm_state_count = 0
+        node.subscribe(keys.arm_state, ArmState, self._on_arm_state)
+        node.subscribe(keys.base_odom, Odometry, self._on_odom)
+        node.subscribe(keys.arm_program_status, ProgramStatus, self._on_status)
+        self._target_out = node.publisher(keys.arm_target, priority=zenoh.Priority.REAL_TIME, express=True)
+        self._cmd_vel_out = node.publisher(keys.base_cmd_vel, priority=zenoh.Priority.REAL_TIME, express=True)
+
+    def _on_arm_state(self, msg: ArmState) -> None:
+        with self._lock:
+            self.arm_state, self.arm_state_count = msg, self.arm_state_count + 1
+
+    def _on_odom(self, msg: Odometry) -> None:
+        self.odom = msg
+
+    def _on_status(self, msg: ProgramStatus) -> None:
+        with self._lock:
+            self.program_status[msg.program_id] = msg
+
+    # --- arm -------------------------------------------------------------------------
+
+    def run_program(self, times_s: np.ndarray, positions_rad: np.ndarray, *, program_id: str | None = None,
+                    timeout_s: float = 2.0) -> tuple[str, Reply]:
+        """Submit a joint trajectory; returns its id and the driver's accept/reject reply."""
+        pid = program_id or new_request_id()
+        msg = JointTrajectory(program_id=pid, time_from_start_s=np.asarray(times_s, float),
+                              position_rad=np.asarray(positions_rad, float))
+        return pid, self.node.request(self.node.keys.arm_program, msg, timeout_s=timeout_s)
+
+    def wait_program(self, program_id: str, timeout_s: float) -> ProgramStatus | None:
+        """The program's final status (done or aborted), or None on timeout."""
+        def ended() -> bool:
+            status = self.program_status.get(program_id)
+            return status is not None and status.state in ("done", "aborted")
+
+        wait_for(ended, timeout_s)
+        return self.program_status.get(program_id)
+
+    def stream_target(self, position_rad: np.ndarray) -> None:
+        self._target_out.put(JointTarget(position_rad=np.asarray(position_rad, float)))
+
+    def gripper(self, command: str, timeout_s: float = 2.0) -> Reply:
+        return self.node.request(self.node.keys.arm_gripper, GripperCommand(command=command), timeout_s=timeout_s)
+
+    # --- base ------------------------------------------------------------------------
+
+    def cmd_vel(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float) -> None:
+        self._cmd_vel_out.put(Twist(vx_m_s=vx_m_s, vy_m_s=vy_m_s, wz_rad_s=wz_rad_s))
+
+    # --- both ------------------------------------------------------------------------
+
+    def stop(self, reason: str = "operator stop", timeout_s: float = 1.0) -> list[Reply]:
+        """Stop the arm and the base: every service serving the stop key answers."""
+        return self.node.request_all(self.node.keys.stop, StopRequest(reason=reason), timeout_s=timeout_s,
+                                     priority=zenoh.Priority.REAL_TIME)
+
+    def wait_arm_state(self, timeout_s: float) -> ArmState | None:
+        wait_for(lambda: self.arm_state is not None, timeout_s)
+        return self.arm_state
+
+    def wait_settled(self, position_rad: np.ndarray, *, tolerance_rad: float, timeout_s: float) -> bool:
+        """Wait until the arm is at ``position_rad`` and still."""
+        def settled() -> bool:
+            s = self.arm_state
+            return s is not None and bool(np.max(np.abs(s.position_rad - position_rad)) < tolerance_rad
+                                          and np.max(np.abs(s.velocity_rad_s)) < 0.01)
+
+        return wait_for(settled, timeout_s)
+

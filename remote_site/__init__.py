@@ -1,0 +1,1 @@
+"""The remote site: the robot, its simulator and its cameras."""

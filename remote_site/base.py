@@ -1,0 +1,124 @@
+"""youBot base service.
+
+Listens:   base/cmd_vel (Twist, streaming), base/wheel/state (WheelState from the simulator),
+           stop (StopRequest, query).
+Does:      keeps the applied twist inside the speed and acceleration limits; a cmd_vel older
+           than the timeout, or a stop, brings the base to rest (decelerating within the
+           limit); turns the twist into mecanum wheel speeds; integrates odometry from the
+           wheel encoders.
+Publishes: base/wheel/cmd (WheelCommand) and base/odom (Odometry), at ``rate_hz``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.messages import Odometry, Reply, StopRequest, Twist, WheelCommand, WheelState
+from common.node import Node
+from common.service_main import run_service
+from remote_site.base_limits import BaseLimits, step_towards
+from remote_site.mecanum import MecanumGeometry
+
+
+@dataclass(frozen=True)
+class BaseConfig:
+    rate_hz: float = 100.0
+    cmd_vel_timeout_ms: float = 250.0
+    limits: BaseLimits = BaseLimits()
+    geometry: MecanumGeometry = MecanumGeometry()
+
+    def __post_init__(self) -> None:
+        if self.rate_hz <= 0 or self.cmd_vel_timeout_ms <= 0:
+            raise ValueError("rate_hz and cmd_vel_timeout_ms must be positive")
+
+
+class BaseService:
+    def __init__(self, node: Node, config: BaseConfig) -> None:
+        self.node, self.config = node, config
+        self._lock = threading.Lock()
+        self._wanted = np.zeros(3)
+        self._wanted_at_s = -math.inf
+        self._applied = np.zeros(3)
+        self._odom = np.zeros(3)  # x, y, yaw in the odometry frame
+        self._measured = np.zeros(3)
+        self._last_wheel_sim_s: float | None = None
+        self._sim_time_s = 0.0
+        self._stale_logged = True
+        keys = node.keys
+        node.subscribe(keys.base_cmd_vel, Twist, self.on_cmd_vel)
+        node.subscribe(keys.base_wheel_state, WheelState, self.on_wheel_state)
+        node.serve(keys.stop, StopRequest, self.on_stop)
+        self.wheel_out = node.publisher(keys.base_wheel_cmd, express=True)
+        self.odom_out = node.publisher(keys.base_odom)
+
+    # --- inputs ----------------------------------------------------------------------
+
+    def on_cmd_vel(self, msg: Twist) -> None:
+        twist = np.array([msg.vx_m_s, msg.vy_m_s, msg.wz_rad_s])
+        reason = self.config.limits.violation(twist)
+        if reason:
+            self.node.rejections.add(self.node.keys.base_cmd_vel, reason, cause="limit")
+            return
+        with self._lock:
+            self._wanted, self._wanted_at_s = twist, time.monotonic()
+
+    def on_stop(self, msg: StopRequest) -> Reply:
+        with self._lock:
+            self._wanted, self._wanted_at_s = np.zeros(3), -math.inf
+        self.node.log.info("stop requested (%s): base decelerating to rest", msg.reason or "no reason given")
+        return Reply(ok=True, reason="base stopping")
+
+    def on_wheel_state(self, msg: WheelState) -> None:
+        twist = self.config.geometry.twist(msg.wheel_rad_s)
+        with self._lock:
+            if self._last_wheel_sim_s is not None:
+                dt = max(0.0, msg.sim_time_s - self._last_wheel_sim_s)
+                yaw = self._odom[2] + 0.5 * twist[2] * dt  # midpoint heading
+                c, s = math.cos(yaw), math.sin(yaw)
+                self._odom += np.array([c * twist[0] - s * twist[1], s * twist[0] + c * twist[1], twist[2]]) * dt
+                self._odom[2] = math.atan2(math.sin(self._odom[2]), math.cos(self._odom[2]))
+            self._last_wheel_sim_s, self._sim_time_s, self._measured = msg.sim_time_s, msg.sim_time_s, twist
+
+    # --- the control tick ------------------------------------------------------------
+
+    def tick(self, dt_s: float) -> None:
+        now = time.monotonic()
+        with self._lock:
+            stale = now - self._wanted_at_s > self.config.cmd_vel_timeout_ms / 1000.0
+            wanted = np.zeros(3) if stale else self._wanted
+            if stale and not self._stale_logged and np.any(self._wanted):
+                self.node.log.warning("cmd_vel stale for %.0f ms: stopping the base", 1000 * (now - self._wanted_at_s))
+            self._stale_logged = stale
+            self._applied = step_towards(self._applied, wanted, dt_s, self.config.limits)
+            applied, odom, measured, sim_time_s = self._applied.copy(), self._odom.copy(), self._measured, self._sim_time_s
+        self.wheel_out.put(WheelCommand(wheel_rad_s=self.config.geometry.wheel_speeds(*applied)))
+        self.odom_out.put(
+            Odometry(sim_time_s=sim_time_s, x_m=odom[0], y_m=odom[1], yaw_rad=odom[2],
+                     vx_m_s=measured[0], vy_m_s=measured[1], wz_rad_s=measured[2], commanded=applied)
+        )  # fmt: skip
+
+    def run(self, stop: threading.Event) -> None:
+        period_s = 1.0 / self.config.rate_hz
+        next_s = time.monotonic()
+        while not stop.is_set():
+            self.tick(period_s)
+            next_s += period_s
+            stop.wait(max(0.0, next_s - time.monotonic()))
+
+
+def body(node: Node, config: BaseConfig, stop: threading.Event) -> None:
+    BaseService(node, config).run(stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(argv, config_type=BaseConfig, body=body, default_name="base", default_site="remote")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,161 @@
+"""RGB-D camera service (one process per camera).
+
+Listens:   sim/world (SimWorld, newest only): the simulator's state, mirrored into this
+           process's own MjData, so rendering never slows the physics.
+Does:      at ``fps``, renders colour and metric depth in one pass, adds Kinect-like depth
+           noise, encodes colour as JPEG and depth as 16-bit PNG millimetres. Rendering and
+           encoding run in two threads (OpenCV releases the GIL), newest frame only.
+Publishes: camera/<cam>/color (ColorFrame), camera/<cam>/depth (DepthFrame), both stamped
+           with the sim time of the state they show; camera/<cam>/info (CameraInfo) each second.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; before mujoco loads
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common.image_codec import depth_m_to_mm, encode_color_jpeg, encode_depth_png  # noqa: E402
+from common.messages import CameraInfo, ColorFrame, DepthFrame, SimWorld  # noqa: E402
+from common.node import Node  # noqa: E402
+from common.service_main import run_service, start_workers  # noqa: E402
+from common.stats import RateMeter, Window  # noqa: E402
+from remote_site.depth_noise import DepthNoise, DepthNoiseConfig  # noqa: E402
+from remote_site.rendering import RgbdRenderer  # noqa: E402
+from remote_site.world import load_scene  # noqa: E402
+
+DEPTH_SCALE_M = 0.001
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    camera: str = "main"
+    width: int = 640
+    height: int = 480
+    fps: float = 30.0
+    jpeg_quality: int = 85
+    depth_noise: bool = True
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100:
+            raise ValueError("fps must be positive and jpeg_quality in 1..100")
+
+
+@dataclass
+class RawFrame:
+    index: int
+    sim_time_s: float
+    capture_ns: int
+    rgb: np.ndarray
+    depth_m: np.ndarray
+
+
+class CameraService:
+    def __init__(self, node: Node, config: CameraConfig) -> None:
+        self.node, self.config = node, config
+        keys, cam = node.keys, config.camera
+        self.world = node.latest(keys.sim_world, SimWorld)
+        self.color_out = node.publisher(keys.camera_color(cam))
+        self.depth_out = node.publisher(keys.camera_depth(cam))
+        self.info_out = node.publisher(keys.camera_info(cam))
+        self.noise = DepthNoise(DepthNoiseConfig(enabled=config.depth_noise), seed=config.seed)
+        self.model = load_scene()
+        self.data = mujoco.MjData(self.model)
+        self.info: CameraInfo | None = None
+        self._handoff = threading.Condition()
+        self._pending: RawFrame | None = None
+        self.render_ms, self.encode_ms, self.rate = Window(), Window(), RateMeter()
+        self.dropped = 0  # rendered frames replaced before the encoder took them
+
+    # --- render thread ---------------------------------------------------------------
+
+    def render_loop(self, stop: threading.Event) -> None:
+        cfg = self.config
+        with RgbdRenderer(self.model, camera_name=cfg.camera, width=cfg.width, height=cfg.height) as renderer:
+            k = renderer.intrinsics
+            self.info = CameraInfo(camera=cfg.camera, width=k.width, height=k.height, fx=k.fx, fy=k.fy,
+                                   cx=k.cx, cy=k.cy, depth_scale_m=DEPTH_SCALE_M)
+            period_s, index, sim_time_s = 1.0 / cfg.fps, 0, None
+            next_s = time.monotonic()
+            while not stop.is_set():
+                world = self.world.take(timeout_s=0.0 if sim_time_s is not None else 0.5)
+                if world is not None and world.qpos.shape == (self.model.nq,):
+                    self.data.qpos[:] = world.qpos
+                    mujoco.mj_kinematics(self.model, self.data)
+                    mujoco.mj_camlight(self.model, self.data)
+                    sim_time_s = world.sim_time_s
+                elif world is not None:
+                    self.node.rejections.add(self.node.keys.sim_world, f"qpos of {world.qpos.shape}, model has {self.model.nq}", "shape")
+                if sim_time_s is None:
+                    continue  # no simulator yet: nothing true to show
+                capture_ns = time.time_ns()
+                t0 = time.perf_counter()
+                rgb, depth_m = renderer.render(self.data)
+                self.render_ms.add((time.perf_counter() - t0) * 1000)
+                index += 1
+                self._hand_over(RawFrame(index, sim_time_s, capture_ns, rgb, depth_m))
+                next_s = max(next_s + period_s, time.monotonic() - period_s)
+                stop.wait(max(0.0, next_s - time.monotonic()))
+        with self._handoff:
+            self._handoff.notify_all()
+
+    def _hand_over(self, frame: RawFrame) -> None:
+        with self._handoff:
+            if self._pending is not None:
+                self.dropped += 1
+            self._pending = frame
+            self._handoff.notify()
+
+    # --- encode thread ---------------------------------------------------------------
+
+    def encode_loop(self, stop: threading.Event) -> None:
+        cam = self.config.camera
+        while not stop.is_set():
+            with self._handoff:
+                if self._pending is None:
+                    self._handoff.wait(0.2)
+                frame, self._pending = self._pending, None
+            if frame is None:
+                continue
+            t0 = time.perf_counter()
+            depth_mm = depth_m_to_mm(self.noise.apply(frame.depth_m))
+            png = encode_depth_png(depth_mm)
+            jpeg = encode_color_jpeg(frame.rgb, self.config.jpeg_quality)
+            self.encode_ms.add((time.perf_counter() - t0) * 1000)
+            common = dict(camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
+            self.color_out.put(ColorFrame(jpeg=jpeg, **common))
+            self.depth_out.put(DepthFrame(png=png, **common))
+            self.rate.tick()
+
+    # --- the service -----------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> None:
+        join = start_workers(stop, self.render_loop, self.encode_loop)
+        while not stop.wait(1.0):
+            if self.info is not None:
+                self.info_out.put(self.info)
+            self.node.stats.update({
+                "fps": self.rate.rate_hz, "frames": float(self.rate.count), "dropped_before_encode": float(self.dropped),
+                "render_p50_ms": self.render_ms.percentiles(50)[0], "encode_p50_ms": self.encode_ms.percentiles(50)[0],
+            })  # fmt: skip
+        join()
+
+
+def body(node: Node, config: CameraConfig, stop: threading.Event) -> None:
+    CameraService(node, config).run(stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(argv, config_type=CameraConfig, body=body, default_name="camera_main", default_site="remote")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

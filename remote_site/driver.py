@@ -1,0 +1,222 @@
+"""Robot driver service: owns the MuJoCo physics, the arm, the gripper and the wheels.
+
+Listens:   arm/target (JointTarget, streaming, newest wins), base/wheel/cmd (WheelCommand),
+           arm/program (JointTrajectory, query), arm/gripper (GripperCommand, query),
+           stop (StopRequest, query).
+Does:      steps the physics in real time at ``physics_rate_hz``; the arm follows a
+           reference kept inside joint position and velocity limits (remote_site.arm_control);
+           stale streaming targets make the arm hold; a silent base service stops the wheels.
+Publishes: arm/state at ``state_rate_hz``, arm/program/status, base/wheel/state,
+           sim/world (for the simulated cameras), sim/truth (for scoring only).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from common.messages import (
+    ArmState,
+    GripperCommand,
+    JointTarget,
+    JointTrajectory,
+    ProgramStatus,
+    Reply,
+    SimTruth,
+    SimWorld,
+    StopRequest,
+    WheelCommand,
+    WheelState,
+)
+from common.node import Node
+from common.robot_model import ARM_LIMITS_RAD, ARM_VELOCITY_LIMIT_RAD_S, GRIPPER_OPEN_M
+from common.service_main import run_service
+from remote_site.arm_control import ArmController, ArmLimits
+from remote_site.base_limits import BaseLimits, step_towards
+from remote_site.mecanum import MecanumGeometry
+from remote_site.sim import YoubotSim
+from remote_site.world import load_scene
+
+GRIPPER_WIDTH_M = {"open": 2 * GRIPPER_OPEN_M, "close": 0.0}
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    physics_rate_hz: float = 500.0
+    state_rate_hz: float = 100.0
+    world_rate_hz: float = 100.0
+    truth_rate_hz: float = 10.0
+    deadman_ms: float = 200.0
+    wheel_timeout_ms: float = 200.0
+    max_catchup_steps: int = 25  # beyond this we are too slow: drop time rather than sprint
+
+    def __post_init__(self) -> None:
+        for name in ("state_rate_hz", "world_rate_hz", "truth_rate_hz"):
+            rate = getattr(self, name)
+            if not 0 < rate <= self.physics_rate_hz:
+                raise ValueError(f"{name} must be in (0, physics_rate_hz]")
+        if self.deadman_ms <= 0 or self.wheel_timeout_ms <= 0:
+            raise ValueError("timeouts must be positive")
+
+
+class Driver:
+    def __init__(self, node: Node, config: DriverConfig) -> None:
+        self.node, self.config = node, config
+        self.sim = YoubotSim(load_scene(), timestep_s=1.0 / config.physics_rate_hz)
+        limits = ArmLimits(ARM_LIMITS_RAD[:, 0].copy(), ARM_LIMITS_RAD[:, 1].copy(), ARM_VELOCITY_LIMIT_RAD_S.copy())
+        self.arm = ArmController(limits, deadman_s=config.deadman_ms / 1000.0)
+        self.arm.reset(self.sim.arm_position)
+        self.gripper_target_m = GRIPPER_WIDTH_M["open"]
+        self.geometry, self.base_limits = MecanumGeometry(), BaseLimits()
+        self._wheel_twist, self._wheel_at_s, self._base_applied = np.zeros(3), -math.inf, np.zeros(3)
+        self._lock = threading.Lock()
+        self._answered: collections.OrderedDict[str, Reply] = collections.OrderedDict()  # program id -> reply
+        keys = node.keys
+        node.subscribe(keys.arm_target, JointTarget, self.on_target)
+        node.subscribe(keys.base_wheel_cmd, WheelCommand, self.on_wheels)
+        node.serve(keys.arm_program, JointTrajectory, self.on_program)
+        node.serve(keys.arm_gripper, GripperCommand, self.on_gripper)
+        node.serve(keys.stop, StopRequest, self.on_stop)
+        self.state_out = node.publisher(keys.arm_state, priority=zenoh.Priority.DATA_HIGH)
+        self.status_out = node.publisher(keys.arm_program_status, drop=False)
+        self.wheel_state_out = node.publisher(keys.base_wheel_state, express=True)
+        self.world_out = node.publisher(keys.sim_world)
+        self.truth_out = node.publisher(keys.sim_truth)
+
+    # --- commands (Zenoh threads) ------------------------------------------------------
+
+    def on_target(self, msg: JointTarget) -> None:
+        with self._lock:
+            reason = self.arm.stream(msg.position_rad, time.monotonic())
+        if reason:
+            self.node.rejections.add(self.node.keys.arm_target, reason, cause="refused")
+
+    def on_program(self, msg: JointTrajectory) -> Reply:
+        with self._lock:
+            earlier = self._answered.get(msg.program_id)
+            if earlier is not None:  # a retry of a request we already answered: never run twice
+                return earlier
+            reason = self.arm.start_program(msg.program_id, msg.time_from_start_s, msg.position_rad, time.monotonic())
+            reply = Reply(ok=reason is None, request_id=msg.program_id,
+                          reason=reason or f"program {msg.program_id} accepted: {len(msg.time_from_start_s)} waypoints, "
+                                           f"{msg.time_from_start_s[-1]:.2f} s")
+            self._answered[msg.program_id] = reply
+            while len(self._answered) > 1000:
+                self._answered.popitem(last=False)
+        if reply.ok:
+            self.status_out.put(ProgramStatus(program_id=msg.program_id, state="running", progress=0.0))
+        return reply
+
+    def on_gripper(self, msg: GripperCommand) -> Reply:
+        with self._lock:
+            self.gripper_target_m = GRIPPER_WIDTH_M[msg.command]
+        return Reply(ok=True, reason=f"gripper {msg.command}")
+
+    def on_stop(self, msg: StopRequest) -> Reply:
+        with self._lock:
+            aborted = self.arm.hold(f"stop requested: {msg.reason or 'no reason given'}")
+        if aborted is not None:
+            self.status_out.put(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0, reason="stopped"))
+        return Reply(ok=True, reason="arm holding" + (f"; program {aborted.program_id} aborted" if aborted else ""))
+
+    def on_wheels(self, msg: WheelCommand) -> None:
+        twist = self.geometry.twist(msg.wheel_rad_s)
+        reason = self.base_limits.violation(twist)
+        if reason:
+            self.node.rejections.add(self.node.keys.base_wheel_cmd, reason, cause="limit")
+            return
+        with self._lock:
+            self._wheel_twist, self._wheel_at_s = twist, time.monotonic()
+
+    # --- the physics loop --------------------------------------------------------------
+
+    def step(self, now_s: float, dt_s: float) -> None:
+        with self._lock:
+            reference, finished = self.arm.update(now_s, dt_s)
+            wheels_fresh = now_s - self._wheel_at_s <= self.config.wheel_timeout_ms / 1000.0
+            wanted = self._wheel_twist if wheels_fresh else np.zeros(3)
+            gripper = self.gripper_target_m
+        # Normally the base service already limits; this keeps the hardware inside the
+        # envelope even if it dies mid-motion (then we decelerate at the limit).
+        self._base_applied = step_towards(self._base_applied, wanted, dt_s, self.base_limits)
+        self.sim.arm_reference(reference)
+        self.sim.gripper_reference(gripper)
+        self.sim.base_velocity(self._base_applied)
+        self.sim.step()
+        if finished is not None:
+            self.status_out.put(ProgramStatus(program_id=finished.program_id, state="done", progress=1.0))
+
+    def publish_state(self, now_s: float) -> None:
+        sim = self.sim
+        with self._lock:
+            mode, target = self.arm.mode, self.arm.goal_rad.copy()
+            program = self.arm.program
+            gripper_target = self.gripper_target_m
+        ee_pos, ee_quat = sim.ee_in_base()
+        self.state_out.put(ArmState(
+            sim_time_s=sim.time_s, position_rad=sim.arm_position, velocity_rad_s=sim.arm_velocity, target_rad=target,
+            gripper_width_m=sim.gripper_width_m, gripper_target_m=gripper_target,
+            ee_position_in_base_m=ee_pos, ee_quat_in_base_wxyz=ee_quat, mode=mode,
+            program_id=program.program_id if program else "",
+        ))  # fmt: skip
+        self.wheel_state_out.put(WheelState(sim_time_s=sim.time_s, wheel_rad_s=self.geometry.wheel_speeds(*sim.base_twist)))
+        if program is not None:
+            self.status_out.put(ProgramStatus(program_id=program.program_id, state="running", progress=self.arm.progress(now_s)))
+
+    def publish_truth(self) -> None:
+        positions, quats = self.sim.free_body_poses()
+        self.truth_out.put(SimTruth(
+            sim_time_s=self.sim.time_s, base_pose=self.sim.base_pose, body_names=list(self.sim.free_bodies),
+            body_positions_m=positions, body_quats_wxyz=quats, camera_names=list(self.sim.camera_names),
+            world_from_cameras=self.sim.world_from_cameras(), robot_obstacle_contacts=self.sim.robot_obstacle_contacts(),
+        ))  # fmt: skip
+
+    def run(self, stop: threading.Event) -> None:
+        cfg = self.config
+        dt_s = 1.0 / cfg.physics_rate_hz
+        every = {name: max(1, round(cfg.physics_rate_hz / rate))
+                 for name, rate in (("state", cfg.state_rate_hz), ("world", cfg.world_rate_hz), ("truth", cfg.truth_rate_hz))}
+        start_s = time.monotonic()
+        steps = dropped = 0
+        window = (start_s, self.sim.time_s)
+        while not stop.is_set():
+            now_s = time.monotonic()
+            due = int((now_s - start_s) / dt_s) - steps - dropped
+            if due > cfg.max_catchup_steps:
+                dropped += due - cfg.max_catchup_steps
+                due = cfg.max_catchup_steps
+            for _ in range(due):
+                self.step(now_s, dt_s)
+                steps += 1
+                if steps % every["state"] == 0:
+                    self.publish_state(now_s)
+                if steps % every["world"] == 0:
+                    self.world_out.put(SimWorld(sim_time_s=self.sim.time_s, qpos=self.sim.data.qpos.copy(),
+                                                realtime_factor=self.node.stats.get("realtime_factor", 1.0)))
+                if steps % every["truth"] == 0:
+                    self.publish_truth()
+            if now_s - window[0] >= 1.0:
+                rtf = (self.sim.time_s - window[1]) / (now_s - window[0])
+                total = self.sim.time_s / max(now_s - start_s, 1e-9)
+                self.node.stats.update({"realtime_factor": total, "realtime_factor_1s": rtf, "sim_time_s": self.sim.time_s})
+                window = (now_s, self.sim.time_s)
+            stop.wait(max(0.0, start_s + (steps + dropped + 1) * dt_s - time.monotonic()))
+
+
+def body(node: Node, config: DriverConfig, stop: threading.Event) -> None:
+    Driver(node, config).run(stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(argv, config_type=DriverConfig, body=body, default_name="driver", default_site="remote")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+import struct
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+
+from common.errors import WireError
+from common.image_codec import (
+    decode_color_jpeg,
+    decode_depth_png,
+    depth_m_to_mm,
+    depth_mm_to_m,
+    encode_color_jpeg,
+    encode_depth_png,
+)
+
+RNG = np.random.default_rng(0)
+
+
+def _rgb(h: int = 48, w: int = 64) -> np.ndarray:
+    # Smooth gradients: JPEG-friendly, with distinct R, G, B so a BGR swap would show.
+    y, x = np.mgrid[0:h, 0:w]
+    return np.dstack((x * 255 // w, y * 255 // h, np.full_like(x, 40))).astype(np.uint8)
+
+
+def _depth_mm(h: int = 48, w: int = 64) -> np.ndarray:
+    return RNG.integers(0, 65536, size=(h, w), dtype=np.uint16)
+
+
+JPEG = encode_color_jpeg(_rgb())
+PNG = encode_depth_png(_depth_mm())
+
+
+def test_jpeg_round_trip_is_close_and_rgb() -> None:
+    rgb = _rgb()
+    out = decode_color_jpeg(encode_color_jpeg(rgb, quality=95), expected_hw=(48, 64))
+    assert out.shape == (48, 64, 3) and out.dtype == np.uint8
+    assert np.abs(out.astype(int) - rgb).mean() < 3.0
+
+
+def test_depth_png_round_trip_is_exact() -> None:
+    depth = _depth_mm(480, 640)
+    assert np.array_equal(decode_depth_png(encode_depth_png(depth), expected_hw=(480, 640)), depth)
+
+
+def test_depth_unit_conversions() -> None:
+    m = np.array([[0.0, 0.0014, 0.0016, 1.2344], [np.nan, np.inf, -1.0, 70.0]], dtype=np.float32)
+    mm = depth_m_to_mm(m)
+    assert mm.dtype == np.uint16
+    # Rounded; NaN, inf and negative are invalid (0); beyond 65.535 m clips.
+    assert mm.tolist() == [[0, 1, 2, 1234], [0, 0, 0, 65535]]
+    back = depth_mm_to_m(np.array([[0, 1500]], dtype=np.uint16))
+    assert back.dtype == np.float32 and np.allclose(back, [[0.0, 1.5]])
+
+
+def _png(array: np.ndarray) -> bytes:
+    return cv2.imencode(".png", array)[1].tobytes()
+
+
+def _fake_png_header(width: int, height: int) -> bytes:
+    ihdr = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+    chunk = lambda kind, body: (struct.pack(">I", len(body)) + kind + body
+                                + struct.pack(">I", zlib.crc32(kind + body)))
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
+
+
+BAD_JPEG = {
+    "empty": b"",
+    "random": RNG.integers(0, 256, 2000, dtype=np.uint8).tobytes(),
+    "truncated": JPEG[: len(JPEG) // 2],
+    "header_only": JPEG[:20],
+    "soi_random_eoi": b"\xff\xd8" + RNG.integers(0, 256, 500, dtype=np.uint8).tobytes() + b"\xff\xd9",
+    "png": PNG,
+    "grayscale_jpeg": cv2.imencode(".jpg", np.zeros((8, 8), np.uint8))[1].tobytes(),
+    "str": "not bytes",
+    "none": None,
+    "array": np.frombuffer(JPEG, np.uint8),
+}
+BAD_PNG = {
+    "empty": b"",
+    "random": RNG.integers(0, 256, 2000, dtype=np.uint8).tobytes(),
+    "truncated": PNG[: len(PNG) // 2],
+    "truncated_end": PNG[:-1],
+    "magic_only": b"\x89PNG\r\n\x1a\n",
+    "jpeg": JPEG,
+    "8_bit": _png(np.zeros((8, 8), np.uint8)),
+    "16_bit_rgb": _png(np.zeros((8, 8, 3), np.uint16)),
+    "8_bit_rgba": _png(np.zeros((8, 8, 4), np.uint8)),
+    "bomb_header": _fake_png_header(100_000, 100_000),
+    "no_image_data": _fake_png_header(8, 8),
+    "corrupt_idat": PNG[:60] + bytes(b ^ 0x55 for b in PNG[60:-12]) + PNG[-12:],
+    "bytes_list": [1, 2, 3],
+    "int": 7,
+}
+
+
+@pytest.mark.parametrize("name", BAD_JPEG)
+def test_decode_color_jpeg_rejects(name: str) -> None:
+    with pytest.raises(WireError):
+        decode_color_jpeg(BAD_JPEG[name])
+
+
+@pytest.mark.parametrize("name", BAD_PNG)
+def test_decode_depth_png_rejects(name: str) -> None:
+    with pytest.raises(WireError):
+        decode_depth_png(BAD_PNG[name])
+
+
+def test_expected_shape_and_causes() -> None:
+    with pytest.raises(WireError) as err:
+        decode_color_jpeg(JPEG, expected_hw=(64, 48))
+    assert err.value.cause == "shape"
+    with pytest.raises(WireError) as err:
+        decode_depth_png(PNG, expected_hw=(10, 10))
+    assert err.value.cause == "shape"
+    with pytest.raises(WireError) as err:
+        decode_depth_png(BAD_PNG["8_bit"])
+    assert err.value.cause == "dtype"
+    with pytest.raises(WireError) as err:
+        decode_color_jpeg(b"\x00\x01")
+    assert err.value.cause == "jpeg"
+    assert decode_color_jpeg(bytearray(JPEG)).shape == (48, 64, 3)  # bytes-like is fine
+
+
+@pytest.mark.parametrize("decode, data", [(decode_color_jpeg, JPEG), (decode_depth_png, PNG)])
+def test_mutated_bytes_decode_or_raise_wire_error(decode, data: bytes) -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(150):
+        buf = bytearray(data)
+        for i in rng.integers(0, len(buf), size=rng.integers(1, 8)):
+            buf[i] = int(rng.integers(0, 256))
+        try:
+            out = decode(bytes(buf))
+        except WireError:
+            continue
+        assert out.dtype in (np.uint8, np.uint16) and out.ndim in (2, 3)
+
+
+def test_encoders_reject_wrong_arrays() -> None:
+    with pytest.raises(ValueError):
+        encode_color_jpeg(np.zeros((4, 4), np.uint8))
+    with pytest.raises(ValueError):
+        encode_color_jpeg(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError):
+        encode_depth_png(np.zeros((4, 4), np.float32))
