@@ -44,9 +44,9 @@ def run_site(site: str, args: argparse.Namespace) -> int:
     listen = tuple(args.listen) if args.listen else spec.listen
     connect = tuple(args.connect) if getattr(args, "connect", None) else spec.connect
     if site == "local" and not connect:
-        raise SystemExit("farside local needs --connect ENDPOINT (the remote site's router)")
+        raise ValueError("farside local needs --connect ENDPOINT (the remote site's router)")
     if not listen:
-        raise SystemExit(f"farside {site} needs a --listen endpoint for its services")
+        raise ValueError(f"farside {site} needs a --listen endpoint for its services")
     zconf = ZenohConfig(
         mode="router",
         listen=listen,
@@ -91,7 +91,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)
     if args.command in ("remote", "local"):
-        return run_site(args.command, args)
+        try:
+            return run_site(args.command, args)
+        except ValueError as exc:  # a bad site file or flag: say what, no traceback
+            print(f"farside {args.command}: error: {exc}", file=sys.stderr)
+            return 2
     from common.demo import run_demo  # only the demo needs it
 
     return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level)

@@ -193,6 +193,8 @@ class Node:
             payload=encode(msg),
             timeout=timeout_s,
             target=zenoh.QueryTarget.ALL if everyone else zenoh.QueryTarget.BEST_MATCHING,
+            # Every replier answers on the same key; the default consolidation would keep one.
+            consolidation=zenoh.ConsolidationMode.NONE,
             priority=priority,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )

@@ -56,16 +56,23 @@ class SiteSpec:
 
 
 def load_site(path: Path) -> SiteSpec:
-    with open(path, "rb") as f:
-        raw = tomllib.load(f)
-    router = raw.get("router", {})
-    zconf = router.get("zenoh_config")
-    services = tuple(
-        ServiceSpec(name=s["name"], module=s["module"], settings=s.get("settings", {}), enabled=s.get("enabled", True))
-        for s in raw.get("service", [])
-    )
+    """Read a site file; anything missing or malformed is a ValueError naming the file."""
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+        router = raw.get("router", {})
+        zconf = router.get("zenoh_config")
+        services = tuple(
+            ServiceSpec(name=s["name"], module=s["module"], settings=s.get("settings", {}), enabled=s.get("enabled", True))
+            for s in raw.get("service", [])
+        )
+        site = raw["site"]
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"cannot read site file {path}: {exc}") from None
+    except KeyError as exc:
+        raise ValueError(f"site file {path}: missing key {exc}") from None
     return SiteSpec(
-        site=raw["site"],
+        site=site,
         robot=raw.get("robot", "youbot"),
         services=services,
         listen=tuple(router.get("listen", ())),

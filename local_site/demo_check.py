@@ -141,7 +141,7 @@ class Check:
         accel = 0.5
         ramp_s = abs(max(abs(vx), abs(vy))) / accel
         t0 = time.monotonic()
-        while time.monotonic() - t0 < seconds + ramp_s:
+        while time.monotonic() - t0 < seconds:  # the ramps up and down add and lose the same distance
             self.robot.cmd_vel(vx, vy, 0.0)
             time.sleep(0.03)
         t1 = time.monotonic()

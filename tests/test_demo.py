@@ -1,0 +1,33 @@
+"""`farside demo` end to end: both sites, the scripted check, the JSON report."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+
+from tests.sites import farside
+
+pytestmark = pytest.mark.integration
+
+SEEDS = (0, 1)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_demo_passes_its_scripted_check_and_reports(tmp_path, seed):
+    report_path = tmp_path / "report.json"
+    out = subprocess.run(farside("demo", "--duration", "20", "--seed", str(seed), "--report", str(report_path)),
+                         capture_output=True, text=True, timeout=240)
+    report = json.loads(report_path.read_text())
+    failed = {k: v for k, v in report.get("steps", {}).items() if not v["ok"]}
+    assert out.returncode == 0 and report["success"], (failed, out.stderr[-3000:])
+    assert set(report["services"]["remote"]) >= {"driver", "base", "camera_main"}
+    assert "monitor" in report["services"]["local"]
+    main = report["cameras"]["main"]
+    assert main["frames"] > 0 and main["fps"] > 0
+    assert main["latency_ms"]["p50"] > 0 and main["latency_ms"]["p99"] >= main["latency_ms"]["p50"]
+    assert report["arm_state_hz"] > 0
+    assert report["command_rtt_ms"]["n"] > 0
+    assert 0 < report["realtime_factor"] <= 1.05
+    assert report["seed"] == seed

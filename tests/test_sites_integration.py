@@ -1,0 +1,227 @@
+"""Both sites as real processes over Zenoh on loopback: state, frames, commands, bad input."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.image_codec import decode_color_jpeg, decode_depth_png
+from common.keys import Keys
+from common.messages import (
+    ArmState,
+    CameraInfo,
+    ColorFrame,
+    DepthFrame,
+    GripperCommand,
+    JointTarget,
+    JointTrajectory,
+    Odometry,
+    StopRequest,
+    Twist,
+    encode,
+)
+from common.node import wait_for
+from local_site.robot_client import RobotClient
+from tests.sites import running_sites
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def sites():
+    with running_sites() as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def robot(sites):
+    client = RobotClient(sites.node)
+    assert client.wait_arm_state(10.0) is not None
+    return client
+
+
+def test_arm_state_streams_at_100_hz_or_more(sites, robot):
+    n0, t0 = robot.arm_state_count, time.monotonic()
+    time.sleep(1.0)
+    rate = (robot.arm_state_count - n0) / (time.monotonic() - t0)
+    assert rate >= 95.0
+    s = robot.arm_state
+    assert s.position_rad.shape == (5,) and s.mode in ("hold", "streaming", "program")
+
+
+def test_rgbd_frames_arrive_decode_and_match_camera_info(sites):
+    keys, node = sites.node.keys, sites.node
+    color, depth = node.latest(keys.camera_color("main"), ColorFrame), node.latest(keys.camera_depth("main"), DepthFrame)
+    infos: list[CameraInfo] = []
+    node.subscribe(keys.camera_info("main"), CameraInfo, infos.append)
+    assert wait_for(lambda: infos, 5.0), "no camera info"
+    c, d = color.take(timeout_s=5.0), depth.take(timeout_s=5.0)
+    assert c is not None and d is not None
+    rgb = decode_color_jpeg(c.jpeg, expected_hw=(infos[0].height, infos[0].width))
+    depth_mm = decode_depth_png(d.png, expected_hw=(infos[0].height, infos[0].width))
+    assert rgb.shape == (480, 640, 3)
+    valid = depth_mm[depth_mm > 0]
+    assert valid.size > 0.5 * depth_mm.size  # the floor and the robot fill most of the view
+    assert 300 < np.median(valid) < 6000  # millimetres, within the sensor's range
+    assert c.sim_time_s > 0 and c.capture_ns > 0
+
+
+def test_program_runs_and_reports_done(robot):
+    goal = np.array([0.3, 0.2, 0.3, 0.2, 0.3])
+    pid, reply = robot.run_program(np.array([1.0, 1.5]), np.vstack([goal * 0.5, goal]))
+    assert reply.ok, reply.reason
+    status = robot.wait_program(pid, 6.0)
+    assert status is not None and status.state == "done"
+    assert robot.wait_settled(goal, tolerance_rad=0.01, timeout_s=3.0)
+
+
+def test_same_program_id_is_never_run_twice(robot):
+    here = robot.arm_state.position_rad
+    pid, first = robot.run_program(np.array([0.3]), here[None, :])
+    _, again = robot.run_program(np.array([0.3]), here[None, :], program_id=pid)
+    assert first.ok and again.ok and again.reason == first.reason
+
+
+@pytest.mark.parametrize(
+    "times, positions, why",
+    [
+        ([1.0], [[0.0, 0.0, 9.0, 0.0, 0.0]], "outside its limits"),
+        ([0.05], [[1.5, 0.0, 0.0, 0.0, 0.0]], "rad/s"),
+        ([1.0, 0.5], [[0.0] * 5, [0.1] * 5], "increase"),
+    ],
+)
+def test_bad_programs_are_refused_with_a_reason_and_nothing_moves(robot, times, positions, why):
+    before = robot.arm_state.position_rad.copy()
+    _, reply = robot.run_program(np.array(times), np.array(positions))
+    assert not reply.ok and why in reply.reason
+    time.sleep(0.2)
+    assert np.max(np.abs(robot.arm_state.position_rad - before)) < 1e-3
+
+
+def test_streaming_targets_are_followed_and_the_deadman_holds(robot):
+    start = robot.arm_state.position_rad.copy()
+    target = start + np.array([0.2, 0.0, 0.0, 0.0, 0.0])
+    for _ in range(50):
+        robot.stream_target(target)
+        time.sleep(0.02)
+    assert robot.arm_state.mode == "streaming"
+    stopped_at = time.monotonic()
+    assert wait_for(lambda: robot.arm_state.mode == "hold", 1.0)
+    assert time.monotonic() - stopped_at < 0.5  # deadman is 200 ms
+    assert robot.wait_settled(target, tolerance_rad=0.01, timeout_s=2.0)
+
+
+def test_nan_and_out_of_limit_targets_are_refused(sites, robot):
+    before = robot.arm_state.position_rad.copy()
+    robot.stream_target(np.array([math.nan, 0, 0, 0, 0]))
+    robot.stream_target(np.array([0.0, 0.0, 9.0, 0.0, 0.0]))
+    assert wait_for(lambda: any("arm/target" in k for k in sites.rejected("remote/driver")), 3.0)
+    assert np.max(np.abs(robot.arm_state.position_rad - before)) < 1e-3
+
+
+def test_gripper_closes_and_opens(robot):
+    assert robot.gripper("close").ok
+    assert wait_for(lambda: robot.arm_state.gripper_width_m < 0.002, 3.0)
+    assert robot.gripper("open").ok
+    assert wait_for(lambda: robot.arm_state.gripper_width_m > 0.045, 3.0)
+
+
+def test_base_drives_then_stops_when_cmd_vel_goes_stale(robot):
+    x0 = robot.odom.x_m
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 1.5:
+        robot.cmd_vel(-0.3, 0.0, 0.0)
+        time.sleep(0.03)
+    assert robot.odom.vx_m_s < -0.2
+    # No more commands: within the timeout plus the deceleration ramp the base is at rest.
+    assert wait_for(lambda: abs(robot.odom.vx_m_s) < 0.01, 0.25 + 0.3 / 0.5 + 0.5)
+    assert robot.odom.x_m < x0 - 0.2
+    robot.cmd_vel(0.0, 0.0, 0.0)
+
+
+def test_over_limit_cmd_vel_is_refused(sites, robot):
+    robot.cmd_vel(2.0, 0.0, 0.0)
+    assert wait_for(lambda: any("cmd_vel: limit" in k for k in sites.rejected("remote/base")), 3.0)
+    time.sleep(0.2)
+    assert abs(robot.odom.vx_m_s) < 0.05
+
+
+def test_stop_is_answered_by_arm_and_base_and_aborts_a_program(robot):
+    goal = robot.arm_state.position_rad + np.array([0.5, 0, 0, 0, 0])
+    pid, reply = robot.run_program(np.array([3.0]), goal[None, :])
+    assert reply.ok
+    time.sleep(0.3)
+    replies = robot.stop("test")
+    assert len(replies) == 2 and all(r.ok for r in replies)
+    status = robot.wait_program(pid, 2.0)
+    assert status is not None and status.state == "aborted"
+    assert wait_for(lambda: robot.arm_state.mode == "hold", 0.2)
+
+
+def _garbage() -> list[bytes]:
+    ok_target = encode(JointTarget(position_rad=np.zeros(5)))
+    return [
+        b"",
+        b"\x00",
+        b"\xff" * 64,
+        b"not msgpack at all",
+        ok_target[: len(ok_target) // 2],
+        encode(Twist(vx_m_s=0.0, vy_m_s=0.0, wz_rad_s=0.0)),  # a valid message of the wrong schema
+        encode(JointTrajectory(program_id="x", time_from_start_s=np.array([1.0]), position_rad=np.full((1, 5), np.inf))),
+        encode(GripperCommand(command="explode")),
+        encode(StopRequest(reason="x" * 10_000)),
+        bytes(range(256)) * 100,
+    ]
+
+
+def test_malformed_bytes_on_every_command_key_leave_services_alive_and_the_arm_still(sites, robot):
+    node, keys = sites.node, Keys()
+    robot.stop("before garbage")
+    assert robot.wait_settled(robot.arm_state.position_rad, tolerance_rad=0.01, timeout_s=3.0)
+    before = robot.arm_state.position_rad.copy()
+    odom_before = (robot.odom.x_m, robot.odom.y_m)
+    replies = []
+    for name, key in keys.command_keys().items():
+        for payload in _garbage():
+            if name in ("arm_program", "arm_gripper", "stop"):  # requests: each is answered
+                for reply in node.session.get(key, payload=payload, timeout=2.0):
+                    replies.append(reply)
+            else:
+                node.session.put(key, payload)
+    # Requests with garbage are answered with a reason (stop is served by two services).
+    # A StopRequest with an oversized reason is still malformed, so no stop happens either.
+    assert len(replies) >= 3 * len(_garbage())
+    time.sleep(1.5)
+    assert {"remote/driver", "remote/base", "remote/camera_main", "local/monitor"} <= sites.alive
+    for service in ("remote/driver", "remote/base"):
+        assert sum(sites.rejected(service).values()) > 0
+    assert np.max(np.abs(robot.arm_state.position_rad - before)) < 1e-3
+    assert math.hypot(robot.odom.x_m - odom_before[0], robot.odom.y_m - odom_before[1]) < 0.01
+    # ...and the robot still obeys a good command afterwards.
+    pid, reply = robot.run_program(np.array([0.5]), before[None, :] + 0.05)
+    assert reply.ok, reply.reason
+
+
+def test_no_service_subscribes_to_ground_truth(sites):
+    """Only scoring and scenario operators may read sim/truth; this test declares none."""
+    publisher = sites.node.session.declare_publisher(Keys().sim_truth + "/probe")
+    sub_matcher = sites.node.session.declare_publisher(Keys().sim_truth)
+    try:
+        time.sleep(0.5)  # let subscriber declarations from every service propagate
+        assert not sub_matcher.matching_status.matching
+    finally:
+        publisher.undeclare()
+        sub_matcher.undeclare()
+
+
+def test_odometry_and_state_carry_sim_time(robot):
+    s1, o1 = robot.arm_state, robot.odom
+    time.sleep(0.3)
+    s2, o2 = robot.arm_state, robot.odom
+    assert isinstance(o2, Odometry) and isinstance(s2, ArmState)
+    assert 0.2 < s2.sim_time_s - s1.sim_time_s < 0.45
+    assert o2.sim_time_s > o1.sim_time_s
