@@ -23,6 +23,11 @@ PNG_COMPRESSION_LEVEL = 1
 MAX_IMAGE_PIXELS = 4096 * 4096  # refuse headers that ask for more (decompression bombs)
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# The "up" row filter alone encodes noisy depth ~25 % faster than the adaptive default
+# (6.3 vs 8.7 ms at 640x480) for ~5 % more bytes; older OpenCV lacks the flag.
+_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION_LEVEL]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+    _PNG_PARAMS += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
 # Start-of-frame markers (all SOFn except DHT C4, JPG C8, DAC CC) carry the image size.
@@ -63,7 +68,7 @@ def encode_depth_png(depth_mm: np.ndarray) -> bytes:
     """(H, W) uint16 millimetres -> lossless 16-bit grayscale PNG bytes."""
     if not isinstance(depth_mm, np.ndarray) or depth_mm.dtype != np.uint16 or depth_mm.ndim != 2:
         raise ValueError(f"expected an (H, W) uint16 array, got {_describe(depth_mm)}")
-    ok, buf = cv2.imencode(".png", depth_mm, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION_LEVEL])
+    ok, buf = cv2.imencode(".png", depth_mm, _PNG_PARAMS)
     if not ok:
         raise ValueError("OpenCV failed to encode the PNG")
     return buf.tobytes()

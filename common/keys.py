@@ -12,6 +12,13 @@
     farside/<robot>/base/wheel/{cmd,state}           remote only      wheel speeds ↔ simulator
     farside/<robot>/sim/world                        remote only      SimWorld (simulated sensors)
     farside/<robot>/sim/truth                        scoring only     SimTruth (no service reads it)
+    farside/<robot>/imu/{attitude,buttons}           local only       ImuAttitude, ImuButtons
+    farside/<robot>/registration/run                 any → local      RegistrationRequest (query)
+    farside/<robot>/registration/camera/<cam>        local            RegistrationResult
+    farside/<robot>/teach/edit                       any → local      PathEdit (query)
+    farside/<robot>/teach/command                    any → local      TeachCommand (query)
+    farside/<robot>/teach/path                       local            TaughtPath
+    farside/<robot>/teach/preview/<cam>              local            ColorFrame (AR preview)
     farside/<robot>/health/<site>/<service>          both             ServiceHealth
     farside/<robot>/alive/<site>/<service>           both             liveliness tokens
 """
@@ -100,6 +107,36 @@ class Keys:
     @property
     def sim_truth(self) -> str:
         return f"{self.root}/sim/truth"
+
+    @property
+    def imu_attitude(self) -> str:
+        return f"{self.root}/imu/attitude"
+
+    @property
+    def imu_buttons(self) -> str:
+        return f"{self.root}/imu/buttons"
+
+    @property
+    def registration_run(self) -> str:
+        return f"{self.root}/registration/run"
+
+    def registration(self, camera: str) -> str:
+        return f"{self.root}/registration/camera/{_checked('camera', camera)}"
+
+    @property
+    def teach_edit(self) -> str:
+        return f"{self.root}/teach/edit"
+
+    @property
+    def teach_command(self) -> str:
+        return f"{self.root}/teach/command"
+
+    @property
+    def teach_path(self) -> str:
+        return f"{self.root}/teach/path"
+
+    def teach_preview(self, camera: str) -> str:
+        return f"{self.root}/teach/preview/{_checked('camera', camera)}"
 
     def health(self, site: str, service: str) -> str:
         return f"{self.root}/health/{_site(site)}/{_checked('service', service)}"

@@ -394,6 +394,115 @@ class SimTruth(Message):
     robot_obstacle_contacts: int = 0
 
 
+# --- handheld attitude device (local site) -------------------------------------------
+
+
+@dataclass(kw_only=True)
+class ImuAttitude(Message):
+    """Attitude of the operator's handheld device in its own geographic frame."""
+
+    SCHEMA: ClassVar[str] = "farside.ImuAttitude"
+    quat_wxyz: np.ndarray = array((4,))
+    stale: bool  # no data from the device for longer than the stale timeout
+    age_ms: float  # since the last attitude message from the device
+    source: str = text("", max_len=128)  # e.g. "udpin:0.0.0.0:14550"
+
+    def check(self) -> None:
+        _require(type(self), abs(float(np.linalg.norm(self.quat_wxyz)) - 1.0) < 1e-3, "quat_wxyz", "is not a unit quaternion")
+
+
+IMU_BUTTONS = ("start", "stop", "faster", "slower")
+
+
+@dataclass(kw_only=True)
+class ImuButtons(Message):
+    """The device's four buttons: what is held now, and what was pressed since the last message."""
+
+    SCHEMA: ClassVar[str] = "farside.ImuButtons"
+    held: list[str] = field(default_factory=list)
+    pressed: list[str] = field(default_factory=list)  # rising edges
+
+    def check(self) -> None:
+        for name in (*self.held, *self.pressed):
+            _require(type(self), name in IMU_BUTTONS, "held", f"{name!r} is not one of {IMU_BUTTONS}")
+
+
+# --- registration (local site) --------------------------------------------------------
+
+
+@dataclass(kw_only=True)
+class RegistrationRequest(Message):
+    """Run the online camera-to-robot registration for these cameras (empty = all)."""
+
+    SCHEMA: ClassVar[str] = "farside.RegistrationRequest"
+    cameras: list[str] = field(default_factory=list)
+
+
+@dataclass(kw_only=True)
+class RegistrationResult(Message):
+    """The registered pose of one camera in the robot base frame, with its quality."""
+
+    SCHEMA: ClassVar[str] = "farside.RegistrationResult"
+    camera: str = text(max_len=64)
+    ok: bool
+    reason: str = text("", max_len=1024)
+    base_from_camera: np.ndarray = array((4, 4))
+    marker_in_base_m: np.ndarray = array((None, 3))  # the stops, from forward kinematics
+    marker_in_camera_m: np.ndarray = array((None, 3))  # the same stops, seen by the camera
+    residuals_mm: np.ndarray = array((None,))
+    inliers: np.ndarray = array((None,), dtype="|b1")
+    rms_mm: float
+    sim_time_s: float
+
+
+# --- teaching (local site) ------------------------------------------------------------
+
+PATH_EDITS = ("add", "insert", "move", "delete", "reorder", "clear")
+
+
+@dataclass(kw_only=True)
+class PathEdit(Message):
+    """Edit the taught path. add/insert/move take a click (camera, u, v) on a colour image;
+    insert/move/delete take ``index``; reorder takes ``order`` (a permutation)."""
+
+    SCHEMA: ClassVar[str] = "farside.PathEdit"
+    op: str = text(max_len=16)
+    camera: str = text("", max_len=64)
+    u: float = 0.0
+    v: float = 0.0
+    index: int = -1
+    order: list[int] = field(default_factory=list)
+
+    def check(self) -> None:
+        _require(type(self), self.op in PATH_EDITS, "op", f"{self.op!r} is not one of {PATH_EDITS}")
+
+
+@dataclass(kw_only=True)
+class TaughtPath(Message):
+    """The taught path as it stands: positions in the base frame and attitudes per point."""
+
+    SCHEMA: ClassVar[str] = "farside.TaughtPath"
+    revision: int
+    positions_m: np.ndarray = array((None, 3))
+    quats_wxyz: np.ndarray = array((None, 4))
+    attitude_residual_deg: np.ndarray = array((None,))  # requested vs reachable attitude
+    speed_scale: float = 1.0
+    status: str = text("", max_len=1024)
+
+
+TEACH_COMMANDS = ("calibrate_imu", "teach_attitude", "simulate", "execute", "save", "load", "export_xml", "import_xml")
+
+
+@dataclass(kw_only=True)
+class TeachCommand(Message):
+    SCHEMA: ClassVar[str] = "farside.TeachCommand"
+    command: str = text(max_len=32)
+    path: str = text("", max_len=1024)  # file for save/load/export/import
+
+    def check(self) -> None:
+        _require(type(self), self.command in TEACH_COMMANDS, "command", f"{self.command!r} is not one of {TEACH_COMMANDS}")
+
+
 # --- diagnostics ----------------------------------------------------------------------
 
 

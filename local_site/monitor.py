@@ -15,14 +15,12 @@ import threading
 import time
 from dataclasses import dataclass
 
-from common.camera_model import PinholeIntrinsics
-from common.errors import WireError
-from common.image_codec import decode_color_jpeg, decode_depth_png
 from common.keys import parse_alive_key
-from common.messages import ArmState, CameraInfo, ColorFrame, DepthFrame, Odometry
+from common.messages import ArmState, Odometry
 from common.node import Node
 from common.service_main import run_service, start_workers
 from common.stats import RateMeter, Window
+from local_site.rgbd_stream import RgbdStream
 
 
 @dataclass(frozen=True)
@@ -32,53 +30,28 @@ class MonitorConfig:
 
 
 class CameraStream:
-    """Takes the newest colour and depth of one camera and decodes them."""
+    """Measures one camera's stream as the local site receives it."""
 
     def __init__(self, node: Node, camera: str) -> None:
-        keys = node.keys
-        self.node, self.camera = node, camera
-        self.color = node.latest(keys.camera_color(camera), ColorFrame)
-        self.depth = node.latest(keys.camera_depth(camera), DepthFrame)
-        self.intrinsics: PinholeIntrinsics | None = None
-        node.subscribe(keys.camera_info(camera), CameraInfo, self.on_info)
+        self.camera = camera
+        self.stream = RgbdStream(node, camera)
         self.rate = RateMeter()
         self.latency_ms = Window()
-        self.lost = 0
-        self._last_index: int | None = None
-
-    def on_info(self, msg: CameraInfo) -> None:
-        self.intrinsics = PinholeIntrinsics(msg.width, msg.height, msg.fx, msg.fy, msg.cx, msg.cy)
-
-    def poll(self) -> None:
-        color = self.color.take(timeout_s=0.05)
-        if color is None:
-            return
-        depth = self.depth.take(timeout_s=0.05)
-        try:
-            shape = (self.intrinsics.height, self.intrinsics.width) if self.intrinsics else None
-            decode_color_jpeg(color.jpeg, expected_hw=shape)
-            if depth is not None:
-                decode_depth_png(depth.png, expected_hw=shape)
-        except WireError as exc:
-            self.node.rejections.add(self.node.keys.camera_color(self.camera), exc)
-            return
-        now_ns = time.time_ns()
-        self.rate.tick()
-        self.latency_ms.add((now_ns - color.capture_ns) / 1e6)
-        if self._last_index is not None and color.frame_index > self._last_index + 1:
-            self.lost += color.frame_index - self._last_index - 1
-        self._last_index = color.frame_index
 
     def pump(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            self.poll()
+            frame = self.stream.next(timeout_s=0.2)
+            if frame is not None:
+                self.rate.tick()
+                self.latency_ms.add((frame.decoded_ns - frame.capture_ns) / 1e6)
+        self.stream.close()
 
     def stats(self) -> dict[str, float]:
         p50, p99 = self.latency_ms.percentiles(50, 99)
         prefix = f"camera/{self.camera}"
         return {f"{prefix}/frames": float(self.rate.count), f"{prefix}/fps": self.rate.rate_hz,
                 f"{prefix}/latency_p50_ms": p50, f"{prefix}/latency_p99_ms": p99,
-                f"{prefix}/frames_skipped": float(self.lost)}
+                f"{prefix}/frames_skipped": float(self.stream.skipped)}
 
 
 class Monitor:

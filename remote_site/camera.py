@@ -15,6 +15,7 @@ import os
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; before mujoco loads
@@ -118,22 +119,23 @@ class CameraService:
 
     def encode_loop(self, stop: threading.Event) -> None:
         cam = self.config.camera
-        while not stop.is_set():
-            with self._handoff:
-                if self._pending is None:
-                    self._handoff.wait(0.2)
-                frame, self._pending = self._pending, None
-            if frame is None:
-                continue
-            t0 = time.perf_counter()
-            depth_mm = depth_m_to_mm(self.noise.apply(frame.depth_m))
-            png = encode_depth_png(depth_mm)
-            jpeg = encode_color_jpeg(frame.rgb, self.config.jpeg_quality)
-            self.encode_ms.add((time.perf_counter() - t0) * 1000)
-            common = dict(camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
-            self.color_out.put(ColorFrame(jpeg=jpeg, **common))
-            self.depth_out.put(DepthFrame(png=png, **common))
-            self.rate.tick()
+        # JPEG in a second thread while this one does the depth: OpenCV releases the GIL.
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="jpeg") as jpeg_pool:
+            while not stop.is_set():
+                with self._handoff:
+                    if self._pending is None:
+                        self._handoff.wait(0.2)
+                    frame, self._pending = self._pending, None
+                if frame is None:
+                    continue
+                t0 = time.perf_counter()
+                jpeg = jpeg_pool.submit(encode_color_jpeg, frame.rgb, self.config.jpeg_quality)
+                png = encode_depth_png(depth_m_to_mm(self.noise.apply(frame.depth_m)))
+                header = dict(camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
+                self.color_out.put(ColorFrame(jpeg=jpeg.result(), **header))
+                self.depth_out.put(DepthFrame(png=png, **header))
+                self.encode_ms.add((time.perf_counter() - t0) * 1000)
+                self.rate.tick()
 
     # --- the service -----------------------------------------------------------------
 
