@@ -84,6 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--report", help="write the JSON report here")
+    demo.add_argument("--scenario", default="check", choices=("check", "weld-path"),
+                      help="what the simulated operator does (default: the foundation check)")
     return parser
 
 
@@ -98,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     from common.demo import run_demo  # only the demo needs it
 
-    return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level)
+    return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level,
+                    scenario=args.scenario)
 
 
 if __name__ == "__main__":

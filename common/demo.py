@@ -22,7 +22,11 @@ from common.cli import stop_on_signals
 
 log = logging.getLogger("farside.demo")
 
-CHECK_MODULE = "local_site.demo_check"
+# What each scenario runs as its operator; it reports on the demo's behalf.
+SCENARIOS = {
+    "check": "local_site.demo_check",
+    "weld-path": "local_site.scenarios.weld_path",
+}
 
 
 def free_port() -> int:
@@ -46,7 +50,8 @@ def _stop(process: subprocess.Popen, name: str, timeout_s: float = 15.0) -> None
             process.wait()
 
 
-def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info") -> int:
+def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info",
+             scenario: str = "check", scenario_settings: dict | None = None) -> int:
     stop = stop_on_signals()
     remote_ep = f"tcp/127.0.0.1:{free_port()}"
     local_ep = f"tcp/127.0.0.1:{free_port()}"
@@ -57,9 +62,11 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
     log.info("demo: remote site router on %s, local site router on %s", remote_ep, local_ep)
     with tempfile.TemporaryDirectory() as tmp:
         check_report = Path(tmp) / "check.json"
+        settings = {"report_path": str(check_report), **(scenario_settings or {})}
         check = subprocess.Popen([
-            sys.executable, "-m", CHECK_MODULE, "--connect", local_ep, "--site", "local", "--name", "demo_check",
-            "--seed", str(seed), "--log-level", log_level, "--settings", json.dumps({"report_path": str(check_report)}),
+            sys.executable, "-m", SCENARIOS[scenario], "--connect", local_ep, "--site", "local",
+            "--name", f"scenario_{scenario.replace('-', '_')}", "--seed", str(seed), "--log-level", log_level,
+            "--settings", json.dumps(settings),
         ], env=env)  # fmt: skip
         try:
             while check.poll() is None and not stop.wait(0.2):
@@ -76,6 +83,7 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
         report = json.loads(check_report.read_text()) if check_report.exists() else {"success": False, "error": "the check wrote no report"}
     report["duration_s"] = round(time.monotonic() - start_s, 1)
     report["seed"] = seed
+    report["scenario"] = scenario
     text = json.dumps(report, indent=2)
     if report_path:
         Path(report_path).write_text(text + "\n")

@@ -391,6 +391,9 @@ class SimTruth(Message):
     body_quats_wxyz: np.ndarray = array((None, 4))
     camera_names: list[str] = field(default_factory=list)
     world_from_cameras: np.ndarray = array((None, 4, 4))  # OpenCV camera convention
+    box_names: list[str] = field(default_factory=list)  # static boxes: workpiece, table, obstacles
+    world_from_boxes: np.ndarray = array((None, 4, 4))
+    box_half_sizes_m: np.ndarray = array((None, 3))
     robot_obstacle_contacts: int = 0
 
 

@@ -172,10 +172,12 @@ class Driver:
 
     def publish_truth(self) -> None:
         positions, quats = self.sim.free_body_poses()
+        box_poses, box_sizes = self.sim.static_boxes()
         self.truth_out.put(SimTruth(
             sim_time_s=self.sim.time_s, base_pose=self.sim.base_pose, body_names=list(self.sim.free_bodies),
             body_positions_m=positions, body_quats_wxyz=quats, camera_names=list(self.sim.camera_names),
-            world_from_cameras=self.sim.world_from_cameras(), robot_obstacle_contacts=self.sim.robot_obstacle_contacts(),
+            world_from_cameras=self.sim.world_from_cameras(), box_names=list(self.sim.static_box_names),
+            world_from_boxes=box_poses, box_half_sizes_m=box_sizes, robot_obstacle_contacts=self.sim.robot_obstacle_contacts(),
         ))  # fmt: skip
 
     def run(self, stop: threading.Event) -> None:

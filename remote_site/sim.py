@@ -46,6 +46,13 @@ class YoubotSim:
             for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
         )
         self._free_body_ids = _ids(model, J.mjOBJ_BODY, self.free_bodies) if self.free_bodies else np.zeros(0, int)
+        robot_geoms = model.body_rootid[model.geom_bodyid] == self._robot_root
+        self._static_boxes = np.array([
+            g for g in range(model.ngeom)
+            if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX and not robot_geoms[g]
+            and model.body_dofnum[model.geom_bodyid[g]] == 0 and mujoco.mj_id2name(model, J.mjOBJ_GEOM, g)
+        ], dtype=int)
+        self.static_box_names = tuple(mujoco.mj_id2name(model, J.mjOBJ_GEOM, g) for g in self._static_boxes)
         self._obstacle_geoms = {i for i in range(model.ngeom) if (mujoco.mj_id2name(model, J.mjOBJ_GEOM, i) or "").startswith("obstacle")}
         self.arm_reference(self.arm_position)
         self.gripper_reference(GRIPPER_OPEN_M)
@@ -95,6 +102,12 @@ class YoubotSim:
     def free_body_poses(self) -> tuple[np.ndarray, np.ndarray]:
         ids = self._free_body_ids
         return self.data.xpos[ids].copy().reshape(-1, 3), self.data.xquat[ids].copy().reshape(-1, 4)
+
+    def static_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """World poses (K, 4, 4) and half sizes (K, 3) of the static box geoms of the world."""
+        ids = self._static_boxes
+        poses = np.array([pose(self.data.geom_xmat[g].reshape(3, 3), self.data.geom_xpos[g]) for g in ids]).reshape(-1, 4, 4)
+        return poses, self.model.geom_size[ids].copy().reshape(-1, 3)
 
     def robot_obstacle_contacts(self) -> int:
         """Contacts between any robot geom and any obstacle geom right now."""
