@@ -8,6 +8,7 @@ JPEG/PNG ``bytes`` fields (see ``common.image_codec``).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -23,7 +24,7 @@ DEFAULT_MAX_BYTES = 16 * 1024 * 1024
 
 def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
-        array = np.ascontiguousarray(obj)
+        array = obj if obj.flags.c_contiguous else obj.copy(order="C")  # keeps 0-d arrays 0-d
         dtype = array.dtype.newbyteorder("<") if array.dtype.byteorder == ">" else array.dtype
         if dtype.str not in ALLOWED_DTYPES:
             raise TypeError(f"array dtype {array.dtype} cannot go on the wire")
@@ -52,7 +53,7 @@ def _ext_hook(code: int, data: bytes) -> Any:
     if not isinstance(raw, bytes):
         raise WireError("array data is not bytes", cause="array")
     dtype = np.dtype(dtype_str)
-    if int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(raw):
+    if math.prod(shape) * dtype.itemsize != len(raw):  # Python ints: no overflow
         raise WireError(f"array of shape {shape} and dtype {dtype_str} does not match {len(raw)} bytes", cause="shape")
     return np.frombuffer(raw, dtype=dtype).reshape(shape)
 
@@ -69,13 +70,23 @@ def unpack(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
     if len(data) > max_bytes:
         raise WireError(f"payload of {len(data)} bytes exceeds the limit of {max_bytes}", cause="size")
     try:
-        return msgpack.unpackb(
-            data,
-            ext_hook=_ext_hook,
-            raw=False,
-            strict_map_key=True,
-        )
+        obj = msgpack.unpackb(data, ext_hook=_ext_hook, raw=False, strict_map_key=True)
     except WireError:
         raise
     except Exception as exc:  # msgpack raises several unrelated types for garbage
         raise WireError(f"not valid msgpack: {type(exc).__name__}: {exc}", cause="msgpack") from None
+    _refuse_timestamps(obj)
+    return obj
+
+
+def _refuse_timestamps(obj: Any) -> None:
+    """msgpack decodes its built-in Timestamp extension without asking ext_hook; refuse it
+    like every other extension we do not define."""
+    if isinstance(obj, msgpack.Timestamp):
+        raise WireError("msgpack timestamp extension is not allowed", cause="ext")
+    if isinstance(obj, dict):
+        for value in obj.values():
+            _refuse_timestamps(value)
+    elif isinstance(obj, list):
+        for value in obj:
+            _refuse_timestamps(value)

@@ -33,7 +33,7 @@ SITES = ("remote", "local")
 
 
 def _checked(kind: str, name: str) -> str:
-    if not _NAME.match(name):
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise ValueError(f"{kind} name {name!r} must be letters, digits, '_' or '-'")
     return name
 

@@ -149,9 +149,9 @@ def decode(data: bytes, cls: type[M]) -> M:
     raw = unpack(data, max_bytes=cls.MAX_BYTES)
     if not isinstance(raw, dict) or set(raw) != {"schema", "v", "t", "n", "b"}:
         raise WireError(f"{cls.SCHEMA}: not a farside message envelope", cause="envelope")
-    if raw["schema"] != cls.SCHEMA:
+    if not isinstance(raw["schema"], str) or raw["schema"] != cls.SCHEMA:
         raise WireError(f"expected schema {cls.SCHEMA}, got {str(raw['schema'])[:64]!r}", cause="schema")
-    if raw["v"] != cls.VERSION:
+    if type(raw["v"]) is not int or raw["v"] != cls.VERSION:
         raise WireError(f"{cls.SCHEMA}: version {raw['v']!r} is not {cls.VERSION}", cause="version")
     for name in ("t", "n"):
         if not isinstance(raw[name], int) or isinstance(raw[name], bool) or not 0 <= raw[name] <= _INT64_MAX:

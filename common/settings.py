@@ -22,7 +22,9 @@ def from_settings(config_type: type[C], settings: dict[str, Any]) -> C:
 
 def _coerce(owner: str, name: str, hint: Any, value: Any) -> Any:
     origin = typing.get_origin(hint)
-    if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ValueError(f"{owner}.{name}: expected a table, got {value!r}")
         return from_settings(hint, value)
     if origin is tuple:
         if not isinstance(value, (list, tuple)):

@@ -32,6 +32,8 @@ class ArmLimits:
 
     def position_violation(self, q_rad: np.ndarray) -> str | None:
         """Why a joint position is outside the limits, or None."""
+        if np.shape(q_rad) != self.lower_rad.shape:
+            return f"expected {self.lower_rad.shape[0]} joint values, got shape {np.shape(q_rad)}"
         for j, (q, lo, hi) in enumerate(zip(q_rad, self.lower_rad, self.upper_rad)):
             if not lo <= q <= hi:
                 return f"joint {j + 1} target {q:.4f} rad is outside its limits [{lo:.4f}, {hi:.4f}]"
@@ -92,8 +94,10 @@ class ArmController:
         path = np.vstack([self.reference_rad, positions_rad])
         times = np.concatenate([[0.0], times_s])
         dt = np.diff(times)
-        if dt[0] <= 0 and not np.allclose(path[0], path[1], atol=1e-3):
-            return "the first waypoint is due at t=0 but the arm is not there; give it time to get there"
+        if dt[0] <= 0:
+            if not np.allclose(path[0], path[1], atol=1e-3):
+                return "the first waypoint is due at t=0 but the arm is not there; give it time to get there"
+            path[1] = path[0]  # close enough: start from where the arm is, no jump
         dt = np.maximum(dt, 1e-9)
         speed = np.abs(np.diff(path, axis=0)) / dt[:, None]
         over = speed > self.limits.velocity_rad_s[None, :] * 1.001

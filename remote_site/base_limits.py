@@ -6,6 +6,7 @@ readable in one screen and testable without a simulator.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,11 +20,14 @@ class BaseLimits:
     max_angular_accel_rad_s2: float = 1.0
 
     def __post_init__(self) -> None:
-        if min(self.max_linear_m_s, self.max_linear_accel_m_s2, self.max_angular_rad_s, self.max_angular_accel_rad_s2) <= 0:
+        values = (self.max_linear_m_s, self.max_linear_accel_m_s2, self.max_angular_rad_s, self.max_angular_accel_rad_s2)
+        if not all(math.isfinite(v) and v > 0 for v in values):
             raise ValueError("base limits must be positive")
 
     def violation(self, twist: np.ndarray) -> str | None:
         """Why a commanded (vx, vy, wz) is outside the limits, or None if it is inside."""
+        if not np.all(np.isfinite(twist)):  # fail closed
+            return f"twist {list(twist)} is not finite"
         linear = float(np.hypot(twist[0], twist[1]))
         if linear > self.max_linear_m_s * 1.001:
             return f"linear speed {linear:.3f} m/s exceeds the limit of {self.max_linear_m_s} m/s"

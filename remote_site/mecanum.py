@@ -10,6 +10,7 @@ lx, ly the half wheelbase and half track:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +23,7 @@ class MecanumGeometry:
     half_track_m: float = 0.158
 
     def __post_init__(self) -> None:
-        if min(self.wheel_radius_m, self.half_wheelbase_m, self.half_track_m) <= 0:
+        if not all(math.isfinite(v) and v > 0 for v in (self.wheel_radius_m, self.half_wheelbase_m, self.half_track_m)):
             raise ValueError("mecanum geometry must be positive")
 
     @property

@@ -75,11 +75,6 @@ def test_float_specials_round_trip_bit_exactly() -> None:
     assert back.tobytes() == original.tobytes()
 
 
-@pytest.mark.xfail(
-    reason="BUG: codec._default uses np.ascontiguousarray, which returns at least 1-d, "
-    "so a 0-d array is encoded with shape [1] and decodes as shape (1,)",
-    strict=True,
-)
 def test_zero_dimensional_arrays_keep_their_shape() -> None:
     for dtype_str in sorted(ALLOWED_DTYPES):
         original = np.array(1, dtype=dtype_str)
@@ -268,11 +263,6 @@ def test_unknown_extension_codes_are_ext_wire_errors(code: int) -> None:
     assert str(code) in str(err)
 
 
-@pytest.mark.xfail(
-    reason="BUG: msgpack decodes extension type -1 (Timestamp) itself without calling ext_hook, "
-    "so unpack returns a msgpack.Timestamp instead of raising WireError(cause='ext')",
-    strict=True,
-)
 def test_timestamp_extension_is_rejected_like_every_other_unknown_extension() -> None:
     data = b"\xd6\xff" + b"\x00\x00\x00\x00"  # fixext 4, type -1: a msgpack Timestamp
     assert _wire_error(data).cause == "ext"
@@ -339,12 +329,6 @@ def test_bad_shapes_are_shape_wire_errors(shape: object) -> None:
     assert err.cause == "shape"
 
 
-@pytest.mark.xfail(
-    reason="BUG: codec._ext_hook computes the element count with np.prod(shape, dtype=np.int64), "
-    "which wraps to 0 for shapes like [2**32, 2**32]; the size check passes and reshape fails, "
-    "so the error is reported with cause 'msgpack' instead of 'shape'",
-    strict=True,
-)
 @pytest.mark.parametrize("shape", [[2**32, 2**32], [2**62, 4], [2**16] * 4])
 def test_shapes_whose_element_count_overflows_int64_are_shape_wire_errors(shape: list[int]) -> None:
     err = _wire_error(_ext("|u1", shape, b""))
