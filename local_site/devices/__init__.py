@@ -1,0 +1,1 @@
+"""Simulated hardware for the local site (stand-ins for the operator's physical devices)."""
