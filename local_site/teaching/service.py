@@ -1,0 +1,388 @@
+"""Teaching service: the operator programs the remote arm from the local site.
+
+Listens:   teach/edit (PathEdit, query), teach/command (TeachCommand, query),
+           camera/<cam>/{color,depth,info} (newest frames, decoded at ``pump_rate_hz``),
+           registration/camera/<cam> (the camera poses), arm/state, imu/attitude, imu/buttons.
+Does:      a click (camera, u, v) → a point in the base frame (depth window, fused over the
+           last frames, through the registered camera pose), checked for reach; edits the
+           taught path without ever half-applying; attitude teaching: the virtual robot runs
+           along the path at the buttons' speed and each point takes the handheld device's
+           attitude (eq. 8), projected onto what the 5-DOF arm can reach; plans the program
+           (IK, timing, limits, collisions) and sends it with an idempotent id.
+Publishes: teach/path (TaughtPath) on every change and each second; teach/preview/<cam>
+           (ColorFrame): the AR preview: virtual robot, taught points, planned path.
+"""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.image_codec import encode_color_jpeg
+from common.messages import (
+    ColorFrame,
+    ImuAttitude,
+    ImuButtons,
+    PathEdit,
+    RegistrationResult,
+    Reply,
+    TeachCommand,
+)
+from common.messages import TaughtPath as TaughtPathMsg
+from common.node import Node
+from common.robot_model import ArmKinematics
+from common.service_main import run_service, start_workers
+from local_site.rgbd_stream import RgbdFrame, RgbdStream
+from local_site.robot_client import RobotClient
+from local_site.teaching import program_io
+from local_site.teaching.ar_preview import RobotOverlay, draw_path
+from local_site.teaching.attitude import calibrate_yaw_offset, tool_from_device_reading
+from local_site.teaching.collision import CollisionChecker, workcell_obstacles
+from local_site.teaching.ik import ArmIk, project_attitude
+from local_site.teaching.pixel_to_base import ClickError, fuse_points, point_from_click, reach_violation
+from local_site.teaching.taught_path import PathEditError, TaughtPath, TaughtPoint
+from local_site.teaching.tool import WELD_REFERENCE_WXYZ, ee_pose_for_tip, tip_from_ee
+from local_site.teaching.trajectory import PlanError, PlannedProgram, TrajectoryPlanner
+
+
+@dataclass(frozen=True)
+class WorkcellBox:
+    """A static box the arm must not hit, as the operator's site knows the workcell."""
+
+    name: str
+    center_m: tuple[float, ...]
+    half_size_m: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class TeachingConfig:
+    cameras: tuple[str, ...] = ("main",)
+    preview_camera: str = "main"
+    frames_per_click: int = 8  # depth frames fused per click (the newest ones)
+    pump_rate_hz: float = 15.0
+    preview_rate_hz: float = 10.0
+    teach_speed_m_s: float = 0.02  # virtual robot speed along the path during attitude teaching
+    speed_step: float = 1.25  # faster/slower buttons multiply/divide the speed
+    workcell: tuple[WorkcellBox, ...] = ()
+    files_dir: str = "."  # save/load paths are relative to this
+
+    def __post_init__(self) -> None:
+        if self.frames_per_click < 1 or self.pump_rate_hz <= 0 or self.preview_rate_hz <= 0:
+            raise ValueError("frames_per_click >= 1 and positive rates are required")
+        if self.preview_camera not in self.cameras:
+            raise ValueError(f"preview_camera {self.preview_camera!r} is not one of {self.cameras}")
+
+
+@dataclass
+class CameraView:
+    """What the service knows of one camera: its newest frames and its registered pose."""
+
+    stream: RgbdStream
+    recent: collections.deque = field(default_factory=lambda: collections.deque(maxlen=8))
+    base_from_camera: np.ndarray | None = None
+
+
+class TeachingService:
+    def __init__(self, node: Node, config: TeachingConfig) -> None:
+        self.node, self.config = node, config
+        keys = node.keys
+        self._lock = threading.RLock()
+        self.path = TaughtPath()
+        self.speed_scale = 1.0
+        self.planned: PlannedProgram | None = None
+        self.planned_tips = np.zeros((0, 3))
+        self.status = "ready"
+        self.yaw_offset: np.ndarray | None = None  # Q of eq. 8, after calibration
+        self.imu: ImuAttitude | None = None
+        self._virtual_q: np.ndarray | None = None  # shown in the preview instead of the real arm
+        self._teaching = threading.Event()
+        self._paused = threading.Event()
+        self.views = {cam: CameraView(RgbdStream(node, cam), collections.deque(maxlen=config.frames_per_click))
+                      for cam in config.cameras}
+        self.kinematics = ArmKinematics()
+        self.ik = ArmIk(self.kinematics)
+        obstacles = workcell_obstacles([(b.name, b.center_m, b.half_size_m) for b in config.workcell])
+        self.planner = TrajectoryPlanner(kinematics=self.kinematics, ik=self.ik,
+                                         collisions=CollisionChecker(self.kinematics, obstacles))
+        self.overlay = RobotOverlay()
+        self.robot = RobotClient(node)
+        for cam in config.cameras:
+            node.subscribe(keys.registration(cam), RegistrationResult, self.on_registration)
+        node.subscribe(keys.imu_attitude, ImuAttitude, self.on_imu)
+        node.subscribe(keys.imu_buttons, ImuButtons, self.on_buttons)
+        node.serve(keys.teach_edit, PathEdit, self.on_edit)
+        node.serve(keys.teach_command, TeachCommand, self.on_command)
+        self.path_out = node.publisher(keys.teach_path, drop=False)
+        self.preview_out = node.publisher(keys.teach_preview(config.preview_camera))
+
+    # --- inputs ------------------------------------------------------------------------
+
+    def on_registration(self, msg: RegistrationResult) -> None:
+        if msg.ok and msg.camera in self.views:
+            self.views[msg.camera].base_from_camera = msg.base_from_camera.copy()
+
+    def on_imu(self, msg: ImuAttitude) -> None:
+        self.imu = msg
+
+    def on_buttons(self, msg: ImuButtons) -> None:
+        for button in msg.pressed:
+            with self._lock:
+                if button == "faster":
+                    self.speed_scale = min(self.speed_scale * self.config.speed_step, 4.0)
+                elif button == "slower":
+                    self.speed_scale = max(self.speed_scale / self.config.speed_step, 0.25)
+                elif button == "stop":
+                    self._paused.set()
+                elif button == "start":
+                    self._paused.clear()
+            self.node.log.info("button %s: speed x%.2f%s", button, self.speed_scale, " (paused)" if self._paused.is_set() else "")
+        self.publish_path()
+
+    # --- editing the path ----------------------------------------------------------------
+
+    def on_edit(self, msg: PathEdit) -> Reply:
+        try:
+            with self._lock:
+                if self._teaching.is_set():
+                    raise PathEditError("attitude teaching is running; wait for it to finish")
+                new, what = self._apply(msg)
+                self.path, self.planned = new, None
+        except (PathEditError, ClickError) as exc:
+            return Reply(ok=False, reason=str(exc))
+        self.publish_path()
+        return Reply(ok=True, reason=what)
+
+    def _apply(self, msg: PathEdit) -> tuple[TaughtPath, str]:
+        if msg.op in ("add", "insert", "move"):
+            point = self.point_at_click(msg.camera, msg.u, msg.v)
+            where = {"add": len(self.path), "insert": msg.index, "move": msg.index}[msg.op]
+            new = self.path.add(point) if msg.op == "add" else getattr(self.path, msg.op)(msg.index, point)
+            x, y, z = 1000 * point.position_m
+            return new, f"{msg.op} point {where} at ({x:.1f}, {y:.1f}, {z:.1f}) mm in the base frame"
+        if msg.op == "delete":
+            return self.path.delete(msg.index), f"deleted point {msg.index}"
+        if msg.op == "reorder":
+            return self.path.reorder(list(msg.order)), f"reordered to {list(msg.order)}"
+        return self.path.clear(), "cleared the path"
+
+    def point_at_click(self, camera: str, u: float, v: float) -> TaughtPoint:
+        """The surface point under a click, fused over the camera's newest depth frames."""
+        view = self.views.get(camera)
+        if view is None:
+            raise PathEditError(f"unknown camera {camera!r}; known: {sorted(self.views)}")
+        if view.base_from_camera is None:
+            raise PathEditError(f"camera {camera!r} is not registered yet; run the registration first")
+        frames = list(view.recent)
+        if not frames:
+            raise PathEditError(f"no frames from camera {camera!r} yet")
+        estimates = [point_from_click(f.depth_m, f.intrinsics, view.base_from_camera, u, v, camera=camera) for f in frames]
+        point = fuse_points(estimates).point_in_base_m
+        quat = WELD_REFERENCE_WXYZ
+        reason = reach_violation(point)
+        if reason is None:
+            position, ee_quat = ee_pose_for_tip(point, project_attitude(point, quat)[0])
+            result = self.ik.solve(position, ee_quat, q_seed_rad=self._current_q())
+            reason = None if result.converged else result.reason
+        if reason:
+            raise PathEditError(f"point at ({', '.join(f'{1000 * c:.0f}' for c in point)}) mm is out of reach: {reason}")
+        return TaughtPoint(position_m=point, quat_wxyz=quat.copy(), camera=camera, pixel=(float(u), float(v)))
+
+    # --- commands ------------------------------------------------------------------------
+
+    def on_command(self, msg: TeachCommand) -> Reply:
+        handler = getattr(self, f"cmd_{msg.command}")
+        try:
+            return handler(msg)
+        except (PlanError, PathEditError, program_io.ProgramFileError, ValueError) as exc:
+            return Reply(ok=False, reason=str(exc))
+
+    def cmd_calibrate_imu(self, _msg: TeachCommand) -> Reply:
+        imu = self.imu
+        if imu is None or imu.stale:
+            return Reply(ok=False, reason="no fresh attitude from the handheld device")
+        self.yaw_offset = calibrate_yaw_offset(imu.quat_wxyz, WELD_REFERENCE_WXYZ)
+        yaw_deg = float(np.degrees(2 * np.arctan2(self.yaw_offset[3], self.yaw_offset[0])))
+        return Reply(ok=True, reason=f"device calibrated: yaw offset {yaw_deg:.1f} deg")
+
+    def cmd_teach_attitude(self, _msg: TeachCommand) -> Reply:
+        with self._lock:
+            if len(self.path) < 2:
+                raise PathEditError("teach at least two points before teaching attitudes")
+            if self.yaw_offset is None:
+                raise PathEditError("calibrate the handheld device first (calibrate_imu)")
+            if self._teaching.is_set():
+                raise PathEditError("attitude teaching is already running")
+            self._teaching.set()
+            self._paused.clear()
+        threading.Thread(target=self._run_attitude_teaching, name="attitude-teaching", daemon=True).start()
+        return Reply(ok=True, reason="attitude teaching started: the virtual robot follows the path")
+
+    def cmd_simulate(self, _msg: TeachCommand) -> Reply:
+        planned = self._plan()
+        return Reply(ok=True, reason=f"program ok: {len(planned.times_s)} waypoints, {planned.duration_s:.1f} s")
+
+    def cmd_execute(self, _msg: TeachCommand) -> Reply:
+        planned = self._plan()
+        # Same path, same plan → same id: a retried execute can never run twice.
+        digest = hashlib.sha1(planned.q_rad.tobytes() + planned.times_s.tobytes()).hexdigest()[:12]
+        program_id = f"teach-{self.path.revision}-{digest}"
+        pid, reply = self.robot.run_program(planned.times_s[1:], planned.q_rad[1:], program_id=program_id)
+        return Reply(ok=reply.ok, reason=reply.reason, request_id=pid)
+
+    def cmd_save(self, msg: TeachCommand) -> Reply:
+        program_io.save_json(self._file(msg), self._saved())
+        return Reply(ok=True, reason=f"saved {len(self.path)} points to {self._file(msg)}")
+
+    def cmd_export_xml(self, msg: TeachCommand) -> Reply:
+        program_io.export_xml(self._file(msg), self._saved())
+        return Reply(ok=True, reason=f"exported {len(self.path)} points to {self._file(msg)}")
+
+    def cmd_load(self, msg: TeachCommand) -> Reply:
+        return self._replace_path(program_io.load_json(self._file(msg)), self._file(msg))
+
+    def cmd_import_xml(self, msg: TeachCommand) -> Reply:
+        return self._replace_path(program_io.import_xml(self._file(msg)), self._file(msg))
+
+    def _file(self, msg: TeachCommand) -> Path:
+        if not msg.path:
+            raise PathEditError("give a file path")
+        return Path(self.config.files_dir) / msg.path
+
+    def _saved(self) -> program_io.SavedPath:
+        if not len(self.path):
+            raise PathEditError("the path is empty")
+        return program_io.SavedPath(self.path.positions_m, self.path.quats_wxyz, self.speed_scale)
+
+    def _replace_path(self, saved: program_io.SavedPath, file: Path) -> Reply:
+        with self._lock:
+            if self._teaching.is_set():
+                raise PathEditError("attitude teaching is running")
+            points = [TaughtPoint(position_m=p, quat_wxyz=q) for p, q in zip(saved.positions_m, saved.quats_wxyz)]
+            self.path = TaughtPath(tuple(points), self.path.revision + 1)
+            self.speed_scale, self.planned = saved.speed_scale, None
+        self.publish_path()
+        return Reply(ok=True, reason=f"loaded {len(points)} points from {file}")
+
+    # --- attitude teaching and planning --------------------------------------------------
+
+    def _run_attitude_teaching(self) -> None:
+        """The virtual tip moves along the taught polyline; each point takes the device's
+        attitude (mapped, then projected to what the arm reaches) as the tip passes it."""
+        try:
+            positions = self.path.positions_m
+            quats, residuals = [], []
+            q_seed = self._current_q()
+            s_m, next_point = 0.0, 0
+            lengths = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+            last = time.monotonic()
+            while next_point < len(positions):
+                time.sleep(1 / 30)
+                now, dt = time.monotonic(), time.monotonic() - last
+                last = now
+                imu = self.imu
+                if imu is None or imu.stale:
+                    self.status = "attitude teaching waiting: the handheld device is silent"
+                    continue
+                wanted = tool_from_device_reading(self.yaw_offset, imu.quat_wxyz)
+                if not self._paused.is_set():
+                    s_m = min(s_m + self.config.teach_speed_m_s * self.speed_scale * dt, lengths[-1])
+                tip = np.array([np.interp(s_m, lengths, positions[:, k]) for k in range(3)])
+                reachable, residual_rad = project_attitude(tip, wanted)
+                result = self.ik.solve(*ee_pose_for_tip(tip, reachable), q_seed_rad=q_seed, restarts=False)
+                q_seed = result.q_rad
+                self._virtual_q = result.q_rad
+                while next_point < len(positions) and s_m >= lengths[next_point] - 1e-9:
+                    quats.append(reachable)
+                    residuals.append(float(np.degrees(residual_rad)))
+                    next_point += 1
+                self.status = f"attitude teaching: {next_point}/{len(positions)} points, speed x{self.speed_scale:.2f}"
+            with self._lock:
+                self.path, self.planned = self.path.with_attitudes(np.array(quats), np.array(residuals)), None
+            self.status = f"attitude taught for {len(quats)} points; max residual {max(residuals):.1f} deg"
+        except Exception:  # the thread must end cleanly, and say why
+            self.node.log.exception("attitude teaching failed")
+            self.status = "attitude teaching failed; see the teaching service log"
+        finally:
+            self._virtual_q = None
+            self._teaching.clear()
+            self.publish_path()
+
+    def _plan(self) -> PlannedProgram:
+        with self._lock:
+            if len(self.path) == 0:
+                raise PathEditError("the path is empty")
+            tips, quats = self.path.positions_m, self.path.quats_wxyz
+        ee = [ee_pose_for_tip(p, q) for p, q in zip(tips, quats)]
+        planned = self.planner.plan(np.array([e[0] for e in ee]), np.array([e[1] for e in ee]),
+                                    start_q_rad=self._current_q(), speed_scale=self.speed_scale)
+        if not planned.ok:
+            raise PlanError("the program was not sent: " + "; ".join(planned.problems))
+        self.planned = planned
+        self.planned_tips = np.array([tip_from_ee(self.kinematics.frame_in_base(q)) for q in planned.q_rad])
+        return planned
+
+    def _current_q(self) -> np.ndarray:
+        state = self.robot.arm_state
+        if state is None:
+            raise PathEditError("no arm state from the robot yet")
+        return state.position_rad.copy()
+
+    # --- outputs -------------------------------------------------------------------------
+
+    def publish_path(self) -> None:
+        with self._lock:
+            path = self.path
+        self.path_out.put(TaughtPathMsg(revision=path.revision, positions_m=path.positions_m, quats_wxyz=path.quats_wxyz,
+                                        attitude_residual_deg=path.residuals_deg, speed_scale=self.speed_scale,
+                                        status=self.status))
+
+    def pump(self, stop: threading.Event) -> None:
+        """Decode the newest frames of every camera (at most ``pump_rate_hz``); draw the preview."""
+        period = 1.0 / self.config.pump_rate_hz
+        next_preview = 0.0
+        while not stop.is_set():
+            t0 = time.monotonic()
+            for cam, view in self.views.items():
+                frame = view.stream.next(timeout_s=0.0 if len(self.views) > 1 else period)
+                if frame is not None:
+                    view.recent.append(frame)
+                    if cam == self.config.preview_camera and t0 >= next_preview:
+                        next_preview = t0 + 1.0 / self.config.preview_rate_hz
+                        self.publish_preview(frame, view)
+            stop.wait(max(0.0, period - (time.monotonic() - t0)))
+
+    def publish_preview(self, frame: RgbdFrame, view: CameraView) -> None:
+        if view.base_from_camera is None or self.robot.arm_state is None:
+            return  # nothing to overlay without a registered camera pose
+        q = self._virtual_q if self._virtual_q is not None else self.robot.arm_state.position_rad
+        image = self.overlay.draw(frame.rgb, q, frame.intrinsics, view.base_from_camera)
+        draw_path(image, frame.intrinsics, view.base_from_camera, taught_in_base=self.path.positions_m,
+                  planned_in_base=self.planned_tips if self.planned is not None else None)
+        self.preview_out.put(ColorFrame(camera=frame.camera, frame_index=frame.frame_index, sim_time_s=frame.sim_time_s,
+                                        capture_ns=frame.capture_ns, jpeg=encode_color_jpeg(image)))
+
+    def run(self, stop: threading.Event) -> None:
+        join = start_workers(stop, self.pump)
+        while not stop.wait(1.0):
+            self.publish_path()
+            self.node.stats.update({"points": float(len(self.path)), "speed_scale": self.speed_scale})
+        join()
+
+
+def body(node: Node, config: TeachingConfig, stop: threading.Event) -> None:
+    TeachingService(node, config).run(stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(argv, config_type=TeachingConfig, body=body, default_name="teaching", default_site="local")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
