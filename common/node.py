@@ -24,6 +24,8 @@ M = TypeVar("M", bound=Message)
 
 log = logging.getLogger(__name__)
 
+REASON_MAX_CHARS = 1024  # Reply.reason's wire limit
+
 
 class Rejections:
     """Counts rejected inputs by key and cause; logs the first of each cause."""
@@ -220,6 +222,8 @@ class Node:
             return None
 
     def _reply(self, query: zenoh.Query, reply: Reply) -> None:
+        if len(reply.reason) > REASON_MAX_CHARS:  # the requester must get an answer it can decode
+            reply.reason = reply.reason[: REASON_MAX_CHARS - 1] + "…"
         try:
             query.reply(query.key_expr, encode(reply))
         except zenoh.ZError as exc:  # the requester may have timed out and gone

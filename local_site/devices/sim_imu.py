@@ -70,7 +70,8 @@ class Keyframe:
 def parse_script(source: str | list) -> list[Keyframe]:
     """Keyframes from a JSON list, JSON text or a file holding it; ValueError says what is wrong."""
     if isinstance(source, str):
-        source = json.loads(Path(source).read_text() if Path(source).is_file() else source)
+        text = source if source.lstrip().startswith("[") else Path(source).read_text()  # JSON text or a file
+        source = json.loads(text)
     if not isinstance(source, list) or not source:
         raise ValueError("a script is a non-empty JSON list of keyframes")
     frames = []

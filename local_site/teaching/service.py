@@ -47,6 +47,7 @@ from local_site.teaching.attitude import calibrate_yaw_offset, tool_from_device_
 from local_site.teaching.collision import CollisionChecker, workcell_obstacles
 from local_site.teaching.ik import ArmIk, project_attitude
 from local_site.teaching.pixel_to_base import ClickError, fuse_points, point_from_click, reach_violation
+from local_site.teaching.reach import nearest_reachable
 from local_site.teaching.taught_path import PathEditError, TaughtPath, TaughtPoint
 from local_site.teaching.tool import WELD_REFERENCE_WXYZ, ee_pose_for_tip, tip_from_ee
 from local_site.teaching.trajectory import PlanError, PlannedProgram, TrajectoryPlanner
@@ -68,7 +69,7 @@ class TeachingConfig:
     frames_per_click: int = 8  # depth frames fused per click (the newest ones)
     pump_rate_hz: float = 15.0
     preview_rate_hz: float = 10.0
-    teach_speed_m_s: float = 0.02  # virtual robot speed along the path during attitude teaching
+    teach_speed_m_s: float = 0.03  # virtual robot speed along the path during attitude teaching
     speed_step: float = 1.25  # faster/slower buttons multiply/divide the speed
     workcell: tuple[WorkcellBox, ...] = ()
     files_dir: str = "."  # save/load paths are relative to this
@@ -184,15 +185,13 @@ class TeachingService:
             raise PathEditError(f"no frames from camera {camera!r} yet")
         estimates = [point_from_click(f.depth_m, f.intrinsics, view.base_from_camera, u, v, camera=camera) for f in frames]
         point = fuse_points(estimates).point_in_base_m
-        quat = WELD_REFERENCE_WXYZ
         reason = reach_violation(point)
-        if reason is None:
-            position, ee_quat = ee_pose_for_tip(point, project_attitude(point, quat)[0])
-            result = self.ik.solve(position, ee_quat, q_seed_rad=self._current_q())
-            reason = None if result.converged else result.reason
-        if reason:
+        attitude = None if reason else nearest_reachable(self.ik, point, WELD_REFERENCE_WXYZ, q_seed_rad=self._current_q())
+        if attitude is None:
+            reason = reason or "no tool attitude reaches it"
             raise PathEditError(f"point at ({', '.join(f'{1000 * c:.0f}' for c in point)}) mm is out of reach: {reason}")
-        return TaughtPoint(position_m=point, quat_wxyz=quat.copy(), camera=camera, pixel=(float(u), float(v)))
+        return TaughtPoint(position_m=point, quat_wxyz=attitude.quat_wxyz, attitude_residual_deg=attitude.residual_deg,
+                           camera=camera, pixel=(float(u), float(v)))
 
     # --- commands ------------------------------------------------------------------------
 
@@ -294,13 +293,17 @@ class TeachingService:
                 if not self._paused.is_set():
                     s_m = min(s_m + self.config.teach_speed_m_s * self.speed_scale * dt, lengths[-1])
                 tip = np.array([np.interp(s_m, lengths, positions[:, k]) for k in range(3)])
-                reachable, residual_rad = project_attitude(tip, wanted)
+                reachable, _ = project_attitude(tip, wanted)
                 result = self.ik.solve(*ee_pose_for_tip(tip, reachable), q_seed_rad=q_seed, restarts=False)
                 q_seed = result.q_rad
                 self._virtual_q = result.q_rad
                 while next_point < len(positions) and s_m >= lengths[next_point] - 1e-9:
-                    quats.append(reachable)
-                    residuals.append(float(np.degrees(residual_rad)))
+                    # At a taught point: the nearest attitude the arm can really hold there.
+                    found = nearest_reachable(self.ik, positions[next_point], wanted, q_seed_rad=q_seed)
+                    if found is None:
+                        raise PathEditError(f"no reachable attitude at point {next_point}")
+                    quats.append(found.quat_wxyz)
+                    residuals.append(found.residual_deg)
                     next_point += 1
                 self.status = f"attitude teaching: {next_point}/{len(positions)} points, speed x{self.speed_scale:.2f}"
             with self._lock:
@@ -323,7 +326,8 @@ class TeachingService:
         planned = self.planner.plan(np.array([e[0] for e in ee]), np.array([e[1] for e in ee]),
                                     start_q_rad=self._current_q(), speed_scale=self.speed_scale)
         if not planned.ok:
-            raise PlanError("the program was not sent: " + "; ".join(planned.problems))
+            more = f" (and {len(planned.problems) - 3} more)" if len(planned.problems) > 3 else ""
+            raise PlanError("the program was not sent: " + "; ".join(planned.problems[:3]) + more)
         self.planned = planned
         self.planned_tips = np.array([tip_from_ee(self.kinematics.frame_in_base(q)) for q in planned.q_rad])
         return planned
