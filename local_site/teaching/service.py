@@ -16,7 +16,6 @@ Publishes: teach/path (TaughtPath) on every change and each second; teach/previe
 from __future__ import annotations
 
 import collections
-import hashlib
 import sys
 import threading
 import time
@@ -36,7 +35,7 @@ from common.messages import (
     TeachCommand,
 )
 from common.messages import TaughtPath as TaughtPathMsg
-from common.node import Node
+from common.node import Node, new_request_id
 from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
 from local_site.rgbd_stream import RgbdFrame, RgbdStream
@@ -111,7 +110,7 @@ class TeachingService:
         self.ik = ArmIk(self.kinematics)
         obstacles = workcell_obstacles([(b.name, b.center_m, b.half_size_m) for b in config.workcell])
         self.planner = TrajectoryPlanner(kinematics=self.kinematics, ik=self.ik,
-                                         collisions=CollisionChecker(self.kinematics, obstacles))
+                                         collisions=CollisionChecker(self.kinematics, obstacles, finger_opening_m=0.0))
         self.overlay = RobotOverlay()
         self.robot = RobotClient(node)
         for cam in config.cameras:
@@ -162,6 +161,8 @@ class TeachingService:
 
     def _apply(self, msg: PathEdit) -> tuple[TaughtPath, str]:
         if msg.op in ("add", "insert", "move"):
+            if msg.op != "add":  # a bad index is refused before any image work
+                self.path.check_index(msg.index, allow_end=msg.op == "insert")
             point = self.point_at_click(msg.camera, msg.u, msg.v)
             where = {"add": len(self.path), "insert": msg.index, "move": msg.index}[msg.op]
             new = self.path.add(point) if msg.op == "add" else getattr(self.path, msg.op)(msg.index, point)
@@ -229,9 +230,12 @@ class TeachingService:
 
     def cmd_execute(self, _msg: TeachCommand) -> Reply:
         planned = self._plan()
-        # Same path, same plan → same id: a retried execute can never run twice.
-        digest = hashlib.sha1(planned.q_rad.tobytes() + planned.times_s.tobytes()).hexdigest()[:12]
-        program_id = f"teach-{self.path.revision}-{digest}"
+        # One id per execute: the request and any retry of it carry it, so the driver runs
+        # it at most once; a later execute is a new intent and gets a new id.
+        program_id = f"teach-{self.path.revision}-{new_request_id()}"
+        gripper = self.robot.gripper("close")  # the closed fingers are the tool: checked closed, run closed
+        if not gripper.ok:
+            return Reply(ok=False, reason=f"could not close the gripper: {gripper.reason}")
         pid, reply = self.robot.run_program(planned.times_s[1:], planned.q_rad[1:], program_id=program_id)
         return Reply(ok=reply.ok, reason=reply.reason, request_id=pid)
 

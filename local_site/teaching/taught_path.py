@@ -52,7 +52,7 @@ class TaughtPath:
     def _with(self, points: list[TaughtPoint]) -> TaughtPath:
         return TaughtPath(tuple(points), self.revision + 1)
 
-    def _index(self, index: int, *, allow_end: bool = False) -> int:
+    def check_index(self, index: int, *, allow_end: bool = False) -> int:
         limit = len(self.points) + (1 if allow_end else 0)
         if not 0 <= index < limit:
             raise PathEditError(f"index {index} is out of range: the path has {len(self.points)} points")
@@ -65,17 +65,17 @@ class TaughtPath:
         if len(self.points) >= MAX_POINTS:
             raise PathEditError(f"the path already has the maximum of {MAX_POINTS} points")
         points = list(self.points)
-        points.insert(self._index(index, allow_end=True), point)
+        points.insert(self.check_index(index, allow_end=True), point)
         return self._with(points)
 
     def move(self, index: int, point: TaughtPoint) -> TaughtPath:
         points = list(self.points)
-        points[self._index(index)] = point
+        points[self.check_index(index)] = point
         return self._with(points)
 
     def delete(self, index: int) -> TaughtPath:
         points = list(self.points)
-        del points[self._index(index)]
+        del points[self.check_index(index)]
         return self._with(points)
 
     def reorder(self, order: list[int]) -> TaughtPath:

@@ -2,7 +2,8 @@
 
 A welding seam is taught on the surface, but the tool tip hovers ``TIP_STANDOFF_M`` above
 it along the approach axis (the torch's stand-off; it also keeps the fingers off the
-part). The reference attitude is the torch tilted forward, away from the robot: a level
+part). The tool is the closed gripper: taught programs are collision-checked and run with
+the fingers closed. The reference attitude is the torch tilted forward, away from the robot: a level
 handheld device at calibration means this attitude, which the 5-DOF arm reaches across
 the table (straight down is out of its reach there).
 """
