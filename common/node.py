@@ -8,6 +8,7 @@ every receiver handles bad input the same way: the message is dropped, counted u
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 import uuid
@@ -231,9 +232,8 @@ class Node:
 
     def _publish_health(self) -> None:
         while not self._stop.wait(1.0):
-            self._health.put(
-                ServiceHealth(site=self.site, service=self.name, rejected=dict(self.rejections.counts), stats=dict(self.stats))
-            )
+            stats = {k: float(v) for k, v in dict(self.stats).items() if math.isfinite(v)}  # nothing measured yet: left out
+            self._health.put(ServiceHealth(site=self.site, service=self.name, rejected=dict(self.rejections.counts), stats=stats))
 
     def close(self) -> None:
         self._stop.set()
