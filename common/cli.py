@@ -9,8 +9,9 @@ import sys
 import threading
 from pathlib import Path
 
+from common import operator_cli
 from common.service_main import setup_logging
-from common.supervisor import DEPLOY_DIR, Supervisor, load_site
+from common.supervisor import DEPLOY_DIR, Supervisor, load_site, with_overrides
 from common.zenoh_session import ZenohConfig, open_session
 
 log = logging.getLogger("farside")
@@ -40,7 +41,7 @@ def stop_on_signals() -> threading.Event:
 
 def run_site(site: str, args: argparse.Namespace) -> int:
     """Open this site's router, then supervise its services until stopped."""
-    spec = load_site(Path(args.config) if args.config else DEPLOY_DIR / f"{site}_site.toml")
+    spec = with_overrides(load_site(Path(args.config) if args.config else DEPLOY_DIR / f"{site}_site.toml"), args.set)
     listen = tuple(args.listen) if args.listen else spec.listen
     connect = tuple(args.connect) if getattr(args, "connect", None) else spec.connect
     if site == "local" and not connect:
@@ -66,6 +67,8 @@ def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
     p.add_argument("--config", help="site file (default deploy/<site>_site.toml)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 file for this site's router (overrides the site file)")
     p.add_argument("--seed", type=int, default=0, help="seed for everything random (depth noise)")
+    p.add_argument("--set", action="append", default=[], metavar="SERVICE.KEY=VALUE",
+                   help="override one service setting, VALUE in JSON (e.g. camera_main.fps=15)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--report", help="write the JSON report here")
     demo.add_argument("--scenario", default="check", choices=("check", "weld-path"),
                       help="what the simulated operator does (default: the foundation check)")
+    demo.add_argument("--depth-noise", choices=("on", "off"), default="on", help="the cameras' depth noise model")
+    operator_cli.add_parsers(sub, default_connect=local_endpoint(DEFAULT_LOCAL_LISTEN))
     return parser
 
 
@@ -98,10 +103,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:  # a bad site file or flag: say what, no traceback
             print(f"farside {args.command}: error: {exc}", file=sys.stderr)
             return 2
+    if args.command in ("register", "teach"):
+        return operator_cli.run(args)
     from common.demo import run_demo  # only the demo needs it
 
     return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level,
-                    scenario=args.scenario)
+                    scenario=args.scenario, remote_overrides=("camera_main.depth_noise=false",) if args.depth_noise == "off" else ())
 
 
 if __name__ == "__main__":

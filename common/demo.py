@@ -51,13 +51,15 @@ def _stop(process: subprocess.Popen, name: str, timeout_s: float = 15.0) -> None
 
 
 def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info",
-             scenario: str = "check", scenario_settings: dict | None = None) -> int:
+             scenario: str = "check", scenario_settings: dict | None = None,
+             remote_overrides: tuple[str, ...] = ()) -> int:
     stop = stop_on_signals()
     remote_ep = f"tcp/127.0.0.1:{free_port()}"
     local_ep = f"tcp/127.0.0.1:{free_port()}"
     start_s = time.monotonic()
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    remote = subprocess.Popen(_farside("remote", "--listen", remote_ep, "--seed", str(seed), log_level=log_level), env=env)
+    sets = [arg for o in remote_overrides for arg in ("--set", o)]
+    remote = subprocess.Popen(_farside("remote", "--listen", remote_ep, "--seed", str(seed), *sets, log_level=log_level), env=env)
     local = subprocess.Popen(_farside("local", "--connect", remote_ep, "--listen", local_ep, "--seed", str(seed), log_level=log_level), env=env)
     log.info("demo: remote site router on %s, local site router on %s", remote_ep, local_ep)
     with tempfile.TemporaryDirectory() as tmp:
@@ -84,6 +86,7 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
     report["duration_s"] = round(time.monotonic() - start_s, 1)
     report["seed"] = seed
     report["scenario"] = scenario
+    report["remote_overrides"] = list(remote_overrides)
     text = json.dumps(report, indent=2)
     if report_path:
         Path(report_path).write_text(text + "\n")

@@ -16,7 +16,7 @@ import sys
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +79,24 @@ def load_site(path: Path) -> SiteSpec:
         connect=tuple(router.get("connect", ())),
         zenoh_config=(path.parent / zconf).resolve() if zconf else None,
     )
+
+
+def with_overrides(spec: SiteSpec, overrides: list[str] | tuple[str, ...]) -> SiteSpec:
+    """The site with ``SERVICE.KEY=JSON`` settings overridden (from ``--set``)."""
+    services = {s.name: s for s in spec.services}
+    for item in overrides:
+        target, sep, raw = item.partition("=")
+        name, dot, key = target.partition(".")
+        if not sep or not dot or not key:
+            raise ValueError(f"--set {item!r}: expected SERVICE.KEY=VALUE")
+        if name not in services:
+            raise ValueError(f"--set {item!r}: no service {name!r} on the {spec.site} site; it has {sorted(services)}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw  # a bare word is a string
+        services[name] = replace(services[name], settings={**services[name].settings, key: value})
+    return replace(spec, services=tuple(services[s.name] for s in spec.services))
 
 
 def _die_with_parent() -> None:

@@ -31,3 +31,17 @@ def test_demo_passes_its_scripted_check_and_reports(tmp_path, seed):
     assert report["command_rtt_ms"]["n"] > 0
     assert 0 < report["realtime_factor"] <= 1.05
     assert report["seed"] == seed
+
+
+def test_weld_path_scenario_runs_the_teaching_workflow_and_scores_it(tmp_path):
+    report_path = tmp_path / "weld.json"
+    out = subprocess.run(farside("demo", "--scenario", "weld-path", "--duration", "5", "--seed", "3",
+                                 "--report", str(report_path)), capture_output=True, text=True, timeout=400)
+    report = json.loads(report_path.read_text())
+    assert out.returncode == 0 and report["success"], (report.get("steps"), out.stderr[-3000:])
+    reg = report["registration"]["main"]
+    assert reg["translation_error_mm"] < 5 and reg["rotation_error_deg"] < 0.5  # the benchmark targets are tighter
+    for key in ("point_error_mm", "plane_error_mm"):
+        assert 0 <= report["teaching"][key]["mean"] <= report["teaching"][key]["max"]
+    assert report["execution"]["path_deviation_mm"]["max"] < 10
+    assert set(report["durations_s"]) >= {"registration", "position_teaching", "attitude_teaching", "simulation", "execution"}

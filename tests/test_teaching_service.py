@@ -22,6 +22,7 @@ pytestmark = pytest.mark.integration
 class Teacher:
     def __init__(self, sites) -> None:
         self.node, keys = sites.node, sites.node.keys
+        self.local_endpoint = sites.local_endpoint
         self.truth = TruthView(self.node)
         self.robot = RobotClient(self.node)
         self.path: TaughtPath | None = None
@@ -145,3 +146,16 @@ def test_save_load_and_bad_files(teacher, tmp_path):
     assert teacher.command("export_xml", str(xml)).ok
     assert teacher.command("import_xml", str(xml)).ok
     assert wait_for(lambda: np.allclose(teacher.path.positions_m, saved, atol=1e-6), 3.0)
+
+
+def test_the_teach_cli_shows_the_path_and_reports_refusals(teacher):
+    import subprocess
+
+    from tests.sites import farside
+
+    connect = teacher.local_endpoint
+    shown = subprocess.run(farside("teach", "show", "--connect", connect), capture_output=True, text=True, timeout=60)
+    assert shown.returncode == 0 and "revision" in shown.stdout
+    refused = subprocess.run(farside("teach", "delete", "--index", "999", "--connect", connect),
+                             capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 1 and "refused" in refused.stdout
