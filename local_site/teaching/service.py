@@ -98,6 +98,7 @@ class TeachingService:
         self.speed_scale = 1.0
         self.planned: PlannedProgram | None = None
         self.planned_tips = np.zeros((0, 3))
+        self.executing = ""  # id of the last program sent, whose progress the status shows
         self.status = "ready"
         self.yaw_offset: np.ndarray | None = None  # Q of eq. 8, after calibration
         self.imu: ImuAttitude | None = None
@@ -237,6 +238,8 @@ class TeachingService:
         if not gripper.ok:
             return Reply(ok=False, reason=f"could not close the gripper: {gripper.reason}")
         pid, reply = self.robot.run_program(planned.times_s[1:], planned.q_rad[1:], program_id=program_id)
+        if reply.ok:
+            self.executing = pid
         return Reply(ok=reply.ok, reason=reply.reason, request_id=pid)
 
     def cmd_save(self, msg: TeachCommand) -> Reply:
@@ -345,6 +348,12 @@ class TeachingService:
     # --- outputs -------------------------------------------------------------------------
 
     def publish_path(self) -> None:
+        progress = self.robot.program_status.get(self.executing) if self.executing else None
+        if progress is not None:
+            self.status = f"program {progress.program_id}: {progress.state} {100 * progress.progress:.0f} %" + (
+                f" ({progress.reason})" if progress.reason else "")
+            if progress.state != "running":
+                self.executing = ""
         with self._lock:
             path = self.path
         self.path_out.put(TaughtPathMsg(revision=path.revision, positions_m=path.positions_m, quats_wxyz=path.quats_wxyz,
