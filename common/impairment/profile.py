@@ -113,7 +113,8 @@ class ImpairmentProfile:
         return getattr(self, name)
 
     def describe(self) -> str:
-        return f"to_remote:{self.to_remote.describe()};to_local:{self.to_local.describe()};seed={self.seed}"
+        """An inline spec that parses back to this profile."""
+        return f"seed={self.seed};to_remote:{self.to_remote.describe()};to_local:{self.to_local.describe()}"
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "seed": self.seed,
@@ -163,7 +164,8 @@ def parse_profile(text: str, profiles_file: Path | str = DEFAULT_PROFILES_FILE) 
         links = {d: LinkImpairment(**base[d]) for d in DIRECTIONS}
     except ValueError as exc:
         raise ValueError(f"impairment profile {text!r}: {exc}") from None
-    return ImpairmentProfile(name=text.strip(), seed=seed, **links)
+    name = first.lower() if len(sections) == 0 else text.strip()  # a bare name stays canonical
+    return ImpairmentProfile(name=name, seed=seed, **links)
 
 
 def load_profiles(profiles_file: Path | str = DEFAULT_PROFILES_FILE) -> dict[str, ImpairmentProfile]:

@@ -35,7 +35,7 @@ from common.messages import (
     TeachCommand,
 )
 from common.messages import TaughtPath as TaughtPathMsg
-from common.node import Node, new_request_id
+from common.node import Node, new_request_id, wait_for
 from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
 from local_site.rgbd_stream import RgbdFrame, RgbdStream
@@ -205,6 +205,8 @@ class TeachingService:
             return Reply(ok=False, reason=str(exc))
 
     def cmd_calibrate_imu(self, _msg: TeachCommand) -> Reply:
+        # A device that was just switched on may need a moment: wait briefly for it.
+        wait_for(lambda: self.imu is not None and not self.imu.stale, 2.0)
         imu = self.imu
         if imu is None or imu.stale:
             return Reply(ok=False, reason="no fresh attitude from the handheld device")
