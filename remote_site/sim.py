@@ -18,6 +18,9 @@ from common.robot_model import ARM_JOINTS, BASE_JOINTS, GRIPPER_CLOSED_M, GRIPPE
 from common.transforms import invert, planar_pose, pos_quat_from_pose, pose
 
 
+BASE_HOLD_GAIN_1_S = 20.0  # position hold of a stopped base (wheel motors holding their angle)
+
+
 def _ids(model: mujoco.MjModel, kind: mujoco.mjtObj, names: tuple[str, ...]) -> np.ndarray:
     ids = np.array([mujoco.mj_name2id(model, kind, n) for n in names])
     if np.any(ids < 0):
@@ -54,6 +57,7 @@ class YoubotSim:
         ], dtype=int)
         self.static_box_names = tuple(mujoco.mj_id2name(model, J.mjOBJ_GEOM, g) for g in self._static_boxes)
         self._obstacle_geoms = {i for i in range(model.ngeom) if (mujoco.mj_id2name(model, J.mjOBJ_GEOM, i) or "").startswith("obstacle")}
+        self._hold_pose: np.ndarray | None = None
         self.arm_reference(self.arm_position)
         self.gripper_reference(GRIPPER_OPEN_M)
         mujoco.mj_forward(model, self.data)
@@ -131,11 +135,21 @@ class YoubotSim:
         self.data.ctrl[self._grip_act] = per_finger
 
     def base_velocity(self, twist_in_base: np.ndarray) -> None:
-        """Command a base-frame (vx, vy, wz); the planar joints take world-frame velocities."""
+        """Command a base-frame (vx, vy, wz); the planar joints take world-frame velocities.
+
+        A zero command holds the base where it stopped, as the youBot's wheel motors hold
+        their angle: without it, the arm's reaction forces would make the base creep.
+        """
         vx, vy, wz = twist_in_base
         yaw = self.data.qpos[self._base_q[2]]
         c, s = math.cos(yaw), math.sin(yaw)
         world = np.array([c * vx - s * vy, s * vx + c * vy, wz])
+        if np.any(twist_in_base):
+            self._hold_pose = None
+        else:
+            if self._hold_pose is None:
+                self._hold_pose = self.base_pose
+            world = np.clip(BASE_HOLD_GAIN_1_S * (self._hold_pose - self.base_pose), -0.05, 0.05)
         lo, hi = self.model.actuator_ctrlrange[self._base_act].T
         self.data.ctrl[self._base_act] = np.clip(world, lo, hi)
 

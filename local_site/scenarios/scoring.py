@@ -15,6 +15,21 @@ def box_top_corners(base_from_box: np.ndarray, half_sizes_m: np.ndarray) -> np.n
     return transform_points(base_from_box, local)
 
 
+def inset_polygon_px(corners_px: np.ndarray, inset_px: float) -> np.ndarray:
+    """Each corner of a convex image polygon moved inside so it is ``inset_px`` from both of
+    its edges (along the corner's bisector): how far inside a careful person clicks."""
+    out = []
+    n = len(corners_px)
+    for i, c in enumerate(corners_px):
+        a = corners_px[i - 1] - c
+        b = corners_px[(i + 1) % n] - c
+        a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+        half_angle = 0.5 * np.arccos(np.clip(a @ b, -1.0, 1.0))
+        bisector = (a + b) / np.linalg.norm(a + b)
+        out.append(c + bisector * inset_px / np.sin(half_angle))
+    return np.array(out)
+
+
 def pixel_ray_on_plane(intr: PinholeIntrinsics, base_from_camera: np.ndarray, u: float, v: float,
                        plane_point: np.ndarray, plane_normal: np.ndarray) -> np.ndarray:
     """Where the ray through pixel (u, v) meets a plane: the true surface point under a click."""

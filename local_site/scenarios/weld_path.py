@@ -38,6 +38,7 @@ from local_site.robot_client import RobotClient
 from local_site.scenarios.scoring import (
     box_top_corners,
     distance_to_polyline_m,
+    inset_polygon_px,
     pixel_ray_on_plane,
     plane_distances_m,
     pose_errors,
@@ -55,7 +56,7 @@ class WeldPathConfig:
     report_path: str = ""
     camera: str = "main"
     workpiece: str = "workpiece"
-    inset_px: float = 3.0
+    inset_px: float = 4.0  # from both edges at each corner
     click_noise_px: float = 1.0
     points_per_edge: int = 2  # segments per edge: corner, midpoint, corner, ...
     imu_target: str = "udpout:127.0.0.1:14550"
@@ -193,8 +194,7 @@ class WeldPath:
         base_from_box, half = self.truth.box_in_base(cfg.workpiece)
         corners = box_top_corners(base_from_box, half)
         px = project(intr, transform_points(invert(base_from_camera), corners))
-        centre = px.mean(axis=0)
-        inset = px + cfg.inset_px * (centre - px) / np.linalg.norm(centre - px, axis=1, keepdims=True)
+        inset = inset_polygon_px(px, cfg.inset_px)
         seam = [inset[0]]
         for a, b in ((inset[0], inset[1]), (inset[1], inset[2])):  # two edges, as a welder traces them
             seam += [a + (b - a) * k / cfg.points_per_edge for k in range(1, cfg.points_per_edge + 1)]

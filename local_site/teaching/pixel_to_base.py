@@ -39,6 +39,7 @@ class ClickError(ValueError):
 class ClickConfig:
     window_px: int = 2  # half size: a (2w+1)^2 window
     outlier_m: float = 0.03  # window pixels further than this from the median are discarded
+    step_m: float = 0.0015  # off-plane residuals below this are never dropped (depth is quantised to 1 mm)
     min_valid_fraction: float = 0.25  # of the window, else "no_depth"
     min_inlier_fraction: float = 0.7  # of the valid pixels, else "depth_edge"
     min_depth_sigma_m: float = 0.0005  # floor for the per-pixel depth noise estimate
@@ -103,6 +104,16 @@ def _window_depth(depth_m: np.ndarray, u: float, v: float, cfg: ClickConfig) -> 
         return median, n, cfg.min_depth_sigma_m * np.sqrt(np.pi / 2.0 / n)
     inverse = 1.0 / window[inlier]
     coef, *_ = np.linalg.lstsq(design, inverse, rcond=None)
+    # Then a few rounds of residual tests against the fitted plane: a small step inside
+    # the window (the few-mm edge of a part next to the click) passes the coarse gate, and
+    # pulls the first fit, so the worst pixels go first and the fit is redone.
+    for _ in range(4):
+        residual_m = np.abs(inverse - design @ coef) / float(coef[0]) ** 2
+        keep = residual_m <= max(3.0 * 1.4826 * float(np.median(residual_m)), cfg.step_m)
+        if keep.all() or keep.sum() < 6 or np.linalg.matrix_rank(design[keep]) < 3:
+            break
+        design, inverse, n = design[keep], inverse[keep], int(keep.sum())
+        coef, *_ = np.linalg.lstsq(design, inverse, rcond=None)
     depth = 1.0 / float(coef[0])
     if abs(depth - median) > cfg.outlier_m:  # a wild fit means the window is not one surface
         raise ClickError(f"the depths around ({u:.1f}, {v:.1f}) do not form one surface", reason="depth_edge")
