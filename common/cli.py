@@ -10,6 +10,8 @@ import threading
 from pathlib import Path
 
 from common import operator_cli
+from common.heartbeat import publish_heartbeats
+from common.keys import Keys
 from common.service_main import setup_logging
 from common.supervisor import DEPLOY_DIR, Supervisor, load_site, with_overrides
 from common.zenoh_session import ZenohConfig, open_session
@@ -55,10 +57,16 @@ def run_site(site: str, args: argparse.Namespace) -> int:
         config_file=Path(args.zenoh_config) if args.zenoh_config else spec.zenoh_config,
     )
     stop = stop_on_signals()
-    with open_session(zconf):
+    with open_session(zconf) as session:
         log.info("%s site: router listening on %s%s", site, ", ".join(listen),
                  f", connected to {', '.join(connect)}" if connect else "")
+        beats = None
+        if site == "local":  # the operator's presence, watched by the robot side
+            beats = threading.Thread(target=publish_heartbeats, args=(session, Keys(spec.robot), stop), daemon=True)
+            beats.start()
         Supervisor(spec, router_endpoint=local_endpoint(listen[0]), seed=args.seed, log_level=args.log_level).run(stop)
+        if beats is not None:
+            beats.join(timeout=1.0)
     return 0
 
 

@@ -19,6 +19,7 @@
     farside/<robot>/teach/command                    any → local      TeachCommand (query)
     farside/<robot>/teach/path                       local            TaughtPath
     farside/<robot>/teach/preview/<cam>              local            ColorFrame (AR preview)
+    farside/<robot>/operator/heartbeat               local → remote   OperatorHeartbeat (20 Hz)
     farside/<robot>/health/<site>/<service>          both             ServiceHealth
     farside/<robot>/alive/<site>/<service>           both             liveliness tokens
 """
@@ -107,6 +108,10 @@ class Keys:
     @property
     def sim_truth(self) -> str:
         return f"{self.root}/sim/truth"
+
+    @property
+    def operator_heartbeat(self) -> str:
+        return f"{self.root}/operator/heartbeat"
 
     @property
     def imu_attitude(self) -> str:

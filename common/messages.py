@@ -506,6 +506,17 @@ class TeachCommand(Message):
         _require(type(self), self.command in TEACH_COMMANDS, "command", f"{self.command!r} is not one of {TEACH_COMMANDS}")
 
 
+# --- operator presence --------------------------------------------------------------
+
+
+@dataclass(kw_only=True)
+class OperatorHeartbeat(Message):
+    """The local site is there: sent by its supervisor; its absence makes the robot hold."""
+
+    SCHEMA: ClassVar[str] = "farside.OperatorHeartbeat"
+    period_ms: float
+
+
 # --- diagnostics ----------------------------------------------------------------------
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.messages import Odometry, Reply, StopRequest, Twist, WheelCommand, WheelState
+from common.heartbeat import OperatorWatch
 from common.node import Node
 from common.service_main import run_service
 from remote_site.base_limits import BaseLimits, step_towards
@@ -30,6 +31,7 @@ from remote_site.mecanum import MecanumGeometry
 class BaseConfig:
     rate_hz: float = 100.0
     cmd_vel_timeout_ms: float = 250.0
+    operator_timeout_ms: float = 200.0  # no operator heartbeat for this long → decelerate to rest
     limits: BaseLimits = BaseLimits()
     geometry: MecanumGeometry = MecanumGeometry()
 
@@ -51,6 +53,7 @@ class BaseService:
         self._sim_time_s = 0.0
         self._stale_logged = True
         keys = node.keys
+        self.operator = OperatorWatch(node, timeout_ms=config.operator_timeout_ms)
         node.subscribe(keys.base_cmd_vel, Twist, self.on_cmd_vel)
         node.subscribe(keys.base_wheel_state, WheelState, self.on_wheel_state)
         node.serve(keys.stop, StopRequest, self.on_stop)
@@ -91,6 +94,8 @@ class BaseService:
         now = time.monotonic()
         with self._lock:
             stale = now - self._wanted_at_s > self.config.cmd_vel_timeout_ms / 1000.0
+            if self.operator.update(now) is False:  # the operator is gone: stop, whatever was asked
+                self._wanted, self._wanted_at_s, stale = np.zeros(3), -math.inf, True
             wanted = np.zeros(3) if stale else self._wanted
             if stale and not self._stale_logged and np.any(self._wanted):
                 self.node.log.warning("cmd_vel stale for %.0f ms: stopping the base", 1000 * (now - self._wanted_at_s))

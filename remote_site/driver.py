@@ -35,6 +35,7 @@ from common.messages import (
     WheelCommand,
     WheelState,
 )
+from common.heartbeat import OperatorWatch
 from common.node import Node
 from common.robot_model import ARM_LIMITS_RAD, ARM_VELOCITY_LIMIT_RAD_S, GRIPPER_OPEN_M
 from common.service_main import run_service
@@ -55,6 +56,7 @@ class DriverConfig:
     truth_rate_hz: float = 10.0
     deadman_ms: float = 200.0
     wheel_timeout_ms: float = 200.0
+    operator_timeout_ms: float = 200.0  # no operator heartbeat for this long → hold and stop
     max_catchup_steps: int = 25  # beyond this we are too slow: drop time rather than sprint
 
     def __post_init__(self) -> None:
@@ -79,6 +81,7 @@ class Driver:
         self._lock = threading.Lock()
         self._answered: collections.OrderedDict[str, Reply] = collections.OrderedDict()  # program id -> reply
         keys = node.keys
+        self.operator = OperatorWatch(node, timeout_ms=config.operator_timeout_ms, on_change=self.on_operator)
         node.subscribe(keys.arm_target, JointTarget, self.on_target)
         node.subscribe(keys.base_wheel_cmd, WheelCommand, self.on_wheels)
         node.serve(keys.arm_program, JointTrajectory, self.on_program)
@@ -126,6 +129,15 @@ class Driver:
             self.status_out.put(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0, reason="stopped"))
         return Reply(ok=True, reason="arm holding" + (f"; program {aborted.program_id} aborted" if aborted else ""))
 
+    def on_operator(self, present: bool) -> None:
+        if present:
+            return  # nothing resumes by itself: the operator commands again
+        with self._lock:
+            aborted = self.arm.hold("operator gone")
+        if aborted is not None:
+            self.status_out.put(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0,
+                                              reason="operator gone"))
+
     def on_wheels(self, msg: WheelCommand) -> None:
         twist = self.geometry.twist(msg.wheel_rad_s)
         reason = self.base_limits.violation(twist)
@@ -138,10 +150,11 @@ class Driver:
     # --- the physics loop --------------------------------------------------------------
 
     def step(self, now_s: float, dt_s: float) -> None:
+        operator = self.operator.update(now_s)
         with self._lock:
             reference, finished = self.arm.update(now_s, dt_s)
             wheels_fresh = now_s - self._wheel_at_s <= self.config.wheel_timeout_ms / 1000.0
-            wanted = self._wheel_twist if wheels_fresh else np.zeros(3)
+            wanted = self._wheel_twist if wheels_fresh and operator is not False else np.zeros(3)
             gripper = self.gripper_target_m
         # Normally the base service already limits; this keeps the hardware inside the
         # envelope even if it dies mid-motion (then we decelerate at the limit).

@@ -37,6 +37,7 @@ def _all_keys(keys: Keys) -> dict[str, str]:
             "teach_edit",
             "teach_command",
             "teach_path",
+            "operator_heartbeat",
         )
     }
     for cam in ("main", "wrist", "run", "info"):  # also camera names equal to other key words
@@ -80,6 +81,7 @@ def test_default_robot_and_root() -> None:
         (K.teach_edit, "farside/youbot/teach/edit"),
         (K.teach_command, "farside/youbot/teach/command"),
         (K.teach_path, "farside/youbot/teach/path"),
+        (K.operator_heartbeat, "farside/youbot/operator/heartbeat"),
         (K.teach_preview("wrist"), "farside/youbot/teach/preview/wrist"),
         (K.health("remote", "driver"), "farside/youbot/health/remote/driver"),
         (K.health("local", "monitor"), "farside/youbot/health/local/monitor"),

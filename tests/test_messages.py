@@ -128,6 +128,10 @@ def _imu_attitude() -> m.ImuAttitude:
     return m.ImuAttitude(quat_wxyz=np.array([c, 0.0, 0.0, c]), stale=False, age_ms=12.5, source="udpin:0.0.0.0:14550")
 
 
+def _operator_heartbeat() -> m.OperatorHeartbeat:
+    return m.OperatorHeartbeat(period_ms=50.0)
+
+
 def _imu_buttons() -> m.ImuButtons:
     return m.ImuButtons(held=["start"], pressed=["faster", "stop"])
 
@@ -203,6 +207,7 @@ FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.TaughtPath: _taught_path,
     m.TeachCommand: _teach_command,
     m.ServiceHealth: _service_health,
+    m.OperatorHeartbeat: _operator_heartbeat,
 }
 CLASSES = list(FACTORIES)
 ids = [c.__name__ for c in CLASSES]

@@ -140,7 +140,9 @@ class LinkModel:
             delay_ms = max(0.0, link.latency_ms + self._jitter_ms(link)) + self._loss_delay_ms(link, n_bytes)
             self.held_bytes += n_bytes
             self.max_held_bytes = max(self.max_held_bytes, self.held_bytes)
-            return max(sent_s + delay_ms / 1000.0, after_s)
+            release_s = max(sent_s + delay_ms / 1000.0, after_s)
+            self.planned_ms.append((release_s - read_s) * 1000.0)
+            return release_s
 
     def _jitter_ms(self, link: LinkImpairment) -> float:
         if link.jitter_ms == 0:
@@ -174,7 +176,6 @@ class LinkModel:
             self.bytes += n_bytes
             self.held_bytes -= n_bytes
             self.delays_ms.append((done_s - read_s) * 1000.0)
-            self.planned_ms.append((release_s - read_s) * 1000.0)
             self.late_ms.append((done_s - release_s) * 1000.0)
             self.last_done_s = done_s
 
@@ -442,7 +443,7 @@ class ImpairmentProxy:
             if self._state in ("cut", "blackholed"):
                 self._state = "up"
                 for direction in self._directions.values():
-                    direction.free_s = 0.0
+                    direction.set_link(direction.link)  # an empty bottleneck after the outage
                 self._link_up.set()
                 log.info("impairment proxy: link restored")
 
@@ -472,7 +473,7 @@ class ImpairmentProxy:
     @property
     def endpoint(self) -> str:
         """The Zenoh endpoint a router connects to in order to go through this proxy."""
-        host = "127.0.0.1" if self.listen[0] in ("", "0.0.0.0") else self.listen[0]
+        host = {"": "127.0.0.1", "0.0.0.0": "127.0.0.1", "::": "::1"}.get(self.listen[0], self.listen[0])
         return f"tcp/[{host}]:{self._port}" if ":" in host else f"tcp/{host}:{self._port}"
 
     @property
@@ -490,6 +491,15 @@ class ImpairmentProxy:
             if time.monotonic() >= deadline:
                 return False
             time.sleep(0.01)
+        return True
+
+    def wait_idle(self, timeout_s: float = 5.0) -> bool:
+        """Wait until no bytes are held in either direction (everything read was written)."""
+        deadline = time.monotonic() + timeout_s
+        while any(d.held_bytes for d in self._directions.values()):
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.002)
         return True
 
     def reset_stats(self) -> None:
@@ -555,7 +565,8 @@ class ImpairmentProxy:
         try:
             upstream = socket.create_connection(self.upstream, timeout=self.connect_timeout_s)
         except OSError as exc:
-            self.upstream_failures += 1
+            with self._lock:
+                self.upstream_failures += 1
             log.warning("impairment proxy: cannot reach upstream %s:%d: %s", *self.upstream, exc)
             client.close()
             return

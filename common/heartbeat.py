@@ -1,0 +1,71 @@
+"""Operator presence: the local site's heartbeat, and how the remote site watches it.
+
+Zenoh liveliness sees a killed process at once but a cut link only after the lease
+(about a second here), so the robot side watches an application heartbeat instead: the
+local site's supervisor publishes one every ``period_ms``; when none has arrived for
+``timeout_ms`` the operator is gone and the robot holds. Before the first heartbeat the
+robot obeys whoever commands it (tests, scripts on the robot's host).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from common.keys import Keys
+from common.messages import OperatorHeartbeat, encode
+from common.node import Node
+
+HEARTBEAT_PERIOD_MS = 50.0
+HEARTBEAT_TIMEOUT_MS = 200.0
+
+
+def publish_heartbeats(session: zenoh.Session, keys: Keys, stop: threading.Event,
+                       period_ms: float = HEARTBEAT_PERIOD_MS) -> None:
+    """Send heartbeats until ``stop`` (run it in a thread of the local site's supervisor)."""
+    publisher = session.declare_publisher(keys.operator_heartbeat, priority=zenoh.Priority.REAL_TIME,
+                                          express=True, congestion_control=zenoh.CongestionControl.DROP)
+    seq = 0
+    try:
+        while not stop.wait(period_ms / 1000.0):
+            seq += 1
+            publisher.put(encode(OperatorHeartbeat(period_ms=period_ms, seq=seq)))
+    finally:
+        publisher.undeclare()
+
+
+class OperatorWatch:
+    """Tells a robot-side service whether its operator is present; logs each change once."""
+
+    def __init__(self, node: Node, *, timeout_ms: float = HEARTBEAT_TIMEOUT_MS,
+                 on_change: Callable[[bool], None] | None = None) -> None:
+        self.node, self.timeout_s, self.on_change = node, timeout_ms / 1000.0, on_change
+        self._last_s: float | None = None
+        self._present = False
+        self._lock = threading.Lock()
+        node.subscribe(node.keys.operator_heartbeat, OperatorHeartbeat, self._on_heartbeat)
+
+    def _on_heartbeat(self, _msg: OperatorHeartbeat) -> None:
+        with self._lock:
+            self._last_s = time.monotonic()
+        self.update()
+
+    def update(self, now_s: float | None = None) -> bool | None:
+        """True if present, False if gone, None if no operator was ever seen."""
+        now_s = time.monotonic() if now_s is None else now_s
+        with self._lock:
+            if self._last_s is None:
+                return None
+            present = now_s - self._last_s <= self.timeout_s
+            changed, self._present = present != self._present, present
+        if changed:
+            if present:
+                self.node.log.info("operator present (heartbeat)")
+            else:
+                self.node.log.warning("operator gone: no heartbeat for %.0f ms", 1000 * (now_s - self._last_s))
+            if self.on_change is not None:
+                self.on_change(present)
+        return present
