@@ -2,8 +2,9 @@
 
 Geometry, stated once: ``origin_xy_m`` is the world (x, y) of the outer corner of cell
 (0, 0); cell (row, col) covers x in [x0 + col*res, x0 + (col+1)*res) and y likewise with
-row. ``cells[row, col]`` is True where the floor is occupied. Outside the grid is unknown
-and treated as occupied by every query here (fail closed).
+row. ``cells[row, col]`` is True where the floor is occupied. Outside the grid is unknown:
+point and footprint queries treat it as occupied (fail closed); ``inflate`` and
+``distance_m`` do when asked (``edge_occupied``), as the route planner does.
 """
 
 from __future__ import annotations
@@ -208,14 +209,15 @@ class OccupancyGrid:
 
 def _corners(poses: np.ndarray, half_l: float, half_w: float) -> np.ndarray:
     """(P, 4, 2) world corners of rectangles at (x, y, yaw) poses, x along the heading."""
-    local = np.array([[half_l, half_w, 0.0], [-half_l, half_w, 0.0], [-half_l, -half_w, 0.0], [half_l, -half_w, 0.0]])
+    local = np.array([[half_l, half_w, 0.0], [-half_l, half_w, 0.0], [-half_l, -half_w, 0.0],
+                      [half_l, -half_w, 0.0]])
     return np.stack([transform_points(planar_pose(x, y, yaw), local)[:, :2] for x, y, yaw in poses])
 
 
 def _polygon_hits(grid: OccupancyGrid, polygon_xy: np.ndarray) -> bool:
     """Whether the convex hull of ``polygon_xy`` covers an occupied cell or leaves the grid.
     OpenCV rasterises it (cells whose centre it covers) in a small window of the grid."""
-    pix = (polygon_xy - np.asarray(grid.origin_xy_m)) / grid.resolution_m - 0.5  # (col, row) of cell centres
+    pix = (polygon_xy - np.asarray(grid.origin_xy_m)) / grid.resolution_m - 0.5  # cell-centre (col, row)
     h, w = grid.shape
     lo, hi = np.floor(pix.min(axis=0)).astype(int), np.ceil(pix.max(axis=0)).astype(int)
     if lo[0] < 0 or lo[1] < 0 or hi[0] > w - 1 or hi[1] > h - 1:
@@ -231,22 +233,14 @@ def sweep_free(grid: OccupancyGrid, poses: np.ndarray, *, length_m: float, width
     """(max(P-1, 1),) bool: whether the (length x width + margin) rectangle moving from each
     (x, y, yaw) pose to the next (the hull of both; for one pose, just it) touches no occupied
     or unknown cell. Translations are exact; keep yaw steps small (2.5 degrees bulges the
-    corners' arcs by 0.1 mm). The rectangle is grown by half a cell so a cell it covers
-    only partly still counts."""
+    corners' arcs by 0.1 mm). OpenCV rasterises by cell centres, so the rectangle is grown
+    by half a cell: a cell it covers by more than a corner sliver still counts."""
     p = np.asarray(poses, float).reshape(-1, 3)
     grow = margin_m + 0.5 * grid.resolution_m
     corners = _corners(p, 0.5 * length_m + grow, 0.5 * width_m + grow)
     if len(p) == 1:
         return np.array([not _polygon_hits(grid, corners[0])])
     return np.array([not _polygon_hits(grid, np.vstack((a, b))) for a, b in zip(corners[:-1], corners[1:])])
-
-
-def poses_free(grid: OccupancyGrid, poses: np.ndarray, *, length_m: float, width_m: float,
-               margin_m: float = 0.0) -> np.ndarray:
-    """(P,) bool: each pose on its own (see ``sweep_free``)."""
-    p = np.asarray(poses, float).reshape(-1, 3)
-    kw = {"length_m": length_m, "width_m": width_m, "margin_m": margin_m}
-    return np.array([bool(sweep_free(grid, q[None], **kw)[0]) for q in p], dtype=bool)
 
 
 def footprint_free(grid: OccupancyGrid, xy_m: Sequence[float], yaw_rad: float, *, length_m: float,

@@ -95,7 +95,8 @@ class PickPlaceFsm:
         return self.state in (PickState.DONE, PickState.FAILED)
 
     def action(self) -> PickAction:
-        """The command for the current state (the first one before any observation)."""
+        """The command for the current state (call it once before the first observation);
+        ``new`` is True only the first time a command is handed out."""
         up = np.array([0.0, 0.0, self.config.approach_height_m])
         targets = {
             PickState.MOVE_ABOVE_PICK: (self.pick_xyz_m + up, Gripper.OPEN),
@@ -128,7 +129,8 @@ class PickPlaceFsm:
         width, cfg, s = obs.gripper_width_m, self.config, self.state
         if s is PickState.MOVE_ABOVE_PICK:
             if width < cfg.open_width_m:
-                return self.abort(f"gripper did not open: {width * 1000:.1f} mm gap, need {cfg.open_width_m * 1000:.1f}")
+                return self.abort(f"gripper did not open: {width * 1000:.1f} mm gap, "
+                                  f"need {cfg.open_width_m * 1000:.1f}")
             self._go(PickState.DESCEND, "above the object, gripper open")
         elif s is PickState.DESCEND:
             self._go(PickState.GRASP, "at the object")

@@ -7,7 +7,9 @@ circumscribed 0.35 m, which would close every 0.7 m gap. A disc that small does 
 rectangle safe by itself, so every route also gets a heading plan (``plan_headings``): the
 yaw the base holds on each segment, chosen so the rectangle, translated along the segment
 (sideways if need be: mecanum) and turned in place at the waypoints, clears every obstacle
-by ``footprint_margin_m``. No such plan = no route (RouteError cause "footprint").
+by ``footprint_margin_m``; where the route hugs a corner too tightly for that, the search
+is repeated with fatter discs. No plan at all = no route (RouteError cause "footprint").
+The grid's edge counts as an obstacle (unknown beyond).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ _MOVES = ((0, 1, 1.0), (1, 0, 1.0), (0, -1, 1.0), (-1, 0, 1.0),
 
 class RouteError(Exception):
     """No route; ``cause`` is a stable tag (start_blocked, goal_blocked, via_blocked, no_path,
-    outside_grid), the message says where and why."""
+    outside_grid, footprint), the message says where and why."""
 
     def __init__(self, reason: str, *, cause: str) -> None:
         super().__init__(reason)
@@ -59,10 +61,12 @@ def clearance_factor(distance_m: np.ndarray, *, robot_radius_m: float, clearance
     return 1.0 + clearance_weight * np.clip(1.0 - spare_m / max(clearance_falloff_m, 1e-9), 0.0, 1.0)
 
 
-def _check_endpoint(grid: OccupancyGrid, blocked: np.ndarray, xy: np.ndarray, what: str, cause: str) -> tuple[int, int]:
+def _check_endpoint(grid: OccupancyGrid, blocked: np.ndarray, xy: np.ndarray, what: str,
+                    cause: str) -> tuple[int, int]:
     rc = grid.cell_of(xy)
     if not grid.in_bounds(rc)[0]:
-        raise RouteError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is outside the grid {grid.extent_m}", cause="outside_grid")
+        raise RouteError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is outside the grid {grid.extent_m}",
+                         cause="outside_grid")
     r, c = int(rc[0, 0]), int(rc[0, 1])
     if blocked[r, c]:
         raise RouteError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is blocked: an obstacle is closer than the "
@@ -148,7 +152,8 @@ def _shortcut_test(grid: OccupancyGrid, blocked: np.ndarray, distance_m: np.ndar
         samples = _segment_samples(pts[i], pts[j], step)
         if _values_at(grid, blocked_f, samples, 1.0).any():
             return False
-        if float(_values_at(grid, distance_m, samples, 0.0).min()) < float(path_d[i:j + 1].min()) - grid.resolution_m:
+        kept_m = float(path_d[i:j + 1].min()) - grid.resolution_m
+        if float(_values_at(grid, distance_m, samples, 0.0).min()) < kept_m:
             return False
         yaw = _heading(pts[i], pts[j]) if yaw is None else yaw
         if footprint is None or yaw is None:
@@ -217,7 +222,8 @@ def plan_route(grid: OccupancyGrid, start_xy: Sequence[float], goal_xy: Sequence
     for k, radius in enumerate(radii):
         try:
             return _plan_once(grid, distance, start, goal, float(radius), algorithm == "astar", clearance_weight,
-                              clearance_falloff_m, simplify, footprint_m, footprint_margin_m, start_yaw_rad, goal_yaw_rad)
+                              clearance_falloff_m, simplify, footprint_m, footprint_margin_m, start_yaw_rad,
+                              goal_yaw_rad)
         except RouteError as err:
             if err.cause != "footprint":
                 if first is None:
@@ -306,13 +312,15 @@ def replan_through(grid: OccupancyGrid, start_xy: Sequence[float], goal_xy: Sequ
     return Route(np.vstack(pieces), length, cost, expanded, all_headings, tuple(via_indices))
 
 
-def min_clearance_m(grid: OccupancyGrid, waypoints_xy: np.ndarray, *, distance_map_m: np.ndarray | None = None) -> float:
+def min_clearance_m(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
+                    distance_map_m: np.ndarray | None = None) -> float:
     """A lower bound on the distance from the polyline to any occupied cell (as a square):
     the distance map at each sample, minus the sample's offset from its cell centre and half
     a cell diagonal. 0 if the polyline leaves the grid."""
     dist = grid.distance_m() if distance_map_m is None else distance_map_m
     pts = np.asarray(waypoints_xy, float).reshape(-1, 2)
-    samples = np.vstack([_segment_samples(a, b, 0.5 * grid.resolution_m) for a, b in zip(pts[:-1], pts[1:])] or [pts])
+    step = 0.5 * grid.resolution_m
+    samples = np.vstack([_segment_samples(a, b, step) for a, b in zip(pts[:-1], pts[1:])] or [pts])
     rc = grid.cell_of(samples)
     if not grid.in_bounds(rc).all():
         return 0.0
@@ -321,7 +329,7 @@ def min_clearance_m(grid: OccupancyGrid, waypoints_xy: np.ndarray, *, distance_m
 
 
 _TURN_STEP_RAD = math.radians(2.5)  # yaw samples for turns: corners move < 1.6 cm between them
-_FIXED_HEADINGS = np.arange(12) * (math.pi / 12)  # candidate yaws mod pi (the rectangle is symmetric)
+_FIXED_HEADINGS = np.arange(24) * (math.tau / 24)  # candidate yaws, every 15 degrees
 
 
 def _arc(yaw0: float, yaw1: float) -> np.ndarray:
@@ -330,32 +338,45 @@ def _arc(yaw0: float, yaw1: float) -> np.ndarray:
     return np.linspace(yaw0, yaw1, n)
 
 
-def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *, footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M,
-                  margin_m: float = 0.05, start_yaw_rad: float | None = None,
-                  goal_yaw_rad: float | None = None) -> np.ndarray:
+def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
+                  footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M, margin_m: float = 0.05,
+                  start_yaw_rad: float | None = None, goal_yaw_rad: float | None = None) -> np.ndarray:
     """(N-1,) yaw to hold on each segment so the rectangle, translated along the segments and
-    turned in place at the waypoints (from ``start_yaw_rad`` at the start, to ``goal_yaw_rad``
-    at the goal, if given), stays ``margin_m`` clear of every occupied or unknown cell.
+    turned in place at the waypoints (from ``start_yaw_rad`` at the start, onto
+    ``goal_yaw_rad`` at the goal, if given), stays ``margin_m`` clear of every occupied or
+    unknown cell.
 
-    A small dynamic programme over candidate yaws (12 fixed ones and each segment's own
-    direction, all mod pi) minimising the total turn (rad) plus the askew angle (rad) times
-    the metres driven askew. Consecutive yaws differ by the turn actually checked (at most pi/2), so the
-    base may end up driving sideways or backwards. Raises RouteError (cause "footprint").
+    A small dynamic programme over candidate yaws (every 15 degrees, each segment's direction
+    both ways, the start and goal yaws) minimising the total turn (rad) plus the askew angle
+    (rad, driving backwards is not askew) times the metres driven askew. Consecutive yaws
+    differ by the turn actually checked, so the base may drive sideways or backwards.
+    Raises RouteError (cause "footprint").
     """
     pts = np.asarray(waypoints_xy, float).reshape(-1, 2)
     kw = {"length_m": footprint_m[0], "width_m": footprint_m[1], "margin_m": margin_m}
     n_seg = len(pts) - 1
     dirs = [_heading(a, b) for a, b in zip(pts[:-1], pts[1:])]
-    cands = [np.unique(np.concatenate((_FIXED_HEADINGS, [] if d is None else [d % math.pi]))) for d in dirs]
+    cands = []
+    for s, d in enumerate(dirs):
+        extra = [] if d is None else [d, d + math.pi]
+        extra += [start_yaw_rad] if s == 0 and start_yaw_rad is not None else []
+        extra += [goal_yaw_rad] if s == n_seg - 1 and goal_yaw_rad is not None else []
+        cands.append(np.unique(np.mod(np.concatenate((_FIXED_HEADINGS, extra)), math.tau)))
+    seg_free: dict[tuple[int, float], bool] = {}
 
-    def seg_ok(s: int, yaw: float) -> bool:  # translating at a fixed yaw: one swept hull
-        return bool(sweep_free(grid, np.array([[*pts[s], yaw], [*pts[s + 1], yaw]]), **kw)[0])
+    def seg_ok(s: int, yaw: float) -> bool:  # translating at a fixed yaw sweeps one hull; symmetric mod pi
+        key = (s, round(yaw % math.pi, 9))
+        if key not in seg_free:
+            seg_free[key] = bool(sweep_free(grid, np.array([[*pts[s], yaw], [*pts[s + 1], yaw]]), **kw)[0])
+        return seg_free[key]
 
     n_yaw = round(math.pi / _TURN_STEP_RAD)
     yaw_step = math.pi / n_yaw
     step_free: dict[tuple[int, int], bool] = {}  # (waypoint, j): turning from yaw j to j + 1 (mod pi) is free
 
     def turn_ok(w: int, yaw0: float, yaw1: float) -> bool:
+        if abs(yaw1 - yaw0) < 1e-12:
+            return True
         lo, hi = sorted((yaw0, yaw1))
         first = math.floor(lo / yaw_step)
         for j in range(first, max(math.ceil(hi / yaw_step), first + 1)):  # bracketing steps: conservative
@@ -367,43 +388,38 @@ def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *, footprint_m:
                 return False
         return True
 
-    # cost[k] and the continuous yaw reached for candidate k of the current segment
-    cost: np.ndarray | None = None
+    cost = np.zeros(1)  # before segment 0: one state, the start yaw (free if not given)
+    yaw_prev = np.array([math.nan if start_yaw_rad is None else start_yaw_rad])
     yaw_of: list[np.ndarray] = []
     back: list[np.ndarray] = []
     for s in range(n_seg):
         c = cands[s]
-        ok = np.array([seg_ok(s, y) for y in c])
-        # driving askew costs its angle per metre driven, so long legs go lengthwise, short ones crab
         seg_m = float(np.linalg.norm(pts[s + 1] - pts[s]))
-        align = np.zeros(len(c)) if dirs[s] is None else seg_m * np.abs(
+        # askew angle mod pi: driving backwards is not askew
+        askew = np.zeros(len(c)) if dirs[s] is None else np.abs(
             np.remainder(c - dirs[s] + 0.5 * math.pi, math.pi) - 0.5 * math.pi)
         new_cost, new_yaw, new_back = np.full(len(c), math.inf), np.zeros(len(c)), np.full(len(c), -1)
-        for k in np.flatnonzero(ok):
-            if s == 0:
-                ref = dirs[0] if start_yaw_rad is None or dirs[0] is None else start_yaw_rad
-                ref = 0.0 if ref is None else ref
-                y = ref + math.remainder(c[k] - ref, math.pi)
-                if start_yaw_rad is not None and not turn_ok(0, start_yaw_rad, y):
-                    continue
-                new_cost[k], new_yaw[k] = (0.0 if start_yaw_rad is None else abs(y - start_yaw_rad)) + align[k], y
+        for k in range(len(c)):
+            if not seg_ok(s, c[k]):
                 continue
             for kp in np.flatnonzero(np.isfinite(cost)):
-                y = yaw_of[-1][kp] + math.remainder(c[k] - yaw_of[-1][kp], math.pi)
-                total = cost[kp] + abs(y - yaw_of[-1][kp]) + align[k]
-                if total < new_cost[k] and (abs(y - yaw_of[-1][kp]) < 1e-12 or turn_ok(s, yaw_of[-1][kp], y)):
+                y0 = yaw_prev[kp]
+                y = c[k] if math.isnan(y0) else y0 + math.remainder(c[k] - y0, math.tau)
+                total = cost[kp] + (0.0 if math.isnan(y0) else abs(y - y0)) + seg_m * askew[k]
+                if total < new_cost[k] and (math.isnan(y0) or turn_ok(s, y0, y)):
                     new_cost[k], new_yaw[k], new_back[k] = total, y, kp
         if not np.isfinite(new_cost).any():
             a, b = pts[s], pts[s + 1]
-            raise RouteError(f"no heading lets the {footprint_m[0]:.2f} x {footprint_m[1]:.2f} m base (+{margin_m:.2f} m) "
-                             f"pass segment {s} from ({a[0]:.2f}, {a[1]:.2f}) to ({b[0]:.2f}, {b[1]:.2f})", cause="footprint")
-        cost = new_cost
+            raise RouteError(f"no heading lets the {footprint_m[0]:.2f} x {footprint_m[1]:.2f} m base "
+                             f"(+{margin_m:.2f} m) pass segment {s} from ({a[0]:.2f}, {a[1]:.2f}) to "
+                             f"({b[0]:.2f}, {b[1]:.2f})", cause="footprint")
+        cost, yaw_prev = new_cost, new_yaw
         yaw_of.append(new_yaw)
         back.append(new_back)
     if goal_yaw_rad is not None:  # the final turn onto the requested heading, the short way
-        finals = yaw_of[-1] + np.array([math.remainder(goal_yaw_rad - y, math.tau) for y in yaw_of[-1]])
         for k in np.flatnonzero(np.isfinite(cost)):
-            cost[k] = cost[k] + abs(finals[k] - yaw_of[-1][k]) if turn_ok(n_seg, yaw_of[-1][k], finals[k]) else math.inf
+            final = yaw_prev[k] + math.remainder(goal_yaw_rad - yaw_prev[k], math.tau)
+            cost[k] = cost[k] + abs(final - yaw_prev[k]) if turn_ok(n_seg, yaw_prev[k], final) else math.inf
         if not np.isfinite(cost).any():
             raise RouteError(f"the base cannot turn to {goal_yaw_rad:.2f} rad at the goal ({pts[-1][0]:.2f}, "
                              f"{pts[-1][1]:.2f})", cause="footprint")
@@ -415,28 +431,34 @@ def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *, footprint_m:
     return out
 
 
-def footprint_collision(grid: OccupancyGrid, waypoints_xy: np.ndarray, headings_rad: np.ndarray | None = None, *,
-                        footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M,
-                        margin_m: float = 0.0) -> tuple[float, float, float] | None:
+def footprint_collision(grid: OccupancyGrid, waypoints_xy: np.ndarray,
+                        headings_rad: np.ndarray | None = None, *,
+                        footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M, margin_m: float = 0.0,
+                        start_yaw_rad: float | None = None,
+                        goal_yaw_rad: float | None = None) -> tuple[float, float, float] | None:
     """The first (x, y, yaw) where the rectangle, holding ``headings_rad`` on each segment
-    (default: driving lengthwise) and turning in place between them, touches an occupied or
-    unknown cell; None if it never does."""
+    (default: driving lengthwise, turning the short way) and turning in place between them
+    (from ``start_yaw_rad``, and onto ``goal_yaw_rad`` the short way, if given), touches an
+    occupied or unknown cell; None if it never does."""
     pts = np.asarray(waypoints_xy, float).reshape(-1, 2)
     if headings_rad is None:
         dirs = [_heading(a, b) for a, b in zip(pts[:-1], pts[1:])]
         headings_rad = np.array([0.0 if d is None else d for d in dirs])
-        for s in range(1, len(headings_rad)):  # lengthwise, turning the short way
+        for s in range(1, len(headings_rad)):
             headings_rad[s] = headings_rad[s - 1] + math.remainder(headings_rad[s] - headings_rad[s - 1], math.tau)
-    kw = {"length_m": footprint_m[0], "width_m": footprint_m[1], "margin_m": margin_m}
-    for s, (a, b) in enumerate(zip(pts[:-1], pts[1:])):
-        yaw = float(headings_rad[s])
-        poses = [(a[0], a[1], y) for y in (_arc(float(headings_rad[s - 1]), yaw) if s else [yaw])]
-        poses.append((b[0], b[1], yaw))
-        free = sweep_free(grid, np.array(poses), **kw)
-        if not free.all():  # the pose the failing motion ends at
-            x, y, h = poses[int(np.argmin(free)) + 1]
-            return (float(x), float(y), float(h))
-    return None
+    yaws = [float(h) for h in headings_rad]
+    before = [start_yaw_rad if start_yaw_rad is not None else yaws[0], *yaws[:-1]]
+    poses: list[tuple[float, float, float]] = []
+    for a, b, y0, y in zip(pts[:-1], pts[1:], before, yaws):
+        poses += [(a[0], a[1], t) for t in _arc(y0, y)] + [(b[0], b[1], y)]
+    if goal_yaw_rad is not None:
+        end = yaws[-1] + math.remainder(goal_yaw_rad - yaws[-1], math.tau)
+        poses += [(pts[-1][0], pts[-1][1], t) for t in _arc(yaws[-1], end)]
+    free = sweep_free(grid, np.array(poses), length_m=footprint_m[0], width_m=footprint_m[1], margin_m=margin_m)
+    if free.all():
+        return None
+    x, y, h = poses[int(np.argmin(free)) + 1]  # where the first failing motion ends
+    return (float(x), float(y), float(h))
 
 
 @dataclass(frozen=True)
@@ -481,13 +503,15 @@ def _index(via: Sequence[Sequence[float]], index: int, *, end_ok: bool = False) 
     return int(index)
 
 
-def insert_waypoint(via: Sequence[Sequence[float]], index: int, xy_m: Sequence[float]) -> list[tuple[float, float]]:
+def insert_waypoint(via: Sequence[Sequence[float]], index: int,
+                    xy_m: Sequence[float]) -> list[tuple[float, float]]:
     out = [_point(v) for v in via]
     out.insert(_index(via, index, end_ok=True), _point(xy_m))
     return out
 
 
-def move_waypoint(via: Sequence[Sequence[float]], index: int, xy_m: Sequence[float]) -> list[tuple[float, float]]:
+def move_waypoint(via: Sequence[Sequence[float]], index: int,
+                  xy_m: Sequence[float]) -> list[tuple[float, float]]:
     out = [_point(v) for v in via]
     out[_index(via, index)] = _point(xy_m)
     return out

@@ -13,23 +13,23 @@ base that already stands well does not move.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from local_site.planning.occupancy import OccupancyGrid, footprint_free
-from local_site.planning.route import YOUBOT_ROUTE_RADIUS_M
+from local_site.planning.route import YOUBOT_FOOTPRINT_M, YOUBOT_ROUTE_RADIUS_M
 
 YOUBOT_ARM_REACH_M = 0.5  # from the shoulder, arm stretched, roughly
 YOUBOT_ARM_MOUNT_FORWARD_M = 0.143  # arm base ahead of the base centre
-YOUBOT_LENGTH_M, YOUBOT_WIDTH_M = 0.58, 0.38
+YOUBOT_LENGTH_M, YOUBOT_WIDTH_M = YOUBOT_FOOTPRINT_M
 
 
 class StandPointError(Exception):
     """No stand point; ``cause`` is a stable tag (too_far_apart, out_of_reach, blocked,
-    unreachable, start_blocked), the message says why in numbers."""
+    unreachable, start_blocked, refused), the message says why in numbers."""
 
     def __init__(self, reason: str, *, cause: str) -> None:
         super().__init__(reason)
@@ -84,9 +84,14 @@ def _headings(points: np.ndarray, centroid: np.ndarray, objects: np.ndarray) -> 
 
 
 def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid: OccupancyGrid,
-                     config: StandPointConfig = StandPointConfig()) -> StandPoint:
+                     config: StandPointConfig = StandPointConfig(), *,
+                     accept: Callable[[StandPoint], bool] | None = None, max_accept_tries: int = 8) -> StandPoint:
     """The collision-free, reachable stand point nearest the start for all objects, or
-    StandPointError with the reason."""
+    StandPointError with the reason.
+
+    ``accept`` is a further, costlier test (e.g. "the route planner finds a route with a
+    heading plan to it"); candidates are offered nearest first, each at least 0.1 m from the
+    ones refused before, at most ``max_accept_tries`` times."""
     objects = np.asarray(objects_xy_m, float).reshape(-1, 2)
     start = np.asarray(start_xy_m, float).reshape(2)
     if len(objects) == 0 or not np.all(np.isfinite(objects)) or not np.all(np.isfinite(start)):
@@ -108,22 +113,38 @@ def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid
     idx = np.flatnonzero(ok)
     idx = idx[np.argsort(np.linalg.norm(cand[idx] - start, axis=1), kind="stable")]
     reachable = _reachable_cells(grid, start, config.route_robot_radius_m)
-    collision_free = 0
-    for i in idx:
-        if not footprint_free(grid, cand[i], heading[i], length_m=config.length_m, width_m=config.width_m,
-                              margin_m=config.footprint_margin_m):
+    if reachable is None:
+        in_reach = np.ones(len(idx), bool)
+    else:  # cheap lookup first: footprint checks only where the route planner can get to
+        rc = grid.cell_of(cand[idx])
+        inside = grid.in_bounds(rc)
+        in_reach = np.zeros(len(idx), bool)
+        in_reach[inside] = reachable[rc[inside, 0], rc[inside, 1]]
+
+    def free(i: int) -> bool:
+        return footprint_free(grid, cand[i], heading[i], length_m=config.length_m, width_m=config.width_m,
+                              margin_m=config.footprint_margin_m)
+
+    refused: list[np.ndarray] = []
+    for i in idx[in_reach]:
+        if any(np.linalg.norm(cand[i] - r) < 0.1 for r in refused) or not free(i):
             continue
-        collision_free += 1
-        rc = grid.cell_of(cand[i])
-        if reachable is None or (grid.in_bounds(rc)[0] and reachable[rc[0, 0], rc[0, 1]]):
-            return StandPoint(cand[i].copy(), float(heading[i]), dist[i].copy(), len(idx))
-    if collision_free == 0:
-        raise StandPointError(f"all {len(idx)} stand points within reach of the {len(objects)} objects put the "
-                              f"{config.length_m:.2f} x {config.width_m:.2f} m footprint (+{config.footprint_margin_m:.2f} m) "
-                              "on an obstacle", cause="blocked")
-    raise StandPointError(f"{collision_free} collision-free stand points exist but none is reachable from the start "
-                          f"({start[0]:.2f}, {start[1]:.2f}) with {config.route_robot_radius_m:.2f} m robot radius",
-                          cause="unreachable")
+        point = StandPoint(cand[i].copy(), float(heading[i]), dist[i].copy(), len(idx))
+        if accept is None or accept(point):
+            return point
+        refused.append(cand[i])
+        if len(refused) >= max_accept_tries:
+            break
+    if refused:
+        raise StandPointError(f"{len(refused)} collision-free, reachable stand points were refused by the caller's "
+                              f"check, the nearest at ({refused[0][0]:.2f}, {refused[0][1]:.2f})", cause="refused")
+    if any(free(i) for i in idx[~in_reach]):
+        raise StandPointError(f"collision-free stand points exist but none is reachable from the start "
+                              f"({start[0]:.2f}, {start[1]:.2f}) with {config.route_robot_radius_m:.2f} m robot radius",
+                              cause="unreachable")
+    raise StandPointError(f"all {len(idx)} stand points within reach of the {len(objects)} objects put the "
+                          f"{config.length_m:.2f} x {config.width_m:.2f} m footprint "
+                          f"(+{config.footprint_margin_m:.2f} m) on an obstacle", cause="blocked")
 
 
 def _reachable_cells(grid: OccupancyGrid, start: np.ndarray, radius_m: float | None) -> np.ndarray | None:
