@@ -24,7 +24,7 @@ log = logging.getLogger("farside.demo")
 
 # What each scenario runs as its operator; it reports on the demo's behalf.
 SCENARIOS = {
-    "check": "local_site.demo_check",
+    "check": "local_site.scenarios.check",
     "weld-path": "local_site.scenarios.weld_path",
 }
 

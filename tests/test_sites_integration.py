@@ -7,7 +7,6 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
 from common.image_codec import decode_color_jpeg, decode_depth_png
 from common.keys import Keys

@@ -32,9 +32,9 @@ from common.messages import (
     TeachCommand,
 )
 from common.node import Node, wait_for
-from common.service_main import run_service
 from common.transforms import invert, pose_from_pos_quat, rotation_angle_rad, transform_points
 from local_site.robot_client import RobotClient
+from local_site.scenarios.runner import run_scenario
 from local_site.scenarios.scoring import (
     box_top_corners,
     distance_to_polyline_m,
@@ -268,18 +268,9 @@ class WeldPath:
         return out
 
 
-def body(node: Node, config: WeldPathConfig, stop: threading.Event) -> None:
-    report = WeldPath(node, config).run()
-    text = json.dumps(report, indent=2)
-    if config.report_path:
-        with open(config.report_path, "w") as f:
-            f.write(text + "\n")
-    else:
-        print(text)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=WeldPathConfig, body=body, default_name="scenario_weld_path", default_site="local")
+    return run_scenario(argv, config_type=WeldPathConfig, scenario=lambda node, cfg: WeldPath(node, cfg).run(),
+                        name="scenario_weld_path")
 
 
 if __name__ == "__main__":

@@ -7,10 +7,8 @@ streams and what the driver says about its real-time factor. Writes one JSON rep
 
 from __future__ import annotations
 
-import json
 import math
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,9 +19,9 @@ from common.keys import parse_alive_key
 from common.messages import ServiceHealth
 from common.node import Node, wait_for
 from common.robot_model import GRIPPER_OPEN_M
-from common.service_main import run_service
 from common.stats import Window
 from local_site.robot_client import RobotClient
+from local_site.scenarios.runner import run_scenario
 
 POSES_RAD = np.array([
     [0.6, 0.3, 0.5, 0.4, 0.5],
@@ -206,18 +204,9 @@ class Check:
         return self.report(rtt)
 
 
-def body(node: Node, config: CheckConfig, stop: threading.Event) -> None:
-    report = Check(node, config).run()
-    text = json.dumps(report, indent=2)
-    if config.report_path:
-        with open(config.report_path, "w") as f:
-            f.write(text + "\n")
-    else:
-        print(text)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=CheckConfig, body=body, default_name="demo_check", default_site="local")
+    return run_scenario(argv, config_type=CheckConfig, scenario=lambda node, cfg: Check(node, cfg).run(),
+                        name="scenario_check")
 
 
 if __name__ == "__main__":
