@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
+import socket
 import logging
 import signal
 import sys
@@ -13,7 +16,9 @@ from common import operator_cli
 from common.heartbeat import publish_heartbeats
 from common.keys import Keys
 from common.service_main import setup_logging
-from common.supervisor import DEPLOY_DIR, Supervisor, load_site, with_overrides
+from common.impairment.profile import ImpairmentProfile, parse_profile
+from common.impairment.proxy import ImpairmentProxy, parse_hostport
+from common.supervisor import DEPLOY_DIR, SiteSpec, Supervisor, load_site, with_overrides
 from common.zenoh_session import ZenohConfig, open_session
 
 log = logging.getLogger("farside")
@@ -29,6 +34,12 @@ def local_endpoint(listen: str) -> str:
     return listen
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def stop_on_signals() -> threading.Event:
     stop = threading.Event()
 
@@ -41,8 +52,21 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+def impairment_for(args: argparse.Namespace) -> ImpairmentProfile | None:
+    """The --impair profile (seeded by --seed), or None; a bad profile is a ValueError."""
+    if not getattr(args, "impair", None):
+        return None
+    return dataclasses.replace(parse_profile(args.impair), seed=args.seed)
+
+
 def run_site(site: str, args: argparse.Namespace) -> int:
-    """Open this site's router, then supervise its services until stopped."""
+    """Open this site's router, then supervise its services until stopped.
+
+    With --impair, a user-space impairment proxy sits on this site's end of the link
+    between the two routers: on the local site between its router and the remote one, on
+    the remote site in front of its router's public endpoint (its own services still
+    reach the router directly, unimpaired). Impair one side only, or the delays add up.
+    """
     spec = with_overrides(load_site(Path(args.config) if args.config else DEPLOY_DIR / f"{site}_site.toml"), args.set)
     listen = tuple(args.listen) if args.listen else spec.listen
     connect = tuple(args.connect) if getattr(args, "connect", None) else spec.connect
@@ -50,6 +74,23 @@ def run_site(site: str, args: argparse.Namespace) -> int:
         raise ValueError("farside local needs --connect ENDPOINT (the remote site's router)")
     if not listen:
         raise ValueError(f"farside {site} needs a --listen endpoint for its services")
+    profile = impairment_for(args)
+    with contextlib.ExitStack() as stack:
+        services_endpoint = local_endpoint(listen[0])
+        if profile is not None and site == "local":
+            proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=parse_hostport(connect[0]), profile=profile))
+            connect = (proxy.endpoint,)
+            log.info("local site: link to %s impaired by %s", args.connect[0] if args.connect else spec.connect[0], profile.describe())
+        elif profile is not None:
+            private = f"tcp/127.0.0.1:{free_port()}"
+            proxy = stack.enter_context(ImpairmentProxy(listen=parse_hostport(listen[0]), upstream=parse_hostport(private), profile=profile))
+            listen, services_endpoint = (private,), private
+            log.info("remote site: link impaired by %s in front of %s", profile.describe(), proxy.endpoint)
+        return _serve_site(site, args, spec, listen, connect, services_endpoint)
+
+
+def _serve_site(site: str, args: argparse.Namespace, spec: SiteSpec, listen: tuple[str, ...],
+                connect: tuple[str, ...], services_endpoint: str) -> int:
     zconf = ZenohConfig(
         mode="router",
         listen=listen,
@@ -64,7 +105,7 @@ def run_site(site: str, args: argparse.Namespace) -> int:
         if site == "local":  # the operator's presence, watched by the robot side
             beats = threading.Thread(target=publish_heartbeats, args=(session, Keys(spec.robot), stop), daemon=True)
             beats.start()
-        Supervisor(spec, router_endpoint=local_endpoint(listen[0]), seed=args.seed, log_level=args.log_level).run(stop)
+        Supervisor(spec, router_endpoint=services_endpoint, seed=args.seed, log_level=args.log_level).run(stop)
         if beats is not None:
             beats.join(timeout=1.0)
     return 0
@@ -75,8 +116,16 @@ def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
     p.add_argument("--config", help="site file (default deploy/<site>_site.toml)")
     p.add_argument("--zenoh-config", help="Zenoh JSON5 file for this site's router (overrides the site file)")
     p.add_argument("--seed", type=int, default=0, help="seed for everything random (depth noise)")
+    _impair_flag(p)
     p.add_argument("--set", action="append", default=[], metavar="SERVICE.KEY=VALUE",
                    help="override one service setting, VALUE in JSON (e.g. camera_main.fps=15)")
+
+
+def _impair_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--impair", metavar="PROFILE",
+                   help="impair the link between the sites: a name from deploy/impairment_profiles.toml "
+                        "(lan, wifi, lte, satellite, lossy, congested, ...) or e.g. latency=120ms,jitter=30ms,loss=5%%,rate=20mbit; "
+                        "per direction: to_remote:latency=50ms;to_local:rate=5mbit")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--report", help="write the JSON report here")
     demo.add_argument("--scenario", default="check", choices=("check", "weld-path"),
                       help="what the simulated operator does (default: the foundation check)")
+    _impair_flag(demo)
     demo.add_argument("--depth-noise", choices=("on", "off"), default="on", help="the cameras' depth noise model")
     operator_cli.add_parsers(sub, default_connect=local_endpoint(DEFAULT_LOCAL_LISTEN))
     return parser
@@ -105,18 +155,20 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)
-    if args.command in ("remote", "local"):
-        try:
+    try:
+        if args.command in ("remote", "local"):
             return run_site(args.command, args)
-        except ValueError as exc:  # a bad site file or flag: say what, no traceback
-            print(f"farside {args.command}: error: {exc}", file=sys.stderr)
-            return 2
+        impairment = impairment_for(args) if args.command == "demo" else None
+    except ValueError as exc:  # a bad site file, flag or profile: say what, no traceback
+        print(f"farside {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     if args.command in ("register", "teach"):
         return operator_cli.run(args)
     from common.demo import run_demo  # only the demo needs it
 
     return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level,
-                    scenario=args.scenario, remote_overrides=("camera_main.depth_noise=false",) if args.depth_noise == "off" else ())
+                    scenario=args.scenario, remote_overrides=("camera_main.depth_noise=false",) if args.depth_noise == "off" else (),
+                    impairment=impairment)
 
 
 if __name__ == "__main__":

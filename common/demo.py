@@ -11,14 +11,15 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from common.cli import stop_on_signals
+from common.cli import free_port, stop_on_signals
+from common.impairment.profile import ImpairmentProfile
+from common.impairment.proxy import ImpairmentProxy
 
 log = logging.getLogger("farside.demo")
 
@@ -27,12 +28,6 @@ SCENARIOS = {
     "check": "local_site.scenarios.check",
     "weld-path": "local_site.scenarios.weld_path",
 }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _farside(*args: str, log_level: str) -> list[str]:
@@ -52,7 +47,7 @@ def _stop(process: subprocess.Popen, name: str, timeout_s: float = 15.0) -> None
 
 def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info",
              scenario: str = "check", scenario_settings: dict | None = None,
-             remote_overrides: tuple[str, ...] = ()) -> int:
+             remote_overrides: tuple[str, ...] = (), impairment: ImpairmentProfile | None = None) -> int:
     stop = stop_on_signals()
     remote_ep = f"tcp/127.0.0.1:{free_port()}"
     local_ep = f"tcp/127.0.0.1:{free_port()}"
@@ -60,7 +55,14 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     sets = [arg for o in remote_overrides for arg in ("--set", o)]
     remote = subprocess.Popen(_farside("remote", "--listen", remote_ep, "--seed", str(seed), *sets, log_level=log_level), env=env)
-    local = subprocess.Popen(_farside("local", "--connect", remote_ep, "--listen", local_ep, "--seed", str(seed), log_level=log_level), env=env)
+    proxy = None
+    link_ep = remote_ep
+    if impairment is not None:  # between the two routers, as on a real link
+        port = int(remote_ep.rsplit(":", 1)[1])
+        proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", port), profile=impairment).start()
+        link_ep = proxy.endpoint
+        log.info("demo: link impaired by %s", impairment.describe())
+    local = subprocess.Popen(_farside("local", "--connect", link_ep, "--listen", local_ep, "--seed", str(seed), log_level=log_level), env=env)
     log.info("demo: remote site router on %s, local site router on %s", remote_ep, local_ep)
     with tempfile.TemporaryDirectory() as tmp:
         check_report = Path(tmp) / "check.json"
@@ -82,11 +84,16 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
             _stop(check, "check")
             _stop(local, "local site")
             _stop(remote, "remote site")
+            if proxy is not None:
+                link_stats = proxy.stats()
+                proxy.stop()
         report = json.loads(check_report.read_text()) if check_report.exists() else {"success": False, "error": "the check wrote no report"}
     report["duration_s"] = round(time.monotonic() - start_s, 1)
     report["seed"] = seed
     report["scenario"] = scenario
     report["remote_overrides"] = list(remote_overrides)
+    if proxy is not None:
+        report["impairment"] = {"profile": impairment.describe(), "realised": link_stats}
     text = json.dumps(report, indent=2)
     if report_path:
         Path(report_path).write_text(text + "\n")

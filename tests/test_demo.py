@@ -45,3 +45,18 @@ def test_weld_path_scenario_runs_the_teaching_workflow_and_scores_it(tmp_path):
         assert 0 <= report["teaching"][key]["mean"] <= report["teaching"][key]["max"]
     assert report["execution"]["path_deviation_mm"]["max"] < 10
     assert set(report["durations_s"]) >= {"registration", "position_teaching", "attitude_teaching", "simulation", "execution"}
+
+
+def test_demo_over_an_impaired_link_still_passes_and_reports_the_realised_impairment(tmp_path):
+    report_path = tmp_path / "impaired.json"
+    out = subprocess.run(farside("demo", "--duration", "20", "--impair", "latency=20ms,jitter=2ms",
+                                 "--report", str(report_path)), capture_output=True, text=True, timeout=240)
+    report = json.loads(report_path.read_text())
+    failed = {k: v for k, v in report.get("steps", {}).items() if not v["ok"]}
+    assert out.returncode == 0 and report["success"], (failed, out.stderr[-3000:])
+    realised = report["impairment"]["realised"]
+    assert "latency=20ms" in report["impairment"]["profile"]
+    text = json.dumps(realised)
+    assert "p50" in text  # the proxy's measured delay distribution is in the report
+    # the program round trip crosses the link twice: it cannot be faster than 2 x 20 ms
+    assert report["command_rtt_ms"]["p50"] >= 38.0

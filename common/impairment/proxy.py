@@ -28,6 +28,11 @@ The model of one direction, applied to a chunk of n bytes read at time t:
    chunk of its connection and direction (head-of-line blocking behind a loss or a large
    jitter sample).
 
+Known limit: the proxy acknowledges bytes at once (it is the sender's TCP peer), so under a
+rate cap the sender's own kernel send buffer fills with unsent bytes: on loopback at
+4 Mbit/s that was ~2.8 MB (~5.7 s) by default and ~0.2 MB with the sender's SO_SNDBUF at
+64 KiB (Zenoh: ``transport/link/tcp/so_sndbuf``). The proxy's queue stays at its limit.
+
 Run by hand:  python -m common.impairment.proxy --listen 127.0.0.1:7450 --upstream 127.0.0.1:7447 --impair lte
 (SIGUSR1 cuts the link, SIGUSR2 restores it, SIGINT/SIGTERM stop and print the final stats.)
 """
