@@ -146,6 +146,11 @@ class Node:
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
+    def subscribe_raw(self, key: str, callback: Callable[[bytes], None]) -> None:
+        """Hand each sample's bytes to ``callback`` undecoded (for large payloads decoded later)."""
+        self._declared.append(self.session.declare_subscriber(
+            key, lambda sample: self._guarded(key, callback, sample.payload.to_bytes())))
+
     def latest(self, key: str, msg_type: type[M]) -> Latest[M]:
         """A newest-only subscription to pull from (video, world state)."""
         slot: Latest[M] = Latest(key, msg_type, self.rejections)

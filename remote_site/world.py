@@ -7,8 +7,24 @@ from pathlib import Path
 import mujoco
 
 SCENE_MJCF = Path(__file__).resolve().parent / "world" / "scene.xml"
+MARKER_GEOM = "marker_sphere"
+MARKER_SUBDIVISIONS = 4  # icosphere: facets within ~0.01 mm of the true surface
 
 
 def load_scene(path: Path = SCENE_MJCF) -> mujoco.MjModel:
-    """The scene model (robot included from common/robot/youbot.xml)."""
-    return mujoco.MjModel.from_xml_path(str(path))
+    """The scene model (robot included from common/robot/youbot.xml).
+
+    The blue registration marker is rendered as a finely subdivided icosphere: MuJoCo draws
+    a sphere geom with facets about 0.1 mm inside its true surface, a bias the depth-based
+    marker fit would inherit. The shared robot file keeps a plain sphere (Pinocchio reads
+    it too and has no builtin meshes); only the simulator's copy is refined, with the same
+    centre and radius, and it never collides.
+    """
+    spec = mujoco.MjSpec.from_file(str(path))
+    marker = spec.geom(MARKER_GEOM)
+    if marker is not None:
+        mesh = spec.add_mesh(name=f"{MARKER_GEOM}_mesh")
+        mesh.make_sphere(MARKER_SUBDIVISIONS)
+        mesh.scale = [marker.size[0]] * 3
+        marker.type, marker.meshname = mujoco.mjtGeom.mjGEOM_MESH, mesh.name
+    return spec.compile()

@@ -66,7 +66,7 @@ class TeachingConfig:
     cameras: tuple[str, ...] = ("main",)
     preview_camera: str = "main"
     frames_per_click: int = 8  # depth frames fused per click (the newest ones)
-    pump_rate_hz: float = 15.0
+    pump_rate_hz: float = 10.0
     preview_rate_hz: float = 10.0
     teach_speed_m_s: float = 0.03  # virtual robot speed along the path during attitude teaching
     speed_step: float = 1.25  # faster/slower buttons multiply/divide the speed

@@ -25,9 +25,7 @@
   <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
 
   <visual>
-    <!-- finer sphere/cylinder tessellation: the default facets sit ~0.1 mm inside the true
-         surface, a bias the depth-based marker fit of the registration would inherit -->
-    <quality offsamples="0" shadowsize="0" numslices="64" numstacks="32"/>
+    <quality offsamples="0" shadowsize="0"/>
     <global offwidth="1280" offheight="960"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.05 0.05 0.05"/>
   </visual>
