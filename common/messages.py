@@ -172,6 +172,28 @@ def _require(cls: type, ok: bool, name: str, problem: str) -> None:
         _fail(cls, name, problem, "range")
 
 
+MAX_TTL_MS = 60_000.0
+
+
+def expired_reason(msg: Message, now_ns: int | None = None) -> str | None:
+    """Why a command is too old to act on (its ``ttl_ms`` has passed since it was sent), or None.
+
+    The age compares the sender's and the receiver's wall clocks: across hosts they must be
+    synchronised (NTP) to well below the TTLs.
+    """
+    ttl_ms = getattr(msg, "ttl_ms", 0.0)
+    if ttl_ms <= 0:
+        return None
+    age_ms = ((time.time_ns() if now_ns is None else now_ns) - msg.stamp_ns) / 1e6
+    if age_ms > ttl_ms:
+        return f"{msg.SCHEMA} arrived {age_ms:.0f} ms after it was sent, beyond its time to live of {ttl_ms:.0f} ms"
+    return None
+
+
+def _check_ttl(msg: Message) -> None:
+    _require(type(msg), 0.0 <= msg.ttl_ms <= MAX_TTL_MS, "ttl_ms", f"must be in [0, {MAX_TTL_MS:.0f}] ms")
+
+
 # --- replies to requests --------------------------------------------------------------
 
 
@@ -212,7 +234,12 @@ class JointTarget(Message):
     """A streaming joint target (newest wins); the driver holds if they stop coming."""
 
     SCHEMA: ClassVar[str] = "farside.JointTarget"
+    VERSION: ClassVar[int] = 2  # v2: ttl_ms
     position_rad: np.ndarray = array((ARM_DOF,))
+    ttl_ms: float = 0.0  # discarded if older than this on arrival (0 = no limit)
+
+    def check(self) -> None:
+        _check_ttl(self)
 
 
 @dataclass(kw_only=True)
@@ -220,12 +247,15 @@ class JointTrajectory(Message):
     """A whole arm program: waypoints reached at times from the program's start."""
 
     SCHEMA: ClassVar[str] = "farside.JointTrajectory"
+    VERSION: ClassVar[int] = 2  # v2: ttl_ms
     MAX_BYTES: ClassVar[int] = 1024 * 1024
     program_id: str = text(max_len=128)
     time_from_start_s: np.ndarray = array((None,), max_elems=10_000)
     position_rad: np.ndarray = array((None, ARM_DOF), max_elems=50_000)
+    ttl_ms: float = 0.0
 
     def check(self) -> None:
+        _check_ttl(self)
         n = len(self.time_from_start_s)
         _require(type(self), len(self.program_id) > 0, "program_id", "must not be empty")
         _require(type(self), n > 0, "time_from_start_s", "a program needs at least one waypoint")
@@ -251,9 +281,12 @@ GRIPPER_COMMANDS = ("open", "close")
 @dataclass(kw_only=True)
 class GripperCommand(Message):
     SCHEMA: ClassVar[str] = "farside.GripperCommand"
+    VERSION: ClassVar[int] = 2  # v2: ttl_ms
     command: str = text()
+    ttl_ms: float = 0.0
 
     def check(self) -> None:
+        _check_ttl(self)
         _require(type(self), self.command in GRIPPER_COMMANDS, "command", f"{self.command!r} is not one of {GRIPPER_COMMANDS}")
 
 
@@ -275,9 +308,14 @@ class Twist(Message):
     """Base velocity command in the base frame (x forward, y left, z up)."""
 
     SCHEMA: ClassVar[str] = "farside.Twist"
+    VERSION: ClassVar[int] = 2  # v2: ttl_ms
     vx_m_s: float
     vy_m_s: float
     wz_rad_s: float
+    ttl_ms: float = 0.0
+
+    def check(self) -> None:
+        _check_ttl(self)
 
 
 @dataclass(kw_only=True)

@@ -19,7 +19,7 @@ import zenoh
 
 from common.errors import WireError
 from common.keys import Keys
-from common.messages import Message, Reply, ServiceHealth, decode, encode
+from common.messages import Message, Reply, ServiceHealth, decode, encode, expired_reason
 
 M = TypeVar("M", bound=Message)
 
@@ -142,6 +142,10 @@ class Node:
             except WireError as exc:
                 self.rejections.add(key, exc)
                 return
+            late = expired_reason(msg)
+            if late:  # never act on a command late (e.g. queued behind a dead link)
+                self.rejections.add(key, late, cause="expired")
+                return
             self._guarded(key, callback, msg)
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
@@ -177,6 +181,11 @@ class Node:
             except WireError as exc:
                 self.rejections.add(key, exc)
                 self._reply(query, Reply(ok=False, reason=str(exc)))
+                return
+            late = expired_reason(msg)
+            if late:
+                self.rejections.add(key, late, cause="expired")
+                self._reply(query, Reply(ok=False, reason=late))
                 return
             reply = self._guarded(key, handler, msg)
             if reply is None:

@@ -27,16 +27,19 @@ from local_site.rgbd_stream import RgbdStream
 class MonitorConfig:
     cameras: tuple[str, ...] = ("main",)
     report_period_s: float = 5.0
+    stale_ms: float = 500.0  # a stream with no frame for this long is flagged stale
 
 
 class CameraStream:
     """Measures one camera's stream as the local site receives it."""
 
-    def __init__(self, node: Node, camera: str) -> None:
-        self.camera = camera
+    def __init__(self, node: Node, camera: str, stale_ms: float) -> None:
+        self.node, self.camera, self.stale_ms = node, camera, stale_ms
         self.stream = RgbdStream(node, camera)
         self.rate = RateMeter()
         self.latency_ms = Window()
+        self.last_frame_s: float | None = None
+        self.stale = False
 
     def pump(self, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -44,20 +47,36 @@ class CameraStream:
             if frame is not None:
                 self.rate.tick()
                 self.latency_ms.add((frame.decoded_ns - frame.capture_ns) / 1e6)
+                self.last_frame_s = time.monotonic()
+            self.check_stale()
         self.stream.close()
+
+    def age_ms(self) -> float:
+        return float("nan") if self.last_frame_s is None else 1000.0 * (time.monotonic() - self.last_frame_s)
+
+    def check_stale(self) -> None:
+        """Flag the stream stale, with its age, once no frame came for ``stale_ms``."""
+        stale = self.last_frame_s is not None and self.age_ms() > self.stale_ms
+        if stale != self.stale:
+            self.stale = stale
+            if stale:
+                self.node.log.warning("camera %s stale: last frame %.0f ms ago", self.camera, self.age_ms())
+            else:
+                self.node.log.info("camera %s fresh again", self.camera)
 
     def stats(self) -> dict[str, float]:
         p50, p99 = self.latency_ms.percentiles(50, 99)
         prefix = f"camera/{self.camera}"
         return {f"{prefix}/frames": float(self.rate.count), f"{prefix}/fps": self.rate.rate_hz,
                 f"{prefix}/latency_p50_ms": p50, f"{prefix}/latency_p99_ms": p99,
-                f"{prefix}/frames_skipped": float(self.stream.skipped)}
+                f"{prefix}/frames_skipped": float(self.stream.skipped),
+                f"{prefix}/age_ms": self.age_ms(), f"{prefix}/stale": float(self.stale)}
 
 
 class Monitor:
     def __init__(self, node: Node, config: MonitorConfig) -> None:
         self.node, self.config = node, config
-        self.streams = [CameraStream(node, cam) for cam in config.cameras]
+        self.streams = [CameraStream(node, cam, config.stale_ms) for cam in config.cameras]
         self.arm_rate, self.odom_rate = RateMeter(), RateMeter()
         self.alive: set[str] = set()
         node.subscribe(node.keys.arm_state, ArmState, lambda _m: self.arm_rate.tick())
@@ -85,7 +104,8 @@ class Monitor:
             if time.monotonic() >= next_report:
                 next_report += self.config.report_period_s
                 cams = ", ".join(
-                    f"{s.camera} {s.rate.rate_hz:.1f} fps p50 {s.latency_ms.percentiles(50)[0]:.1f} ms" for s in self.streams
+                    f"{s.camera} {s.rate.rate_hz:.1f} fps p50 {s.latency_ms.percentiles(50)[0]:.1f} ms"
+                    + (f" STALE {s.age_ms():.0f} ms" if s.stale else "") for s in self.streams
                 )
                 self.node.log.info("%s | arm state %.0f Hz | alive: %s", cams, self.arm_rate.rate_hz, " ".join(sorted(self.alive)))
         join()

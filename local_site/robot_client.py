@@ -7,6 +7,7 @@ exactly one way to drive the arm and the base from the local site.
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import zenoh
@@ -23,6 +24,13 @@ from common.messages import (
     Twist,
 )
 from common.node import Node, new_request_id, wait_for
+
+
+# Times to live: a streaming command is useless once the robot's deadman would have fired;
+# a request is worth acting on for a little longer than one retry takes.
+TARGET_TTL_MS = 200.0
+CMD_VEL_TTL_MS = 250.0
+REQUEST_TTL_MS = 2000.0
 
 
 class RobotClient:
@@ -54,12 +62,23 @@ class RobotClient:
     # --- arm -------------------------------------------------------------------------
 
     def run_program(self, times_s: np.ndarray, positions_rad: np.ndarray, *, program_id: str | None = None,
-                    timeout_s: float = 2.0) -> tuple[str, Reply]:
-        """Submit a joint trajectory; returns its id and the driver's accept/reject reply."""
+                    timeout_s: float = 2.0, attempts: int = 4) -> tuple[str, Reply]:
+        """Submit a joint trajectory; returns its id and the driver's accept/reject reply.
+
+        Unanswered requests are sent again (with backoff) under the same program id: the
+        driver runs a program id at most once, so a retry over a lossy link is safe.
+        """
         pid = program_id or new_request_id()
-        msg = JointTrajectory(program_id=pid, time_from_start_s=np.asarray(times_s, float),
-                              position_rad=np.asarray(positions_rad, float))
-        return pid, self.node.request(self.node.keys.arm_program, msg, timeout_s=timeout_s)
+        times, positions = np.asarray(times_s, float), np.asarray(positions_rad, float)
+        reply = Reply(ok=False, reason="not sent")
+        for attempt in range(attempts):
+            msg = JointTrajectory(program_id=pid, time_from_start_s=times, position_rad=positions,
+                                  ttl_ms=REQUEST_TTL_MS)  # a fresh stamp each time
+            reply = self.node.request(self.node.keys.arm_program, msg, timeout_s=timeout_s)
+            if reply.ok or not reply.reason.startswith("no service answered"):
+                return pid, reply
+            time.sleep(min(0.1 * 2**attempt, 1.0))
+        return pid, reply
 
     def wait_program(self, program_id: str, timeout_s: float) -> ProgramStatus | None:
         """The program's final status (done or aborted), or None on timeout."""
@@ -71,15 +90,16 @@ class RobotClient:
         return self.program_status.get(program_id)
 
     def stream_target(self, position_rad: np.ndarray) -> None:
-        self._target_out.put(JointTarget(position_rad=np.asarray(position_rad, float)))
+        self._target_out.put(JointTarget(position_rad=np.asarray(position_rad, float), ttl_ms=TARGET_TTL_MS))
 
     def gripper(self, command: str, timeout_s: float = 2.0) -> Reply:
-        return self.node.request(self.node.keys.arm_gripper, GripperCommand(command=command), timeout_s=timeout_s)
+        return self.node.request(self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS),
+                                 timeout_s=timeout_s)
 
     # --- base ------------------------------------------------------------------------
 
     def cmd_vel(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float) -> None:
-        self._cmd_vel_out.put(Twist(vx_m_s=vx_m_s, vy_m_s=vy_m_s, wz_rad_s=wz_rad_s))
+        self._cmd_vel_out.put(Twist(vx_m_s=vx_m_s, vy_m_s=vy_m_s, wz_rad_s=wz_rad_s, ttl_ms=CMD_VEL_TTL_MS))
 
     # --- both ------------------------------------------------------------------------
 

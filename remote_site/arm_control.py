@@ -17,7 +17,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-HOLD, STREAMING, PROGRAM = "hold", "streaming", "program"
+HOLD, STREAMING, PROGRAM, PAUSED = "hold", "streaming", "program", "paused"
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,7 @@ class ArmController:
     goal_rad: np.ndarray = field(default=None)
     program: Program | None = None
     _last_target_s: float = -np.inf
+    paused_at_s: float | None = None
 
     def reset(self, q_rad: np.ndarray) -> None:
         """Hold at the measured position (start-up)."""
@@ -76,7 +77,7 @@ class ArmController:
     # --- commands (each returns None when accepted, else the reason) ------------------
 
     def stream(self, q_rad: np.ndarray, now_s: float) -> str | None:
-        if self.mode == PROGRAM:
+        if self.mode in (PROGRAM, PAUSED):
             return f"program {self.program.program_id} is running; stop it before streaming"
         reason = self.limits.position_violation(q_rad)
         if reason:
@@ -116,8 +117,27 @@ class ArmController:
         aborted = self.program
         if self.mode != HOLD:
             log.info("arm: %s -> hold (%s)", self.mode, why)
-        self.mode, self.program, self.goal_rad = HOLD, None, self.reference_rad.copy()
+        self.mode, self.program, self.goal_rad, self.paused_at_s = HOLD, None, self.reference_rad.copy(), None
         return aborted
+
+    def pause(self, now_s: float, why: str) -> bool:
+        """Hold a running program where it is, able to resume; anything else just holds.
+        Returns True if a program was paused."""
+        if self.mode != PROGRAM:
+            self.hold(why)
+            return False
+        log.info("arm: program %s paused (%s)", self.program.program_id, why)
+        self.mode, self.paused_at_s, self.goal_rad = PAUSED, now_s, self.reference_rad.copy()
+        return True
+
+    def resume(self, now_s: float) -> bool:
+        """Continue a paused program from where it stopped (its clock shifted by the pause)."""
+        if self.mode != PAUSED:
+            return False
+        self.program.started_s += now_s - self.paused_at_s
+        log.info("arm: program %s resumed after %.2f s", self.program.program_id, now_s - self.paused_at_s)
+        self.mode, self.paused_at_s = PROGRAM, None
+        return True
 
     # --- the servo tick --------------------------------------------------------------
 

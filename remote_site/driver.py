@@ -39,7 +39,7 @@ from common.heartbeat import OperatorWatch
 from common.node import Node
 from common.robot_model import ARM_LIMITS_RAD, ARM_VELOCITY_LIMIT_RAD_S, GRIPPER_OPEN_M
 from common.service_main import run_service
-from remote_site.arm_control import ArmController, ArmLimits
+from remote_site.arm_control import PROGRAM, ArmController, ArmLimits
 from remote_site.base_limits import BaseLimits, step_towards
 from remote_site.mecanum import MecanumGeometry
 from remote_site.sim import YoubotSim
@@ -56,7 +56,8 @@ class DriverConfig:
     truth_rate_hz: float = 10.0
     deadman_ms: float = 200.0
     wheel_timeout_ms: float = 200.0
-    operator_timeout_ms: float = 200.0  # no operator heartbeat for this long → hold and stop
+    operator_timeout_ms: float = 200.0  # no operator heartbeat for this long → hold (a program pauses)
+    operator_grace_ms: float = 3000.0  # a paused program resumes if the operator is back within this, else aborts
     max_catchup_steps: int = 25  # beyond this we are too slow: drop time rather than sprint
 
     def __post_init__(self) -> None:
@@ -130,13 +131,16 @@ class Driver:
         return Reply(ok=True, reason="arm holding" + (f"; program {aborted.program_id} aborted" if aborted else ""))
 
     def on_operator(self, present: bool) -> None:
-        if present:
-            return  # nothing resumes by itself: the operator commands again
+        """Operator silent: hold (a program pauses); back within the grace period: the program
+        resumes; gone longer: it is aborted (in ``step``). Streaming never resumes by itself."""
+        now = time.monotonic()
         with self._lock:
-            aborted = self.arm.hold("operator gone")
-        if aborted is not None:
-            self.status_out.put(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0,
-                                              reason="operator gone"))
+            changed = self.arm.resume(now) if present else self.arm.pause(now, "operator silent")
+            program = self.arm.program
+        if changed:
+            self.status_out.put(ProgramStatus(program_id=program.program_id, state="running" if present else "paused",
+                                              progress=self.arm.progress(now),
+                                              reason="" if present else "operator silent: holding"))
 
     def on_wheels(self, msg: WheelCommand) -> None:
         twist = self.geometry.twist(msg.wheel_rad_s)
@@ -151,6 +155,14 @@ class Driver:
 
     def step(self, now_s: float, dt_s: float) -> None:
         operator = self.operator.update(now_s)
+        with self._lock:
+            paused = self.arm.paused_at_s
+            aborted = None
+            if paused is not None and now_s - paused > self.config.operator_grace_ms / 1000.0:
+                aborted = self.arm.hold(f"operator gone for {self.config.operator_grace_ms:.0f} ms")
+        if aborted is not None:
+            self.status_out.put(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0,
+                                              reason=f"operator gone for more than {self.config.operator_grace_ms:.0f} ms"))
         with self._lock:
             reference, finished = self.arm.update(now_s, dt_s)
             wheels_fresh = now_s - self._wheel_at_s <= self.config.wheel_timeout_ms / 1000.0
@@ -180,7 +192,7 @@ class Driver:
             program_id=program.program_id if program else "",
         ))  # fmt: skip
         self.wheel_state_out.put(WheelState(sim_time_s=sim.time_s, wheel_rad_s=self.geometry.wheel_speeds(*sim.base_twist)))
-        if program is not None:
+        if program is not None and mode == PROGRAM:
             self.status_out.put(ProgramStatus(program_id=program.program_id, state="running", progress=self.arm.progress(now_s)))
 
     def publish_truth(self) -> None:

@@ -32,7 +32,7 @@ def free_port() -> int:
 
 
 def farside(*args: str) -> list[str]:
-    return [sys.executable, "-m", "common.cli", "--log-level", "warning", *args]
+    return [sys.executable, "-m", "common.cli", "--log-level", os.environ.get("FARSIDE_TEST_LOG", "warning"), *args]
 
 
 @dataclass

@@ -330,7 +330,8 @@ def test_envelope_layout() -> None:
     msg = _twist()
     msg.stamp_ns, msg.seq = 10, 3
     env = _envelope(msg)
-    assert env == {"schema": "farside.Twist", "v": 1, "t": 10, "n": 3, "b": {"vx_m_s": 0.3, "vy_m_s": -0.1, "wz_rad_s": 0.2}}
+    assert env == {"schema": "farside.Twist", "v": 2, "t": 10, "n": 3,
+                   "b": {"vx_m_s": 0.3, "vy_m_s": -0.1, "wz_rad_s": 0.2, "ttl_ms": 0.0}}
 
 
 def test_integer_arrays_are_accepted_as_float_arrays() -> None:
@@ -356,14 +357,14 @@ def test_decoding_as_the_wrong_class_is_a_schema_error(cls: type[m.Message]) -> 
             assert _cause(lambda: m.decode(data, other)) == "schema", other.__name__
 
 
-@pytest.mark.parametrize("version", [0, 2, -1, 2**63, "1", None, [1], 1.5], ids=repr)
+@pytest.mark.parametrize("version", [0, 1, 3, -1, 2**63, "2", None, [2], 2.5], ids=repr)
 def test_wrong_version_is_a_version_error(version: object) -> None:
-    env = _envelope(_twist())
+    env = _envelope(_twist())  # Twist is at version 2
     env["v"] = version
     assert _cause(lambda: m.decode(pack(env), m.Twist)) == "version"
 
 
-@pytest.mark.parametrize("version", [True, 1.0], ids=repr)
+@pytest.mark.parametrize("version", [True, 2.0], ids=repr)
 def test_version_of_the_wrong_type_is_a_version_error(version: object) -> None:
     env = _envelope(_twist())
     env["v"] = version
@@ -823,7 +824,7 @@ def test_junk_envelope_values_raise_wire_error(key: str, junk: object) -> None:
 
 def test_raw_msgpack_with_duplicate_keys_is_still_validated() -> None:
     # A hand-written map with "b" twice: msgpack keeps the last one, which must still be validated.
-    parts = list(_envelope(_twist()).items()) + [("b", {"vx_m_s": "fast", "vy_m_s": 0.0, "wz_rad_s": 0.0})]
+    parts = list(_envelope(_twist()).items()) + [("b", {"vx_m_s": "fast", "vy_m_s": 0.0, "wz_rad_s": 0.0, "ttl_ms": 0.0})]
     raw = bytes([0x80 | len(parts)]) + b"".join(pack(k) + pack(v) for k, v in parts)
     assert unpack(raw)["b"]["vx_m_s"] == "fast"
     assert _cause(lambda: m.decode(raw, m.Twist)) == "type"

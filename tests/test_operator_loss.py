@@ -37,15 +37,17 @@ def test_killing_the_local_site_makes_the_arm_hold_and_the_base_stop():
                 time.sleep(0.03)
             procs["local"].send_signal(signal.SIGKILL)  # the operator's site dies at once
             killed = time.monotonic()
-            status = robot.wait_program(pid, 3.0)
-            assert status is not None and status.state == "aborted" and "operator" in status.reason
+            assert wait_for(lambda: robot.arm_state.mode == "paused", 1.0)  # holding at once
             held_after_s = time.monotonic() - killed
+            status = robot.wait_program(pid, 6.0)  # then, gone beyond the grace period: aborted
+            assert status is not None and status.state == "aborted" and "operator" in status.reason
             # Fresh cmd_vel keeps coming from this client, yet the base comes to rest.
-            while time.monotonic() - killed < 2.0:
+            t1 = time.monotonic()
+            while time.monotonic() - t1 < 2.0:
                 robot.cmd_vel(-0.2, 0.0, 0.0)
                 time.sleep(0.03)
             assert abs(robot.odom.vx_m_s) < 0.01
-            assert robot.arm_state.mode == "hold"
+            assert wait_for(lambda: robot.arm_state.mode == "hold", 0.5)
             assert held_after_s < 1.0
     finally:
         for p in procs.values():

@@ -224,3 +224,18 @@ def test_odometry_and_state_carry_sim_time(robot):
     assert isinstance(o2, Odometry) and isinstance(s2, ArmState)
     assert 0.2 < s2.sim_time_s - s1.sim_time_s < 0.45
     assert o2.sim_time_s > o1.sim_time_s
+
+
+def test_commands_older_than_their_ttl_are_discarded_and_requests_told_why(sites, robot):
+    before = robot.arm_state.position_rad.copy()
+    late = JointTarget(position_rad=before + 0.2, ttl_ms=200.0)
+    late.stamp_ns = time.time_ns() - 1_000_000_000  # sent a second ago: queued behind a dead link
+    sites.node.session.put(sites.node.keys.arm_target, encode(late))
+    assert wait_for(lambda: any("arm/target: expired" in k for k in sites.rejected("remote/driver")), 3.0)
+    old_program = JointTrajectory(program_id="late-1", time_from_start_s=np.array([1.0]),
+                                  position_rad=before[None, :] + 0.1, ttl_ms=500.0)
+    old_program.stamp_ns = time.time_ns() - 2_000_000_000
+    (reply,) = [r for r in sites.node.session.get(sites.node.keys.arm_program, payload=encode(old_program), timeout=2.0)]
+    assert "time to live" in reply.ok.payload.to_bytes().decode(errors="replace")
+    time.sleep(0.3)
+    assert np.max(np.abs(robot.arm_state.position_rad - before)) < 1e-3

@@ -1,0 +1,106 @@
+"""The link between the sites misbehaves: loss, a pulled cable, its return."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from common.impairment.profile import parse_profile
+from common.impairment.proxy import ImpairmentProxy
+from common.keys import Keys
+from common.messages import ProgramStatus
+from common.node import Node, wait_for
+from common.zenoh_session import ZenohConfig, open_session
+from local_site.robot_client import RobotClient
+from tests.sites import farside, free_port, stop_process
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture
+def linked_sites():
+    """remote site ← proxy ← local site, and a client on each side of the link."""
+    remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    remote = subprocess.Popen(farside("remote", "--listen", remote_ep), env=env)
+    proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
+                            profile=parse_profile("none")).start()
+    local = subprocess.Popen(farside("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env)
+    try:
+        with open_session(ZenohConfig(mode="client", connect=(local_ep,))) as ls, \
+                open_session(ZenohConfig(mode="client", connect=(remote_ep,))) as rs, \
+                Node(ls, keys=Keys(), site="local", name="test_operator") as operator, \
+                Node(rs, keys=Keys(), site="remote", name="test_observer") as observer:
+            here, there = RobotClient(operator), RobotClient(observer)
+            assert wait_for(lambda: here.arm_state is not None and there.arm_state is not None, 60.0)
+            time.sleep(1.0)  # the operator's heartbeats reach the robot
+            yield proxy, here, there
+    finally:
+        for p in (local, remote):
+            stop_process(p)
+        proxy.stop()
+
+
+def test_programs_over_a_lossy_link_run_exactly_once(linked_sites):
+    proxy, here, there = linked_sites
+    proxy.set_profile(parse_profile("loss=10%,latency=10ms"))
+    done: Counter[str] = Counter()
+    there.node.subscribe(there.node.keys.arm_program_status, ProgramStatus,
+                         lambda s: done.update([s.program_id]) if s.state == "done" else None)
+    start = here.arm_state.position_rad.copy()
+    ids = []
+    for k in range(4):
+        goal = start + np.array([0.1 * (k + 1), 0.0, 0.0, 0.0, 0.0])
+        pid, reply = here.run_program(np.array([0.5]), goal[None, :], timeout_s=1.0)
+        assert reply.ok, reply.reason
+        assert there.wait_program(pid, 10.0).state == "done"
+        ids.append(pid)
+    time.sleep(1.0)
+    assert all(done[pid] == 1 for pid in ids), done
+    assert proxy.stats()["to_remote"]["loss"]["events"] > 0  # the loss really happened
+
+
+def test_a_short_dropout_pauses_the_program_and_it_resumes(linked_sites):
+    proxy, here, there = linked_sites
+    goal = there.arm_state.position_rad + np.array([0.8, 0, 0, 0, 0])
+    pid, reply = here.run_program(np.array([3.0]), goal[None, :])
+    assert reply.ok, reply.reason
+    assert wait_for(lambda: there.arm_state.mode == "program", 2.0)
+    proxy.cut(blackhole=True)
+    assert wait_for(lambda: there.arm_state.mode == "paused", 1.0)
+    paused_at = there.arm_state.position_rad.copy()
+    time.sleep(0.5)
+    assert np.max(np.abs(there.arm_state.position_rad - paused_at)) < 0.01  # held still
+    proxy.restore()
+    status = there.wait_program(pid, 10.0)
+    assert status is not None and status.state == "done"
+    assert there.wait_settled(goal, tolerance_rad=0.01, timeout_s=3.0)
+
+
+def test_a_pulled_cable_makes_the_robot_hold_and_the_link_comes_back(linked_sites):
+    proxy, here, there = linked_sites
+    goal = there.arm_state.position_rad + np.array([0.8, 0, 0, 0, 0])
+    pid, reply = here.run_program(np.array([4.0]), goal[None, :])
+    assert reply.ok, reply.reason
+    assert wait_for(lambda: there.arm_state.mode == "program", 2.0)
+    proxy.cut(blackhole=True)  # no reset, no goodbye: traffic just stops
+    cut_at = time.monotonic()
+    assert wait_for(lambda: there.arm_state.mode == "paused", 1.0)  # the arm holds
+    held_after_s = time.monotonic() - cut_at
+    assert held_after_s < 1.0  # 200 ms heartbeat timeout plus the driver's reaction; see the benchmark
+    status = there.wait_program(pid, 6.0)  # still silent after the grace period: aborted
+    assert status is not None and status.state == "aborted" and "operator" in status.reason
+    proxy.restore()
+    restored_at = time.monotonic()
+    seen = here.arm_state_count
+    assert wait_for(lambda: here.arm_state_count > seen + 10, 10.0), "state did not flow again"
+    reconnect_s = time.monotonic() - restored_at
+    assert reconnect_s < 3.0 + 2.0  # zenoh's link lease must expire first on a blackholed link
+    # Nothing queued before the cut ran late: the aborted program did not resume.
+    time.sleep(0.5)
+    assert there.arm_state.mode == "hold"
