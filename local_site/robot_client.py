@@ -57,6 +57,9 @@ class RobotClient:
 
     def _on_status(self, msg: ProgramStatus) -> None:
         with self._lock:
+            known = self.program_status.get(msg.program_id)
+            if known is not None and known.state in ("done", "aborted"):
+                return  # an end is final: a progress report sent just before it changes nothing
             self.program_status[msg.program_id] = msg
 
     # --- arm -------------------------------------------------------------------------

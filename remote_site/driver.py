@@ -184,6 +184,9 @@ class Driver:
             mode, target = self.arm.mode, self.arm.goal_rad.copy()
             program = self.arm.program
             gripper_target = self.gripper_target_m
+            if program is not None and mode == PROGRAM:  # under the lock: never after its end
+                self.status_out.put(ProgramStatus(program_id=program.program_id, state="running",
+                                                  progress=self.arm.progress(now_s)))
         ee_pos, ee_quat = sim.ee_in_base()
         self.state_out.put(ArmState(
             sim_time_s=sim.time_s, position_rad=sim.arm_position, velocity_rad_s=sim.arm_velocity, target_rad=target,
@@ -192,8 +195,6 @@ class Driver:
             program_id=program.program_id if program else "",
         ))  # fmt: skip
         self.wheel_state_out.put(WheelState(sim_time_s=sim.time_s, wheel_rad_s=self.geometry.wheel_speeds(*sim.base_twist)))
-        if program is not None and mode == PROGRAM:
-            self.status_out.put(ProgramStatus(program_id=program.program_id, state="running", progress=self.arm.progress(now_s)))
 
     def publish_truth(self) -> None:
         positions, quats = self.sim.free_body_poses()
