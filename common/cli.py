@@ -7,7 +7,6 @@ import contextlib
 import dataclasses
 import socket
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -16,6 +15,7 @@ from common import operator_cli
 from common.heartbeat import publish_heartbeats
 from common.keys import Keys
 from common.service_main import setup_logging
+from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile, parse_profile
 from common.impairment.proxy import ImpairmentProxy, parse_hostport
 from common.supervisor import DEPLOY_DIR, SiteSpec, Supervisor, load_site, with_overrides
@@ -38,18 +38,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("%s received: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    return stop
 
 
 def impairment_for(args: argparse.Namespace) -> ImpairmentProfile | None:

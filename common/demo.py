@@ -17,7 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from common.cli import free_port, stop_on_signals
+from common.cli import free_port
+from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile
 from common.impairment.proxy import ImpairmentProxy
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -20,6 +19,7 @@ from typing import Any, TypeVar
 from common.keys import Keys
 from common.node import Node
 from common.settings import from_settings
+from common.signals import stop_on_signals
 from common.zenoh_session import ZenohConfig, open_session
 
 C = TypeVar("C")
@@ -62,14 +62,7 @@ def run_service(
     if "seed" in {f for f in getattr(config_type, "__dataclass_fields__", {})}:
         settings.setdefault("seed", args.seed)
     config = from_settings(config_type, settings)
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        logging.getLogger("farside").info("%s: %s received, stopping", args.name, signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop = stop_on_signals(args.name)
     zconf = ZenohConfig(mode="client", connect=tuple(args.connect))
     with open_session(zconf) as session, Node(session, keys=Keys(args.robot), site=args.site, name=args.name) as node:
         node.log.info("started")

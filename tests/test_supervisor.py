@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
@@ -74,3 +75,16 @@ def test_a_broken_site_file_is_a_clear_error(tmp_path):
     bad.write_text('site = "remote"\n[[service]]\nname = "x"\n')
     out = subprocess.run(farside("remote", "--config", str(bad)), capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and "module" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_burst_of_signals_still_stops_a_service():
+    """Several SIGTERMs at once (a dying parent, then the supervisor) must not deadlock it."""
+    from common.zenoh_session import ZenohConfig, open_session
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(ZenohConfig(mode="router", listen=(ep,))):
+        service = subprocess.Popen([sys.executable, "-m", "local_site.monitor", "--connect", ep, "--name", "burst"])
+        time.sleep(3.0)  # past start-up: the signal handlers are in place
+        for _ in range(20):
+            service.send_signal(signal.SIGTERM)
+        assert service.wait(10.0) == 0
