@@ -135,13 +135,22 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--scenario", default="check", choices=("check", "weld-path"),
                       help="what the simulated operator does (default: the foundation check)")
     _impair_flag(demo)
+    sub.add_parser("bench", help="both sites over each link profile: latency, fps, round trip, exactly-once, safe stop",
+                   add_help=False)
     demo.add_argument("--depth-noise", choices=("on", "off"), default="on", help="the cameras' depth noise model")
     operator_cli.add_parsers(sub, default_connect=local_endpoint(DEFAULT_LOCAL_LISTEN))
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    if args.command == "bench":  # the benchmark is a local-site program with flags of its own
+        import subprocess
+
+        return subprocess.call([sys.executable, "-m", "local_site.bench", *rest])
+    if rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     setup_logging(args.log_level)
     try:
         if args.command in ("remote", "local"):

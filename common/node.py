@@ -26,6 +26,7 @@ M = TypeVar("M", bound=Message)
 log = logging.getLogger(__name__)
 
 REASON_MAX_CHARS = 1024  # Reply.reason's wire limit
+NO_ANSWER = "no answer"  # how a Reply that no service sent begins (timeouts, transport errors)
 
 
 class Rejections:
@@ -200,7 +201,7 @@ class Node:
                 priority: zenoh.Priority = zenoh.Priority.DATA) -> Reply:
         """Send a request and wait for its Reply. No answer is a Reply with ok=False."""
         replies = self.request_all(key, msg, timeout_s=timeout_s, priority=priority, everyone=False)
-        return replies[0] if replies else Reply(ok=False, reason=f"no service answered on {key} within {timeout_s} s")
+        return replies[0] if replies else Reply(ok=False, reason=f"{NO_ANSWER}: no service answered on {key} within {timeout_s} s")
 
     def request_all(self, key: str, msg: Message, *, timeout_s: float = 2.0,
                     priority: zenoh.Priority = zenoh.Priority.DATA, everyone: bool = True) -> list[Reply]:
@@ -219,7 +220,7 @@ class Node:
 
     def _parse_reply(self, key: str, reply: zenoh.Reply) -> Reply:
         if reply.ok is None:
-            return Reply(ok=False, reason=f"error reply: {reply.err.payload.to_string()}")
+            return Reply(ok=False, reason=f"{NO_ANSWER}: {reply.err.payload.to_string()} on {key}")
         try:
             return decode(reply.ok.payload.to_bytes(), Reply)
         except WireError as exc:

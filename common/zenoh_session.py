@@ -23,6 +23,10 @@ MODES = ("peer", "client", "router")
 LEASE_MS = 1000
 RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 WAIT_BEFORE_DROP_US = 50_000
+# A small kernel send buffer keeps the backlog in Zenoh's own queues, where DROP congestion
+# control discards stale frames and priorities let commands pass; the default buffer held
+# seconds of video on a capped link, so latency built up (measured ~5.7 s at 4 Mbit/s).
+TCP_SNDBUF_BYTES = 131_072
 
 
 @dataclass(frozen=True)
@@ -35,6 +39,10 @@ class ZenohConfig:
     multicast_scouting: bool = False
     config_file: Path | None = None  # a Zenoh JSON5 file; the fields above override it
     lease_ms: int = LEASE_MS
+    # Off by default: with shared memory, processes on one host hand frames over outside
+    # the TCP link, so a one-machine run (the demo, the tests, the benchmark) would not take
+    # the path two hosts take, and link impairment would miss the frames.
+    shared_memory: bool = False
     extra: dict[str, object] = field(default_factory=dict)  # raw "path": value overrides
 
     def __post_init__(self) -> None:
@@ -57,6 +65,8 @@ class ZenohConfig:
             "transport/link/tx/queue/congestion_control/drop/wait_before_drop": WAIT_BEFORE_DROP_US,
             "connect/retry": RETRY,
             "listen/retry": RETRY,
+            "transport/shared_memory/enabled": self.shared_memory,
+            "transport/link/tcp/so_sndbuf": TCP_SNDBUF_BYTES,
         }
         if self.listen:
             settings["listen/endpoints"] = list(self.listen)

@@ -65,10 +65,10 @@ class CameraStream:
                 self.node.log.info("camera %s fresh again", self.camera)
 
     def stats(self) -> dict[str, float]:
-        p50, p99 = self.latency_ms.percentiles(50, 99)
+        p50, p95, p99 = self.latency_ms.percentiles(50, 95, 99)
         prefix = f"camera/{self.camera}"
         return {f"{prefix}/frames": float(self.rate.count), f"{prefix}/fps": self.rate.rate_hz,
-                f"{prefix}/latency_p50_ms": p50, f"{prefix}/latency_p99_ms": p99,
+                f"{prefix}/latency_p50_ms": p50, f"{prefix}/latency_p95_ms": p95, f"{prefix}/latency_p99_ms": p99,
                 f"{prefix}/frames_skipped": float(self.stream.skipped),
                 f"{prefix}/age_ms": self.age_ms(), f"{prefix}/stale": float(self.stale)}
 

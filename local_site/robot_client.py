@@ -23,7 +23,7 @@ from common.messages import (
     StopRequest,
     Twist,
 )
-from common.node import Node, new_request_id, wait_for
+from common.node import NO_ANSWER, Node, new_request_id, wait_for
 
 
 # Times to live: a streaming command is useless once the robot's deadman would have fired;
@@ -78,7 +78,7 @@ class RobotClient:
             msg = JointTrajectory(program_id=pid, time_from_start_s=times, position_rad=positions,
                                   ttl_ms=REQUEST_TTL_MS)  # a fresh stamp each time
             reply = self.node.request(self.node.keys.arm_program, msg, timeout_s=timeout_s)
-            if reply.ok or not reply.reason.startswith("no service answered"):
+            if reply.ok or not reply.reason.startswith(NO_ANSWER):  # a refusal is final; silence is retried
                 return pid, reply
             time.sleep(min(0.1 * 2**attempt, 1.0))
         return pid, reply

@@ -27,7 +27,8 @@ def linked_sites():
     """remote site ← proxy ← local site, and a client on each side of the link."""
     remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    remote = subprocess.Popen(farside("remote", "--listen", remote_ep), env=env)
+    # A slow camera: these tests are about the control path, not video over a bad link.
+    remote = subprocess.Popen(farside("remote", "--listen", remote_ep, "--set", "camera_main.fps=5"), env=env)
     proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
                             profile=parse_profile("none")).start()
     local = subprocess.Popen(farside("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env)
@@ -56,9 +57,9 @@ def test_programs_over_a_lossy_link_run_exactly_once(linked_sites):
     ids = []
     for k in range(4):
         goal = start + np.array([0.1 * (k + 1), 0.0, 0.0, 0.0, 0.0])
-        pid, reply = here.run_program(np.array([0.5]), goal[None, :], timeout_s=1.0)
+        pid, reply = here.run_program(np.array([0.5]), goal[None, :], timeout_s=3.0)  # video shares the lossy link
         assert reply.ok, reply.reason
-        assert there.wait_program(pid, 10.0).state == "done"
+        assert there.wait_program(pid, 20.0).state == "done"
         ids.append(pid)
     time.sleep(1.0)
     assert all(done[pid] == 1 for pid in ids), done

@@ -66,7 +66,7 @@ def test_registration_recovers_the_camera_pose_and_returns_the_arm() -> None:
             while True:
                 sent_ns = time.time_ns()
                 reply = node.request(keys.registration_run, RegistrationRequest(cameras=["main"]), timeout_s=5.0)
-                transient = reply.reason.startswith(("no service answered", "no arm state"))
+                transient = reply.reason.startswith(("no answer", "no arm state"))
                 if not transient or time.monotonic() > deadline:
                     break
                 time.sleep(0.2)

@@ -1,0 +1,163 @@
+"""``farside bench``: both sites, one run per link profile, the numbers that matter.
+
+Per profile: the remote site, an impairment proxy on the router-to-router link, the local
+site, and two measuring clients, one on each router. It measures frame latency (capture →
+decoded at the local site, from the monitor), delivered fps and frames skipped, the camera
+bandwidth on the link, program round trip, exactly-once programs, the time to a safe hold
+after the cable is pulled, the time to reconnect after it is back, and the realised
+impairment. Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from collections import Counter
+from contextlib import ExitStack
+from typing import Any
+
+import numpy as np
+
+from common.impairment.profile import parse_profile
+from common.impairment.proxy import ImpairmentProxy
+from common.keys import Keys
+from common.messages import ProgramStatus, ServiceHealth
+from common.node import Node, wait_for
+from common.service_main import setup_logging
+from common.stats import Window
+from common.zenoh_session import ZenohConfig, open_session
+from local_site.robot_client import RobotClient
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _farside(*args: str) -> list[str]:
+    return [sys.executable, "-m", "common.cli", "--log-level", "warning", *args]
+
+
+def bench_profile(spec: str, *, duration_s: float, seed: int) -> dict[str, Any]:
+    profile = parse_profile(spec)
+    remote_ep, local_ep = f"tcp/127.0.0.1:{_free_port()}", f"tcp/127.0.0.1:{_free_port()}"
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    procs: list[subprocess.Popen] = []
+    with ExitStack() as stack:
+        procs.append(subprocess.Popen(_farside("remote", "--listen", remote_ep, "--seed", str(seed)), env=env))
+        proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
+                                                    profile=type(profile)(profile.name, profile.to_remote, profile.to_local, seed)))
+        procs.append(subprocess.Popen(_farside("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env))
+        stack.callback(lambda: [_stop(p) for p in reversed(procs)])
+        ls = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(local_ep,))))
+        rs = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(remote_ep,))))
+        operator = stack.enter_context(Node(ls, keys=Keys(), site="local", name="bench_operator"))
+        observer = stack.enter_context(Node(rs, keys=Keys(), site="remote", name="bench_observer"))
+        here, there = RobotClient(operator), RobotClient(observer)
+        health: dict[str, ServiceHealth] = {}
+        operator.subscribe(f"{operator.keys.root}/health/local/monitor", ServiceHealth, lambda m: health.__setitem__("monitor", m))
+        done: Counter[str] = Counter()
+        observer.subscribe(observer.keys.arm_program_status, ProgramStatus,
+                           lambda s: done.update([s.program_id]) if s.state == "done" else None)
+        if not wait_for(lambda: here.arm_state is not None and there.arm_state is not None and "monitor" in health, 90.0):
+            return {"profile": spec, "error": "the sites did not come up"}
+        time.sleep(2.0)
+        proxy.reset_stats()
+        t0 = time.monotonic()
+        rtt, ids = Window(), []
+        while time.monotonic() - t0 < duration_s:  # programs while the streams run: round trips, exactly once
+            q = here.arm_state.position_rad
+            start = time.perf_counter()
+            pid, reply = here.run_program(np.array([0.2]), q[None, :], timeout_s=2.0)
+            rtt.add((time.perf_counter() - start) * 1000)
+            if reply.ok:
+                ids.append(pid)
+            time.sleep(0.25)
+        link = proxy.stats()
+        stats = health["monitor"].stats
+        wait_for(lambda: all(done[i] >= 1 for i in ids), 10.0)
+        result: dict[str, Any] = {
+            "profile": spec,
+            "frames_latency_ms": {k: round(stats.get(f"camera/main/latency_{k}_ms", float("nan")), 1) for k in ("p50", "p95", "p99")},
+            "fps": round(stats.get("camera/main/fps", 0.0), 1),
+            "frames_skipped": int(stats.get("camera/main/frames_skipped", 0)),
+            "camera_mbit_s": round(link["to_local"]["throughput_mbit"], 2),
+            "command_rtt_ms": {k: v for k, v in rtt.summary().items() if k != "n"},
+            "programs": {"submitted": len(ids), "executed": sum(1 for i in ids if done[i] >= 1),
+                         "executed_twice": sum(1 for i in ids if done[i] > 1)},
+        }
+        result["safe_stop_ms"], result["reconnect_s"] = _cut_and_restore(proxy, here, there)
+        result["realised"] = {d: {"delay_ms": link[d]["delay_ms"], "loss_rate": round(link[d]["loss"]["rate"], 4),
+                                  "throughput_mbit": link[d]["throughput_mbit"]} for d in ("to_remote", "to_local")}
+        return result
+
+
+def _cut_and_restore(proxy: ImpairmentProxy, here: RobotClient, there: RobotClient) -> tuple[float, float]:
+    """Pull the cable during a program: time to the robot holding; then time for state to flow again."""
+    goal = there.arm_state.position_rad + np.array([0.3, 0, 0, 0, 0])
+    _pid, reply = here.run_program(np.array([3.0]), goal[None, :])
+    if not reply.ok or not wait_for(lambda: there.arm_state.mode == "program", 10.0):
+        return float("nan"), float("nan")
+    proxy.cut(blackhole=True)
+    cut = time.monotonic()
+    held = wait_for(lambda: there.arm_state.mode != "program", 5.0, period_s=0.002)
+    safe_stop_ms = (time.monotonic() - cut) * 1000 if held else float("nan")
+    proxy.restore()
+    back, seen = time.monotonic(), here.arm_state_count
+    flowing = wait_for(lambda: here.arm_state_count > seen + 5, 15.0)
+    return round(safe_stop_ms, 1), round(time.monotonic() - back, 2) if flowing else float("nan")
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def table(results: list[dict[str, Any]]) -> str:
+    head = f"{'profile':<34} {'frames p50/p95/p99 ms':>22} {'fps':>5} {'skip':>5} {'Mbit/s':>7} {'rtt p50/p99':>12} {'once':>7} {'stop ms':>8} {'reconn s':>8}"
+    rows = [head, "-" * len(head)]
+    for r in results:
+        if "error" in r:
+            rows.append(f"{r['profile']:<34} {r['error']}")
+            continue
+        f, c, p = r["frames_latency_ms"], r["command_rtt_ms"], r["programs"]
+        rows.append(f"{r['profile'][:34]:<34} {f['p50']:>6}/{f['p95']}/{f['p99']:<7} {r['fps']:>5} {r['frames_skipped']:>5} "
+                    f"{r['camera_mbit_s']:>7} {c['p50']:>5}/{c['p99']:<6} {p['executed']}/{p['submitted']:<4} "
+                    f"{r['safe_stop_ms']:>8} {r['reconnect_s']:>8}")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="farside bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--impair", action="append", help="a profile to run (repeatable; default: lan, wifi, lte, lossy)")
+    parser.add_argument("--duration", type=float, default=20.0, help="seconds of measurement per profile")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--report", help="write the JSON here")
+    args = parser.parse_args(argv)
+    setup_logging("warning")
+    profiles = args.impair or ["lan", "wifi", "lte", "lossy"]
+    for spec in profiles:
+        parse_profile(spec)  # refuse a bad profile before starting anything
+    results = [bench_profile(spec, duration_s=args.duration, seed=args.seed) for spec in profiles]
+    print(table(results))
+    if args.report:
+        with open(args.report, "w") as f:
+            json.dump(results, f, indent=2)
+    ok = all("error" not in r and r["programs"]["executed"] == r["programs"]["submitted"]
+             and r["programs"]["executed_twice"] == 0 for r in results)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
