@@ -2,8 +2,9 @@
 
 Zenoh liveliness sees a killed process at once but a cut link only after the lease
 (about a second here), so the robot side watches an application heartbeat instead: the
-local site's supervisor publishes one every ``period_ms``; when none has arrived for
-``timeout_ms`` the operator is gone and the robot holds. Before the first heartbeat the
+local site's supervisor publishes one every ``period_ms``; when no *fresh* one (sent less
+than ``timeout_ms`` ago, by the sender's clock) has arrived for ``timeout_ms``, the
+operator is gone and the robot holds. Before the first heartbeat the
 robot obeys whoever commands it (tests, scripts on the robot's host).
 """
 
@@ -45,10 +46,16 @@ class OperatorWatch:
         self.node, self.timeout_s, self.on_change = node, timeout_ms / 1000.0, on_change
         self._last_s: float | None = None
         self._present = False
+        self.late = 0  # heartbeats that arrived too old to count
         self._lock = threading.Lock()
         node.subscribe(node.keys.operator_heartbeat, OperatorHeartbeat, self._on_heartbeat)
 
-    def _on_heartbeat(self, _msg: OperatorHeartbeat) -> None:
+    def _on_heartbeat(self, msg: OperatorHeartbeat) -> None:
+        # A heartbeat that spent longer than the timeout in queues (a backlog draining after
+        # the link died) says nothing about the operator now: it does not count.
+        if (time.time_ns() - msg.stamp_ns) / 1e9 > self.timeout_s:
+            self.late += 1
+            return
         with self._lock:
             self._last_s = time.monotonic()
         self.update()
