@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import time
 from collections import Counter
@@ -13,11 +14,11 @@ import pytest
 from common.impairment.profile import parse_profile
 from common.impairment.proxy import ImpairmentProxy
 from common.keys import Keys
-from common.messages import ProgramStatus
+from common.messages import ProgramStatus, ServiceHealth
 from common.node import Node, wait_for
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
-from tests.sites import farside, free_port, stop_process
+from tests.sites import children_of, farside, free_port, stop_process
 
 pytestmark = pytest.mark.integration
 
@@ -40,7 +41,7 @@ def linked_sites():
             here, there = RobotClient(operator), RobotClient(observer)
             assert wait_for(lambda: here.arm_state is not None and there.arm_state is not None, 60.0)
             time.sleep(1.0)  # the operator's heartbeats reach the robot
-            yield proxy, here, there
+            yield proxy, here, there, remote
     finally:
         for p in (local, remote):
             stop_process(p)
@@ -48,7 +49,7 @@ def linked_sites():
 
 
 def test_programs_over_a_lossy_link_run_exactly_once(linked_sites):
-    proxy, here, there = linked_sites
+    proxy, here, there, _remote = linked_sites
     proxy.set_profile(parse_profile("loss=10%,latency=10ms"))
     done: Counter[str] = Counter()
     there.node.subscribe(there.node.keys.arm_program_status, ProgramStatus,
@@ -67,7 +68,7 @@ def test_programs_over_a_lossy_link_run_exactly_once(linked_sites):
 
 
 def test_a_short_dropout_pauses_the_program_and_it_resumes(linked_sites):
-    proxy, here, there = linked_sites
+    proxy, here, there, _remote = linked_sites
     goal = there.arm_state.position_rad + np.array([0.8, 0, 0, 0, 0])
     pid, reply = here.run_program(np.array([3.0]), goal[None, :])
     assert reply.ok, reply.reason
@@ -84,7 +85,7 @@ def test_a_short_dropout_pauses_the_program_and_it_resumes(linked_sites):
 
 
 def test_a_pulled_cable_makes_the_robot_hold_and_the_link_comes_back(linked_sites):
-    proxy, here, there = linked_sites
+    proxy, here, there, _remote = linked_sites
     goal = there.arm_state.position_rad + np.array([0.8, 0, 0, 0, 0])
     pid, reply = here.run_program(np.array([4.0]), goal[None, :])
     assert reply.ok, reply.reason
@@ -105,3 +106,26 @@ def test_a_pulled_cable_makes_the_robot_hold_and_the_link_comes_back(linked_site
     # Nothing queued before the cut ran late: the aborted program did not resume.
     time.sleep(0.5)
     assert there.arm_state.mode == "hold"
+
+
+def test_the_local_site_flags_a_stale_stream_with_its_age(linked_sites):
+    proxy, here, _there, _remote = linked_sites
+    health: dict[str, float] = {}
+    here.node.subscribe(f"{here.node.keys.root}/health/local/monitor", ServiceHealth, lambda m: health.update(m.stats))
+    assert wait_for(lambda: health.get("camera/main/stale") == 0.0 and health.get("camera/main/frames", 0) > 0, 20.0)
+    proxy.cut(blackhole=True)
+    assert wait_for(lambda: health.get("camera/main/stale") == 1.0, 5.0)  # health itself is local: it still arrives
+    assert health["camera/main/age_ms"] > 500.0
+    proxy.restore()
+    assert wait_for(lambda: health.get("camera/main/stale") == 0.0, 10.0)
+
+
+def test_a_killed_remote_service_is_noticed_at_the_local_site_by_name(linked_sites):
+    _proxy, here, _there, remote = linked_sites
+    gone: list[str] = []
+    here.node.watch_liveliness(here.node.keys.alive_pattern("remote"), lambda k, up: None if up else gone.append(k))
+    (base,) = [pid for pid in children_of(remote.pid) if b"remote_site.base" in open(f"/proc/{pid}/cmdline", "rb").read()]
+    os.kill(base, signal.SIGKILL)
+    killed = time.monotonic()
+    assert wait_for(lambda: any(k.endswith("/remote/base") for k in gone), 1.0), gone
+    assert time.monotonic() - killed < 1.0
