@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import socket
 import logging
 import sys
 import threading
@@ -14,6 +13,7 @@ from pathlib import Path
 from common import operator_cli
 from common.heartbeat import publish_heartbeats
 from common.keys import Keys
+from common.processes import free_port
 from common.service_main import setup_logging
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile, parse_profile
@@ -32,12 +32,6 @@ def local_endpoint(listen: str) -> str:
     for wildcard in ("0.0.0.0", "[::]"):
         listen = listen.replace(f"/{wildcard}:", "/127.0.0.1:")
     return listen
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def impairment_for(args: argparse.Namespace) -> ImpairmentProfile | None:

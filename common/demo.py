@@ -10,14 +10,13 @@ from __future__ import annotations
 import json
 import logging
 import os
-import signal
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from common.cli import free_port
+from common.processes import farside_command, free_port, stop_process
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile
 from common.impairment.proxy import ImpairmentProxy
@@ -31,21 +30,6 @@ SCENARIOS = {
 }
 
 
-def _farside(*args: str, log_level: str) -> list[str]:
-    return [sys.executable, "-m", "common.cli", "--log-level", log_level, *args]
-
-
-def _stop(process: subprocess.Popen, name: str, timeout_s: float = 15.0) -> None:
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            log.error("%s did not stop in %.0f s: killing it", name, timeout_s)
-            process.kill()
-            process.wait()
-
-
 def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info",
              scenario: str = "check", scenario_settings: dict | None = None,
              remote_overrides: tuple[str, ...] = (), impairment: ImpairmentProfile | None = None) -> int:
@@ -55,7 +39,7 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
     start_s = time.monotonic()
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     sets = [arg for o in remote_overrides for arg in ("--set", o)]
-    remote = subprocess.Popen(_farside("remote", "--listen", remote_ep, "--seed", str(seed), *sets, log_level=log_level), env=env)
+    remote = subprocess.Popen(farside_command("remote", "--listen", remote_ep, "--seed", str(seed), *sets, log_level=log_level), env=env)
     proxy = None
     link_ep = remote_ep
     if impairment is not None:  # between the two routers, as on a real link
@@ -63,7 +47,7 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
         proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", port), profile=impairment).start()
         link_ep = proxy.endpoint
         log.info("demo: link impaired by %s", impairment.describe())
-    local = subprocess.Popen(_farside("local", "--connect", link_ep, "--listen", local_ep, "--seed", str(seed), log_level=log_level), env=env)
+    local = subprocess.Popen(farside_command("local", "--connect", link_ep, "--listen", local_ep, "--seed", str(seed), log_level=log_level), env=env)
     log.info("demo: remote site router on %s, local site router on %s", remote_ep, local_ep)
     with tempfile.TemporaryDirectory() as tmp:
         check_report = Path(tmp) / "check.json"
@@ -82,9 +66,9 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
             else:
                 stop.wait(max(0.0, duration_s - (time.monotonic() - start_s)))
         finally:
-            _stop(check, "check")
-            _stop(local, "local site")
-            _stop(remote, "remote site")
+            stop_process(check, name="check")
+            stop_process(local, name="local site")
+            stop_process(remote, name="remote site")
             if proxy is not None:
                 link_stats = proxy.stats()
                 proxy.stop()

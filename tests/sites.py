@@ -7,16 +7,15 @@ client session on the local site's router, exactly as any local-site program wou
 from __future__ import annotations
 
 import os
-import signal
-import socket
 import subprocess
-import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from collections.abc import Iterator
 
+from common import processes
 from common.keys import Keys, parse_alive_key
+from common.processes import farside_command, free_port
 from common.messages import ServiceHealth
 from common.node import Node, wait_for
 from common.zenoh_session import ZenohConfig, open_session
@@ -25,14 +24,8 @@ REMOTE_SERVICES = ("driver", "base", "camera_main")
 LOCAL_SERVICES = ("monitor",)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def farside(*args: str) -> list[str]:
-    return [sys.executable, "-m", "common.cli", "--log-level", os.environ.get("FARSIDE_TEST_LOG", "warning"), *args]
+    return farside_command(*args, log_level=os.environ.get("FARSIDE_TEST_LOG", "warning"))
 
 
 @dataclass
@@ -62,14 +55,9 @@ def start_sites(*, local: bool = True) -> tuple[str, str, dict[str, subprocess.P
 
 
 def stop_process(p: subprocess.Popen, timeout_s: float = 15.0) -> int:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            return p.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-            raise
+    """Stop a process a test started; one that had to be killed fails the test."""
+    if not processes.stop_process(p, name=" ".join(p.args[2:5]), timeout_s=timeout_s):
+        raise subprocess.TimeoutExpired(p.args, timeout_s)
     return p.returncode
 
 

@@ -59,6 +59,11 @@ def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) * 1000), float(np.degrees(rotation_angle_rad(estimate, truth)))
 
 
-def stats_mm(values_m: np.ndarray) -> dict[str, float]:
-    v = np.asarray(values_m, float) * 1000
+def stats(values: np.ndarray) -> dict[str, float | None]:
+    """Mean and max, as the reports give them."""
+    v = np.asarray(values, float)
     return {"mean": round(float(np.mean(v)), 3), "max": round(float(np.max(v)), 3)} if v.size else {"mean": None, "max": None}
+
+
+def stats_mm(values_m: np.ndarray) -> dict[str, float | None]:
+    return stats(np.asarray(values_m, float) * 1000)

@@ -42,6 +42,7 @@ from local_site.scenarios.scoring import (
     pixel_ray_on_plane,
     plane_distances_m,
     pose_errors,
+    stats,
     stats_mm,
 )
 from local_site.scenarios.truth import TruthView
@@ -251,17 +252,17 @@ class WeldPath:
         # Score the seam itself: from the sample nearest the first taught point to the one nearest the last.
         first = int(np.argmin(np.linalg.norm(tips - taught[0], axis=1)))
         last = first + int(np.argmin(np.linalg.norm(tips[first:] - taught[-1], axis=1)))
-        residuals = self.path.attitude_residual_deg
-        quats = self.path.quats_wxyz
-        attitude_error = [math.degrees(rotation_angle_rad(
-            pose_from_pos_quat(np.zeros(3), quats[i]),
-            pose_from_pos_quat(np.zeros(3), self.executed[first + int(np.argmin(np.linalg.norm(tips[first:last + 1] - p, axis=1)))].ee_quat_in_base_wxyz)))
-            for i, p in enumerate(taught)]
+        seam = tips[first:last + 1]
+        # The executed attitude at each taught point: the sample passing nearest to it.
+        nearest = [first + int(np.argmin(np.linalg.norm(seam - p, axis=1))) for p in taught]
+        attitude_error = [math.degrees(rotation_angle_rad(pose_from_pos_quat(np.zeros(3), q),
+                                                          pose_from_pos_quat(np.zeros(3), self.executed[k].ee_quat_in_base_wxyz)))
+                          for q, k in zip(self.path.quats_wxyz, nearest)]
         out["execution"] = {
-            "samples": last - first + 1,
-            "path_deviation_mm": stats_mm(distance_to_polyline_m(tips[first:last + 1], taught)),
-            "orientation_residual_deg": {"mean": round(float(np.mean(residuals)), 3), "max": round(float(np.max(residuals)), 3)},
-            "attitude_tracking_deg": {"mean": round(float(np.mean(attitude_error)), 3), "max": round(float(np.max(attitude_error)), 3)},
+            "samples": len(seam),
+            "path_deviation_mm": stats_mm(distance_to_polyline_m(seam, taught)),
+            "orientation_residual_deg": stats(self.path.attitude_residual_deg),
+            "attitude_tracking_deg": stats(attitude_error),
         }
         sane = out["teaching"]["point_error_mm"]["max"] < 10 and out["execution"]["path_deviation_mm"]["max"] < 10
         out["success"] = success and sane
