@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -27,35 +28,26 @@ from common.impairment.proxy import ImpairmentProxy
 from common.keys import Keys
 from common.messages import ProgramStatus, ServiceHealth
 from common.node import Node, wait_for
+from common.processes import farside_command, free_port, stop_process
 from common.service_main import setup_logging
 from common.stats import Window
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
 
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _farside(*args: str) -> list[str]:
-    return [sys.executable, "-m", "common.cli", "--log-level", "warning", *args]
+log = logging.getLogger("farside.bench")
 
 
 def bench_profile(spec: str, *, duration_s: float, seed: int) -> dict[str, Any]:
     profile = parse_profile(spec)
-    remote_ep, local_ep = f"tcp/127.0.0.1:{_free_port()}", f"tcp/127.0.0.1:{_free_port()}"
+    remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     procs: list[subprocess.Popen] = []
     with ExitStack() as stack:
-        procs.append(subprocess.Popen(_farside("remote", "--listen", remote_ep, "--seed", str(seed)), env=env))
+        procs.append(subprocess.Popen(farside_command("remote", "--listen", remote_ep, "--seed", str(seed)), env=env))
         proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
                                                     profile=type(profile)(profile.name, profile.to_remote, profile.to_local, seed)))
-        procs.append(subprocess.Popen(_farside("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env))
-        stack.callback(lambda: [_stop(p) for p in reversed(procs)])
+        procs.append(subprocess.Popen(farside_command("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env))
+        stack.callback(lambda: [stop_process(p, name="site") for p in reversed(procs)])
         ls = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(local_ep,))))
         rs = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(remote_ep,))))
         operator = stack.enter_context(Node(ls, keys=Keys(), site="local", name="bench_operator"))
@@ -63,9 +55,12 @@ def bench_profile(spec: str, *, duration_s: float, seed: int) -> dict[str, Any]:
         here, there = RobotClient(operator), RobotClient(observer)
         health: dict[str, ServiceHealth] = {}
         operator.subscribe(f"{operator.keys.root}/health/local/monitor", ServiceHealth, lambda m: health.__setitem__("monitor", m))
-        done: Counter[str] = Counter()
+        # The driver repeats a program's last end each second (its original stamp kept):
+        # completions are distinct (id, stamp) pairs, so a second run would still show.
+        ends: set[tuple[str, int]] = set()
+        done = lambda: Counter(pid for pid, _ in ends)  # noqa: E731
         observer.subscribe(observer.keys.arm_program_status, ProgramStatus,
-                           lambda s: done.update([s.program_id]) if s.state == "done" else None)
+                           lambda s: ends.add((s.program_id, s.stamp_ns)) if s.state == "done" else None)
         if not wait_for(lambda: here.arm_state is not None and there.arm_state is not None and "monitor" in health, 90.0):
             return {"profile": spec, "error": "the sites did not come up"}
         time.sleep(2.0)
@@ -82,7 +77,8 @@ def bench_profile(spec: str, *, duration_s: float, seed: int) -> dict[str, Any]:
             time.sleep(0.25)
         link = proxy.stats()
         stats = health["monitor"].stats
-        wait_for(lambda: all(done[i] >= 1 for i in ids), 10.0)
+        wait_for(lambda: all(done()[i] >= 1 for i in ids), 10.0)
+        completions = done()
         result: dict[str, Any] = {
             "profile": spec,
             "frames_latency_ms": {k: round(stats.get(f"camera/main/latency_{k}_ms", float("nan")), 1) for k in ("p50", "p95", "p99")},
@@ -90,8 +86,8 @@ def bench_profile(spec: str, *, duration_s: float, seed: int) -> dict[str, Any]:
             "frames_skipped": int(stats.get("camera/main/frames_skipped", 0)),
             "camera_mbit_s": round(link["to_local"]["throughput_mbit"], 2),
             "command_rtt_ms": {k: v for k, v in rtt.summary().items() if k != "n"},
-            "programs": {"submitted": len(ids), "executed": sum(1 for i in ids if done[i] >= 1),
-                         "executed_twice": sum(1 for i in ids if done[i] > 1)},
+            "programs": {"submitted": len(ids), "executed": sum(1 for i in ids if completions[i] >= 1),
+                         "executed_twice": sum(1 for i in ids if completions[i] > 1)},
         }
         result["safe_stop_ms"], result["reconnect_s"] = _cut_and_restore(proxy, here, there)
         result["realised"] = {d: {"delay_ms": link[d]["delay_ms"], "loss_rate": round(link[d]["loss"]["rate"], 4),
@@ -104,24 +100,18 @@ def _cut_and_restore(proxy: ImpairmentProxy, here: RobotClient, there: RobotClie
     goal = there.arm_state.position_rad + np.array([0.3, 0, 0, 0, 0])
     _pid, reply = here.run_program(np.array([3.0]), goal[None, :])
     if not reply.ok or not wait_for(lambda: there.arm_state.mode == "program", 10.0):
+        log.warning("safe-stop measurement skipped: the program did not start (%s; mode %s)", reply.reason, there.arm_state.mode)
         return float("nan"), float("nan")
     proxy.cut(blackhole=True)
     cut = time.monotonic()
     held = wait_for(lambda: there.arm_state.mode != "program", 5.0, period_s=0.002)
     safe_stop_ms = (time.monotonic() - cut) * 1000 if held else float("nan")
+    if not held:
+        log.warning("the arm did not hold within 5 s of the cut (mode %s)", there.arm_state.mode)
     proxy.restore()
     back, seen = time.monotonic(), here.arm_state_count
     flowing = wait_for(lambda: here.arm_state_count > seen + 5, 15.0)
     return round(safe_stop_ms, 1), round(time.monotonic() - back, 2) if flowing else float("nan")
-
-
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(15)
-        except subprocess.TimeoutExpired:
-            p.kill()
 
 
 def table(results: list[dict[str, Any]]) -> str:

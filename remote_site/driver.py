@@ -89,10 +89,19 @@ class Driver:
         node.serve(keys.arm_gripper, GripperCommand, self.on_gripper)
         node.serve(keys.stop, StopRequest, self.on_stop)
         self.state_out = node.publisher(keys.arm_state, priority=zenoh.Priority.DATA_HIGH)
-        self.status_out = node.publisher(keys.arm_program_status, drop=False)
+        # DROP, not BLOCK: a dead link must never stall the physics loop (it did, for the
+        # ~1 s lease, with the arm's status stuck). A lost end of program is made good by
+        # repeating the last one each second; the client treats an end as final.
+        self.status_out = node.publisher(keys.arm_program_status, priority=zenoh.Priority.DATA_HIGH)
+        self._last_end: ProgramStatus | None = None
         self.wheel_state_out = node.publisher(keys.base_wheel_state, express=True)
         self.world_out = node.publisher(keys.sim_world)
         self.truth_out = node.publisher(keys.sim_truth)
+
+    def report_status(self, status: ProgramStatus) -> None:
+        if status.state in ("done", "aborted"):
+            self._last_end = status
+        self.status_out.put(status)
 
     # --- commands (Zenoh threads) ------------------------------------------------------
 
@@ -115,7 +124,7 @@ class Driver:
             while len(self._answered) > 1000:
                 self._answered.popitem(last=False)
         if reply.ok:
-            self.status_out.put(ProgramStatus(program_id=msg.program_id, state="running", progress=0.0))
+            self.report_status(ProgramStatus(program_id=msg.program_id, state="running", progress=0.0))
         return reply
 
     def on_gripper(self, msg: GripperCommand) -> Reply:
@@ -127,7 +136,7 @@ class Driver:
         with self._lock:
             aborted = self.arm.hold(f"stop requested: {msg.reason or 'no reason given'}")
         if aborted is not None:
-            self.status_out.put(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0, reason="stopped"))
+            self.report_status(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0, reason="stopped"))
         return Reply(ok=True, reason="arm holding" + (f"; program {aborted.program_id} aborted" if aborted else ""))
 
     def on_operator(self, present: bool) -> None:
@@ -138,7 +147,7 @@ class Driver:
             changed = self.arm.resume(now) if present else self.arm.pause(now, "operator silent")
             program = self.arm.program
         if changed:
-            self.status_out.put(ProgramStatus(program_id=program.program_id, state="running" if present else "paused",
+            self.report_status(ProgramStatus(program_id=program.program_id, state="running" if present else "paused",
                                               progress=self.arm.progress(now),
                                               reason="" if present else "operator silent: holding"))
 
@@ -155,15 +164,11 @@ class Driver:
 
     def step(self, now_s: float, dt_s: float) -> None:
         operator = self.operator.update(now_s)
+        grace_ms = self.config.operator_grace_ms
         with self._lock:
             paused = self.arm.paused_at_s
-            aborted = None
-            if paused is not None and now_s - paused > self.config.operator_grace_ms / 1000.0:
-                aborted = self.arm.hold(f"operator gone for {self.config.operator_grace_ms:.0f} ms")
-        if aborted is not None:
-            self.status_out.put(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0,
-                                              reason=f"operator gone for more than {self.config.operator_grace_ms:.0f} ms"))
-        with self._lock:
+            gone_too_long = paused is not None and now_s - paused > grace_ms / 1000.0
+            aborted = self.arm.hold(f"operator gone for {grace_ms:.0f} ms") if gone_too_long else None
             reference, finished = self.arm.update(now_s, dt_s)
             wheels_fresh = now_s - self._wheel_at_s <= self.config.wheel_timeout_ms / 1000.0
             wanted = self._wheel_twist if wheels_fresh and operator is not False else np.zeros(3)
@@ -175,8 +180,11 @@ class Driver:
         self.sim.gripper_reference(gripper)
         self.sim.base_velocity(self._base_applied)
         self.sim.step()
+        if aborted is not None:
+            self.report_status(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0,
+                                              reason=f"operator gone for more than {grace_ms:.0f} ms"))
         if finished is not None:
-            self.status_out.put(ProgramStatus(program_id=finished.program_id, state="done", progress=1.0))
+            self.report_status(ProgramStatus(program_id=finished.program_id, state="done", progress=1.0))
 
     def publish_state(self, now_s: float) -> None:
         sim = self.sim
@@ -185,7 +193,7 @@ class Driver:
             program = self.arm.program
             gripper_target = self.gripper_target_m
             if program is not None and mode == PROGRAM:  # under the lock: never after its end
-                self.status_out.put(ProgramStatus(program_id=program.program_id, state="running",
+                self.report_status(ProgramStatus(program_id=program.program_id, state="running",
                                                   progress=self.arm.progress(now_s)))
         ee_pos, ee_quat = sim.ee_in_base()
         self.state_out.put(ArmState(
@@ -231,6 +239,8 @@ class Driver:
                 if steps % every["truth"] == 0:
                     self.publish_truth()
             if now_s - window[0] >= 1.0:
+                if self._last_end is not None:
+                    self.status_out.put(self._last_end)
                 rtf = (self.sim.time_s - window[1]) / (now_s - window[0])
                 total = self.sim.time_s / max(now_s - start_s, 1e-9)
                 self.node.stats.update({"realtime_factor": total, "realtime_factor_1s": rtf, "sim_time_s": self.sim.time_s})

@@ -51,9 +51,9 @@ def linked_sites():
 def test_programs_over_a_lossy_link_run_exactly_once(linked_sites):
     proxy, here, there, _remote = linked_sites
     proxy.set_profile(parse_profile("loss=10%,latency=10ms"))
-    done: Counter[str] = Counter()
+    ends: set[tuple[str, int]] = set()  # (id, stamp): the driver repeats an end with its stamp
     there.node.subscribe(there.node.keys.arm_program_status, ProgramStatus,
-                         lambda s: done.update([s.program_id]) if s.state == "done" else None)
+                         lambda s: ends.add((s.program_id, s.stamp_ns)) if s.state == "done" else None)
     start = here.arm_state.position_rad.copy()
     ids = []
     for k in range(4):
@@ -63,6 +63,7 @@ def test_programs_over_a_lossy_link_run_exactly_once(linked_sites):
         assert there.wait_program(pid, 20.0).state == "done"
         ids.append(pid)
     time.sleep(1.0)
+    done = Counter(pid for pid, _ in ends)
     assert all(done[pid] == 1 for pid in ids), done
     assert proxy.stats()["to_remote"]["loss"]["events"] > 0  # the loss really happened
 
