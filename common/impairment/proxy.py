@@ -491,8 +491,9 @@ class ImpairmentProxy:
             return len(self._connections)
 
     def wait_connections(self, count: int = 1, timeout_s: float = 5.0) -> bool:
+        """Wait until exactly ``count`` connections are open (closing ones take a moment to go)."""
         deadline = time.monotonic() + timeout_s
-        while self.active_connections < count:
+        while self.active_connections != count:
             if time.monotonic() >= deadline:
                 return False
             time.sleep(0.01)
