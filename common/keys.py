@@ -1,6 +1,7 @@
 """Every Zenoh key farside uses is built here, so the key space is one readable list.
 
     farside/<robot>/camera/<cam>/{color,depth,info}   remote → local   frames, intrinsics
+    farside/<robot>/camera/<cam>/feedback            local → remote   StreamFeedback (the camera fits the link)
     farside/<robot>/arm/state                        remote → local   ArmState
     farside/<robot>/arm/target                       local → remote   JointTarget (stream)
     farside/<robot>/arm/program                      local → remote   JointTrajectory (query)
@@ -60,6 +61,9 @@ class Keys:
 
     def camera_info(self, camera: str) -> str:
         return f"{self.root}/camera/{_checked('camera', camera)}/info"
+
+    def camera_feedback(self, camera: str) -> str:
+        return f"{self.root}/camera/{_checked('camera', camera)}/feedback"
 
     @property
     def arm_state(self) -> str:

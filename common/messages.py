@@ -402,6 +402,31 @@ class DepthFrame(Message):
     png: bytes = blob(max_len=MAX_IMAGE_BYTES)
 
 
+@dataclass(kw_only=True)
+class StreamFeedback(Message):
+    """How one camera's stream arrives at the local site, for the camera to fit the link.
+
+    ``queue_delay_ms`` is the newest frames' latency above the least latency seen lately:
+    a queue building somewhere on the path, measured without trusting the two clocks.
+    """
+
+    SCHEMA: ClassVar[str] = "farside.StreamFeedback"
+    camera: str = text(max_len=64)
+    window_s: float  # the span these figures cover
+    frames: int  # complete frames (colour and depth) received in the window
+    frames_lost: int  # frame indices in the window that never arrived
+    bytes_received: int
+    latency_p50_ms: float
+    queue_delay_ms: float
+
+    def check(self) -> None:
+        cls = type(self)
+        _require(cls, 0 < self.window_s <= 60, "window_s", "must be in (0, 60] s")
+        _require(cls, self.frames >= 0 and self.frames_lost >= 0 and self.bytes_received >= 0, "frames",
+                 "counts must be >= 0")
+        _require(cls, self.queue_delay_ms >= 0, "queue_delay_ms", "must be >= 0")
+
+
 # --- simulation (remote site internal) ------------------------------------------------
 
 

@@ -4,8 +4,9 @@ Listens:   camera/<cam>/{color,depth,info} (newest only), arm/state, base/odom,
            the liveliness tokens of both sites.
 Does:      decodes every colour and depth frame it takes, measures frame rate, frames
            lost and capture-to-decoded latency; notes services arriving and leaving.
-Publishes: its measurements in its health stats (``camera/<cam>/fps`` and so on), and a
-           status line in the log every ``report_period_s``.
+Publishes: camera/<cam>/feedback (StreamFeedback, 5 Hz): how each stream arrives, so the
+           camera fits its rate to the link; its measurements in its health stats
+           (``camera/<cam>/fps`` and so on), and a status line in the log every ``report_period_s``.
 """
 
 from __future__ import annotations
@@ -16,11 +17,12 @@ import time
 from dataclasses import dataclass
 
 from common.keys import parse_alive_key
-from common.messages import ArmState, Odometry
+from common.messages import ArmState, Odometry, StreamFeedback
 from common.node import Node
 from common.service_main import run_service, start_workers
 from common.stats import RateMeter, Window
 from local_site.rgbd_stream import RgbdStream
+from local_site.stream_feedback import FeedbackMeter
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,9 @@ class CameraStream:
     def __init__(self, node: Node, camera: str, stale_ms: float) -> None:
         self.node, self.camera, self.stale_ms = node, camera, stale_ms
         self.stream = RgbdStream(node, camera)
+        self.arrivals = FeedbackMeter(node, camera)
+        self.feedback_out = node.publisher(node.keys.camera_feedback(camera))
+        self.feedback: StreamFeedback | None = None
         self.rate = RateMeter()
         self.latency_ms = Window()
         self.last_frame_s: float | None = None
@@ -50,6 +55,10 @@ class CameraStream:
                 self.last_frame_s = time.monotonic()
             self.check_stale()
         self.stream.close()
+
+    def publish_feedback(self) -> None:
+        self.feedback = self.arrivals.feedback()
+        self.feedback_out.put(self.feedback)
 
     def age_ms(self) -> float:
         return float("nan") if self.last_frame_s is None else 1000.0 * (time.monotonic() - self.last_frame_s)
@@ -70,7 +79,15 @@ class CameraStream:
         return {f"{prefix}/frames": float(self.rate.count), f"{prefix}/fps": self.rate.rate_hz,
                 f"{prefix}/latency_p50_ms": p50, f"{prefix}/latency_p95_ms": p95, f"{prefix}/latency_p99_ms": p99,
                 f"{prefix}/frames_skipped": float(self.stream.skipped),
-                f"{prefix}/age_ms": self.age_ms(), f"{prefix}/stale": float(self.stale)}
+                f"{prefix}/age_ms": self.age_ms(), f"{prefix}/stale": float(self.stale),
+                **self._arrival_stats(prefix)}
+
+    def _arrival_stats(self, prefix: str) -> dict[str, float]:
+        fb = self.feedback
+        if fb is None:
+            return {}
+        return {f"{prefix}/arrived_fps": fb.frames / fb.window_s, f"{prefix}/queue_delay_ms": fb.queue_delay_ms,
+                f"{prefix}/mbit_s": fb.bytes_received * 8 / 1e6 / fb.window_s}
 
 
 class Monitor:
@@ -99,6 +116,7 @@ class Monitor:
         while not stop.wait(0.2):
             stats = {"arm_state_hz": self.arm_rate.rate_hz, "odom_hz": self.odom_rate.rate_hz}
             for s in self.streams:
+                s.publish_feedback()
                 stats.update(s.stats())
             self.node.stats.update(stats)
             if time.monotonic() >= next_report:

@@ -1,10 +1,12 @@
 """RGB-D camera service (one process per camera).
 
 Listens:   sim/world (SimWorld, newest only): the simulator's state, mirrored into this
-           process's own MjData, so rendering never slows the physics.
-Does:      at ``fps``, renders colour and metric depth in one pass, adds Kinect-like depth
-           noise, encodes colour as JPEG and depth as 16-bit PNG millimetres. Rendering and
-           encoding run in two threads (OpenCV releases the GIL), newest frame only.
+           process's own MjData, so rendering never slows the physics;
+           camera/<cam>/feedback (StreamFeedback): how the frames arrive at the local site.
+Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.py), renders
+           colour and metric depth in one pass, adds Kinect-like depth noise, encodes colour
+           as JPEG and depth as 16-bit PNG millimetres. Rendering and encoding run in two
+           threads (OpenCV releases the GIL), newest frame only.
 Publishes: camera/<cam>/color (ColorFrame), camera/<cam>/depth (DepthFrame), both stamped
            with the sim time of the state they show; camera/<cam>/info (CameraInfo) each second.
 """
@@ -24,12 +26,13 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common.image_codec import depth_m_to_mm, encode_color_jpeg, encode_depth_png  # noqa: E402
-from common.messages import CameraInfo, ColorFrame, DepthFrame, SimWorld  # noqa: E402
+from common.messages import CameraInfo, ColorFrame, DepthFrame, SimWorld, StreamFeedback  # noqa: E402
 from common.node import Node  # noqa: E402
 from common.service_main import run_service, start_workers  # noqa: E402
 from common.stats import RateMeter, Window  # noqa: E402
 from remote_site.depth_noise import DepthNoise, DepthNoiseConfig  # noqa: E402
 from remote_site.rendering import RgbdRenderer  # noqa: E402
+from remote_site.stream_rate import StreamRate, StreamRateConfig  # noqa: E402
 from remote_site.world import load_scene  # noqa: E402
 
 DEPTH_SCALE_M = 0.001
@@ -43,11 +46,14 @@ class CameraConfig:
     fps: float = 30.0
     jpeg_quality: int = 85
     depth_noise: bool = True
+    adaptive: bool = True  # fit the frame rate to the link from the local site's feedback
+    min_fps: float = 1.0
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100:
             raise ValueError("fps must be positive and jpeg_quality in 1..100")
+        StreamRateConfig(max_fps=self.fps, min_fps=self.min_fps)  # validates the pair
 
 
 @dataclass
@@ -75,6 +81,23 @@ class CameraService:
         self._pending: RawFrame | None = None
         self.render_ms, self.encode_ms, self.rate = Window(), Window(), RateMeter()
         self.dropped = 0  # rendered frames replaced before the encoder took them
+        self.stream_rate = StreamRate(StreamRateConfig(max_fps=config.fps, min_fps=config.min_fps))
+        self._last_sent_s = -float("inf")
+        if config.adaptive:
+            node.subscribe(keys.camera_feedback(cam), StreamFeedback, self.on_feedback)
+
+    def on_feedback(self, fb: StreamFeedback) -> None:
+        if fb.camera != self.config.camera:
+            self.node.rejections.add(self.node.keys.camera_feedback(self.config.camera),
+                                     f"feedback for camera {fb.camera!r}", "camera")
+            return
+        now_s = time.monotonic()
+        before, was_congested = self.stream_rate.fps, self.stream_rate.congested
+        self.stream_rate.on_feedback(fb, now_s, sending=now_s - self._last_sent_s < fb.window_s)
+        if self.stream_rate.congested and not was_congested:
+            log = self.node.log.debug if self.stream_rate.decreases > 1 else self.node.log.warning  # once; then health
+            log("link congested at %.1f fps (queueing %.0f ms, %d of %d frames lost, %d arrived): frame rate now %.1f",
+                before, fb.queue_delay_ms, fb.frames_lost, fb.frames + fb.frames_lost, fb.frames, self.stream_rate.fps)
 
     # --- render thread ---------------------------------------------------------------
 
@@ -84,9 +107,10 @@ class CameraService:
             k = renderer.intrinsics
             self.info = CameraInfo(camera=cfg.camera, width=k.width, height=k.height, fx=k.fx, fy=k.fy,
                                    cx=k.cx, cy=k.cy, depth_scale_m=DEPTH_SCALE_M)
-            period_s, index, sim_time_s = 1.0 / cfg.fps, 0, None
+            index, sim_time_s = 0, None
             next_s = time.monotonic()
             while not stop.is_set():
+                period_s = 1.0 / self.stream_rate.fps
                 world = self.world.take(timeout_s=0.0 if sim_time_s is not None else 0.5)
                 if world is not None and world.qpos.shape == (self.model.nq,):
                     self.data.qpos[:] = world.qpos
@@ -136,6 +160,7 @@ class CameraService:
                 self.depth_out.put(DepthFrame(png=png, **header))
                 self.encode_ms.add((time.perf_counter() - t0) * 1000)
                 self.rate.tick()
+                self._last_sent_s = time.monotonic()
 
     # --- the service -----------------------------------------------------------------
 
@@ -147,6 +172,7 @@ class CameraService:
             self.node.stats.update({
                 "fps": self.rate.rate_hz, "frames": float(self.rate.count), "dropped_before_encode": float(self.dropped),
                 "render_p50_ms": self.render_ms.percentiles(50)[0], "encode_p50_ms": self.encode_ms.percentiles(50)[0],
+                "fps_target": self.stream_rate.fps, "rate_decreases": float(self.stream_rate.decreases),
             })  # fmt: skip
         join()
 

@@ -9,7 +9,7 @@ import pytest
 from common.keys import SITES, Keys, parse_alive_key
 
 K = Keys()
-CAMERA_BUILDERS = ("camera_color", "camera_depth", "camera_info", "registration", "teach_preview")
+CAMERA_BUILDERS = ("camera_color", "camera_depth", "camera_info", "camera_feedback", "registration", "teach_preview")
 
 BAD_NAMES = ["", "a/b", "/", "cam/", "*", "**", "cam*", "a b", " ", "cam ", "$*", "a?b", "a#b", "ü", "a.b", "a\tb"]
 
@@ -62,6 +62,7 @@ def test_default_robot_and_root() -> None:
         (K.camera_color("main"), "farside/youbot/camera/main/color"),
         (K.camera_depth("main"), "farside/youbot/camera/main/depth"),
         (K.camera_info("wrist"), "farside/youbot/camera/wrist/info"),
+        (K.camera_feedback("main"), "farside/youbot/camera/main/feedback"),
         (K.arm_state, "farside/youbot/arm/state"),
         (K.arm_target, "farside/youbot/arm/target"),
         (K.arm_program, "farside/youbot/arm/program"),

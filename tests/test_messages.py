@@ -91,6 +91,11 @@ def _wheel_state() -> m.WheelState:
     return m.WheelState(sim_time_s=0.75, wheel_rad_s=np.array([0.5, 0.5, 0.5, 0.5]))
 
 
+def _stream_feedback() -> m.StreamFeedback:
+    return m.StreamFeedback(camera="main", window_s=1.0, frames=28, frames_lost=2, bytes_received=6_500_000,
+                            latency_p50_ms=31.5, queue_delay_ms=3.0)
+
+
 def _camera_info() -> m.CameraInfo:
     return m.CameraInfo(camera="main", width=640, height=480, fx=525.0, fy=524.5, cx=319.5, cy=239.5, depth_scale_m=0.001)
 
@@ -195,6 +200,7 @@ FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.WheelCommand: _wheel_command,
     m.WheelState: _wheel_state,
     m.CameraInfo: _camera_info,
+    m.StreamFeedback: _stream_feedback,
     m.ColorFrame: _color_frame,
     m.DepthFrame: _depth_frame,
     m.SimWorld: _sim_world,
@@ -660,6 +666,12 @@ def test_gripper_commands_that_are_valid(command: str) -> None:
 )
 def test_camera_info_ranges(changes: dict[str, Any]) -> None:
     assert _body_cause(m.CameraInfo, **changes) == "range"
+
+
+@pytest.mark.parametrize("changes", [{"window_s": 0.0}, {"window_s": 61.0}, {"frames": -1}, {"frames_lost": -3},
+                                     {"bytes_received": -1}, {"queue_delay_ms": -0.5}], ids=repr)
+def test_stream_feedback_ranges(changes: dict[str, Any]) -> None:
+    assert _body_cause(m.StreamFeedback, **changes) == "range"
 
 
 @pytest.mark.parametrize(

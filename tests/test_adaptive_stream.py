@@ -1,0 +1,74 @@
+"""Video over a link that cannot carry it: the camera fits its rate, latency stays bounded.
+
+The RGB-D stream is ~55 Mbit/s at 30 fps (the noisy depth PNG is most of it). Through a
+10 Mbit/s cap most frames used to be torn by congestion drops, with the latency of a full
+queue. With the local site's feedback the camera sends what fits.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from common.impairment.profile import parse_profile
+from common.impairment.proxy import ImpairmentProxy
+from common.keys import Keys
+from common.messages import ServiceHealth
+from common.node import Node, wait_for
+from common.zenoh_session import ZenohConfig, open_session
+from local_site.robot_client import RobotClient
+from local_site.stream_feedback import FeedbackMeter
+from tests.sites import farside, free_port, stop_process
+
+pytestmark = pytest.mark.integration
+
+CAP = "to_local:rate=10mbit,latency=20ms;to_remote:latency=20ms"
+
+
+def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_up():
+    remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    remote = subprocess.Popen(farside("remote", "--listen", remote_ep), env=env)
+    proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
+                            profile=parse_profile(CAP)).start()
+    local = subprocess.Popen(farside("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env)
+    try:
+        with open_session(ZenohConfig(mode="client", connect=(local_ep,))) as session, \
+                Node(session, keys=Keys(), site="local", name="test_viewer") as node:
+            arrivals = FeedbackMeter(node, "main")
+            camera: dict[str, float] = {}
+            node.subscribe(node.keys.health("remote", "camera_main"), ServiceHealth,
+                           lambda h: camera.update(h.stats))
+            client = RobotClient(node)
+            assert wait_for(lambda: arrivals.feedback().frames > 0 and client.arm_state is not None, 90.0)
+            time.sleep(8.0)  # the camera finds the link's rate
+            samples = []
+            for _ in range(12):
+                time.sleep(1.0)
+                samples.append(arrivals.feedback())
+            rtt_ms = []
+            for _ in range(5):  # small replies ride the same congested direction as the frames
+                hold = client.arm_state.position_rad
+                t0 = time.monotonic()
+                _pid, reply = client.run_program(np.array([0.2]), hold[None, :], timeout_s=3.0)
+                rtt_ms.append((time.monotonic() - t0) * 1000)
+                assert reply.ok, reply.reason
+    finally:
+        for p in (local, remote):
+            stop_process(p)
+        proxy.stop()
+    arrived_fps = [fb.frames / fb.window_s for fb in samples]
+    latency_ms = np.array([fb.latency_p50_ms for fb in samples])
+    lost = sum(fb.frames_lost for fb in samples) / max(1, sum(fb.frames + fb.frames_lost for fb in samples))
+    # Without the feedback (measured here): ~3.7 fps arrive, 70 % of frames lost to drops, latency ~800 ms
+    # and command replies ~600 ms behind the queue. With it: ~4.5 fps, none lost, ~350 ms, ~100 ms.
+    assert np.mean(arrived_fps) >= 2.0, arrived_fps  # whole frames keep coming
+    assert lost < 0.1, [fb.frames_lost for fb in samples]  # sent only what fits: nothing torn by drops
+    # Bounded: no queue grows. 10 Mbit/s needs ~0.2 s for one frame; a full queue is ~0.8 s here.
+    assert np.median(latency_ms) < 600 and latency_ms[-4:].mean() < latency_ms[:4].mean() + 300, latency_ms
+    assert np.median(rtt_ms) < 400, rtt_ms  # commands' replies are not stuck behind a video backlog
+    assert camera.get("rate_decreases", 0) >= 1 and camera["fps_target"] < 20, camera

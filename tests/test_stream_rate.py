@@ -1,0 +1,82 @@
+"""The camera's frame rate follows the link: down on congestion, back up while it keeps up."""
+
+from __future__ import annotations
+
+import pytest
+
+from common.messages import StreamFeedback
+from remote_site.stream_rate import StreamRate, StreamRateConfig
+
+
+def feedback(*, frames: int, lost: int = 0, queue_ms: float = 0.0, window_s: float = 1.0) -> StreamFeedback:
+    return StreamFeedback(camera="main", window_s=window_s, frames=frames, frames_lost=lost,
+                          bytes_received=frames * 200_000, latency_p50_ms=30.0 + queue_ms, queue_delay_ms=queue_ms)
+
+
+def test_starts_at_the_configured_rate_and_stays_there_while_the_link_keeps_up():
+    rate = StreamRate(StreamRateConfig(max_fps=30))
+    for k in range(20):
+        rate.on_feedback(feedback(frames=30, queue_ms=5), now_s=0.2 * k)
+    assert rate.fps == 30 and rate.decreases == 0 and not rate.congested
+
+
+def test_queueing_cuts_the_rate_below_what_arrived():
+    rate = StreamRate(StreamRateConfig(max_fps=30, decrease=0.8))
+    rate.on_feedback(feedback(frames=5, queue_ms=400), now_s=0.0)
+    assert rate.congested and rate.fps == pytest.approx(0.8 * 5)
+
+
+def test_one_decrease_per_hold_time_so_the_feedback_can_catch_up():
+    rate = StreamRate(StreamRateConfig(max_fps=30, hold_s=1.0))
+    rate.on_feedback(feedback(frames=10, queue_ms=400), now_s=0.0)
+    after_first = rate.fps
+    rate.on_feedback(feedback(frames=10, queue_ms=400), now_s=0.5)
+    assert rate.fps == after_first and rate.decreases == 1
+    rate.on_feedback(feedback(frames=10, queue_ms=400), now_s=1.0)
+    assert rate.fps < after_first and rate.decreases == 2
+
+
+def test_lost_frames_are_congestion_too():
+    rate = StreamRate(StreamRateConfig(max_fps=30, max_loss=0.2))
+    rate.on_feedback(feedback(frames=20, lost=2), now_s=0.0)
+    assert rate.fps == 30  # 9 % lost: within what the link may lose without being full
+    rate.on_feedback(feedback(frames=20, lost=10), now_s=0.2)
+    assert rate.congested and rate.fps < 30
+
+
+def test_nothing_arriving_while_sending_drops_to_the_floor_but_not_while_idle():
+    idle = StreamRate(StreamRateConfig(max_fps=30, min_fps=2))
+    idle.on_feedback(feedback(frames=0), now_s=0.0, sending=False)
+    assert idle.fps == 30  # the camera has nothing to show yet: no verdict on the link
+    starved = StreamRate(StreamRateConfig(max_fps=30, min_fps=2))
+    starved.on_feedback(feedback(frames=0), now_s=0.0, sending=True)
+    assert starved.fps == 2
+
+
+def test_the_rate_creeps_back_up_after_the_hold_and_never_above_the_configured_one():
+    rate = StreamRate(StreamRateConfig(max_fps=30, increase_fps_per_s=2.0, hold_s=1.0))
+    rate.on_feedback(feedback(frames=10, queue_ms=400), now_s=0.0)
+    low = rate.fps
+    rate.on_feedback(feedback(frames=7, queue_ms=0), now_s=0.5)
+    assert rate.fps == low  # still within the hold: the queue may not have drained yet
+    t = 0.5
+    while t < 30:
+        t += 0.2
+        rate.on_feedback(feedback(frames=30, queue_ms=0), now_s=t)
+    assert rate.fps == 30
+    assert not rate.congested
+
+
+def test_the_probe_stays_near_what_arrives():
+    rate = StreamRate(StreamRateConfig(max_fps=30, probe_above_arrived=1.25, hold_s=0.0))
+    rate.on_feedback(feedback(frames=4, queue_ms=400), now_s=0.0)
+    for k in range(1, 100):  # feedback that lags: the queue does not show yet, few frames arrive
+        rate.on_feedback(feedback(frames=4, queue_ms=0), now_s=0.2 * k)
+    assert rate.fps <= 1.25 * 4 + 1.0
+
+
+@pytest.mark.parametrize("kwargs", [dict(min_fps=0), dict(min_fps=40, max_fps=30), dict(decrease=1.0),
+                                    dict(max_loss=1.0), dict(target_queue_ms=float("nan"))])
+def test_bad_settings_are_refused(kwargs):
+    with pytest.raises(ValueError):
+        StreamRateConfig(**kwargs)
