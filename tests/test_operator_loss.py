@@ -48,7 +48,7 @@ def test_killing_the_local_site_makes_the_arm_hold_and_the_base_stop():
                 time.sleep(0.03)
             assert abs(robot.odom.vx_m_s) < 0.01
             assert wait_for(lambda: robot.arm_state.mode == "hold", 0.5)
-            assert held_after_s < 1.0
+            assert held_after_s < 0.25 + 0.2, f"held {held_after_s * 1000:.0f} ms after"  # 250 ms + CI slack
     finally:
         for p in procs.values():
             if p.poll() is None:
