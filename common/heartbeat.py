@@ -5,7 +5,10 @@ Zenoh liveliness sees a killed process at once but a cut link only after the lea
 local site's supervisor publishes one every ``period_ms``; when no *fresh* one (sent less
 than ``timeout_ms`` ago, by the sender's clock) has arrived for ``timeout_ms``, the
 operator is gone and the robot holds. Before the first heartbeat the
-robot obeys whoever commands it (tests, scripts on the robot's host).
+robot obeys whoever commands it (tests, scripts on the robot's host). With ``watch_site``
+the watch also follows the local site's liveliness tokens, to say by name which of the
+operator's services left or came back (a killed site is seen at once, a cut link after
+the lease).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from common.keys import Keys
+from common.keys import Keys, parse_alive_key
 from common.messages import OperatorHeartbeat, encode
 from common.node import Node
 
@@ -42,13 +45,27 @@ class OperatorWatch:
     """Tells a robot-side service whether its operator is present; logs each change once."""
 
     def __init__(self, node: Node, *, timeout_ms: float = HEARTBEAT_TIMEOUT_MS,
-                 on_change: Callable[[bool], None] | None = None) -> None:
+                 on_change: Callable[[bool], None] | None = None, watch_site: bool = False) -> None:
         self.node, self.timeout_s, self.on_change = node, timeout_ms / 1000.0, on_change
         self._last_s: float | None = None
         self._present = False
         self.late = 0  # heartbeats that arrived too old to count
+        self.site_services: set[str] = set()  # the operator's services alive now (with watch_site)
         self._lock = threading.Lock()
         node.subscribe(node.keys.operator_heartbeat, OperatorHeartbeat, self._on_heartbeat)
+        if watch_site:
+            node.watch_liveliness(node.keys.alive_pattern("local"), self._on_site_service)
+
+    def _on_site_service(self, key: str, alive: bool) -> None:
+        _site, service = parse_alive_key(key)
+        with self._lock:
+            known = service in self.site_services
+            (self.site_services.add if alive else self.site_services.discard)(service)
+            left = not self.site_services
+        if alive and not known:
+            self.node.log.info("operator site: %s is up", service)
+        elif not alive and known:
+            self.node.log.warning("operator site: %s left%s", service, " (no operator service is left)" if left else "")
 
     def _on_heartbeat(self, msg: OperatorHeartbeat) -> None:
         # A heartbeat that spent longer than the timeout in queues (a backlog draining after

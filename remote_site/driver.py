@@ -82,7 +82,8 @@ class Driver:
         self._lock = threading.Lock()
         self._answered: collections.OrderedDict[str, Reply] = collections.OrderedDict()  # program id -> reply
         keys = node.keys
-        self.operator = OperatorWatch(node, timeout_ms=config.operator_timeout_ms, on_change=self.on_operator)
+        self.operator = OperatorWatch(node, timeout_ms=config.operator_timeout_ms, on_change=self.on_operator,
+                                      watch_site=True)
         node.subscribe(keys.arm_target, JointTarget, self.on_target)
         node.subscribe(keys.base_wheel_cmd, WheelCommand, self.on_wheels)
         node.serve(keys.arm_program, JointTrajectory, self.on_program)
@@ -243,7 +244,8 @@ class Driver:
                     self.status_out.put(self._last_end)
                 rtf = (self.sim.time_s - window[1]) / (now_s - window[0])
                 total = self.sim.time_s / max(now_s - start_s, 1e-9)
-                self.node.stats.update({"realtime_factor": total, "realtime_factor_1s": rtf, "sim_time_s": self.sim.time_s})
+                self.node.stats.update({"realtime_factor": total, "realtime_factor_1s": rtf, "sim_time_s": self.sim.time_s,
+                                        "operator_services": float(len(self.operator.site_services))})
                 window = (now_s, self.sim.time_s)
             stop.wait(max(0.0, start_s + (steps + dropped + 1) * dt_s - time.monotonic()))
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from common.keys import Keys
+from common.messages import ServiceHealth
 from common.node import Node, wait_for
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
@@ -26,7 +27,10 @@ def test_killing_the_local_site_makes_the_arm_hold_and_the_base_stop():
             robot = RobotClient(node)
             alive: set[str] = set()
             node.watch_liveliness(node.keys.alive_pattern("local"), lambda k, up: (alive.add if up else alive.discard)(k))
+            driver: dict[str, float] = {}
+            node.subscribe(node.keys.health("remote", "driver"), ServiceHealth, lambda h: driver.update(h.stats))
             assert wait_for(lambda: robot.arm_state is not None and robot.odom is not None and alive, 60.0)
+            assert wait_for(lambda: driver.get("operator_services", 0) >= 1, 10.0), driver
             time.sleep(1.0)  # heartbeats flowing
             goal = robot.arm_state.position_rad + np.array([0.8, 0, 0, 0, 0])
             pid, reply = robot.run_program(np.array([4.0]), goal[None, :])
@@ -49,6 +53,8 @@ def test_killing_the_local_site_makes_the_arm_hold_and_the_base_stop():
             assert abs(robot.odom.vx_m_s) < 0.01
             assert wait_for(lambda: robot.arm_state.mode == "hold", 0.5)
             assert held_after_s < 0.25 + 0.2, f"held {held_after_s * 1000:.0f} ms after"  # 250 ms + CI slack
+            # The robot's side also saw the operator's services leave (liveliness), and says so.
+            assert wait_for(lambda: driver.get("operator_services") == 0, 5.0), driver
     finally:
         for p in procs.values():
             if p.poll() is None:
