@@ -6,10 +6,12 @@ addresses the script makes are touched; ``down`` runs first to clear leftovers.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -131,3 +133,112 @@ def test_bad_usage_says_why(lab):
     assert "unknown command" in run("frobnicate", check=False).stderr
     assert "expected 'remote' or 'local'" in run("kill-router", "moon", check=False).stderr
     assert "run 'deploy/lab/two_hosts.sh up' first" in run("run-remote", check=False).stderr.replace(str(SCRIPT), "deploy/lab/two_hosts.sh")
+
+
+PROBE = r'''
+import json, sys, threading, time
+import numpy as np
+from common.keys import Keys
+from common.messages import ProgramStatus
+from common.node import Node, wait_for
+from common.zenoh_session import ZenohConfig, open_session
+from local_site.robot_client import RobotClient
+
+endpoint, site, action = sys.argv[1:4]
+with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as session, \
+        Node(session, keys=Keys(), site=site, name=f"lab_probe_{site}") as node:
+    robot = RobotClient(node)
+    ends = set()
+    node.subscribe(node.keys.arm_program_status, ProgramStatus,
+                   lambda s: ends.add((s.program_id, s.stamp_ns, s.state)) if s.state in ("done", "aborted") else None)
+    wait_for(lambda: robot.arm_state is not None, 120.0)
+    if action == "program":
+        time.sleep(1.5)  # the operator's heartbeats reach the robot first
+        goal = robot.arm_state.position_rad + np.array([0.6, 0, 0, 0, 0])
+        pid, reply = robot.run_program(np.array([5.0]), goal[None, :])
+        print(json.dumps({"program": pid, "ok": reply.ok, "reason": reply.reason}), flush=True)
+    while True:
+        print(json.dumps({"t": time.time(), "count": robot.arm_state_count, "mode": robot.arm_state.mode,
+                          "ends": sorted(ends)}), flush=True)
+        time.sleep(0.02)
+'''
+
+
+class Probe:
+    """A farside client inside one of the lab's namespaces, reporting what it sees as JSON lines."""
+
+    def __init__(self, run_env: dict, tmp_path: Path, site: str, endpoint: str, action: str) -> None:
+        script = tmp_path / "probe.py"
+        script.write_text(PROBE)
+        self.proc = subprocess.Popen([str(SCRIPT), "exec", site, sys.executable, str(script), endpoint, site, action],
+                                     env=run_env, stdout=subprocess.PIPE, text=True)
+        self.lines: list[dict] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                self.lines.append(json.loads(line))
+            except ValueError:
+                pass
+
+    def first(self, predicate, timeout_s: float) -> dict | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                if predicate(line):
+                    return line
+            time.sleep(0.02)
+        return None
+
+    def stop(self) -> None:
+        self.proc.kill()
+        self.proc.wait(10)
+
+
+def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_path):
+    env = {**os.environ, "STATE_DIR": str(tmp_path / "state"), "PYTHON": sys.executable,
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    env.pop("FARSIDE", None)  # the real `python -m common.cli`
+
+    def run(*args: str) -> None:
+        done = subprocess.run([str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=30)
+        assert done.returncode == 0, f"{args}: {done.stdout}{done.stderr}"
+
+    run("down")
+    probes: list[Probe] = []
+    try:
+        run("up")
+        run("run-remote", "-d", "--set", "camera_main.fps=5")
+        run("run-local", "-d")
+        robot = Probe(env, tmp_path, "remote", "tcp/10.77.0.1:7447", "watch")
+        operator = Probe(env, tmp_path, "local", "tcp/127.0.0.1:7448", "program")
+        probes += [robot, operator]
+        submitted = operator.first(lambda line: "program" in line, 150.0)
+        assert submitted and submitted["ok"], submitted
+        pid = submitted["program"]
+        assert robot.first(lambda line: line.get("mode") == "program", 10.0), "the program never started"
+        run("cut")
+        cut_at = time.time()
+        held = robot.first(lambda line: line.get("t", 0) > cut_at and line["mode"] == "paused", 5.0)
+        assert held, "the arm did not hold after the cut"
+        time.sleep(1.0)  # shorter than the driver's 3 s grace: the program may resume
+        run("restore")
+        restored_at = time.time()
+        before = max(line["count"] for line in operator.lines if "count" in line and line["t"] < restored_at)
+        back = operator.first(lambda line: line.get("t", 0) > restored_at and line["count"] > before + 5, 10.0)
+        assert back, "arm state did not flow across the veth again"
+        reconnect_s = back["t"] - restored_at
+        done = robot.first(lambda line: any(e[0] == pid for e in line.get("ends", [])), 15.0)
+        assert done, "the program never ended"
+        time.sleep(1.5)  # an end is repeated each second: a second run would show here
+        ends = {tuple(e) for e in robot.lines[-1]["ends"] if e[0] == pid}
+    finally:
+        for p in probes:
+            p.stop()
+        run("down")
+    # 250 ms plus the link's latency (none on the veth), with slack for a loaded CI machine.
+    assert held["t"] - cut_at < 0.25 + 0.2, f"held {1000 * (held['t'] - cut_at):.0f} ms after the cut"
+    assert reconnect_s < 3.0, f"reconnected {reconnect_s:.2f} s after the restore"
+    assert len(ends) == 1 and next(iter(ends))[2] == "done", ends  # resumed within the grace, ran once
