@@ -7,22 +7,19 @@ queue. With the local site's feedback the camera sends what fits.
 
 from __future__ import annotations
 
-import os
-import subprocess
 import time
 
 import numpy as np
 import pytest
 
 from common.impairment.profile import parse_profile
-from common.impairment.proxy import ImpairmentProxy
 from common.keys import Keys
+from common.linked_sites import linked_sites
 from common.messages import ServiceHealth
 from common.node import Node, wait_for
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
 from local_site.stream_feedback import FeedbackMeter
-from tests.sites import farside, free_port, stop_process
 
 pytestmark = pytest.mark.integration
 
@@ -30,14 +27,8 @@ CAP = "to_local:rate=10mbit,latency=20ms;to_remote:latency=20ms"
 
 
 def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_up():
-    remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    remote = subprocess.Popen(farside("remote", "--listen", remote_ep), env=env)
-    proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
-                            profile=parse_profile(CAP)).start()
-    local = subprocess.Popen(farside("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env)
-    try:
-        with open_session(ZenohConfig(mode="client", connect=(local_ep,))) as session, \
+    with linked_sites(impairment=parse_profile(CAP)) as sites:
+        with open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session, \
                 Node(session, keys=Keys(), site="local", name="test_viewer") as node:
             arrivals = FeedbackMeter(node, "main")
             camera: dict[str, float] = {}
@@ -57,10 +48,6 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
                 _pid, reply = client.run_program(np.array([0.2]), hold[None, :], timeout_s=3.0)
                 rtt_ms.append((time.monotonic() - t0) * 1000)
                 assert reply.ok, reply.reason
-    finally:
-        for p in (local, remote):
-            stop_process(p)
-        proxy.stop()
     arrived_fps = [fb.frames / fb.window_s for fb in samples]
     latency_ms = np.array([fb.latency_p50_ms for fb in samples])
     lost = sum(fb.frames_lost for fb in samples) / max(1, sum(fb.frames + fb.frames_lost for fb in samples))

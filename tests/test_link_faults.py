@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import time
 from collections import Counter
 
@@ -12,13 +11,13 @@ import numpy as np
 import pytest
 
 from common.impairment.profile import parse_profile
-from common.impairment.proxy import ImpairmentProxy
 from common.keys import Keys
+from common.linked_sites import linked_sites as sites_linked
 from common.messages import ProgramStatus, ServiceHealth
 from common.node import Node, wait_for
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
-from tests.sites import children_of, farside, free_port, stop_process
+from tests.sites import children_of
 
 pytestmark = pytest.mark.integration
 
@@ -26,26 +25,17 @@ pytestmark = pytest.mark.integration
 @pytest.fixture
 def linked_sites():
     """remote site ← proxy ← local site, and a client on each side of the link."""
-    remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     # A slow camera: these tests are about the control path, not video over a bad link.
-    remote = subprocess.Popen(farside("remote", "--listen", remote_ep, "--set", "camera_main.fps=5"), env=env)
-    proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
-                            profile=parse_profile("none")).start()
-    local = subprocess.Popen(farside("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env)
-    try:
-        with open_session(ZenohConfig(mode="client", connect=(local_ep,))) as ls, \
-                open_session(ZenohConfig(mode="client", connect=(remote_ep,))) as rs, \
+    with sites_linked(impairment=parse_profile("none"), remote_args=("--set", "camera_main.fps=5")) as sites:
+        with open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as ls, \
+                open_session(ZenohConfig(mode="client", connect=(sites.remote_endpoint,))) as rs, \
                 Node(ls, keys=Keys(), site="local", name="test_operator") as operator, \
                 Node(rs, keys=Keys(), site="remote", name="test_observer") as observer:
             here, there = RobotClient(operator), RobotClient(observer)
             assert wait_for(lambda: here.arm_state is not None and there.arm_state is not None, 60.0)
             time.sleep(1.0)  # the operator's heartbeats reach the robot
-            yield proxy, here, there, remote
-    finally:
-        for p in (local, remote):
-            stop_process(p)
-        proxy.stop()
+            yield sites.proxy, here, there, sites.remote
+    assert sites.stopped_cleanly
 
 
 def test_programs_over_a_lossy_link_run_exactly_once(linked_sites):
