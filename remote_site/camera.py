@@ -53,7 +53,11 @@ class CameraConfig:
     def __post_init__(self) -> None:
         if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100:
             raise ValueError("fps must be positive and jpeg_quality in 1..100")
-        StreamRateConfig(max_fps=self.fps, min_fps=self.min_fps)  # validates the pair
+        self.stream_rate_config()  # validates the pair
+
+    def stream_rate_config(self) -> StreamRateConfig:
+        # A camera set slower than the floor (an overhead map camera at 0.2 fps) is its own floor.
+        return StreamRateConfig(max_fps=self.fps, min_fps=min(self.min_fps, self.fps))
 
 
 @dataclass
@@ -81,7 +85,7 @@ class CameraService:
         self._pending: RawFrame | None = None
         self.render_ms, self.encode_ms, self.rate = Window(), Window(), RateMeter()
         self.dropped = 0  # rendered frames replaced before the encoder took them
-        self.stream_rate = StreamRate(StreamRateConfig(max_fps=config.fps, min_fps=config.min_fps))
+        self.stream_rate = StreamRate(config.stream_rate_config())
         self._last_sent_s = -float("inf")
         if config.adaptive:
             node.subscribe(keys.camera_feedback(cam), StreamFeedback, self.on_feedback)

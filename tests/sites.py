@@ -45,12 +45,12 @@ class Sites:
         return dict(h.rejected) if h else {}
 
 
-def start_sites(*, local: bool = True) -> tuple[str, str, dict[str, subprocess.Popen]]:
+def start_sites(*, local: bool = True, local_args: tuple[str, ...] = ()) -> tuple[str, str, dict[str, subprocess.Popen]]:
     remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     procs = {"remote": subprocess.Popen(farside("remote", "--listen", remote_ep), env=env)}
     if local:
-        procs["local"] = subprocess.Popen(farside("local", "--connect", remote_ep, "--listen", local_ep), env=env)
+        procs["local"] = subprocess.Popen(farside("local", "--connect", remote_ep, "--listen", local_ep, *local_args), env=env)
     return remote_ep, local_ep, procs
 
 
@@ -62,8 +62,10 @@ def stop_process(p: subprocess.Popen, timeout_s: float = 15.0) -> int:
 
 
 @contextmanager
-def running_sites(*, local: bool = True, test_name: str = "test_client") -> Iterator[Sites]:
-    remote_ep, local_ep, procs = start_sites(local=local)
+def running_sites(*, local: bool = True, test_name: str = "test_client",
+                  local_args: tuple[str, ...] = ()) -> Iterator[Sites]:
+    """Both sites (or only the remote one) and a client; ``local_args`` go to ``farside local``."""
+    remote_ep, local_ep, procs = start_sites(local=local, local_args=local_args)
     connect = local_ep if local else remote_ep
     try:
         with open_session(ZenohConfig(mode="client", connect=(connect,))) as session, \

@@ -203,6 +203,8 @@ def test_malformed_bytes_on_every_command_key_leave_services_alive_and_the_arm_s
     # ...and the robot still obeys a good command afterwards.
     pid, reply = robot.run_program(np.array([0.5]), before[None, :] + 0.05)
     assert reply.ok, reply.reason
+    status = robot.wait_program(pid, 10.0)  # done before the next test looks at a still arm
+    assert status is not None and status.state == "done", status
 
 
 def test_no_service_subscribes_to_ground_truth(sites):
@@ -227,6 +229,7 @@ def test_odometry_and_state_carry_sim_time(robot):
 
 
 def test_commands_older_than_their_ttl_are_discarded_and_requests_told_why(sites, robot):
+    assert wait_for(lambda: np.max(np.abs(robot.arm_state.velocity_rad_s)) < 1e-3, 5.0)  # still, to begin with
     before = robot.arm_state.position_rad.copy()
     late = JointTarget(position_rad=before + 0.2, ttl_ms=200.0)
     late.stamp_ns = time.time_ns() - 1_000_000_000  # sent a second ago: queued behind a dead link

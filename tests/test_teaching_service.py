@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -60,8 +61,13 @@ class Teacher:
 
 
 @pytest.fixture(scope="module")
-def teacher():
-    with running_sites() as sites:
+def files_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("teaching_files")
+
+
+@pytest.fixture(scope="module")
+def teacher(files_dir):
+    with running_sites(local_args=("--set", f"teaching.files_dir={files_dir}")) as sites:
         yield Teacher(sites)
 
 
@@ -132,20 +138,24 @@ def test_simulate_then_execute_runs_the_program(teacher):
     assert not wait_for(lambda: np.max(np.abs(teacher.robot.arm_state.position_rad - held)) > 0.01, 1.5)
 
 
-def test_save_load_and_bad_files(teacher, tmp_path):
+def test_save_load_and_bad_files(teacher, files_dir):
     if len(teacher.path.positions_m) == 0:
         pytest.skip("needs taught points")
     saved = teacher.path.positions_m.copy()
-    file = tmp_path / "path.json"
-    assert teacher.command("save", str(file)).ok
-    assert json.loads(file.read_text())
-    bad = tmp_path / "bad.json"
-    bad.write_text('{"points": [[NaN, 0, 0]]}')
-    _unchanged_after(teacher, teacher.command("load", str(bad)), "")
-    xml = tmp_path / "path.xml"
-    assert teacher.command("export_xml", str(xml)).ok
-    assert teacher.command("import_xml", str(xml)).ok
+    assert teacher.command("save", "path.json").ok
+    assert json.loads((files_dir / "path.json").read_text())
+    (files_dir / "bad.json").write_text('{"points": [[NaN, 0, 0]]}')
+    _unchanged_after(teacher, teacher.command("load", "bad.json"), "")
+    assert teacher.command("export_xml", str(files_dir / "path.xml")).ok  # absolute, but inside: fine
+    assert teacher.command("import_xml", "path.xml").ok
     assert wait_for(lambda: np.allclose(teacher.path.positions_m, saved, atol=1e-6), 3.0)
+
+
+@pytest.mark.parametrize("path", ["../escaped.json", "/tmp/farside_escaped.json", "sub/../../escaped.json"])
+def test_files_outside_the_teaching_directory_are_refused(teacher, files_dir, path):
+    reply = teacher.command("save", path)
+    assert not reply.ok and "outside the teaching files directory" in reply.reason, reply.reason
+    assert not (files_dir.parent / "escaped.json").exists() and not Path("/tmp/farside_escaped.json").exists()
 
 
 def test_the_teach_cli_shows_the_path_and_reports_refusals(teacher):
@@ -161,8 +171,8 @@ def test_the_teach_cli_shows_the_path_and_reports_refusals(teacher):
     assert refused.returncode == 1 and "refused" in refused.stdout
 
 
-def test_a_program_through_the_table_is_refused_and_nothing_moves(teacher, tmp_path):
-    file = tmp_path / "through_table.json"
+def test_a_program_through_the_table_is_refused_and_nothing_moves(teacher, files_dir):
+    file = files_dir / "through_table.json"
     file.write_text(json.dumps({
         "schema": "farside.taught_path", "version": 1, "speed_scale": 1.0, "metadata": {},
         "points": [{"position_m": [0.45, -0.05, 0.05], "quat_wxyz": [0.0, 0.70710678, 0.70710678, 0.0]},

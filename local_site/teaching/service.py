@@ -259,9 +259,14 @@ class TeachingService:
         return self._replace_path(program_io.import_xml(self._file(msg)), self._file(msg))
 
     def _file(self, msg: TeachCommand) -> Path:
+        """``msg.path`` inside ``files_dir``: whoever reaches this service may not write elsewhere."""
         if not msg.path:
             raise PathEditError("give a file path")
-        return Path(self.config.files_dir) / msg.path
+        root = Path(self.config.files_dir).resolve()
+        path = (root / msg.path).resolve()
+        if not path.is_relative_to(root):
+            raise PathEditError(f"{msg.path!r} is outside the teaching files directory")
+        return path
 
     def _saved(self) -> program_io.SavedPath:
         if not len(self.path):
