@@ -148,13 +148,17 @@ class ArmController:
             self.hold(f"no target for {1000 * (now_s - self._last_target_s):.0f} ms")
         if self.mode == PROGRAM:
             self.goal_rad = self.program.position_at(now_s)
-            if now_s - self.program.started_s >= self.program.duration_s:
-                finished = self.program
-                self.mode, self.program = HOLD, None
-                log.info("arm: program %s done -> hold", finished.program_id)
         max_step = self.limits.velocity_rad_s * dt_s
         self.reference_rad = self.reference_rad + np.clip(self.goal_rad - self.reference_rad, -max_step, max_step)
         self.reference_rad = np.clip(self.reference_rad, self.limits.lower_rad, self.limits.upper_rad)
+        # Done when the time is up *and* the reference is at the end: when the physics loop
+        # drops time (a loaded host), the velocity-limited reference lags the program's clock,
+        # and a "done" before it arrived would have the next program start from the wrong angles.
+        if (self.mode == PROGRAM and now_s - self.program.started_s >= self.program.duration_s
+                and np.allclose(self.reference_rad, self.goal_rad, atol=1e-9)):
+            finished = self.program
+            self.mode, self.program = HOLD, None
+            log.info("arm: program %s done -> hold", finished.program_id)
         return self.reference_rad, finished
 
     def progress(self, now_s: float) -> float:

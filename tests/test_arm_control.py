@@ -242,6 +242,23 @@ def test_accepted_program_follows_linear_interpolation_and_finishes_once() -> No
     np.testing.assert_allclose(arm.goal_rad, waypoints[-1], atol=1e-12)
 
 
+def test_a_program_is_done_only_when_the_reference_has_arrived_even_if_time_ran_ahead() -> None:
+    # A loaded host drops physics time: the program's clock runs ahead of the servo ticks.
+    arm = _controller(np.zeros(DOF))
+    goal = _q(0.9 * VEL[0], 0.0, 0.0, 0.0, 0.0)  # one second at the velocity limit
+    assert arm.start_program("late", np.array([1.0]), goal[None, :], 0.0) is None
+    dt, now, finished = 0.002, 0.0, None
+    while finished is None:
+        now += 3 * dt  # three ticks of wall time per tick of the servo
+        _reference, finished = arm.update(now, dt)
+        if now >= 1.0 and finished is None:
+            assert not np.allclose(arm.reference_rad, goal)  # time is up but the arm is not there: not done
+        assert now < 10.0
+    np.testing.assert_allclose(arm.reference_rad, goal, atol=1e-9)
+    # The next program starts from where the arm really is: its first segment is feasible.
+    assert arm.start_program("next", np.array([0.3, 1.3]), np.vstack([goal, np.zeros(DOF)]), now) is None
+
+
 def test_waypoints_are_reached_at_their_times() -> None:
     arm = _controller()
     times = np.array([1.0, 3.0])
