@@ -18,6 +18,10 @@ from common.service_main import setup_logging
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile, parse_profile
 from common.impairment.proxy import ImpairmentProxy, parse_hostport
+from common.security.certs import CertDir
+from common.security.site import host_port, make_secure_dir, require_loopback, router_settings, tls_endpoint
+from common.rerun import add_rerun_flags, parse_rerun
+from common.rerun.launcher import RerunLauncher, cameras_of, demo_rerun_spec
 from common.supervisor import DEPLOY_DIR, SiteSpec, Supervisor, load_site, with_overrides
 from common.zenoh_session import ZenohConfig, open_session
 
@@ -57,37 +61,52 @@ def run_site(site: str, args: argparse.Namespace) -> int:
     if not listen:
         raise ValueError(f"farside {site} needs a --listen endpoint for its services")
     profile = impairment_for(args)
+    certs = CertDir(Path(args.secure)) if getattr(args, "secure", None) else None
+    extra: dict[str, object] = {}
+    if certs is not None:  # TLS on the link between the sites; services stay on loopback TCP
+        listen = tuple(map(tls_endpoint, listen)) if site == "remote" else require_loopback(listen)
+        connect = tuple(map(tls_endpoint, connect))
+        extra = router_settings(site, certs, Keys(spec.robot))  # a missing identity file fails here, before anything starts
     with contextlib.ExitStack() as stack:
         services_endpoint = local_endpoint(listen[0])
         if profile is not None and site == "local":
-            proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=parse_hostport(connect[0]), profile=profile))
-            connect = (proxy.endpoint,)
+            proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=parse_hostport(host_port(connect[0])), profile=profile))
+            connect = (tls_endpoint(proxy.endpoint) if certs else proxy.endpoint,)
             log.info("local site: link to %s impaired by %s", args.connect[0] if args.connect else spec.connect[0], profile.describe())
         elif profile is not None:
-            private = f"tcp/127.0.0.1:{free_port()}"
-            proxy = stack.enter_context(ImpairmentProxy(listen=parse_hostport(listen[0]), upstream=parse_hostport(private), profile=profile))
+            private = f"{'tls' if certs else 'tcp'}/127.0.0.1:{free_port()}"
+            proxy = stack.enter_context(ImpairmentProxy(listen=parse_hostport(host_port(listen[0])), upstream=parse_hostport(host_port(private)), profile=profile))
             listen, services_endpoint = (private,), private
             log.info("remote site: link impaired by %s in front of %s", profile.describe(), proxy.endpoint)
-        return _serve_site(site, args, spec, listen, connect, services_endpoint)
+        if certs is not None:
+            if site == "remote":  # the site's own services: a loopback plain-TCP listener the ACL trusts
+                services_endpoint = f"tcp/127.0.0.1:{free_port()}"
+                listen = (*listen, services_endpoint)
+            log.info("%s site: secure, TLS with certificates from %s", site, certs.path)
+        return _serve_site(site, args, spec, listen, connect, services_endpoint, extra)
 
 
 def _serve_site(site: str, args: argparse.Namespace, spec: SiteSpec, listen: tuple[str, ...],
-                connect: tuple[str, ...], services_endpoint: str) -> int:
+                connect: tuple[str, ...], services_endpoint: str, extra: dict[str, object] | None = None) -> int:
     zconf = ZenohConfig(
         mode="router",
         listen=listen,
         connect=connect,
         config_file=Path(args.zenoh_config) if args.zenoh_config else spec.zenoh_config,
+        extra=extra or {},
     )
     stop = stop_on_signals()
-    with open_session(zconf) as session:
+    rerun = RerunLauncher(parse_rerun(args.rerun, args.rerun_id), cameras=cameras_of([s.settings for s in spec.services]),
+                          name=f"{site}-launcher", send_blueprint=not args.rerun_no_blueprint)
+    with rerun, open_session(zconf) as session:
         log.info("%s site: router listening on %s%s", site, ", ".join(listen),
                  f", connected to {', '.join(connect)}" if connect else "")
         beats = None
         if site == "local":  # the operator's presence, watched by the robot side
             beats = threading.Thread(target=publish_heartbeats, args=(session, Keys(spec.robot), stop), daemon=True)
             beats.start()
-        Supervisor(spec, router_endpoint=services_endpoint, seed=args.seed, log_level=args.log_level).run(stop)
+        Supervisor(spec, router_endpoint=services_endpoint, seed=args.seed, log_level=args.log_level,
+                   extra_args=tuple(rerun.child.args())).run(stop)
         if beats is not None:
             beats.join(timeout=1.0)
     return 0
@@ -99,8 +118,16 @@ def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
     p.add_argument("--zenoh-config", help="Zenoh JSON5 file for this site's router (overrides the site file)")
     p.add_argument("--seed", type=int, default=0, help="seed for everything random (depth noise)")
     _impair_flag(p)
+    _rerun_flags(p)
+    _secure_flag(p)
     p.add_argument("--set", action="append", default=[], metavar="SERVICE.KEY=VALUE",
                    help="override one service setting, VALUE in JSON (e.g. camera_main.fps=15)")
+
+
+def _rerun_flags(p: argparse.ArgumentParser, *, default_help: str = "off") -> None:
+    add_rerun_flags(p, default_help=default_help)
+    # A launcher above this one (the demo) sends the blueprint itself.
+    p.add_argument("--rerun-no-blueprint", action="store_true", help=argparse.SUPPRESS)
 
 
 def _impair_flag(p: argparse.ArgumentParser) -> None:
@@ -108,6 +135,12 @@ def _impair_flag(p: argparse.ArgumentParser) -> None:
                    help="impair the link between the sites: a name from deploy/impairment_profiles.toml "
                         "(lan, wifi, lte, satellite, lossy, congested, ...) or e.g. latency=120ms,jitter=30ms,loss=5%%,rate=20mbit; "
                         "per direction: to_remote:latency=50ms;to_local:rate=5mbit")
+
+
+def _secure_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--secure", metavar="DIR",
+                   help="TLS with mutual authentication between the sites and access control on the remote "
+                        "router, with the certificates made by `farside certs DIR`")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -126,9 +159,20 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--report", help="write the JSON report here")
-    demo.add_argument("--scenario", default="check", choices=("check", "weld-path"),
+    demo.add_argument("--scenario", default="check", choices=("check", "weld-path", "pick-place"),
                       help="what the simulated operator does (default: the foundation check)")
+    demo.add_argument("--clutter", choices=("easy", "medium", "hard"), default="easy",
+                      help="pick-place: obstacles between the start and the objects")
+    demo.add_argument("--objects", type=int, default=3, choices=range(1, 5), help="pick-place: objects to pick and place")
     _impair_flag(demo)
+    _rerun_flags(demo, default_help="spawn where a display and viewer exist, else save to $TMPDIR/farside-demo-<time>.rrd")
+    _secure_flag(demo)
+    certs = sub.add_parser("certs", help="make a certificate authority, site and monitor certificates and Zenoh TLS configs")
+    certs.add_argument("dir", help="directory to write them to")
+    certs.add_argument("--host", action="append", default=[],
+                       help="a name or address the local site uses to reach the remote site (repeatable)")
+    certs.add_argument("--robot", default="youbot", help="robot name in the access-control keys")
+    certs.add_argument("--force", action="store_true", help="replace certificates already in DIR")
     sub.add_parser("bench", help="both sites over each link profile: latency, fps, round trip, exactly-once, safe stop",
                    add_help=False)
     demo.add_argument("--depth-noise", choices=("on", "off"), default="on", help="the cameras' depth noise model")
@@ -149,7 +193,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command in ("remote", "local"):
             return run_site(args.command, args)
+        if args.command == "certs":
+            for path in make_secure_dir(Path(args.dir), keys=Keys(args.robot), hosts=tuple(args.host), force=args.force):
+                print(path)
+            return 0
         impairment = impairment_for(args) if args.command == "demo" else None
+        rerun = demo_rerun_spec(args.rerun, args.rerun_id) if args.command == "demo" else None
+        secure = CertDir(Path(args.secure)) if getattr(args, "secure", None) else None
     except ValueError as exc:  # a bad site file, flag or profile: say what, no traceback
         print(f"farside {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -157,9 +207,16 @@ def main(argv: list[str] | None = None) -> int:
         return operator_cli.run(args)
     from common.demo import run_demo  # only the demo needs it
 
+    from common.demo import pick_place_overrides
+
+    overrides = ("camera_main.depth_noise=false",) if args.depth_noise == "off" else ()
+    settings = None
+    if args.scenario == "pick-place":
+        overrides += pick_place_overrides(clutter=args.clutter, objects=args.objects, seed=args.seed)
+        settings = {"clutter": args.clutter, "objects": args.objects}
     return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level,
-                    scenario=args.scenario, remote_overrides=("camera_main.depth_noise=false",) if args.depth_noise == "off" else (),
-                    impairment=impairment)
+                    scenario=args.scenario, remote_overrides=overrides, scenario_settings=settings,
+                    impairment=impairment, secure=secure, rerun=rerun)
 
 
 if __name__ == "__main__":

@@ -81,12 +81,14 @@ def unpack(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
 
 def _refuse_timestamps(obj: Any) -> None:
     """msgpack decodes its built-in Timestamp extension without asking ext_hook; refuse it
-    like every other extension we do not define."""
-    if isinstance(obj, msgpack.Timestamp):
-        raise WireError("msgpack timestamp extension is not allowed", cause="ext")
-    if isinstance(obj, dict):
-        for value in obj.values():
-            _refuse_timestamps(value)
-    elif isinstance(obj, list):
-        for value in obj:
-            _refuse_timestamps(value)
+    like every other extension we do not define. Iterative: msgpack nests up to 1024 deep,
+    beyond Python's recursion limit (a fuzzed 1000-deep list raised RecursionError)."""
+    stack = [obj]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, msgpack.Timestamp):
+            raise WireError("msgpack timestamp extension is not allowed", cause="ext")
+        if isinstance(item, dict):
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)

@@ -15,11 +15,16 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from common.processes import farside_command, free_port, stop_process
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile
 from common.impairment.proxy import ImpairmentProxy
+from common.rerun.launcher import RerunLauncher, cameras_of
+from common.rerun.spec import RerunSpec
+from common.security.certs import CertDir
+from common.supervisor import DEPLOY_DIR, load_site
 
 log = logging.getLogger("farside.demo")
 
@@ -27,19 +32,41 @@ log = logging.getLogger("farside.demo")
 SCENARIOS = {
     "check": "local_site.scenarios.check",
     "weld-path": "local_site.scenarios.weld_path",
+    "pick-place": "local_site.scenarios.pick_place",
 }
 
 
-def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info",
+def pick_place_overrides(*, clutter: str, objects: int, seed: int) -> tuple[str, ...]:
+    """Remote settings for ``--scenario pick-place``: every service that loads the scene
+    builds the same seeded world; the overhead camera streams faster, the side camera
+    (which sees nothing of this task) slower, to leave the CPU to the task."""
+    world = json.dumps(f"pick-place:{clutter}:{objects}:{seed}")
+    return (f"driver.world={world}", f"camera_main.world={world}", f"camera_overhead.world={world}",
+            "camera_overhead.fps=2.0", "camera_main.fps=5.0")
+
+
+def run_demo(*, rerun: RerunSpec | None = None, **kwargs: Any) -> int:
+    """Both sites and the scenario, all logging into one Rerun recording (sent its blueprint
+    here); with ``save``, the parts are merged once everything has stopped."""
+    spec = rerun or RerunSpec()
+    with RerunLauncher(spec, cameras=cameras_of([s.settings for s in load_site(DEPLOY_DIR / "remote_site.toml").services]),
+                       name="demo") as launcher:
+        return _run_demo(**kwargs, rerun=launcher)
+
+
+def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info",
              scenario: str = "check", scenario_settings: dict | None = None,
-             remote_overrides: tuple[str, ...] = (), impairment: ImpairmentProfile | None = None) -> int:
+             remote_overrides: tuple[str, ...] = (), impairment: ImpairmentProfile | None = None,
+             secure: CertDir | None = None) -> int:
     stop = stop_on_signals()
-    remote_ep = f"tcp/127.0.0.1:{free_port()}"
+    remote_ep = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"  # the link between the sites
     local_ep = f"tcp/127.0.0.1:{free_port()}"
     start_s = time.monotonic()
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     sets = [arg for o in remote_overrides for arg in ("--set", o)]
-    remote = subprocess.Popen(farside_command("remote", "--listen", remote_ep, "--seed", str(seed), *sets, log_level=log_level), env=env)
+    secure_args = ("--secure", str(secure.path)) if secure else ()
+    remote = subprocess.Popen(farside_command("remote", "--listen", remote_ep, "--seed", str(seed), *sets, *secure_args,
+                                              *rerun.site_args(), log_level=log_level), env=env)
     proxy = None
     link_ep = remote_ep
     if impairment is not None:  # between the two routers, as on a real link
@@ -47,7 +74,8 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
         proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", port), profile=impairment).start()
         link_ep = proxy.endpoint
         log.info("demo: link impaired by %s", impairment.describe())
-    local = subprocess.Popen(farside_command("local", "--connect", link_ep, "--listen", local_ep, "--seed", str(seed), log_level=log_level), env=env)
+    local = subprocess.Popen(farside_command("local", "--connect", link_ep, "--listen", local_ep, "--seed", str(seed), *secure_args,
+                                             *rerun.site_args(), log_level=log_level), env=env)
     log.info("demo: remote site router on %s, local site router on %s", remote_ep, local_ep)
     with tempfile.TemporaryDirectory() as tmp:
         check_report = Path(tmp) / "check.json"
@@ -55,11 +83,12 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
         check = subprocess.Popen([
             sys.executable, "-m", SCENARIOS[scenario], "--connect", local_ep, "--site", "local",
             "--name", f"scenario_{scenario.replace('-', '_')}", "--seed", str(seed), "--log-level", log_level,
-            "--settings", json.dumps(settings),
+            "--settings", json.dumps(settings), *rerun.child.args(),
         ], env=env)  # fmt: skip
         try:
             while check.poll() is None and not stop.wait(0.2):
-                pass
+                if proxy is not None:
+                    rerun.link_stats(proxy.stats())
             if duration_s is None:
                 log.info("demo: check finished; both sites keep running until Ctrl-C")
                 stop.wait()
@@ -77,6 +106,9 @@ def run_demo(*, duration_s: float | None, seed: int, report_path: str | None, lo
     report["seed"] = seed
     report["scenario"] = scenario
     report["remote_overrides"] = list(remote_overrides)
+    report["secure"] = secure is not None
+    report["rerun"] = {"mode": rerun.spec.mode, "target": rerun.spec.target or rerun.url,
+                        "recording_id": rerun.spec.recording_id}
     if proxy is not None:
         report["impairment"] = {"profile": impairment.describe(), "realised": link_stats}
     text = json.dumps(report, indent=2)

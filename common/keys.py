@@ -21,6 +21,12 @@
     farside/<robot>/teach/path                       local            TaughtPath
     farside/<robot>/teach/preview/<cam>              local            ColorFrame (AR preview)
     farside/<robot>/operator/heartbeat               local → remote   OperatorHeartbeat (20 Hz)
+    farside/<robot>/base/route                       local → remote   BaseRoute (query, refreshed)
+    farside/<robot>/base/route/status                remote → local   RouteStatus
+    farside/<robot>/perception/objects               local            ObjectList (tracked objects)
+    farside/<robot>/planning/task                    any → local      TaskRequest (query)
+    farside/<robot>/planning/route                   local            PlannedRoute
+    farside/<robot>/planning/status                  local            TaskStatus
     farside/<robot>/health/<site>/<service>          both             ServiceHealth
     farside/<robot>/alive/<site>/<service>           both             liveliness tokens
 """
@@ -146,6 +152,30 @@ class Keys:
 
     def teach_preview(self, camera: str) -> str:
         return f"{self.root}/teach/preview/{_checked('camera', camera)}"
+
+    @property
+    def base_route(self) -> str:
+        return f"{self.root}/base/route"
+
+    @property
+    def base_route_status(self) -> str:
+        return f"{self.root}/base/route/status"
+
+    @property
+    def perception_objects(self) -> str:
+        return f"{self.root}/perception/objects"
+
+    @property
+    def planning_task(self) -> str:
+        return f"{self.root}/planning/task"
+
+    @property
+    def planning_route(self) -> str:
+        return f"{self.root}/planning/route"
+
+    @property
+    def planning_status(self) -> str:
+        return f"{self.root}/planning/status"
 
     def health(self, site: str, service: str) -> str:
         return f"{self.root}/health/{_site(site)}/{_checked('service', service)}"

@@ -592,3 +592,143 @@ class ServiceHealth(Message):
     service: str = text(max_len=64)
     rejected: dict[str, int] = field(default_factory=dict)  # "<key>: <cause>" -> count
     stats: dict[str, float] = field(default_factory=dict)
+
+
+# --- mobile manipulation (issue 4) -------------------------------------------------
+
+ROUTE_OPS = ("follow", "cancel")
+MAX_ROUTE_POINTS = 512
+
+
+def _empty_array(shape: tuple[int | None, ...], **kw: Any) -> Any:
+    """An ``array`` field that defaults to empty (0 rows)."""
+    meta = array(shape, **kw).metadata
+    zero = tuple(0 if s is None else s for s in shape)
+    return field(default_factory=lambda: np.zeros(zero), metadata=meta)
+
+
+@dataclass(kw_only=True)
+class BaseRoute(Message):
+    """A checked route for the remote base to follow (query on base/route). "follow" with
+    the same ``route_id`` again refreshes it: the base stops when refreshes stop for its
+    ``route_timeout_ms``. Waypoints in the odometry (= world) frame; ``headings_rad`` per
+    segment; ``goal_yaw_rad`` is used if ``has_goal_yaw``."""
+
+    SCHEMA: ClassVar[str] = "farside.BaseRoute"
+    route_id: str = text(max_len=64)
+    op: str = text("follow", max_len=16)
+    waypoints_xy_m: np.ndarray = _empty_array((None, 2), max_elems=2 * MAX_ROUTE_POINTS)
+    headings_rad: np.ndarray = _empty_array((None,), max_elems=MAX_ROUTE_POINTS)
+    has_goal_yaw: bool = False
+    goal_yaw_rad: float = 0.0
+    ttl_ms: float = 0.0
+
+    def check(self) -> None:
+        _check_ttl(self)
+        _require(type(self), self.op in ROUTE_OPS, "op", f"{self.op!r} is not one of {ROUTE_OPS}")
+        _require(type(self), len(self.route_id) > 0, "route_id", "must not be empty")
+        if self.op == "follow":
+            n = len(self.waypoints_xy_m)
+            _require(type(self), n >= 2, "waypoints_xy_m", "a route needs at least 2 waypoints")
+            _require(type(self), len(self.headings_rad) == n - 1, "headings_rad", f"needs {n - 1} segment headings")
+
+
+@dataclass(kw_only=True)
+class RouteStatus(Message):
+    """What the base's route follower is doing (base/route/status, 10 Hz)."""
+
+    SCHEMA: ClassVar[str] = "farside.RouteStatus"
+    route_id: str = text("", max_len=64)
+    state: str = text(max_len=16)  # idle | following | stale | done | cancelled
+    segment: int = 0
+    remaining_m: float = 0.0
+    reason: str = text("", max_len=512)
+
+
+@dataclass(kw_only=True)
+class ObjectList(Message):
+    """Tracked objects (perception/objects): stable ids, class labels, positions in the
+    world (odometry) frame and in the base frame at the time of the frame."""
+
+    SCHEMA: ClassVar[str] = "farside.ObjectList"
+    camera: str = text(max_len=64)
+    frame_sim_time_s: float = 0.0
+    ids: list[int] = field(default_factory=list)
+    labels: list[str] = field(default_factory=list)
+    positions_in_world_m: np.ndarray = _empty_array((None, 3), max_elems=3 * 256)
+    positions_in_base_m: np.ndarray = _empty_array((None, 3), max_elems=3 * 256)
+    hits: list[int] = field(default_factory=list)  # frames the track was seen in
+    yaws_rad: np.ndarray = _empty_array((None,), max_elems=256)  # about z, mod pi/2 (square outlines), 0 where unknown
+
+    def check(self) -> None:
+        n = len(self.ids)
+        for name in ("labels", "hits"):
+            _require(type(self), len(getattr(self, name)) == n, name, f"needs {n} entries")
+        _require(type(self), len(self.yaws_rad) in (0, n), "yaws_rad", f"needs 0 or {n} entries")
+        for name in ("positions_in_world_m", "positions_in_base_m"):
+            _require(type(self), len(getattr(self, name)) == n, name, f"needs {n} rows")
+
+
+TASK_OPS = ("plan", "confirm", "edit", "cancel")
+ROUTE_EDIT_OPS = ("insert", "move", "delete")
+
+
+@dataclass(kw_only=True)
+class TaskRequest(Message):
+    """The operator's intent for the mobile pick-and-place (query on planning/task):
+    plan (objects by track id, the box by id; algorithm astar|dijkstra), edit the planned
+    route's via points (insert/move/delete at ``index``, ``xy_m``), confirm (drive, pick and
+    place), cancel."""
+
+    SCHEMA: ClassVar[str] = "farside.TaskRequest"
+    op: str = text(max_len=16)
+    object_ids: list[int] = field(default_factory=list)
+    box_id: int = -1
+    algorithm: str = text("astar", max_len=16)
+    plan_id: str = text("", max_len=64)
+    edit_op: str = text("", max_len=16)
+    index: int = 0
+    xy_m: np.ndarray = _empty_array((None,), max_elems=2)
+
+    def check(self) -> None:
+        cls = type(self)
+        _require(cls, self.op in TASK_OPS, "op", f"{self.op!r} is not one of {TASK_OPS}")
+        _require(cls, self.algorithm in ("astar", "dijkstra"), "algorithm", f"{self.algorithm!r} is not astar or dijkstra")
+        if self.op == "plan":
+            _require(cls, 0 < len(self.object_ids) <= 16, "object_ids", "select 1..16 objects")
+            _require(cls, len(set(self.object_ids)) == len(self.object_ids), "object_ids", "has repeated ids")
+        if self.op == "edit":
+            _require(cls, self.edit_op in ROUTE_EDIT_OPS, "edit_op", f"{self.edit_op!r} is not one of {ROUTE_EDIT_OPS}")
+            _require(cls, self.edit_op == "delete" or len(self.xy_m) == 2, "xy_m", "insert and move need (x, y)")
+
+
+@dataclass(kw_only=True)
+class PlannedRoute(Message):
+    """The planner's current route (planning/route): for the operator to see, edit, confirm."""
+
+    SCHEMA: ClassVar[str] = "farside.PlannedRoute"
+    plan_id: str = text(max_len=64)
+    algorithm: str = text(max_len=16)
+    waypoints_xy_m: np.ndarray = array((None, 2), max_elems=2 * MAX_ROUTE_POINTS)
+    headings_rad: np.ndarray = array((None,), max_elems=MAX_ROUTE_POINTS)
+    via_xy_m: np.ndarray = array((None, 2), max_elems=2 * 64)
+    stand_xy_m: np.ndarray = array((2,))
+    stand_yaw_rad: float = 0.0
+    length_m: float = 0.0
+    min_clearance_m: float = 0.0  # on the planner's grid, a lower bound
+    revision: int = 0
+
+
+@dataclass(kw_only=True)
+class TaskStatus(Message):
+    """Progress of the mobile pick-and-place (planning/status, on change and 2 Hz)."""
+
+    SCHEMA: ClassVar[str] = "farside.TaskStatus"
+    plan_id: str = text("", max_len=64)
+    state: str = text(max_len=32)  # idle | planned | driving | picking | done | failed | cancelled
+    objects_total: int = 0
+    objects_placed: int = 0
+    grasp_retries: int = 0
+    replans: int = 0
+    path_length_m: float = 0.0
+    reason: str = text("", max_len=1024)

@@ -3,6 +3,8 @@
 Every farside service builds one ``Node`` in its ``main`` and declares through it, so
 every receiver handles bad input the same way: the message is dropped, counted under
 "<key>: <cause>", logged once per cause, and a request is answered with the reason.
+Before anything is copied or decoded, a payload over its type's ``MAX_BYTES`` and a
+message beyond its key's rate limit (``common.limits``) are refused the same way.
 """
 
 from __future__ import annotations
@@ -17,9 +19,12 @@ from typing import Generic, TypeVar
 
 import zenoh
 
+from common.codec import DEFAULT_MAX_BYTES
 from common.errors import WireError
 from common.keys import Keys
+from common.limits import TokenBucket, rate_limits
 from common.messages import Message, Reply, ServiceHealth, decode, encode, expired_reason
+from common.rerun.stream import RerunLog
 
 M = TypeVar("M", bound=Message)
 
@@ -66,6 +71,12 @@ class Outlet(Generic[M]):
         self._publisher.put(encode(msg))
 
 
+def oversize_reason(key: str, payload: zenoh.ZBytes | None, max_bytes: int) -> str | None:
+    """Why a payload is too large to even copy out of Zenoh, or None (checked before decoding)."""
+    size = 0 if payload is None else len(payload)
+    return f"payload of {size} bytes exceeds the limit of {max_bytes} on {key}" if size > max_bytes else None
+
+
 class Latest(Generic[M]):
     """Newest-only delivery: keeps only the last sample, decoded when it is taken."""
 
@@ -77,6 +88,10 @@ class Latest(Generic[M]):
         self.overwritten = 0  # samples replaced before anyone took them
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        too_big = oversize_reason(self._key, sample.payload, self._type.MAX_BYTES)
+        if too_big:
+            self._rejections.add(self._key, too_big, cause="size")
+            return
         with self._cond:
             if self._payload is not None:
                 self.overwritten += 1
@@ -102,11 +117,13 @@ class Latest(Generic[M]):
 class Node:
     """A service's Zenoh declarations. Close it (or use ``with``) to undeclare everything."""
 
-    def __init__(self, session: zenoh.Session, *, keys: Keys, site: str, name: str) -> None:
+    def __init__(self, session: zenoh.Session, *, keys: Keys, site: str, name: str, rerun: RerunLog | None = None) -> None:
         self.session, self.keys, self.site, self.name = session, keys, site, name
         self.log = logging.getLogger(f"farside.{site}.{name}")
         self.rejections = Rejections(self.log)
         self.stats: dict[str, float] = {}
+        self.rerun = rerun if rerun is not None else RerunLog.off()  # this process's Rerun logging
+        self._rate_limits = rate_limits(keys)
         self._declared: list[object] = []
         self._token = session.liveliness().declare_token(keys.alive(site, name))
         self._health = self.publisher(keys.health(site, name))
@@ -136,8 +153,11 @@ class Node:
 
     def subscribe(self, key: str, msg_type: type[M], callback: Callable[[M], None]) -> None:
         """Decode each sample and hand it to ``callback`` on Zenoh's thread."""
+        bucket = self._bucket(key)
 
         def on_sample(sample: zenoh.Sample) -> None:
+            if self._refused_early(key, sample.payload, msg_type.MAX_BYTES, bucket):
+                return
             try:
                 msg = decode(sample.payload.to_bytes(), msg_type)
             except WireError as exc:
@@ -151,10 +171,15 @@ class Node:
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
-    def subscribe_raw(self, key: str, callback: Callable[[bytes], None]) -> None:
+    def subscribe_raw(self, key: str, callback: Callable[[bytes], None], *, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
         """Hand each sample's bytes to ``callback`` undecoded (for large payloads decoded later)."""
-        self._declared.append(self.session.declare_subscriber(
-            key, lambda sample: self._guarded(key, callback, sample.payload.to_bytes())))
+        bucket = self._bucket(key)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if not self._refused_early(key, sample.payload, max_bytes, bucket):
+                self._guarded(key, callback, sample.payload.to_bytes())
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
 
     def latest(self, key: str, msg_type: type[M]) -> Latest[M]:
         """A newest-only subscription to pull from (video, world state)."""
@@ -172,9 +197,14 @@ class Node:
 
     def serve(self, key: str, msg_type: type[M], handler: Callable[[M], Reply]) -> None:
         """Answer requests on ``key``; malformed ones get a Reply with ok=False and why."""
+        bucket = self._bucket(key)
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload
+            refused = self._refused_early(key, payload, msg_type.MAX_BYTES, bucket)
+            if refused:
+                self._reply(query, Reply(ok=False, reason=refused))
+                return
             try:
                 if payload is None:
                     raise WireError("request carries no payload", cause="empty")
@@ -229,6 +259,23 @@ class Node:
 
     # --- internals -------------------------------------------------------------------
 
+    def _bucket(self, key: str) -> TokenBucket | None:
+        limit = self._rate_limits.get(key)
+        return None if limit is None else TokenBucket(limit)
+
+    def _refused_early(self, key: str, payload: zenoh.ZBytes | None, max_bytes: int,
+                       bucket: TokenBucket | None) -> str | None:
+        """Why an input is refused before it is copied or decoded (a flood, an oversized
+        payload), counted; None if it may be decoded. One comparison each: floods stay cheap."""
+        if bucket is not None and not bucket.take():
+            reason = bucket.reason(key)
+            self.rejections.add(key, reason, cause="rate")
+            return reason
+        too_big = oversize_reason(key, payload, max_bytes)
+        if too_big:
+            self.rejections.add(key, too_big, cause="size")
+        return too_big
+
     def _guarded(self, key: str, fn: Callable[[M], object], msg: M) -> object:
         try:
             return fn(msg)
@@ -247,7 +294,7 @@ class Node:
 
     def _publish_health(self) -> None:
         while not self._stop.wait(1.0):
-            stats = {k: float(v) for k, v in dict(self.stats).items() if math.isfinite(v)}  # nothing measured yet: left out
+            stats = {k: float(v) for k, v in {**self.stats, **self.rerun.stats()}.items() if math.isfinite(v)}  # nothing measured yet: left out
             self._health.put(ServiceHealth(site=self.site, service=self.name, rejected=dict(self.rejections.counts), stats=stats))
 
     def close(self) -> None:

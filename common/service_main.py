@@ -18,6 +18,8 @@ from typing import Any, TypeVar
 
 from common.keys import Keys
 from common.node import Node
+from common.rerun import add_rerun_flags, parse_rerun
+from common.rerun.stream import rerun_log_for
 from common.settings import from_settings
 from common.signals import stop_on_signals
 from common.zenoh_session import ZenohConfig, open_session
@@ -44,6 +46,7 @@ def service_args(argv: list[str] | None, *, default_name: str, default_site: str
     parser.add_argument("--settings", default="{}", help="JSON table of this service's settings")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--log-level", default="info")
+    add_rerun_flags(parser)
     return parser.parse_args(argv)
 
 
@@ -64,7 +67,9 @@ def run_service(
     config = from_settings(config_type, settings)
     stop = stop_on_signals(args.name)
     zconf = ZenohConfig(mode="client", connect=tuple(args.connect))
-    with open_session(zconf) as session, Node(session, keys=Keys(args.robot), site=args.site, name=args.name) as node:
+    rerun = rerun_log_for(parse_rerun(args.rerun, args.rerun_id), site=args.site, name=args.name)
+    with rerun, open_session(zconf) as session, Node(session, keys=Keys(args.robot), site=args.site, name=args.name,
+                                                     rerun=rerun) as node:
         node.log.info("started")
         body(node, config, stop)
         node.log.info("stopped")

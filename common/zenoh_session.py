@@ -27,6 +27,10 @@ WAIT_BEFORE_DROP_US = 50_000
 # control discards stale frames and priorities let commands pass; the default buffer held
 # seconds of video on a capped link, so latency built up (measured ~5.7 s at 4 Mbit/s).
 TCP_SNDBUF_BYTES = 131_072
+# Zenoh's cap on one reassembled message (its default is 1 GiB): farside's largest message is
+# a frame of at most 8 MiB (common.messages.MAX_IMAGE_BYTES), so a 200 MB "frame" is dropped
+# by the transport before any Python code sees it.
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,7 @@ class ZenohConfig:
             "listen/retry": RETRY,
             "transport/shared_memory/enabled": self.shared_memory,
             "transport/link/tcp/so_sndbuf": TCP_SNDBUF_BYTES,
+            "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES,
         }
         if self.listen:
             settings["listen/endpoints"] = list(self.listen)

@@ -29,6 +29,8 @@ from common.keys import Keys
 from common.messages import ProgramStatus, ServiceHealth
 from common.node import Node, wait_for
 from common.processes import farside_command, free_port, stop_process
+from common.rerun import RerunSpec, add_rerun_flags, parse_rerun
+from common.rerun.launcher import RerunLauncher
 from common.service_main import setup_logging
 from common.stats import Window
 from common.zenoh_session import ZenohConfig, open_session
@@ -37,16 +39,19 @@ from local_site.robot_client import RobotClient
 log = logging.getLogger("farside.bench")
 
 
-def bench_profile(spec: str, *, duration_s: float, seed: int) -> dict[str, Any]:
+def bench_profile(spec: str, *, duration_s: float, seed: int, rerun: RerunLauncher | None = None) -> dict[str, Any]:
+    rerun = rerun or RerunLauncher(RerunSpec(), cameras=(), name="bench")
+    tag = spec.replace(";", "_").replace(",", "_").replace("=", "_").replace(":", "_").replace("%", "pct")  # an entity path part
     profile = parse_profile(spec)
     remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     procs: list[subprocess.Popen] = []
     with ExitStack() as stack:
-        procs.append(subprocess.Popen(farside_command("remote", "--listen", remote_ep, "--seed", str(seed)), env=env))
+        procs.append(subprocess.Popen(farside_command("remote", "--listen", remote_ep, "--seed", str(seed), *rerun.site_args()), env=env))
         proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
                                                     profile=type(profile)(profile.name, profile.to_remote, profile.to_local, seed)))
-        procs.append(subprocess.Popen(farside_command("local", "--connect", proxy.endpoint, "--listen", local_ep), env=env))
+        procs.append(subprocess.Popen(farside_command("local", "--connect", proxy.endpoint, "--listen", local_ep,
+                                                      *rerun.site_args()), env=env))
         stack.callback(lambda: [stop_process(p, name="site") for p in reversed(procs)])
         ls = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(local_ep,))))
         rs = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(remote_ep,))))
@@ -72,6 +77,8 @@ def bench_profile(spec: str, *, duration_s: float, seed: int) -> dict[str, Any]:
             start = time.perf_counter()
             pid, reply = here.run_program(np.array([0.2]), q[None, :], timeout_s=2.0)
             rtt.add((time.perf_counter() - start) * 1000)
+            rerun.log.scalars(f"command/{tag}", {"rtt_ms": (time.perf_counter() - start) * 1000})
+            rerun.link_stats(proxy.stats(), group=f"link/impairment/{tag}")
             if reply.ok:
                 ids.append(pid)
             time.sleep(0.25)
@@ -134,12 +141,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of measurement per profile")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", help="write the JSON here")
+    add_rerun_flags(parser)
     args = parser.parse_args(argv)
     setup_logging("warning")
     profiles = args.impair or ["lan", "wifi", "lte", "lossy"]
     for spec in profiles:
         parse_profile(spec)  # refuse a bad profile before starting anything
-    results = [bench_profile(spec, duration_s=args.duration, seed=args.seed) for spec in profiles]
+    try:
+        rerun_spec = parse_rerun(args.rerun, args.rerun_id)  # refuse bad flags before starting anything
+    except ValueError as exc:
+        parser.error(str(exc))
+    with RerunLauncher(rerun_spec, cameras=("main",), name="bench") as rerun:
+        results = [bench_profile(spec, duration_s=args.duration, seed=args.seed, rerun=rerun) for spec in profiles]
     print(table(results))
     if args.report:
         with open(args.report, "w") as f:

@@ -51,7 +51,10 @@ class CameraStream:
             frame = self.stream.next(timeout_s=0.2)
             if frame is not None:
                 self.rate.tick()
-                self.latency_ms.add((frame.decoded_ns - frame.capture_ns) / 1e6)
+                latency_ms = (frame.decoded_ns - frame.capture_ns) / 1e6
+                self.latency_ms.add(latency_ms)
+                self.node.rerun.scalars(f"camera/{self.camera}", {"latency_ms": latency_ms}, sim_time_s=frame.sim_time_s,
+                                        stamp_ns=frame.capture_ns)
                 self.last_frame_s = time.monotonic()
             self.check_stale()
         self.stream.close()
@@ -119,6 +122,9 @@ class Monitor:
                 s.publish_feedback()
                 stats.update(s.stats())
             self.node.stats.update(stats)
+            self.node.rerun.scalars("", {k: v for k, v in stats.items() if k.startswith("camera/")})
+            self.node.rerun.scalars("link", {"alive_services": float(len(self.alive)), "arm_state_hz": stats["arm_state_hz"],
+                                             "stale_streams": float(sum(s.stale for s in self.streams)), "odom_hz": stats["odom_hz"]})
             if time.monotonic() >= next_report:
                 next_report += self.config.report_period_s
                 cams = ", ".join(

@@ -77,7 +77,9 @@ class RobotClient:
         for attempt in range(attempts):
             msg = JointTrajectory(program_id=pid, time_from_start_s=times, position_rad=positions,
                                   ttl_ms=REQUEST_TTL_MS)  # a fresh stamp each time
+            sent_ns = time.time_ns()
             reply = self.node.request(self.node.keys.arm_program, msg, timeout_s=timeout_s)
+            self.node.rerun.scalars("command", {"program_rtt_ms": (time.time_ns() - sent_ns) / 1e6}, stamp_ns=sent_ns)
             if reply.ok or not reply.reason.startswith(NO_ANSWER):  # a refusal is final; silence is retried
                 return pid, reply
             time.sleep(min(0.1 * 2**attempt, 1.0))

@@ -19,10 +19,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.messages import Odometry, Reply, StopRequest, Twist, WheelCommand, WheelState
+from common.messages import BaseRoute, Odometry, Reply, RouteStatus, StopRequest, Twist, WheelCommand, WheelState
 from common.heartbeat import OperatorWatch
 from common.node import Node
 from common.service_main import run_service
+from remote_site.base_follower import RouteKeeper, RouteKeeperConfig
 from remote_site.base_limits import BaseLimits, step_towards
 from remote_site.mecanum import MecanumGeometry
 
@@ -34,6 +35,8 @@ class BaseConfig:
     operator_timeout_ms: float = 200.0  # no operator heartbeat for this long → decelerate to rest
     limits: BaseLimits = BaseLimits()
     geometry: MecanumGeometry = MecanumGeometry()
+    route: RouteKeeperConfig = RouteKeeperConfig()  # the route follower (base/route)
+    route_status_hz: float = 10.0
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0 or self.cmd_vel_timeout_ms <= 0:
@@ -54,6 +57,11 @@ class BaseService:
         self._stale_logged = True
         keys = node.keys
         self.operator = OperatorWatch(node, timeout_ms=config.operator_timeout_ms)
+        self.routes = RouteKeeper(config.route, config.limits)
+        self._status_every = max(1, round(config.rate_hz / config.route_status_hz))
+        self._ticks = 0
+        node.serve(keys.base_route, BaseRoute, self.on_route)
+        self.route_status_out = node.publisher(keys.base_route_status)
         node.subscribe(keys.base_cmd_vel, Twist, self.on_cmd_vel)
         node.subscribe(keys.base_wheel_state, WheelState, self.on_wheel_state)
         node.serve(keys.stop, StopRequest, self.on_stop)
@@ -70,10 +78,23 @@ class BaseService:
             return
         with self._lock:
             self._wanted, self._wanted_at_s = twist, time.monotonic()
+            if self.routes.cancel("manual cmd_vel took over"):
+                self.node.log.warning("cmd_vel while following route %s: route cancelled", self.routes.route_id)
+
+    def on_route(self, msg: BaseRoute) -> Reply:
+        with self._lock:
+            if msg.op == "cancel":
+                cancelled = self.routes.cancel("cancelled by the planner", msg.route_id)
+                return Reply(ok=True, request_id=msg.route_id,
+                             reason=f"route {msg.route_id} cancelled" if cancelled else f"route {msg.route_id} not active")
+            ok, reason = self.routes.follow(msg.route_id, msg.waypoints_xy_m, msg.headings_rad,
+                                            msg.goal_yaw_rad if msg.has_goal_yaw else None, time.monotonic())
+        return Reply(ok=ok, request_id=msg.route_id, reason=reason)  # a refusal is counted by the node
 
     def on_stop(self, msg: StopRequest) -> Reply:
         with self._lock:
             self._wanted, self._wanted_at_s = np.zeros(3), -math.inf
+            self.routes.cancel("stop requested")
         self.node.log.info("stop requested (%s): base decelerating to rest", msg.reason or "no reason given")
         return Reply(ok=True, reason="base stopping")
 
@@ -94,19 +115,30 @@ class BaseService:
         now = time.monotonic()
         with self._lock:
             stale = now - self._wanted_at_s > self.config.cmd_vel_timeout_ms / 1000.0
-            if self.operator.update(now) is False:  # the operator is gone: stop, whatever was asked
+            present = self.operator.update(now)
+            if present is False:  # the operator is gone: stop, whatever was asked
                 self._wanted, self._wanted_at_s, stale = np.zeros(3), -math.inf, True
+            change = self.routes.operator(present is not False, now)  # a route pauses, resumes or is cancelled
+            if change:
+                self.node.log.warning(change)
             wanted = np.zeros(3) if stale else self._wanted
+            route_twist = self.routes.twist(now, self._odom, self._measured) if stale else None
+            if route_twist is not None:
+                wanted = route_twist
+            self._ticks += 1
+            route_status = self.routes.status() if self._ticks % self._status_every == 0 else None
             if stale and not self._stale_logged and np.any(self._wanted):
                 self.node.log.warning("cmd_vel stale for %.0f ms: stopping the base", 1000 * (now - self._wanted_at_s))
             self._stale_logged = stale
             self._applied = step_towards(self._applied, wanted, dt_s, self.config.limits)
             applied, odom, measured, sim_time_s = self._applied.copy(), self._odom.copy(), self._measured, self._sim_time_s
         self.wheel_out.put(WheelCommand(wheel_rad_s=self.config.geometry.wheel_speeds(*applied)))
-        self.odom_out.put(
-            Odometry(sim_time_s=sim_time_s, x_m=odom[0], y_m=odom[1], yaw_rad=odom[2],
-                     vx_m_s=measured[0], vy_m_s=measured[1], wz_rad_s=measured[2], commanded=applied)
-        )  # fmt: skip
+        odometry = Odometry(sim_time_s=sim_time_s, x_m=odom[0], y_m=odom[1], yaw_rad=odom[2],
+                            vx_m_s=measured[0], vy_m_s=measured[1], wz_rad_s=measured[2], commanded=applied)
+        self.odom_out.put(odometry)
+        if route_status is not None:
+            self.route_status_out.put(RouteStatus(**route_status))
+        self.node.rerun.odometry(odometry)
 
     def run(self, stop: threading.Event) -> None:
         period_s = 1.0 / self.config.rate_hz

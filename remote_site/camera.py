@@ -46,6 +46,7 @@ class CameraConfig:
     fps: float = 30.0
     jpeg_quality: int = 85
     depth_noise: bool = True
+    world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
     adaptive: bool = True  # fit the frame rate to the link from the local site's feedback
     min_fps: float = 1.0
     seed: int = 0
@@ -78,7 +79,7 @@ class CameraService:
         self.depth_out = node.publisher(keys.camera_depth(cam))
         self.info_out = node.publisher(keys.camera_info(cam))
         self.noise = DepthNoise(DepthNoiseConfig(enabled=config.depth_noise), seed=config.seed)
-        self.model = load_scene()
+        self.model = load_scene(world=config.world)
         self.data = mujoco.MjData(self.model)
         self.info: CameraInfo | None = None
         self._handoff = threading.Condition()
@@ -158,10 +159,12 @@ class CameraService:
                     continue
                 t0 = time.perf_counter()
                 jpeg = jpeg_pool.submit(encode_color_jpeg, frame.rgb, self.config.jpeg_quality)
-                png = encode_depth_png(depth_m_to_mm(self.noise.apply(frame.depth_m)))
+                depth_mm = depth_m_to_mm(self.noise.apply(frame.depth_m))
+                png = encode_depth_png(depth_mm)
                 header = dict(camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
                 self.color_out.put(ColorFrame(jpeg=jpeg.result(), **header))
                 self.depth_out.put(DepthFrame(png=png, **header))
+                self.node.rerun.camera_frame(cam, jpeg.result(), depth_mm, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
                 self.encode_ms.add((time.perf_counter() - t0) * 1000)
                 self.rate.tick()
                 self._last_sent_s = time.monotonic()
@@ -173,6 +176,7 @@ class CameraService:
         while not stop.wait(1.0):
             if self.info is not None:
                 self.info_out.put(self.info)
+                self.node.rerun.camera_info(self.info)  # logged once
             self.node.stats.update({
                 "fps": self.rate.rate_hz, "frames": float(self.rate.count), "dropped_before_encode": float(self.dropped),
                 "render_p50_ms": self.render_ms.percentiles(50)[0], "encode_p50_ms": self.encode_ms.percentiles(50)[0],

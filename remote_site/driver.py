@@ -59,6 +59,7 @@ class DriverConfig:
     operator_timeout_ms: float = 200.0  # no operator heartbeat for this long → hold (a program pauses)
     operator_grace_ms: float = 3000.0  # a paused program resumes if the operator is back within this, else aborts
     max_catchup_steps: int = 25  # beyond this we are too slow: drop time rather than sprint
+    world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
 
     def __post_init__(self) -> None:
         for name in ("state_rate_hz", "world_rate_hz", "truth_rate_hz"):
@@ -72,7 +73,7 @@ class DriverConfig:
 class Driver:
     def __init__(self, node: Node, config: DriverConfig) -> None:
         self.node, self.config = node, config
-        self.sim = YoubotSim(load_scene(), timestep_s=1.0 / config.physics_rate_hz)
+        self.sim = YoubotSim(load_scene(world=config.world), timestep_s=1.0 / config.physics_rate_hz)
         limits = ArmLimits(ARM_LIMITS_RAD[:, 0].copy(), ARM_LIMITS_RAD[:, 1].copy(), ARM_VELOCITY_LIMIT_RAD_S.copy())
         self.arm = ArmController(limits, deadman_s=config.deadman_ms / 1000.0)
         self.arm.reset(self.sim.arm_position)
@@ -197,12 +198,14 @@ class Driver:
                 self.report_status(ProgramStatus(program_id=program.program_id, state="running",
                                                   progress=self.arm.progress(now_s)))
         ee_pos, ee_quat = sim.ee_in_base()
-        self.state_out.put(ArmState(
+        state = ArmState(
             sim_time_s=sim.time_s, position_rad=sim.arm_position, velocity_rad_s=sim.arm_velocity, target_rad=target,
             gripper_width_m=sim.gripper_width_m, gripper_target_m=gripper_target,
             ee_position_in_base_m=ee_pos, ee_quat_in_base_wxyz=ee_quat, mode=mode,
             program_id=program.program_id if program else "",
-        ))  # fmt: skip
+        )  # fmt: skip
+        self.state_out.put(state)
+        self.node.rerun.arm_state(state)  # thinned and logged off this thread
         self.wheel_state_out.put(WheelState(sim_time_s=sim.time_s, wheel_rad_s=self.geometry.wheel_speeds(*sim.base_twist)))
 
     def publish_truth(self) -> None:

@@ -11,8 +11,10 @@ MARKER_GEOM = "marker_sphere"
 MARKER_SUBDIVISIONS = 4  # icosphere: facets within ~0.01 mm of the true surface
 
 
-def load_scene(path: Path = SCENE_MJCF) -> mujoco.MjModel:
-    """The scene model (robot included from common/robot/youbot.xml).
+def load_scene(path: Path = SCENE_MJCF, *, world: str = "") -> mujoco.MjModel:
+    """The scene model (robot included from common/robot/youbot.xml); ``world`` names a
+    generated scenario world (``remote_site.scenario_world``, e.g. ``pick-place:easy:3:7``)
+    built from this scene, "" for the scene as it is.
 
     The blue registration marker is rendered as a finely subdivided icosphere: MuJoCo draws
     a sphere geom with facets about 0.1 mm inside its true surface, a bias the depth-based
@@ -27,4 +29,8 @@ def load_scene(path: Path = SCENE_MJCF) -> mujoco.MjModel:
         mesh.make_sphere(MARKER_SUBDIVISIONS)
         mesh.scale = [marker.size[0]] * 3
         marker.type, marker.meshname = mujoco.mjtGeom.mjGEOM_MESH, mesh.name
+    if world:
+        from remote_site import scenario_world  # only scenario runs need the generator
+
+        scenario_world.apply(spec, scenario_world.parse_world(world))
     return spec.compile()

@@ -38,6 +38,12 @@ def _all_keys(keys: Keys) -> dict[str, str]:
             "teach_command",
             "teach_path",
             "operator_heartbeat",
+            "base_route",
+            "base_route_status",
+            "perception_objects",
+            "planning_task",
+            "planning_route",
+            "planning_status",
         )
     }
     for cam in ("main", "wrist", "run", "info"):  # also camera names equal to other key words
@@ -83,6 +89,12 @@ def test_default_robot_and_root() -> None:
         (K.teach_command, "farside/youbot/teach/command"),
         (K.teach_path, "farside/youbot/teach/path"),
         (K.operator_heartbeat, "farside/youbot/operator/heartbeat"),
+        (K.base_route, "farside/youbot/base/route"),
+        (K.base_route_status, "farside/youbot/base/route/status"),
+        (K.perception_objects, "farside/youbot/perception/objects"),
+        (K.planning_task, "farside/youbot/planning/task"),
+        (K.planning_route, "farside/youbot/planning/route"),
+        (K.planning_status, "farside/youbot/planning/status"),
         (K.teach_preview("wrist"), "farside/youbot/teach/preview/wrist"),
         (K.health("remote", "driver"), "farside/youbot/health/remote/driver"),
         (K.health("local", "monitor"), "farside/youbot/health/local/monitor"),

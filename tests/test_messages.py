@@ -187,6 +187,37 @@ def _service_health() -> m.ServiceHealth:
     )
 
 
+def _base_route() -> m.BaseRoute:
+    return m.BaseRoute(route_id="r-1", waypoints_xy_m=np.array([[0.0, 0.0], [1.0, 0.5]]), headings_rad=np.array([0.3]),
+                       has_goal_yaw=True, goal_yaw_rad=0.1, ttl_ms=2000.0)
+
+
+def _route_status() -> m.RouteStatus:
+    return m.RouteStatus(route_id="r-1", state="following", segment=0, remaining_m=1.1, reason="")
+
+
+def _object_list() -> m.ObjectList:
+    return m.ObjectList(camera="overhead", frame_sim_time_s=1.5, ids=[1, 2], labels=["red", "box"],
+                        positions_in_world_m=np.array([[2.9, 0.1, 0.06], [3.0, 0.2, 0.01]]),
+                        positions_in_base_m=np.array([[0.4, 0.1, 0.06], [0.4, -0.1, 0.01]]), hits=[3, 4],
+                        yaws_rad=np.array([0.0, 1.2]))
+
+
+def _task_request() -> m.TaskRequest:
+    return m.TaskRequest(op="edit", plan_id="p-1", edit_op="insert", index=0, xy_m=np.array([0.5, 0.5]))
+
+
+def _planned_route() -> m.PlannedRoute:
+    return m.PlannedRoute(plan_id="p-1", algorithm="astar", waypoints_xy_m=np.array([[0.0, 0.0], [2.5, 0.3]]),
+                          headings_rad=np.array([0.1]), via_xy_m=np.array([[1.0, 0.5]]), stand_xy_m=np.array([2.5, 0.3]),
+                          stand_yaw_rad=0.2, length_m=2.52, min_clearance_m=0.2, revision=1)
+
+
+def _task_status() -> m.TaskStatus:
+    return m.TaskStatus(plan_id="p-1", state="picking", objects_total=3, objects_placed=1, grasp_retries=0, replans=1,
+                        path_length_m=2.5, reason="")
+
+
 FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.Reply: _reply,
     m.ArmState: _arm_state,
@@ -214,6 +245,12 @@ FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.TeachCommand: _teach_command,
     m.ServiceHealth: _service_health,
     m.OperatorHeartbeat: _operator_heartbeat,
+    m.BaseRoute: _base_route,
+    m.RouteStatus: _route_status,
+    m.ObjectList: _object_list,
+    m.TaskRequest: _task_request,
+    m.PlannedRoute: _planned_route,
+    m.TaskStatus: _task_status,
 }
 CLASSES = list(FACTORIES)
 ids = [c.__name__ for c in CLASSES]
@@ -237,7 +274,8 @@ ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray)
 FLOAT_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dtype"].kind == "f")
 BOOL_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dtype"].kind == "b")
 # str fields whose value check() restricts to a fixed set
-ENUM_STR_FIELDS = {(m.GripperCommand, "command"), (m.PathEdit, "op"), (m.TeachCommand, "command")}
+ENUM_STR_FIELDS = {(m.GripperCommand, "command"), (m.PathEdit, "op"), (m.TeachCommand, "command"),
+                   (m.BaseRoute, "op"), (m.TaskRequest, "op"), (m.TaskRequest, "algorithm"), (m.TaskRequest, "edit_op")}
 LIST_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is list)
 DICT_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is dict)
 

@@ -7,13 +7,18 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
 from common.node import wait_for
+from common.supervisor import load_site
 from tests.sites import children_of, farside, free_port, pid_alive, running_sites, wait_gone
 
 pytestmark = pytest.mark.integration
+
+
+REMOTE_SERVICES = len(load_site(Path(__file__).resolve().parents[1] / "deploy" / "remote_site.toml").services)
 
 
 def _service_pid(supervisor_pid: int, module: str) -> int:
@@ -38,7 +43,7 @@ def test_sigterm_stops_every_service_cleanly():
     with running_sites(local=False) as sites:
         supervisor = sites.processes["remote"]
         kids = children_of(supervisor.pid)
-        assert len(kids) == 3
+        assert len(kids) == REMOTE_SERVICES
         supervisor.send_signal(signal.SIGTERM)
         assert supervisor.wait(15.0) == 0
         assert wait_gone(kids, 5.0)
@@ -48,7 +53,7 @@ def test_children_die_with_a_killed_supervisor():
     ep = f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen(farside("remote", "--listen", ep))
     try:
-        assert wait_for(lambda: len(children_of(proc.pid)) == 3, 20.0)
+        assert wait_for(lambda: len(children_of(proc.pid)) == REMOTE_SERVICES, 20.0)
         kids = children_of(proc.pid)
         time.sleep(1.0)
         proc.kill()

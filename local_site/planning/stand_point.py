@@ -85,13 +85,14 @@ def _headings(points: np.ndarray, centroid: np.ndarray, objects: np.ndarray) -> 
 
 def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid: OccupancyGrid,
                      config: StandPointConfig = StandPointConfig(), *,
-                     accept: Callable[[StandPoint], bool] | None = None, max_accept_tries: int = 8) -> StandPoint:
+                     accept: Callable[[StandPoint], bool] | None = None, max_accept_tries: int = 8,
+                     refused_spacing_m: float = 0.1) -> StandPoint:
     """The collision-free, reachable stand point nearest the start for all objects, or
     StandPointError with the reason.
 
     ``accept`` is a further, costlier test (e.g. "the route planner finds a route with a
-    heading plan to it"); candidates are offered nearest first, each at least 0.1 m from the
-    ones refused before, at most ``max_accept_tries`` times."""
+    heading plan to it"); candidates are offered nearest first, each at least
+    ``refused_spacing_m`` from the ones refused before, at most ``max_accept_tries`` times."""
     objects = np.asarray(objects_xy_m, float).reshape(-1, 2)
     start = np.asarray(start_xy_m, float).reshape(2)
     if len(objects) == 0 or not np.all(np.isfinite(objects)) or not np.all(np.isfinite(start)):
@@ -127,7 +128,7 @@ def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid
 
     refused: list[np.ndarray] = []
     for i in idx[in_reach]:
-        if any(np.linalg.norm(cand[i] - r) < 0.1 for r in refused) or not free(i):
+        if any(np.linalg.norm(cand[i] - r) < refused_spacing_m for r in refused) or not free(i):
             continue
         point = StandPoint(cand[i].copy(), float(heading[i]), dist[i].copy(), len(idx))
         if accept is None or accept(point):

@@ -36,6 +36,7 @@ from common.messages import ArmState, RegistrationRequest, RegistrationResult, R
 from common.node import Node, new_request_id
 from common.robot_model import ARM_VELOCITY_LIMIT_RAD_S, ArmKinematics
 from common.service_main import run_service, start_workers
+from common.transforms import planar_pose
 from local_site.registration.capture import ArmHistory, StopCapture, StopFailed, capture_stop
 from local_site.registration.marker import MarkerConfig
 from local_site.registration.solve import PoorFitError, RigidFit, SolveError, fit_rigid
@@ -273,6 +274,8 @@ class RegistrationService:
         with self._lock:
             self.last_results[camera] = result
         self.result_out[camera].put(result)
+        pose = self._base_pose()  # the camera in the odometry frame, as the base stood when it was measured
+        self.node.rerun.registration(result, world_from_base=None if pose is None else planar_pose(*pose))
         self.node.stats.update({"runs": float(self.runs), f"{camera}/ok": float(result.ok),
                                 f"{camera}/rms_mm": result.rms_mm})
 

@@ -366,6 +366,7 @@ class TeachingService:
         self.path_out.put(TaughtPathMsg(revision=path.revision, positions_m=path.positions_m, quats_wxyz=path.quats_wxyz,
                                         attitude_residual_deg=path.residuals_deg, speed_scale=self.speed_scale,
                                         status=self.status))
+        self.node.rerun.taught_path(path.positions_m, self.planned_tips if self.planned is not None else None)
 
     def pump(self, stop: threading.Event) -> None:
         """Decode the newest frames of every camera (at most ``pump_rate_hz``); draw the preview."""
@@ -377,6 +378,9 @@ class TeachingService:
                 frame = view.stream.next(timeout_s=0.0 if len(self.views) > 1 else period)
                 if frame is not None:
                     view.recent.append(frame)
+                    if view.base_from_camera is not None:  # the cloud in the base frame (thinned to ~1 Hz)
+                        self.node.rerun.point_cloud(cam, frame.depth_m, frame.intrinsics, view.base_from_camera,
+                                                    sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
                     if cam == self.config.preview_camera and t0 >= next_preview:
                         next_preview = t0 + 1.0 / self.config.preview_rate_hz
                         self.publish_preview(frame, view)
@@ -389,8 +393,10 @@ class TeachingService:
         image = self.overlay.draw(frame.rgb, q, frame.intrinsics, view.base_from_camera)
         draw_path(image, frame.intrinsics, view.base_from_camera, taught_in_base=self.path.positions_m,
                   planned_in_base=self.planned_tips if self.planned is not None else None)
+        jpeg = encode_color_jpeg(image)
         self.preview_out.put(ColorFrame(camera=frame.camera, frame_index=frame.frame_index, sim_time_s=frame.sim_time_s,
-                                        capture_ns=frame.capture_ns, jpeg=encode_color_jpeg(image)))
+                                        capture_ns=frame.capture_ns, jpeg=jpeg))
+        self.node.rerun.preview(frame.camera, jpeg, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
 
     def run(self, stop: threading.Event) -> None:
         join = start_workers(stop, self.pump)

@@ -1,0 +1,1 @@
+"""Transport security for farside: certificates, Zenoh TLS configs and the remote site's ACL."""

@@ -1,0 +1,57 @@
+"""What ``--secure DIR`` changes for a site: TLS on the link between the sites, the
+routers' TLS identities, and the remote router's access control."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from common.keys import Keys
+from common.security.certs import IDENTITIES, CertDir, make_certs
+from common.security.zenoh_tls import local_router_settings, remote_router_settings, write_configs
+
+_LINK_SCHEMES = ("tcp/", "tls/")
+
+
+def tls_endpoint(endpoint: str) -> str:
+    """The TLS form of a link endpoint (``tcp/H:P`` -> ``tls/H:P``); other schemes are refused."""
+    if not endpoint.startswith(_LINK_SCHEMES):
+        raise ValueError(f"--secure needs tcp/ or tls/ endpoints between the sites, not {endpoint!r}")
+    return "tls/" + endpoint.split("/", 1)[1]
+
+
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
+
+
+def require_loopback(endpoints: tuple[str, ...]) -> tuple[str, ...]:
+    """The local site's own listeners in secure mode: loopback only. Whatever reaches the local
+    router travels on to the robot under the local site's identity, so it must not be open
+    to the network."""
+    for endpoint in endpoints:
+        host = host_port(endpoint).rsplit(":", 1)[0]
+        if host not in LOOPBACK_HOSTS:
+            raise ValueError(f"--secure: the local site's router may listen on loopback only, not {endpoint!r} "
+                             "(anything connecting there could command the robot as the local site)")
+    return endpoints
+
+
+def host_port(endpoint: str) -> str:
+    """``HOST:PORT`` of a ``tcp/`` or ``tls/`` endpoint (for the impairment proxy, which relays bytes)."""
+    return endpoint.split("/", 1)[1] if endpoint.startswith(_LINK_SCHEMES) else endpoint
+
+
+def router_settings(site: str, certs: CertDir, keys: Keys) -> dict[str, object]:
+    """``ZenohConfig.extra`` of a site's router in secure mode."""
+    return remote_router_settings(certs, keys) if site == "remote" else local_router_settings(certs)
+
+
+def make_secure_dir(directory: Path, *, keys: Keys, hosts: tuple[str, ...] = (), force: bool = False) -> list[Path]:
+    """``farside certs DIR``: the CA, the identities and the Zenoh config fragments; the files written."""
+    if (directory / "ca.pem").exists() and not force:
+        raise ValueError(f"{directory} already holds certificates; use --force to replace them "
+                         "(every site then needs the new ones)")
+    certs = make_certs(directory, hosts=hosts)
+    written = [certs.ca_certificate, directory / "ca.key"]
+    for name in IDENTITIES:
+        ident = certs.identity(name)
+        written += [ident.certificate, ident.private_key]
+    return written + write_configs(certs, keys)

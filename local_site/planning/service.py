@@ -1,0 +1,405 @@
+"""Mobile pick-and-place planning service (issue 4): the operator gives intent, this plans.
+
+Listens:   camera/<camera>/* (overhead RGB-D, newest only), base/odom, base/route/status,
+           perception/objects, arm state (through RobotClient), planning/task (TaskRequest, query).
+Does:      keeps a floor occupancy grid from the overhead camera (floor_map.py, calibrated
+           from the surveyed floor markers); on "plan": the stand point for the selected
+           objects and the box (stand_point.py, every pick and place target checked by IK
+           from it) and a route there (route.py, A* or Dijkstra, footprint headings); on
+           "edit": re-plans through the operator's via points (nothing changes if that
+           fails); on "confirm": sends the route to the remote base and refreshes it while
+           it drives, re-plans when the fresh grid blocks what is left of it, then picks
+           and places each object (arm_task.py); on "cancel": cancels the route, stops.
+Publishes: planning/route (PlannedRoute, on change and 1 Hz), planning/status (TaskStatus,
+           on change and 2 Hz).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.messages import BaseRoute, ObjectList, Odometry, PlannedRoute, Reply, RouteStatus, TaskRequest, TaskStatus
+from common.node import NO_ANSWER, Node, new_request_id, wait_for
+from common.robot_model import ArmKinematics
+from common.service_main import run_service, start_workers
+from common.transforms import invert, planar_pose, transform_points
+from local_site.perception.calibration import OverheadCalibration
+from local_site.perception.service import MARKER_HSV, MARKERS_XY_M, PerceptionConfig, Ranges, calibrate_from_stream
+from local_site.planning.arm_task import ArmTask, ArmTaskConfig
+from local_site.planning.floor_map import FloorMapConfig, floor_grid
+from local_site.planning.occupancy import OccupancyGrid
+from local_site.planning.route import Route, RouteEdit, RouteEditError, RouteError, min_clearance_m
+from local_site.planning.stand_point import StandPoint, StandPointError
+from local_site.planning.task_plan import (Item, TaskPlanConfig, blocked_ahead, clutter_grid, items_of, keep_off_items, plan_task,
+                                           replan_from, route_to)
+from local_site.rgbd_stream import RgbdStream
+from local_site.robot_client import RobotClient
+from local_site.teaching.ik import ArmIk
+
+
+@dataclass(frozen=True)
+class PlanningConfig:
+    camera: str = "overhead"
+    markers_xy_m: tuple[tuple[float, float], ...] = MARKERS_XY_M
+    marker_hsv: Ranges = MARKER_HSV
+    floor: FloorMapConfig = FloorMapConfig()
+    box_label: str = "box"
+    plan: TaskPlanConfig = TaskPlanConfig()
+    route_refresh_s: float = 0.4  # the base stops if refreshes stop (its route_timeout_ms)
+    replan_check_s: float = 1.0
+    drive_timeout_s: float = 240.0
+    track_gate_m: float = 0.04  # a live object track farther than this from the planned position is not trusted
+    base_silent_s: float = 10.0  # route refreshes unanswered this long: the task fails
+    arm: ArmTaskConfig = ArmTaskConfig()
+
+
+@dataclass
+class Plan:
+    plan_id: str
+    object_ids: list[int]
+    box_id: int
+    algorithm: str
+    stand: StandPoint
+    route: Route
+    items: list[Item] = field(default_factory=list)  # the objects and the box on the floor
+    tops_world: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # as perceived when planned
+    box_world: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    via: list[tuple[float, float]] = field(default_factory=list)
+    revision: int = 0
+
+
+class PlanningService:
+    def __init__(self, node: Node, config: PlanningConfig) -> None:
+        self.node, self.config = node, config
+        keys = node.keys
+        self.robot = RobotClient(node)
+        self.stream = RgbdStream(node, config.camera)
+        self.kinematics = ArmKinematics()
+        self.ik = ArmIk(self.kinematics)
+        self.arm = ArmTask(self.robot, kinematics=self.kinematics, ik=self.ik, config=config.arm)
+        self._lock = threading.Lock()
+        self.grid: OccupancyGrid | None = None
+        self.grid_count = 0
+        self.objects: ObjectList | None = None
+        self.route_status: RouteStatus | None = None
+        self.plan: Plan | None = None
+        self.status = TaskStatus(state="idle")
+        self._task_stop = threading.Event()
+        self._task: threading.Thread | None = None
+        self._route_id = ""  # the route the base is (or was last) following
+        node.subscribe(keys.perception_objects, ObjectList, lambda m: setattr(self, "objects", m))
+        node.subscribe(keys.base_route_status, RouteStatus, lambda m: setattr(self, "route_status", m))
+        node.serve(keys.planning_task, TaskRequest, self.on_task)
+        self.route_out = node.publisher(keys.planning_route)
+        self.status_out = node.publisher(keys.planning_status)
+
+    # --- the world as seen -------------------------------------------------------------
+
+    def pose(self) -> np.ndarray:
+        odom: Odometry | None = self.robot.odom
+        return np.zeros(3) if odom is None else np.array([odom.x_m, odom.y_m, odom.yaw_rad])
+
+    def map_worker(self, stop: threading.Event) -> None:
+        cfg = self.config
+        cal: OverheadCalibration | None
+        cal, frame = calibrate_from_stream(self.node, self.stream, PerceptionConfig(
+            camera=cfg.camera, markers_xy_m=cfg.markers_xy_m, marker_hsv=cfg.marker_hsv), stop)
+        while not stop.is_set() and cal is not None:
+            if frame is not None:
+                grid = floor_grid(frame.rgb, frame.depth_m, frame.intrinsics, cal, self.pose()[:2], cfg.floor)
+                with self._lock:
+                    self.grid, self.grid_count = grid, self.grid_count + 1
+                self.node.stats["occupied_cells"] = float(grid.cells.sum())
+            frame = self.stream.next(timeout_s=1.0)
+        self.stream.close()
+
+    def object_world(self, track_id: int) -> np.ndarray | None:
+        objects = self.objects
+        if objects is None or track_id not in objects.ids:
+            return None
+        return objects.positions_in_world_m[objects.ids.index(track_id)].copy()
+
+    # --- requests ----------------------------------------------------------------------
+
+    def on_task(self, msg: TaskRequest) -> Reply:
+        handler = {"plan": self._plan, "edit": self._edit, "confirm": self._confirm, "cancel": self._cancel}[msg.op]
+        return handler(msg)  # a refusal is counted and logged by the node
+
+    def _busy(self) -> bool:
+        return self._task is not None and self._task.is_alive()
+
+    def _plan(self, msg: TaskRequest) -> Reply:
+        if self._busy():
+            return Reply(ok=False, reason="a task is running: cancel it first")
+        with self._lock:
+            grid = self.grid
+        if grid is None:
+            return Reply(ok=False, reason="no floor map yet (the overhead camera is not calibrated or not streaming)")
+        objects = self.objects
+        if objects is None:
+            return Reply(ok=False, reason="no objects perceived yet")
+        missing = [i for i in msg.object_ids if i not in objects.ids]
+        if missing:
+            return Reply(ok=False, reason=f"unknown object ids {missing}; perceived: {objects.ids}")
+        box_id = msg.box_id
+        if box_id not in objects.ids or objects.labels[objects.ids.index(box_id)] != self.config.box_label:
+            boxes = [i for i, label in zip(objects.ids, objects.labels) if label == self.config.box_label]
+            return Reply(ok=False, reason=f"box id {box_id} is not a perceived {self.config.box_label!r}; boxes: {boxes}")
+        if box_id in msg.object_ids:
+            return Reply(ok=False, reason="the box cannot also be an object to pick")
+        tops = np.array([self.object_world(i) for i in msg.object_ids])
+        box = self.object_world(box_id)
+        start = self.pose()
+        k = objects.ids.index(box_id)
+        box_yaw = float(objects.yaws_rad[k]) if len(objects.yaws_rad) == len(objects.ids) else 0.0
+        items = items_of(tops, box, self.config.arm, box_yaw)
+        try:
+            stand, route = plan_task(grid, tops, box, start, algorithm=msg.algorithm, config=self.config.plan,
+                                     arm=self.config.arm, ik=self.ik, box_yaw_rad=box_yaw)
+        except (StandPointError, RouteError) as exc:
+            return Reply(ok=False, reason=f"infeasible selection ({exc.cause}): {exc.reason}")
+        plan = Plan(new_request_id(), list(msg.object_ids), box_id, msg.algorithm, stand, route, items, tops, box)
+        with self._lock:
+            self.plan = plan
+        self._set_status(TaskStatus(plan_id=plan.plan_id, state="planned", objects_total=len(plan.object_ids),
+                                    path_length_m=route.length_m))
+        self.publish_route()
+        return Reply(ok=True, request_id=plan.plan_id,
+                     reason=f"stand at ({stand.xy_m[0]:.2f}, {stand.xy_m[1]:.2f}) facing {math.degrees(stand.heading_rad):.0f} deg; "
+                            f"route {route.length_m:.2f} m, {len(route.waypoints_xy)} waypoints ({msg.algorithm})")
+
+    def _edit(self, msg: TaskRequest) -> Reply:
+        if self._busy():
+            return Reply(ok=False, reason="the route cannot be edited while the task runs")
+        with self._lock:
+            plan, grid = self.plan, self.grid
+        if plan is None or (msg.plan_id and msg.plan_id != plan.plan_id):
+            return Reply(ok=False, reason=f"no plan {msg.plan_id or ''} to edit".replace("  ", " "))
+        xy = None if msg.edit_op == "delete" else (float(msg.xy_m[0]), float(msg.xy_m[1]))
+        try:
+            via = RouteEdit(msg.edit_op, msg.index, xy).apply(plan.via)
+            pose = self.pose()
+            route = route_to(clutter_grid(grid, plan.items, self.config.plan), pose, plan.stand.xy_m,
+                             plan.stand.heading_rad, via, plan.algorithm, self.config.plan)
+            route = keep_off_items(route, grid, plan.items, pose, plan.stand.heading_rad, self.config.plan)
+        except RouteEditError as exc:
+            return Reply(ok=False, reason=str(exc))
+        except RouteError as exc:
+            return Reply(ok=False, reason=f"route not changed ({exc.cause}): {exc.reason}")
+        with self._lock:
+            plan.via, plan.route, plan.revision = via, route, plan.revision + 1
+        self.publish_route()
+        return Reply(ok=True, request_id=plan.plan_id,
+                     reason=f"re-planned through {len(via)} via points: {route.length_m:.2f} m")
+
+    def _confirm(self, msg: TaskRequest) -> Reply:
+        if self._busy():
+            return Reply(ok=False, reason="the task is already running")
+        plan = self.plan
+        if plan is None or msg.plan_id != plan.plan_id:
+            return Reply(ok=False, reason=f"no plan {msg.plan_id!r} to confirm (plan first)")
+        self._task_stop = threading.Event()
+        self._task = threading.Thread(target=self._run_task, args=(plan, self._task_stop), name="task", daemon=True)
+        self._task.start()
+        return Reply(ok=True, request_id=plan.plan_id, reason="driving to the stand point")
+
+    def _cancel(self, msg: TaskRequest) -> Reply:
+        self._task_stop.set()
+        route_id = self._route_id
+        if route_id:
+            self.node.request(self.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0)
+        self.robot.stop("task cancelled by the operator")
+        return Reply(ok=True, reason="cancelled" if self._busy() else "nothing was running")
+
+    # --- the task ----------------------------------------------------------------------
+
+    def _run_task(self, plan: Plan, stop: threading.Event) -> None:
+        status = TaskStatus(plan_id=plan.plan_id, state="driving", objects_total=len(plan.object_ids),
+                            path_length_m=plan.route.length_m)
+        self._set_status(status)
+        try:
+            why = self._drive(plan, stop, status)
+            if why:
+                self.node.request(self.node.keys.base_route, BaseRoute(route_id=self._route_id, op="cancel"), timeout_s=2.0)
+                self._finish(status, "cancelled" if stop.is_set() else "failed", why)
+                return
+            self._pick_all(plan, stop, status)
+        except Exception as exc:  # a bug must not leave the base driving or the status stuck
+            self.node.log.exception("task failed")
+            self._finish(status, "failed", f"internal error: {exc}")
+            self.robot.stop("planning task crashed")
+
+    def _send_route(self, route_id: str, route: Route, goal_yaw: float) -> Reply:
+        msg = BaseRoute(route_id=route_id, waypoints_xy_m=route.waypoints_xy, headings_rad=route.headings_rad,
+                        has_goal_yaw=True, goal_yaw_rad=goal_yaw, ttl_ms=2000.0)
+        return self.node.request(self.node.keys.base_route, msg, timeout_s=2.0)
+
+    def _drive(self, plan: Plan, stop: threading.Event, status: TaskStatus) -> str:
+        """Drive to the stand point; "" when there, else why not."""
+        cfg = self.config
+        route, goal_yaw, k = plan.route, plan.stand.heading_rad, 0
+        route_id = self._route_id = f"{plan.plan_id}-{k}"
+        for _ in range(3):  # the first send may meet a busy link: retry a silence, never a refusal
+            reply = self._send_route(route_id, route, goal_yaw)
+            if reply.ok or not reply.reason.startswith(NO_ANSWER):
+                break
+        if not reply.ok:
+            return f"the base refused the route: {reply.reason}"
+        deadline, answered = time.monotonic() + cfg.drive_timeout_s, time.monotonic()
+        last_check, checked_grid = time.monotonic(), self.grid_count
+        while not stop.wait(cfg.route_refresh_s):
+            rs = self.route_status
+            if rs is not None and rs.route_id == route_id:
+                if rs.state == "done":
+                    return ""
+                if rs.state == "cancelled":
+                    return f"the base cancelled the route: {rs.reason}"
+            if time.monotonic() > deadline:
+                return f"not at the stand point after {cfg.drive_timeout_s:.0f} s"
+            reply = self._send_route(route_id, route, goal_yaw)  # the refresh that keeps the base going
+            if reply.ok:
+                answered = time.monotonic()
+            elif not reply.reason.startswith(NO_ANSWER):
+                return f"the base refused the route: {reply.reason}"
+            elif time.monotonic() - answered > cfg.base_silent_s:  # one lost refresh is not the end: the base rests meanwhile
+                return f"the base has not answered for {cfg.base_silent_s:.0f} s"
+            if time.monotonic() - last_check >= cfg.replan_check_s and self.grid_count != checked_grid:
+                last_check, checked_grid = time.monotonic(), self.grid_count
+                seg = rs.segment if rs is not None and rs.route_id == route_id else 0
+                new = self._replan_if_blocked(route, seg, plan)
+                if new is not None:
+                    k += 1
+                    self.node.request(self.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0)
+                    route, route_id = new, f"{plan.plan_id}-{k}"
+                    self._route_id = route_id
+                    status.replans += 1
+                    status.path_length_m = float(new.length_m)
+                    with self._lock:
+                        plan.route, plan.revision = new, plan.revision + 1
+                    self.publish_route()
+                    self._set_status(status)
+                    reply = self._send_route(route_id, route, goal_yaw)
+                    if not reply.ok:
+                        return f"the base refused the re-planned route: {reply.reason}"
+        return "cancelled by the operator"
+
+    def _replan_if_blocked(self, route: Route, segment: int, plan: Plan) -> Route | None:
+        """A new route from here if the newest grid blocks what is left of the current one."""
+        with self._lock:
+            grid = clutter_grid(self.grid, plan.items, self.config.plan)
+        pose = self.pose()
+        hit = blocked_ahead(grid, route, segment, pose, plan.stand.heading_rad, self.config.plan)
+        if hit is None:
+            return None
+        self.node.log.warning("new obstacle on the route near (%.2f, %.2f): re-planning", hit[0], hit[1])
+        try:
+            with self._lock:
+                full = self.grid
+            return replan_from(full, pose, plan.stand.xy_m, plan.stand.heading_rad, plan.items, plan.algorithm,
+                               self.config.plan)
+        except RouteError as exc:
+            self.node.log.warning("re-plan failed (%s); keeping the route", exc.reason)
+            return None
+
+    def _pick_all(self, plan: Plan, stop: threading.Event, status: TaskStatus) -> None:
+        if not wait_for(lambda: self.robot.odom is not None and abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01, 5.0):
+            self.node.log.warning("the base is not at rest; picking anyway")
+        status.state = "picking"
+        self._set_status(status)
+        failures = []
+        box_world = plan.box_world  # the box does not move; its track may (the blue wrist marker passes over it)
+        for index, track_id in enumerate(plan.object_ids):
+            if stop.is_set():
+                break
+            base_from_world = invert(planar_pose(*self.pose()))
+            top = self.current_top(plan, index)
+            others = [transform_points(base_from_world, self.current_top(plan, k)[None])[0]
+                      for k in range(index + 1, len(plan.object_ids))]
+
+            def seen(k: int = index) -> np.ndarray | None:
+                return transform_points(invert(planar_pose(*self.pose())), self.current_top(plan, k)[None])[0]
+
+            outcome = self.arm.pick_and_place(transform_points(base_from_world, top[None])[0],
+                                              transform_points(base_from_world, box_world[None])[0], index, others,
+                                              seen_top_in_base=seen, stop=stop)
+            self.node.log.info("object %d: top %s, box %s (base frame): %s; %s", track_id,
+                               np.round(transform_points(base_from_world, top[None])[0], 3).tolist(),
+                               np.round(transform_points(base_from_world, box_world[None])[0], 3).tolist(),
+                               "placed" if outcome.ok else outcome.reason,
+                               " > ".join(f"{b}" for _, b, _ in outcome.history))
+            status.grasp_retries += outcome.grasp_retries
+            if outcome.ok:
+                status.objects_placed += 1
+            else:
+                failures.append(f"object {track_id}: {outcome.reason}")
+                self.node.log.warning("object %d not placed: %s", track_id, outcome.reason)
+            self._set_status(status)
+        if stop.is_set():
+            self._finish(status, "cancelled", "; ".join(failures) or "cancelled by the operator")
+        elif failures:
+            self._finish(status, "failed", "; ".join(failures))
+        else:
+            self._finish(status, "done", f"placed {status.objects_placed} objects")
+
+    def current_top(self, plan: Plan, index: int) -> np.ndarray:
+        """Object ``index``'s top: its live track if that is still where the object stood
+        when planned (nudged a little at most, and on the floor), else where it stood."""
+        planned = plan.tops_world[index]
+        live = self.object_world(plan.object_ids[index])
+        near = live is not None and np.linalg.norm(live[:2] - planned[:2]) < self.config.track_gate_m and live[2] < 0.1
+        return live if near else planned
+
+    def _finish(self, status: TaskStatus, state: str, reason: str) -> None:
+        status.state, status.reason = state, reason
+        self._set_status(status)
+        self.node.log.info("task %s: %s (%s)", status.plan_id, state, reason)
+
+    # --- publishing --------------------------------------------------------------------
+
+    def _set_status(self, status: TaskStatus) -> None:
+        self.status = TaskStatus(**{k: getattr(status, k) for k in ("plan_id", "state", "objects_total", "objects_placed",
+                                                                    "grasp_retries", "replans", "path_length_m", "reason")})
+        self.status_out.put(self.status)
+
+    def publish_route(self) -> None:
+        with self._lock:
+            plan, grid = self.plan, self.grid
+        if plan is None:
+            return
+        r = plan.route
+        clearance = min_clearance_m(grid, r.waypoints_xy) if grid is not None else 0.0
+        self.route_out.put(PlannedRoute(plan_id=plan.plan_id, algorithm=plan.algorithm, waypoints_xy_m=r.waypoints_xy,
+                                        headings_rad=r.headings_rad, via_xy_m=np.array(plan.via, float).reshape(-1, 2),
+                                        stand_xy_m=plan.stand.xy_m, stand_yaw_rad=plan.stand.heading_rad,
+                                        length_m=r.length_m, min_clearance_m=clearance, revision=plan.revision))
+
+    def publish_worker(self, stop: threading.Event) -> None:
+        tick = 0
+        while not stop.wait(0.5):
+            tick += 1
+            self.status_out.put(self.status)
+            if tick % 2 == 0:
+                self.publish_route()
+
+    def run(self, stop: threading.Event) -> None:
+        join = start_workers(stop, self.map_worker, self.publish_worker)
+        join()
+        self._task_stop.set()
+
+
+def body(node: Node, config: PlanningConfig, stop: threading.Event) -> None:
+    PlanningService(node, config).run(stop)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service(argv, config_type=PlanningConfig, body=body, default_name="planning", default_site="local")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,250 @@
+"""``farside demo --scenario pick-place``: mobile pick-and-place through clutter (issue 4).
+
+The simulated operator does what a console user would, through the same Zenoh messages:
+waits for the perceived objects, selects every bottle and the box (TaskRequest "plan"),
+looks at the planned route, inserts a via point and deletes it again (route edits,
+re-planned each time), confirms, and waits for the task to end. Scoring uses ground truth
+(sim/truth), which only scenarios and tests read: objects inside the box, the base
+footprint's least distance to any obstacle along the driven path, robot-obstacle contacts,
+the driven path length, and the simulated time from confirmation to the end.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import coal
+import numpy as np
+
+from common.messages import ArmState, ObjectList, Odometry, PlannedRoute, SimTruth, TaskRequest, TaskStatus
+from common.node import NO_ANSWER, Node, wait_for
+from common.transforms import invert, planar_pose, transform_points
+from local_site.scenarios.runner import run_scenario
+
+REMOTE = ("driver", "base", "camera_overhead")
+LOCAL = ("perception", "planning")
+FOOTPRINT_M = (0.58, 0.38)
+BOX_INNER_HALF_M = 0.042  # what the world generator builds (the operator knows the box)
+_TALL_M = 10.0  # footprint and obstacles as tall prisms: their distance is the distance on the floor
+
+
+@dataclass(frozen=True)
+class PickPlaceConfig:
+    report_path: str = ""
+    clutter: str = "easy"
+    objects: int = 3
+    algorithm: str = "astar"
+    seed: int = 0
+    startup_timeout_s: float = 120.0
+    perception_timeout_s: float = 60.0
+    task_timeout_s: float = 600.0
+    edit_route: bool = True  # exercise the route edits (insert a via point, delete it) before confirming
+
+
+def _prism(x: float, y: float, yaw: float, half_x: float, half_y: float) -> tuple[coal.Box, coal.Transform3s]:
+    return coal.Box(2 * half_x, 2 * half_y, _TALL_M), coal.Transform3s(planar_pose(x, y, yaw)[:3, :3], np.array([x, y, 0.0]))
+
+
+def floor_distance_m(a: tuple[coal.Box, coal.Transform3s], b: tuple[coal.Box, coal.Transform3s]) -> float:
+    """Least distance between two prisms (negative when they overlap), by coal."""
+    request, result = coal.DistanceRequest(), coal.DistanceResult()
+    return float(coal.distance(a[0], a[1], b[0], b[1], request, result))
+
+
+def obstacle_prisms(truth: SimTruth, keep: Callable[[str], bool]) -> list[tuple[coal.Box, coal.Transform3s]]:
+    """The static boxes whose name ``keep`` accepts, as floor prisms."""
+    out = []
+    for name, world_from_box, half in zip(truth.box_names, truth.world_from_boxes, truth.box_half_sizes_m):
+        if keep(name):
+            yaw = math.atan2(world_from_box[1, 0], world_from_box[0, 0])
+            out.append(_prism(world_from_box[0, 3], world_from_box[1, 3], yaw, half[0], half[1]))
+    return out
+
+
+def clearance_along(poses: np.ndarray, obstacles: list[tuple[coal.Box, coal.Transform3s]]) -> float:
+    """Least footprint-to-obstacle distance over the base poses (x, y, yaw); inf without obstacles."""
+    best = math.inf
+    for x, y, yaw in poses:
+        foot = _prism(x, y, yaw, FOOTPRINT_M[0] / 2, FOOTPRINT_M[1] / 2)
+        for obstacle in obstacles:
+            best = min(best, floor_distance_m(foot, obstacle))
+    return best
+
+
+def objects_in_box(truth: SimTruth) -> dict[str, tuple[bool, list[float]]]:
+    """Per object body: inside the box (centre within the inner walls, below the rim + its
+    height), and where it is in the box's frame."""
+    i = truth.box_names.index("obstacle_box_floor")
+    box_from_world = invert(truth.world_from_boxes[i])
+    out = {}
+    for name, p in zip(truth.body_names, truth.body_positions_m):
+        if name.startswith("object_"):
+            local = transform_points(box_from_world, p[None])[0]
+            inside = bool(abs(local[0]) < BOX_INNER_HALF_M and abs(local[1]) < BOX_INNER_HALF_M and local[2] < 0.08)
+            out[name] = (inside, [round(float(v), 3) for v in local])
+    return out
+
+
+@dataclass
+class PickPlace:
+    node: Node
+    config: PickPlaceConfig
+    steps: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        keys = self.node.keys
+        self.alive: set[str] = set()
+        self.objects: ObjectList | None = None
+        self.route: PlannedRoute | None = None
+        self.status: TaskStatus | None = None
+        self.arm: ArmState | None = None
+        self.truth: SimTruth | None = None
+        self.samples: list[SimTruth] = []
+        self._recording = threading.Event()
+        self.node.watch_liveliness(keys.alive_pattern("*"), self._on_alive)
+        self.node.subscribe(keys.perception_objects, ObjectList, lambda m: setattr(self, "objects", m))
+        self.node.subscribe(keys.planning_route, PlannedRoute, lambda m: setattr(self, "route", m))
+        self.node.subscribe(keys.planning_status, TaskStatus, lambda m: setattr(self, "status", m))
+        self.node.subscribe(keys.arm_state, ArmState, lambda m: setattr(self, "arm", m))
+        self.node.subscribe(keys.sim_truth, SimTruth, self._on_truth)
+        self.odom: Odometry | None = None
+        self.node.subscribe(keys.base_odom, Odometry, lambda m: setattr(self, "odom", m))
+
+    def _on_alive(self, key: str, up: bool) -> None:
+        name = "/".join(key.split("/")[-2:])
+        (self.alive.add if up else self.alive.discard)(name)
+
+    def _on_truth(self, msg: SimTruth) -> None:
+        self.truth = msg
+        if self._recording.is_set():
+            self.samples.append(msg)
+
+    def request(self, **fields: Any):
+        return self.node.request(self.node.keys.planning_task, TaskRequest(**fields), timeout_s=30.0)
+
+    def fail(self, stage: str, reason: str) -> dict[str, Any]:
+        self.node.log.error("pick-place: %s failed: %s", stage, reason)
+        self.steps["failed_stage"], self.steps["reason"] = stage, reason
+        return self.report(success=False)
+
+    # --- the operator ------------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.config
+        wanted = {f"remote/{s}" for s in REMOTE} | {f"local/{s}" for s in LOCAL}
+        if not wait_for(lambda: wanted <= self.alive and self.arm is not None and self.truth is not None,
+                        cfg.startup_timeout_s, period_s=0.1):
+            return self.fail("startup", f"missing: {sorted(wanted - self.alive)}")
+
+        def perceived() -> bool:
+            o = self.objects
+            if o is None:
+                return False
+            seen = [h for label, h in zip(o.labels, o.hits) if label != "box" and h >= 2]
+            return len(seen) >= cfg.objects and any(label == "box" for label in o.labels)
+
+        if not wait_for(perceived, cfg.perception_timeout_s, period_s=0.2):
+            return self.fail("perception", f"objects seen: {self.objects.labels if self.objects else 'none'}")
+        o = self.objects
+        picks = [i for i, label in zip(o.ids, o.labels) if label != "box"]
+        box = next(i for i, label in zip(o.ids, o.labels) if label == "box")
+        self.steps["selected"] = {"objects": picks, "box": box, "labels": [o.labels[o.ids.index(i)] for i in picks]}
+
+        reply = None
+        for _ in range(60):  # the floor map may not be ready in the first seconds
+            reply = self.request(op="plan", object_ids=picks, box_id=box, algorithm=cfg.algorithm)
+            retry = ("no floor map yet", "no objects perceived yet", NO_ANSWER)  # still starting up
+            if reply.ok or not any(r in reply.reason for r in retry):
+                break
+            threading.Event().wait(1.0)
+        self.steps["plan"] = reply.reason
+        if not reply.ok:
+            return self.fail("plan", reply.reason)
+        plan_id = reply.request_id
+        if not wait_for(lambda: self.route is not None and self.route.plan_id == plan_id, 10.0):
+            return self.fail("plan", "the planned route was not published")
+        self.steps["planned_length_m"] = round(self.route.length_m, 3)
+        if cfg.edit_route:
+            error = self.edit_route(plan_id)
+            if error:
+                return self.fail("route_edit", error)
+
+        self.start_sim_s = self.arm.sim_time_s
+        self._recording.set()
+        reply = self.request(op="confirm", plan_id=plan_id)
+        if not reply.ok:
+            return self.fail("confirm", reply.reason)
+        ended = wait_for(lambda: self.status is not None and self.status.plan_id == plan_id
+                         and self.status.state in ("done", "failed", "cancelled"), cfg.task_timeout_s, period_s=0.2)
+        self.end_sim_s = self.arm.sim_time_s
+        threading.Event().wait(1.5)  # let the last object settle in the box
+        self._recording.clear()
+        if not ended:
+            self.request(op="cancel")
+            return self.fail("task", f"not finished after {cfg.task_timeout_s:.0f} s: {self.status.state if self.status else '?'}")
+        self.steps["task"] = f"{self.status.state}: {self.status.reason}"
+        return self.report(success=self.status.state == "done")
+
+    def edit_route(self, plan_id: str) -> str:
+        """Insert a via point beside the route's first leg, then delete it (seed 003 4.6.2)."""
+        pts = self.route.waypoints_xy_m
+        a, b = pts[0], pts[1]
+        mid = a + 0.5 * (b - a)
+        reply = self.request(op="edit", plan_id=plan_id, edit_op="insert", index=0, xy_m=np.array(mid))
+        self.steps["edit_insert"] = reply.reason
+        if not reply.ok:
+            return f"insert refused: {reply.reason}"
+        reply = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=0)
+        self.steps["edit_delete"] = reply.reason
+        if not reply.ok:
+            return f"delete refused: {reply.reason}"
+        bad = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=5)  # no such via point: must be refused
+        self.steps["edit_bad_refused"] = not bad.ok
+        return "" if not bad.ok else "a delete of a missing via point was accepted"
+
+    # --- scoring -----------------------------------------------------------------------
+
+    def report(self, *, success: bool) -> dict[str, Any]:
+        cfg = self.config
+        status = self.status
+        out: dict[str, Any] = {"success": False, "clutter": cfg.clutter, "objects_total": cfg.objects,
+                               "algorithm": cfg.algorithm, "steps": self.steps}
+        final = self.truth
+        if final is not None:
+            placed = objects_in_box(final)
+            out["objects_placed"] = sum(inside for inside, _ in placed.values())
+            out["objects_in_box"] = {name: inside for name, (inside, _) in placed.items()}
+            out["objects_in_box_frame_m"] = {name: where for name, (_, where) in placed.items()}
+        samples = self.samples
+        if samples:
+            poses = np.array([s.base_pose for s in samples])
+            clutter = obstacle_prisms(samples[0], lambda n: n.startswith("obstacle_") and not n.startswith("obstacle_box"))
+            out["min_clearance_m"] = round(clearance_along(poses, clutter), 4)
+            out["min_box_clearance_m"] = round(clearance_along(poses, obstacle_prisms(samples[0], lambda n: n.startswith("obstacle_box"))), 4)
+            out["collisions"] = int(sum(1 for s in samples if s.robot_obstacle_contacts > 0))
+            out["path_length_m"] = round(float(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum()), 3)
+        if final is not None and self.odom is not None:  # how far odometry drifted from the truth
+            o = self.odom
+            out["odometry_error_m"] = round(float(np.hypot(o.x_m - final.base_pose[0], o.y_m - final.base_pose[1])), 4)
+            out["odometry_yaw_error_deg"] = round(math.degrees(abs(math.remainder(o.yaw_rad - final.base_pose[2], math.tau))), 3)
+        if hasattr(self, "end_sim_s"):
+            out["task_time_s"] = round(self.end_sim_s - self.start_sim_s, 2)
+        if status is not None:
+            out.update(replans=status.replans, grasp_retries=status.grasp_retries, task_state=status.state,
+                       objects_placed_reported=status.objects_placed)
+        out["success"] = bool(success and out.get("objects_placed", 0) == cfg.objects and out.get("collisions", 1) == 0)
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_scenario(argv, config_type=PickPlaceConfig, scenario=lambda node, cfg: PickPlace(node, cfg).run(),
+                        name="scenario_pick_place")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
