@@ -2,7 +2,8 @@
 
 A thin Zenoh client of the local site's router: it sends the same messages the console
 and the scenario operators send, prints the service's answer, and exits non-zero when the
-request was refused.
+request was refused. With ``--rerun`` it also logs what it got (the registration result,
+the taught path) into the recording, e.g. the one the sites log into (``--rerun-id``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,9 @@ import numpy as np
 from common.keys import Keys
 from common.messages import PathEdit, RegistrationRequest, RegistrationResult, Reply, TaughtPath, TeachCommand
 from common.node import Node, wait_for
+from common.rerun import add_rerun_flags, parse_rerun
+from common.rerun.launcher import RerunLauncher
+from common.rerun.stream import RerunLog
 from common.zenoh_session import ZenohConfig, open_session
 
 EDIT_OPS = ("add", "insert", "move", "delete", "reorder", "clear")
@@ -37,6 +41,7 @@ def add_parsers(sub: argparse._SubParsersAction, default_connect: str) -> None:
         p.add_argument("--connect", default=default_connect, help="the local site's router")
         p.add_argument("--robot", default="youbot")
         p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for an answer")
+        add_rerun_flags(p)
 
 
 def _print_reply(reply: Reply) -> int:
@@ -45,8 +50,11 @@ def _print_reply(reply: Reply) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    with open_session(ZenohConfig(mode="client", connect=(args.connect,)), wait_s=5.0) as session, \
-            Node(session, keys=Keys(args.robot), site="local", name=f"cli_{args.command}") as node:
+    name = f"cli_{args.command}"
+    launcher = RerunLauncher(parse_rerun(args.rerun, args.rerun_id), cameras=(), name=name, send_blueprint=False)
+    with launcher, RerunLog(launcher.child, process=name) as rerun, \
+            open_session(ZenohConfig(mode="client", connect=(args.connect,)), wait_s=5.0) as session, \
+            Node(session, keys=Keys(args.robot), site="local", name=name, rerun=rerun) as node:
         return register(node, args) if args.command == "register" else teach(node, args)
 
 
@@ -61,6 +69,7 @@ def register(node: Node, args: argparse.Namespace) -> int:
     mine = lambda: [r for r in results.values() if r.stamp_ns > sent_ns and reply.request_id in r.reason]  # noqa: E731
     wait_for(lambda: mine() and (not args.camera or len(mine()) >= len(args.camera)), args.timeout, period_s=0.2)
     for r in mine():
+        node.rerun.registration(r)
         translation = np.round(r.base_from_camera[:3, 3], 4).tolist()
         print(f"{r.camera}: {'ok' if r.ok else 'refused'}: {r.reason}; rms {r.rms_mm:.2f} mm; base_from_camera t = {translation} m")
     return 0 if mine() and all(r.ok for r in mine()) else 1
@@ -74,6 +83,7 @@ def teach(node: Node, args: argparse.Namespace) -> int:
             print("no taught path: is the teaching service running?")
             return 1
         path = paths[-1]
+        node.rerun.taught_path(path.positions_m)
         print(f"revision {path.revision}, speed x{path.speed_scale:.2f}, {path.status}")
         for i, (p, q, r) in enumerate(zip(path.positions_m, path.quats_wxyz, path.attitude_residual_deg)):
             print(f"{i:3d}  xyz {np.round(p * 1000, 1).tolist()} mm  q(wxyz) {np.round(q, 4).tolist()}  residual {r:.1f} deg")

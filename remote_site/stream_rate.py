@@ -20,7 +20,7 @@ from common.messages import StreamFeedback
 class StreamRateConfig:
     max_fps: float = 30.0
     min_fps: float = 1.0
-    target_queue_ms: float = 150.0  # queueing above this is congestion (CPU contention alone reaches ~60 ms)
+    target_queue_ms: float = 60.0  # queueing above this is congestion (a busy CPU can reach it too: the rate then eases off)
     max_loss: float = 0.2  # so is losing more than this share of the frames
     decrease: float = 0.8  # on congestion: this times the lesser of the sent and arrived rates
     increase_fps_per_s: float = 1.0  # while the link keeps up (plus ``increase_share_per_s`` of the rate)

@@ -158,14 +158,20 @@ def test_files_outside_the_teaching_directory_are_refused(teacher, files_dir, pa
     assert not (files_dir.parent / "escaped.json").exists() and not Path("/tmp/farside_escaped.json").exists()
 
 
-def test_the_teach_cli_shows_the_path_and_reports_refusals(teacher):
+def test_the_teach_cli_shows_the_path_and_reports_refusals(teacher, tmp_path):
     import subprocess
 
+    from rerun.chunk import RrdReader
+
+    from common.rerun.entities import TAUGHT
     from tests.sites import farside
 
-    connect = teacher.local_endpoint
-    shown = subprocess.run(farside("teach", "show", "--connect", connect), capture_output=True, text=True, timeout=60)
-    assert shown.returncode == 0 and "revision" in shown.stdout
+    connect, recording = teacher.local_endpoint, tmp_path / "cli.rrd"
+    shown = subprocess.run(farside("teach", "show", "--connect", connect, "--rerun", "save", str(recording)),
+                           capture_output=True, text=True, timeout=60)
+    assert shown.returncode == 0 and "revision" in shown.stdout, shown.stderr
+    logged = {chunk.entity_path for chunk in RrdReader(str(recording)).store().stream()}
+    assert "/" + TAUGHT.lstrip("/") in logged, logged  # what it showed is in the recording too
     refused = subprocess.run(farside("teach", "delete", "--index", "999", "--connect", connect),
                              capture_output=True, text=True, timeout=60)
     assert refused.returncode == 1 and "refused" in refused.stdout

@@ -116,6 +116,8 @@ class PlanningService:
                 with self._lock:
                     self.grid, self.grid_count = grid, self.grid_count + 1
                 self.node.stats["occupied_cells"] = float(grid.cells.sum())
+                self.node.rerun.occupancy_grid(grid.cells, resolution_m=grid.resolution_m, origin_m=grid.origin_xy_m,
+                                               sim_time_s=frame.sim_time_s)
             frame = self.stream.next(timeout_s=1.0)
         self.stream.close()
 
@@ -378,6 +380,8 @@ class PlanningService:
                                         headings_rad=r.headings_rad, via_xy_m=np.array(plan.via, float).reshape(-1, 2),
                                         stand_xy_m=plan.stand.xy_m, stand_yaw_rad=plan.stand.heading_rad,
                                         length_m=r.length_m, min_clearance_m=clearance, revision=plan.revision))
+        self.node.rerun.base_route(r.waypoints_xy)
+        self.node.rerun.stand_point(float(plan.stand.xy_m[0]), float(plan.stand.xy_m[1]), float(plan.stand.heading_rad))
 
     def publish_worker(self, stop: threading.Event) -> None:
         tick = 0
