@@ -13,8 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -26,9 +24,9 @@ import numpy as np
 from common.impairment.profile import parse_profile
 from common.impairment.proxy import ImpairmentProxy
 from common.keys import Keys
+from common.linked_sites import linked_sites
 from common.messages import ProgramStatus, ServiceHealth
 from common.node import Node, wait_for
-from common.processes import farside_command, free_port, stop_process
 from common.rerun import RerunSpec, add_rerun_flags, parse_rerun
 from common.rerun.launcher import RerunLauncher
 from common.service_main import setup_logging
@@ -43,18 +41,13 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, rerun: RerunLaunch
     rerun = rerun or RerunLauncher(RerunSpec(), cameras=(), name="bench")
     tag = spec.replace(";", "_").replace(",", "_").replace("=", "_").replace(":", "_").replace("%", "pct")  # an entity path part
     profile = parse_profile(spec)
-    remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    procs: list[subprocess.Popen] = []
     with ExitStack() as stack:
-        procs.append(subprocess.Popen(farside_command("remote", "--listen", remote_ep, "--seed", str(seed), *rerun.site_args()), env=env))
-        proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
-                                                    profile=type(profile)(profile.name, profile.to_remote, profile.to_local, seed)))
-        procs.append(subprocess.Popen(farside_command("local", "--connect", proxy.endpoint, "--listen", local_ep,
-                                                      *rerun.site_args()), env=env))
-        stack.callback(lambda: [stop_process(p, name="site") for p in reversed(procs)])
-        ls = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(local_ep,))))
-        rs = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(remote_ep,))))
+        sites = stack.enter_context(linked_sites(
+            impairment=type(profile)(profile.name, profile.to_remote, profile.to_local, seed), seed=seed,
+            remote_args=tuple(rerun.site_args()), local_args=tuple(rerun.site_args())))
+        proxy = sites.proxy
+        ls = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))))
+        rs = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(sites.remote_endpoint,))))
         operator = stack.enter_context(Node(ls, keys=Keys(), site="local", name="bench_operator"))
         observer = stack.enter_context(Node(rs, keys=Keys(), site="remote", name="bench_observer"))
         here, there = RobotClient(operator), RobotClient(observer)
