@@ -199,15 +199,15 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         impairment = impairment_for(args) if args.command == "demo" else None
         rerun = demo_rerun_spec(args.rerun, args.rerun_id) if args.command == "demo" else None
+        if args.command in ("register", "teach"):
+            rerun = parse_rerun(args.rerun, args.rerun_id)
         secure = CertDir(Path(args.secure)) if getattr(args, "secure", None) else None
     except ValueError as exc:  # a bad site file, flag or profile: say what, no traceback
         print(f"farside {args.command}: error: {exc}", file=sys.stderr)
         return 2
     if args.command in ("register", "teach"):
-        return operator_cli.run(args)
-    from common.demo import run_demo  # only the demo needs it
-
-    from common.demo import pick_place_overrides
+        return operator_cli.run(args, rerun)
+    from common.demo import pick_place_overrides, run_demo  # only the demo needs it
 
     overrides = ("camera_main.depth_noise=false",) if args.depth_noise == "off" else ()
     settings = None

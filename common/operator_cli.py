@@ -16,7 +16,7 @@ import numpy as np
 from common.keys import Keys
 from common.messages import PathEdit, RegistrationRequest, RegistrationResult, Reply, TaughtPath, TeachCommand
 from common.node import Node, wait_for
-from common.rerun import add_rerun_flags, parse_rerun
+from common.rerun import RerunSpec, add_rerun_flags
 from common.rerun.launcher import RerunLauncher
 from common.rerun.stream import RerunLog
 from common.zenoh_session import ZenohConfig, open_session
@@ -49,9 +49,9 @@ def _print_reply(reply: Reply) -> int:
     return 0 if reply.ok else 1
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, rerun_spec: RerunSpec) -> int:
     name = f"cli_{args.command}"
-    launcher = RerunLauncher(parse_rerun(args.rerun, args.rerun_id), cameras=(), name=name, send_blueprint=False)
+    launcher = RerunLauncher(rerun_spec, cameras=(), name=name, send_blueprint=False)
     with launcher, RerunLog(launcher.child, process=name) as rerun, \
             open_session(ZenohConfig(mode="client", connect=(args.connect,)), wait_s=5.0) as session, \
             Node(session, keys=Keys(args.robot), site="local", name=name, rerun=rerun) as node:

@@ -187,9 +187,11 @@ def test_stopping_is_bounded_what_is_left_is_dropped_and_counted(tmp_path):
 
 @pytest.mark.parametrize("flags, why", [(["remote", "--rerun", "bogus"], "mode must be one of"),
                                         (["demo", "--rerun", "save"], "needs a PATH"),
-                                        (["bench", "--rerun", "connect", "http://x"], "needs a URL")])
+                                        (["bench", "--rerun", "connect", "http://x"], "needs a URL"),
+                                        (["teach", "show", "--rerun", "save"], "needs a PATH")])
 def test_bad_rerun_flags_are_refused_with_why_before_anything_starts(flags, why):
     from tests.sites import farside
 
     out = subprocess.run(farside(*flags), capture_output=True, text=True, timeout=240)
     assert out.returncode != 0 and why in out.stderr, out.stderr[-2000:]
+    assert "Traceback" not in out.stderr, out.stderr[-2000:]  # a clear error, not a crash
