@@ -72,6 +72,11 @@ class Keys:
         return f"{self.root}/camera/{_checked('camera', camera)}/feedback"
 
     @property
+    def camera_feedback_pattern(self) -> str:
+        """Key expression matching every camera's feedback key."""
+        return f"{self.root}/camera/*/feedback"
+
+    @property
     def arm_state(self) -> str:
         return f"{self.root}/arm/state"
 

@@ -1,10 +1,11 @@
-"""Per-key rate limits on the inputs a flood could use to starve the robot's control loop.
+"""Per-key rate limits on the inputs a flood could use to starve a control loop or a service.
 
 Sizes are limited per message type (``Message.MAX_BYTES`` in ``common.messages``) and
 checked by ``common.node`` before a payload is even copied out of Zenoh; rates are limited
 here, per key, with a token bucket each receiver applies before decoding, so a flood
 costs one comparison per message. The limits sit well above what the local site sends
-(targets and cmd_vel stream at <= 100 Hz, heartbeats at 20 Hz; requests are rare).
+(targets and cmd_vel stream at <= 100 Hz, heartbeats at 20 Hz, stream feedback at 5 Hz
+per camera; requests are rare).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+
+import zenoh
 
 from common.keys import Keys
 
@@ -30,7 +33,8 @@ class RateLimit:
 
 
 def rate_limits(keys: Keys) -> dict[str, RateLimit]:
-    """The rate limit of each command key the remote site receives."""
+    """The rate limit of each input key a flood could use (Zenoh key expressions: a ``*``
+    stands for one chunk, such as a camera's name)."""
     return {
         keys.arm_target: RateLimit(rate_hz=500.0, burst=250),
         keys.base_cmd_vel: RateLimit(rate_hz=200.0, burst=100),
@@ -39,7 +43,23 @@ def rate_limits(keys: Keys) -> dict[str, RateLimit]:
         keys.arm_gripper: RateLimit(rate_hz=20.0, burst=40),
         keys.stop: RateLimit(rate_hz=50.0, burst=100),
         keys.base_route: RateLimit(rate_hz=20.0, burst=40),
+        keys.camera_feedback_pattern: RateLimit(rate_hz=50.0, burst=50),  # sent at 5 Hz per camera
+        # The local site's requests come from a person or a scripted operator: a few a second.
+        keys.teach_edit: RateLimit(rate_hz=50.0, burst=200),
+        keys.teach_command: RateLimit(rate_hz=50.0, burst=200),
+        keys.registration_run: RateLimit(rate_hz=20.0, burst=40),
+        keys.planning_task: RateLimit(rate_hz=20.0, burst=40),
     }
+
+
+def limit_for(limits: dict[str, RateLimit], key: str) -> RateLimit | None:
+    """The limit on ``key``: its own, or that of the first key expression it matches."""
+    if key in limits:
+        return limits[key]
+    for pattern, limit in limits.items():
+        if "*" in pattern and zenoh.KeyExpr(pattern).includes(zenoh.KeyExpr(key)):
+            return limit
+    return None
 
 
 class TokenBucket:

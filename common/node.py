@@ -22,7 +22,7 @@ import zenoh
 from common.codec import DEFAULT_MAX_BYTES
 from common.errors import WireError
 from common.keys import Keys
-from common.limits import TokenBucket, rate_limits
+from common.limits import TokenBucket, limit_for, rate_limits
 from common.messages import Message, Reply, ServiceHealth, decode, encode, expired_reason
 from common.rerun.stream import RerunLog
 
@@ -260,7 +260,7 @@ class Node:
     # --- internals -------------------------------------------------------------------
 
     def _bucket(self, key: str) -> TokenBucket | None:
-        limit = self._rate_limits.get(key)
+        limit = limit_for(self._rate_limits, key)
         return None if limit is None else TokenBucket(limit)
 
     def _refused_early(self, key: str, payload: zenoh.ZBytes | None, max_bytes: int,

@@ -104,6 +104,7 @@ def test_default_robot_and_root() -> None:
         (K.alive_pattern("*"), "farside/youbot/alive/*/*"),
         (K.alive_pattern("remote"), "farside/youbot/alive/remote/*"),
         (K.alive_pattern("local"), "farside/youbot/alive/local/*"),
+        (K.camera_feedback_pattern, "farside/youbot/camera/*/feedback"),
     ],
 )
 def test_documented_keys(key: str, expected: str) -> None:
@@ -111,7 +112,8 @@ def test_documented_keys(key: str, expected: str) -> None:
 
 
 def test_every_public_builder_is_covered() -> None:
-    public = {n for n in dir(Keys) if not n.startswith("_")} - {"robot", "root", "alive_pattern", "command_keys"}
+    public = {n for n in dir(Keys) if not n.startswith("_")} - {"robot", "root", "alive_pattern", "camera_feedback_pattern",
+                                                                   "command_keys"}
     covered = set(CAMERA_BUILDERS) | {"health", "alive"} | {n for n in _all_keys(K) if "(" not in n}
     assert public == covered
 

@@ -16,8 +16,8 @@ import pytest
 import zenoh
 
 from common.keys import Keys
-from common.limits import RateLimit, TokenBucket, rate_limits
-from common.messages import MAX_IMAGE_BYTES, ColorFrame, GripperCommand, JointTarget, Reply, encode
+from common.limits import RateLimit, TokenBucket, limit_for, rate_limits
+from common.messages import MAX_IMAGE_BYTES, ColorFrame, GripperCommand, JointTarget, Reply, StreamFeedback, encode
 from common.node import Node, wait_for
 from common.processes import free_port
 from common.zenoh_session import MAX_MESSAGE_BYTES, ZenohConfig, open_session
@@ -62,6 +62,33 @@ def test_token_bucket_allows_the_burst_then_the_rate() -> None:
 def test_every_remote_command_key_is_rate_limited() -> None:
     limited = rate_limits(KEYS)
     assert set(KEYS.command_keys().values()) | {KEYS.operator_heartbeat} <= set(limited)
+
+
+def test_every_local_request_key_and_every_cameras_feedback_is_rate_limited() -> None:
+    limited = rate_limits(KEYS)
+    for key in (KEYS.teach_edit, KEYS.teach_command, KEYS.registration_run, KEYS.planning_task):
+        assert limit_for(limited, key) is not None, key
+    assert limit_for(limited, KEYS.camera_feedback("main")) == limit_for(limited, KEYS.camera_feedback("overhead"))
+    assert limit_for(limited, KEYS.camera_feedback("main")) is not None
+    assert limit_for(limited, KEYS.camera_color("main")) is None  # frames are size-limited, not rate-limited
+    assert limit_for(limited, f"{KEYS.root}/camera/main/feedback/extra") is None  # '*' is one chunk
+
+
+def test_a_feedback_flood_is_cut_to_the_rate_limit_before_decoding(router: str) -> None:
+    key = KEYS.camera_feedback("main")
+    limit = limit_for(rate_limits(KEYS), key)
+    with client(router) as rx, client(router) as tx, Node(rx, keys=KEYS, site="remote", name="rx") as node:
+        got: list[StreamFeedback] = []
+        node.subscribe(key, StreamFeedback, got.append)
+        pub = publisher_for(tx, key, congestion_control=zenoh.CongestionControl.BLOCK)
+        n = 4 * limit.burst
+        start = time.monotonic()
+        for i in range(n):
+            pub.put(encode(StreamFeedback(camera="main", window_s=0.2, frames=i, frames_lost=0, bytes_received=0, latency_p50_ms=1.0, queue_delay_ms=0.0)))
+        assert wait_for(lambda: len(got) + node.rejections.counts.get(f"{key}: rate", 0) == n, 20.0), node.rejections.counts
+        elapsed = time.monotonic() - start
+        assert limit.burst <= len(got) <= limit.burst + limit.rate_hz * elapsed + 1
+        assert node.rejections.counts[f"{key}: rate"] == n - len(got) > 0
 
 
 def test_a_200_mb_frame_is_dropped_by_the_transport_and_the_receiver_carries_on(router: str) -> None:
