@@ -12,7 +12,9 @@ build the very same model. What it does to the standard scene:
   (short cylinders) within the arm's top-down reach of one stand pose, beside the box
   ("three bottles within grasp range, an adjacent box", seed 003 Fig. 19);
 - seeded orange obstacles between the start and the task site: easy = few, scattered,
-  gaps >= 1.2 m; medium = more, gaps >= 0.9 m; hard = two staggered walls with 0.7 m gaps.
+  gaps >= 1.1 m; medium = more, gaps >= 0.8 m; hard = two staggered walls with 0.7 m gaps
+  through them; between the walls, a corridor wide enough for the base to turn in
+  (``HARD_CORRIDOR_M``: its 0.69 m diagonal, plus the map's and the planner's margins).
 
 Obstacle and box geoms are named ``obstacle_*`` so the simulator counts robot contacts with
 them (``YoubotSim.robot_obstacle_contacts``) and ground truth lists them as static boxes.
@@ -42,6 +44,9 @@ BOX_OUTER_HALF_M, BOX_WALL_M, BOX_HEIGHT_M = 0.06, 0.008, 0.035
 BOX_AHEAD_M = 0.39  # box centre ahead of the nominal stand pose
 ARM_AXIS_AHEAD_M = 0.143
 OVERHEAD_POS_M = (1.35, 0.0, 3.2)
+HARD_PASSAGE_M = 0.7  # every gap in the hard walls
+HARD_WALL_X_M, HARD_WALL_HALF_M = (0.75, 1.85), (0.08, 0.12)
+HARD_CORRIDOR_M = HARD_WALL_X_M[1] - HARD_WALL_X_M[0] - 2 * HARD_WALL_HALF_M[1]  # the least: 0.86 m
 OVERHEAD_FOVY_DEG = 62.0
 _REMOVED_BODIES = ("table", "workpiece", "object_red", "object_yellow", "object_green",
                    "obstacle_1", "obstacle_2", "obstacle_3")
@@ -115,14 +120,14 @@ def _gap_ok(a: tuple[float, ...], b: tuple[float, ...], gap_m: float) -> bool:
 def _obstacles(rng: np.random.Generator, clutter: str) -> list[tuple[float, float, float, float, float]]:
     if clutter == "hard":  # two walls across the arena, each with two 0.7 m gaps, staggered
         out = []
-        for x_row in (0.95, 1.75):
-            hx = float(rng.uniform(0.1, 0.18))
+        for x_row in HARD_WALL_X_M:
+            hx = float(rng.uniform(*HARD_WALL_HALF_M))
             centres = sorted(rng.uniform(-0.95, 0.95, 2))
             while centres[1] - centres[0] < 1.2:
                 centres = sorted(rng.uniform(-0.95, 0.95, 2))
             edges = [ARENA_M[1] - 0.3]
             for c in centres:
-                edges += [c - 0.35, c + 0.35]
+                edges += [c - HARD_PASSAGE_M / 2, c + HARD_PASSAGE_M / 2]
             edges.append(ARENA_M[3] + 0.3)
             for lo, hi in zip(edges[0::2], edges[1::2]):
                 n = max(1, math.ceil((hi - lo) / 0.6))

@@ -54,6 +54,10 @@ def test_hard_is_two_walls_with_0_7_m_passages() -> None:
             gaps = [b[1] - b[3] - (a[1] + a[3]) for a, b in zip(row[:-1], row[1:])]
             passages = [g for g in gaps if g > 1e-6]
             assert len(passages) == 2 and all(math.isclose(g, 0.7, abs_tol=1e-6) for g in passages)
+        rows = sorted({o[0] for o in obstacles})
+        near_face = min(o[0] - o[2] for o in obstacles if o[0] == rows[1])
+        far_face = max(o[0] + o[2] for o in obstacles if o[0] == rows[0])
+        assert near_face - far_face >= sw.HARD_CORRIDOR_M - 1e-9 > 0.69 + 0.12  # the base can turn between the walls
 
 
 def test_objects_are_within_reach_of_the_nominal_stand_pose_and_apart() -> None:
