@@ -4,6 +4,7 @@ the check that re-plans when an obstacle appears on the route."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 
@@ -14,6 +15,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from common.camera_model import PinholeIntrinsics  # noqa: E402
+from common.messages import ObjectList  # noqa: E402
 from common.transforms import invert, planar_pose, transform_points  # noqa: E402
 from local_site.perception.calibration import calibrate  # noqa: E402
 from local_site.perception.detector import ColourDepthDetector  # noqa: E402
@@ -22,6 +24,7 @@ from local_site.planning.arm_task import ArmTaskConfig, place_point, task_target
 from local_site.planning.floor_map import FloorMapConfig, floor_grid  # noqa: E402
 from local_site.planning.occupancy import OccupancyGrid, footprint_free  # noqa: E402
 from local_site.planning.route import RouteEdit, RouteError, footprint_collision  # noqa: E402
+from local_site.planning.service import rose_with_gripper  # noqa: E402
 from local_site.planning.stand_point import StandPointError  # noqa: E402
 from local_site.planning.task_plan import (TaskPlanConfig, blocked_ahead, clutter_grid, items_grid, items_of,  # noqa: E402
                                            plan_task, replan_from, route_to)
@@ -157,13 +160,13 @@ def test_a_new_obstacle_on_the_route_is_seen_as_blocking(easy_scene: dict, ik: A
 def test_place_points_stay_inside_the_box_and_within_reach(ik: ArmIk) -> None:
     box = np.array([0.40, 0.05, 0.02])
     inner = sw.BOX_OUTER_HALF_M - sw.BOX_WALL_M - sw.BOTTLE_RADIUS_M
-    points = [place_point(box, i, ARM) for i in range(3)]
+    points = [place_point(box, i, ARM) for i in range(4)]
     for p in points:
-        assert np.all(np.abs(p[:2] - box[:2]) <= inner)
+        assert np.linalg.norm(p[:2] - box[:2]) <= inner  # inside the walls whatever the box's yaw
         assert unreachable(ik, [p, p + [0, 0, ARM.approach_height_m]]) is None
-    # side by side along the arm's radial line: the fingers (opening across it) miss the others
-    gaps = [np.linalg.norm(a[:2] - b[:2]) for a, b in zip(points[:-1], points[1:])]
-    assert min(gaps) > 2 * sw.BOTTLE_RADIUS_M
+    # apart enough that a bottle held 1 cm off its centre still misses the others
+    gaps = [np.linalg.norm(a[:2] - b[:2]) for a, b in itertools.combinations(points, 2)]
+    assert min(gaps) >= 2 * sw.BOTTLE_RADIUS_M + 0.02
     assert ARM.place_height_m - ARM.grasp_below_top_m > sw.BOX_WALL_M  # the object's bottom clears the box floor
     assert ARM.place_height_m - 0.0125 > sw.BOX_HEIGHT_M  # and the fingertips (12.5 mm past ee) its rim
     assert math.isclose(ARM.box_half_m, sw.BOX_OUTER_HALF_M) and math.isclose(ARM.box_wall_height_m, sw.BOX_HEIGHT_M)
@@ -178,3 +181,19 @@ def test_the_generated_stand_pose_is_clear_of_everything(ik: ArmIk) -> None:
             x, y, yaw = lay.stand_pose
             assert footprint_free(grid, (x, y), yaw, length_m=0.58, width_m=0.38, margin_m=0.1), (clutter, seed)
             assert footprint_free(grid, (0.0, 0.0), 0.0, length_m=0.58, width_m=0.38, margin_m=0.1)
+
+
+def _objects(top: list[float], hits: int) -> ObjectList:
+    return ObjectList(camera="overhead", ids=[7], labels=["red"], positions_in_world_m=np.array([top]),
+                      positions_in_base_m=np.array([top]), hits=[hits])
+
+
+def test_a_grasp_is_confirmed_lifted_only_by_a_track_seen_to_rise_and_refuted_by_one_seen_still_standing() -> None:
+    planned = np.array([2.7, 0.1, 0.06])
+    judge = lambda objects: rose_with_gripper(objects, 7, planned, hits_before=10, rise_m=0.015, gate_m=0.04)  # noqa: E731
+    assert judge(_objects([2.7, 0.1, 0.095], hits=11)) is True  # half way up to the gripper's 7 cm
+    assert judge(_objects([2.7, 0.1, 0.07], hits=11)) is None  # a little higher: neither standing nor surely lifted
+    assert judge(_objects([2.701, 0.1, 0.063], hits=11)) is False  # seen again where it stood: not lifted
+    assert judge(_objects([2.701, 0.1, 0.061], hits=10)) is None  # only the track's last position: cannot tell
+    assert judge(_objects([2.9, 0.1, 0.06], hits=11)) is None  # knocked away, not lifted and not standing there
+    assert rose_with_gripper(_objects([2.7, 0.1, 0.06], 11), 8, planned, hits_before=0, rise_m=0.015, gate_m=0.04) is None

@@ -63,19 +63,23 @@ def grasp_point(top_in_base: np.ndarray, config: ArmTaskConfig) -> np.ndarray:
     return np.asarray(top_in_base, float) - np.array([0.0, 0.0, config.grasp_below_top_m])
 
 
-# Where successive objects go in the box: a row along the arm's radial direction through the
-# box centre, far slot first, so an object set down beside one already there pushes it, if
-# at all, against a wall and not over one. The fingers open across that direction, so they
-# never meet an object already placed; every slot used must be within reach (the planner
-# checks it).
-PLACE_ALONG_M = (0.036, 0.002, -0.032, 0.0)
+# Where successive objects go in the box, (along, across) the arm's radial direction through
+# the box centre: a 2 x 2 grid 5 cm apart, far row first. Neighbours are 2 cm apart at the
+# edges, so a bottle grasped up to ~1 cm off its perceived centre still lands beside the
+# others, not on them (a 3.4 cm row along the radial left 4 mm). The released fingers (3.25 cm
+# from the tool axis, fully open) clear a neighbour across the radial (3.5 cm to its edge).
+# Each slot is 3.54 cm from the centre, so at any box yaw a bottle stays inside the walls
+# (its centre may be 3.7 cm off). Every slot used must be within reach (the planner checks it).
+PLACE_SLOTS_M = ((0.025, -0.025), (0.025, 0.025), (-0.025, -0.025), (-0.025, 0.025))
 
 
 def place_point(box_in_base: np.ndarray, index: int, config: ArmTaskConfig) -> np.ndarray:
     """Where the ee releases object ``index``."""
     radial = np.asarray(box_in_base, float)[:2] - ARM_MOUNT_IN_BASE_M[:2]
     radial /= max(float(np.linalg.norm(radial)), 1e-9)
-    xy = np.asarray(box_in_base, float)[:2] + PLACE_ALONG_M[min(index, len(PLACE_ALONG_M) - 1)] * radial
+    across = np.array([-radial[1], radial[0]])
+    along_m, across_m = PLACE_SLOTS_M[min(index, len(PLACE_SLOTS_M) - 1)]
+    xy = np.asarray(box_in_base, float)[:2] + along_m * radial + across_m * across
     return np.array([xy[0], xy[1], config.place_height_m])
 
 
@@ -156,7 +160,9 @@ class ArmTask:
 
     def pick_and_place(self, top_in_base: np.ndarray, box_in_base: np.ndarray, index: int,
                        others_in_base: Sequence[np.ndarray], *, seen_top_in_base: Callable[[], np.ndarray | None],
-                       stop: threading.Event) -> PickOutcome:
+                       lifted: Callable[[], bool | None] = lambda: None, stop: threading.Event) -> PickOutcome:
+        """``lifted`` says, after the ascent, whether perception saw the object rise with the
+        gripper (True), still standing where it was (False), or cannot tell (None)."""
         cfg = self.config
         planner = TrajectoryPlanner(kinematics=self.kinematics, ik=self.ik, config=self._planner_config,
                                     collisions=CollisionChecker(self.kinematics, task_obstacles(box_in_base, others_in_base, cfg)))
@@ -173,9 +179,12 @@ class ArmTask:
                      1000 * (state.gripper_width_m if state else 0.0),
                      None if state is None else np.round(state.ee_position_in_base_m, 3).tolist())
             seen = seen_top_in_base()
+            rose = lifted() if action.state is PickState.ASCEND and not error else None
+            if action.state is PickState.ASCEND and not error:
+                log.info("lifted (perception): %s", {True: "yes", False: "no", None: "cannot tell"}[rose])
             action = fsm.step(PickObservation(
                 done_command_id=None if error else action.command_id,
-                gripper_width_m=state.gripper_width_m if state else 0.0, error=error,
+                gripper_width_m=state.gripper_width_m if state else 0.0, error=error, object_lifted=rose,
                 object_xyz_m=None if seen is None else grasp_point(seen, cfg)))
         history = [(a.value, b.value, why) for a, b, why in fsm.history]
         return PickOutcome(fsm.state is PickState.DONE, fsm.reason or "placed", fsm.grasp_retries, history)

@@ -55,6 +55,9 @@ class PlanningConfig:
     replan_check_s: float = 1.0
     drive_timeout_s: float = 240.0
     track_gate_m: float = 0.04  # a live object track farther than this from the planned position is not trusted
+    lift_rise_m: float = 0.015  # after the ascent (7 cm up) a track this much higher was lifted (a track moves half
+    # way to each detection, and the fingers hide part of the top face: it may read low)
+    lift_check_timeout_s: float = 1.5  # wait for an overhead frame taken after the ascent (the camera runs at 2 fps)
     base_silent_s: float = 10.0  # route refreshes unanswered this long: the task fails
     arm: ArmTaskConfig = ArmTaskConfig()
 
@@ -72,6 +75,24 @@ class Plan:
     box_world: np.ndarray = field(default_factory=lambda: np.zeros(3))
     via: list[tuple[float, float]] = field(default_factory=list)
     revision: int = 0
+
+
+STANDING_DZ_M = 0.008  # a top this close to its height on the floor is standing (the median of its face's depths)
+
+
+def rose_with_gripper(objects: ObjectList, track_id: int, planned_top: np.ndarray, *, hits_before: int, rise_m: float,
+                      gate_m: float) -> bool | None:
+    """From one object list taken after the ascent: True if the object's track is ``rise_m``
+    above its planned top, False if it was seen again (more hits) still standing there,
+    None if this list cannot tell (no such track, or only its coasting last position)."""
+    if track_id not in objects.ids:
+        return None
+    k = objects.ids.index(track_id)
+    top = objects.positions_in_world_m[k]
+    if top[2] > planned_top[2] + rise_m:
+        return True
+    standing = np.linalg.norm(top[:2] - planned_top[:2]) < gate_m and abs(top[2] - planned_top[2]) < STANDING_DZ_M
+    return False if objects.hits[k] > hits_before and standing else None
 
 
 class PlanningService:
@@ -329,7 +350,8 @@ class PlanningService:
 
             outcome = self.arm.pick_and_place(transform_points(base_from_world, top[None])[0],
                                               transform_points(base_from_world, box_world[None])[0], index, others,
-                                              seen_top_in_base=seen, stop=stop)
+                                              seen_top_in_base=seen, lifted=lambda k=index: self.lifted(plan, k),
+                                              stop=stop)
             self.node.log.info("object %d: top %s, box %s (base frame): %s; %s", track_id,
                                np.round(transform_points(base_from_world, top[None])[0], 3).tolist(),
                                np.round(transform_points(base_from_world, box_world[None])[0], 3).tolist(),
@@ -348,6 +370,30 @@ class PlanningService:
             self._finish(status, "failed", "; ".join(failures))
         else:
             self._finish(status, "done", f"placed {status.objects_placed} objects")
+
+    def lifted(self, plan: Plan, index: int) -> bool | None:
+        """After the ascent: did the object rise with the gripper, as the overhead camera sees
+        it? True if its track is seen well above where it stood, False only if two frames
+        taken after the ascent both see it (new hits) still standing there: the fingers
+        stopped on something, so one frame's doubt must not make the arm drop what it holds.
+        None if it cannot tell (hidden under the gripper, or no new frame)."""
+        track_id, planned = plan.object_ids[index], plan.tops_world[index]
+        arm = self.robot.arm_state
+        since_s = arm.sim_time_s if arm is not None else -math.inf  # the ascent has ended by then
+        verdict: bool | None = None
+        for _ in range(2):
+            before = self.objects
+            hits = before.hits[before.ids.index(track_id)] if before is not None and track_id in before.ids else 0
+            if not wait_for(lambda: self.objects is not None and self.objects.frame_sim_time_s > since_s,
+                            self.config.lift_check_timeout_s, period_s=0.05):
+                return None
+            now = self.objects
+            verdict = rose_with_gripper(now, track_id, planned, hits_before=hits, rise_m=self.config.lift_rise_m,
+                                        gate_m=self.config.track_gate_m)
+            if verdict is not False:
+                return verdict
+            since_s = now.frame_sim_time_s
+        return verdict
 
     def current_top(self, plan: Plan, index: int) -> np.ndarray:
         """Object ``index``'s top: its live track if that is still where the object stood
