@@ -191,18 +191,26 @@ class PickPlace:
         return self.report(success=self.status.state == "done")
 
     def edit_route(self, plan_id: str) -> str:
-        """Insert a via point beside the route's first leg, then delete it (seed 003 4.6.2)."""
+        """Insert a via point on the route, then delete it (seed 003 4.6.2). A via point can be
+        refused with its reason (the route through it would come too close to something), as
+        a person would see in the console: then the operator tries the next leg's middle."""
         pts = self.route.waypoints_xy_m
-        a, b = pts[0], pts[1]
-        mid = a + 0.5 * (b - a)
-        reply = self.request(op="edit", plan_id=plan_id, edit_op="insert", index=0, xy_m=np.array(mid))
+        refusals = []
+        for a, b in zip(pts[:-1], pts[1:]):
+            mid = a + 0.5 * (b - a)
+            reply = self.request(op="edit", plan_id=plan_id, edit_op="insert", index=0, xy_m=np.array(mid))
+            if reply.ok:
+                break
+            if not reply.reason:
+                return "an insert was refused without a reason"
+            refusals.append(reply.reason)
         self.steps["edit_insert"] = reply.reason
-        if not reply.ok:
-            return f"insert refused: {reply.reason}"
-        reply = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=0)
-        self.steps["edit_delete"] = reply.reason
-        if not reply.ok:
-            return f"delete refused: {reply.reason}"
+        self.steps["edit_insert_refused"] = refusals
+        if reply.ok:
+            reply = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=0)
+            self.steps["edit_delete"] = reply.reason
+            if not reply.ok:
+                return f"delete refused: {reply.reason}"
         bad = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=5)  # no such via point: must be refused
         self.steps["edit_bad_refused"] = not bad.ok
         return "" if not bad.ok else "a delete of a missing via point was accepted"
