@@ -6,6 +6,9 @@ decoded at the local site, from the monitor), delivered fps and frames skipped, 
 bandwidth on the link, program round trip, exactly-once programs, the time to a safe hold
 after the cable is pulled, the time to reconnect after it is back, and the realised
 impairment. Prints a table and writes JSON.
+
+``--scenario pick-place`` runs that demo scenario over many seeds per clutter level
+instead (``local_site/scenarios/sweep.py``).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ from common.service_main import setup_logging
 from common.stats import Window
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
+from local_site.scenarios.sweep import SweepConfig, sweep
+from local_site.scenarios.sweep import table as sweep_table
 
 log = logging.getLogger("farside.bench")
 
@@ -128,6 +133,15 @@ def table(results: list[dict[str, Any]]) -> str:
     return "\n".join(rows)
 
 
+def bench_scenario(args: argparse.Namespace) -> int:
+    """The pick-place sweep: a table per clutter level; exit 0 only if every run succeeded."""
+    config = SweepConfig(clutter=tuple(args.clutter), seeds=tuple(range(args.seed, args.seed + args.seeds)),
+                         objects=args.objects)
+    result = sweep(config, report_path=args.report or "")
+    print(sweep_table(result["summary"]))
+    return 0 if all(s["success"] == s["runs"] for s in result["summary"].values()) else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="farside bench", description=__doc__.splitlines()[0])
     parser.add_argument("--impair", action="append", help="a profile to run (repeatable; default: lan, wifi, lte, lossy)")
@@ -135,8 +149,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", help="write the JSON here")
     add_rerun_flags(parser)
+    scenario = parser.add_argument_group("scenario sweep (instead of the link profiles)")
+    scenario.add_argument("--scenario", choices=("pick-place",), help="run this demo scenario over many seeds")
+    scenario.add_argument("--clutter", nargs="+", choices=("easy", "medium", "hard"), default=["easy", "medium", "hard"])
+    scenario.add_argument("--seeds", type=int, default=20, help="seeds per clutter level, from --seed on")
+    scenario.add_argument("--objects", type=int, choices=(1, 2, 3, 4), default=3)
     args = parser.parse_args(argv)
     setup_logging("warning")
+    if args.scenario:
+        return bench_scenario(args)
     profiles = args.impair or ["lan", "wifi", "lte", "lossy"]
     for spec in profiles:
         parse_profile(spec)  # refuse a bad profile before starting anything
