@@ -121,8 +121,11 @@ class ArmController:
         return aborted
 
     def pause(self, now_s: float, why: str) -> bool:
-        """Hold a running program where it is, able to resume; anything else just holds.
-        Returns True if a program was paused."""
+        """Hold a running program where it is, able to resume; a paused one stays paused
+        (the operator may be reported silent twice: heartbeat and liveliness); anything else
+        just holds. Returns True if a program was paused now."""
+        if self.mode == PAUSED:
+            return False
         if self.mode != PROGRAM:
             self.hold(why)
             return False

@@ -482,3 +482,15 @@ def test_streaming_a_reachable_goal_converges_at_full_speed(goal: np.ndarray, dt
         reference, _ = arm.update(k * dt * 1e-3, dt)  # stay inside the deadman
         expected = np.sign(goal) * np.minimum(np.abs(goal), VEL * dt * k)
         np.testing.assert_allclose(reference, expected, atol=1e-9)
+
+
+def test_a_paused_program_stays_paused_when_the_operator_is_reported_silent_again() -> None:
+    # The driver hears of a silent operator twice (heartbeat, then liveliness): the second
+    # must not drop the paused program without a word, it must stay resumable.
+    arm = _controller()
+    assert arm.start_program("p", np.array([3.0]), _q(1.0, 0, 0, 0, 0)[None, :], 0.0) is None
+    arm.update(0.5, 0.5)
+    assert arm.pause(0.5, "operator silent") is True
+    assert arm.pause(0.7, "operator silent") is False
+    assert arm.program is not None and arm.program.program_id == "p" and arm.paused_at_s == 0.5
+    assert arm.resume(1.0) is True and arm.mode == PROGRAM
