@@ -230,8 +230,14 @@ class Node:
     def request(self, key: str, msg: Message, *, timeout_s: float = 2.0,
                 priority: zenoh.Priority = zenoh.Priority.DATA) -> Reply:
         """Send a request and wait for its Reply. No answer is a Reply with ok=False."""
+        started = time.monotonic()
         replies = self.request_all(key, msg, timeout_s=timeout_s, priority=priority, everyone=False)
-        return replies[0] if replies else Reply(ok=False, reason=f"{NO_ANSWER}: no service answered on {key} within {timeout_s} s")
+        if replies:
+            return replies[0]
+        waited_s = time.monotonic() - started
+        # Zenoh ends a query early when no queryable is reachable: say which it was.
+        why = f"within {timeout_s} s" if waited_s >= 0.9 * timeout_s else f"(no service reachable; ended after {waited_s:.2f} s)"
+        return Reply(ok=False, reason=f"{NO_ANSWER}: no service answered on {key} {why}")
 
     def request_all(self, key: str, msg: Message, *, timeout_s: float = 2.0,
                     priority: zenoh.Priority = zenoh.Priority.DATA, everyone: bool = True) -> list[Reply]:

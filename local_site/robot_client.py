@@ -97,9 +97,17 @@ class RobotClient:
     def stream_target(self, position_rad: np.ndarray) -> None:
         self._target_out.put(JointTarget(position_rad=np.asarray(position_rad, float), ttl_ms=TARGET_TTL_MS))
 
-    def gripper(self, command: str, timeout_s: float = 2.0) -> Reply:
-        return self.node.request(self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS),
-                                 timeout_s=timeout_s)
+    def gripper(self, command: str, timeout_s: float = 2.0, attempts: int = 3) -> Reply:
+        """Open or close the gripper. Unanswered requests are sent again: open and close are
+        idempotent, so a retry over a lossy link (or a busy host) is safe."""
+        reply = Reply(ok=False, reason="not sent")
+        for attempt in range(attempts):
+            reply = self.node.request(self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS),
+                                      timeout_s=timeout_s)
+            if reply.ok or not reply.reason.startswith(NO_ANSWER):
+                return reply
+            time.sleep(min(0.1 * 2**attempt, 1.0))
+        return reply
 
     # --- base ------------------------------------------------------------------------
 
