@@ -220,7 +220,9 @@ class ArmTask:
 
     def _move(self, state: PickState, target: np.ndarray, planner: TrajectoryPlanner) -> str | None:
         why = self._move_once(target, planner)
-        if why and "segment 0 needs" in why:  # planned from a state older than the driver's: once more, fresh
+        # Planned from a state older than the driver's, or held by the driver while this site
+        # was silent (it is back, or we would not be here): once more, from a fresh state.
+        if why and ("segment 0 needs" in why or "operator gone" in why):
             log.warning("%s: %s; planning again from a fresh arm state", state.value, why)
             time.sleep(0.3)
             why = self._move_once(target, planner)
