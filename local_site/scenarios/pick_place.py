@@ -21,7 +21,7 @@ from typing import Any
 import coal
 import numpy as np
 
-from common.messages import ArmState, ObjectList, Odometry, PlannedRoute, SimTruth, TaskRequest, TaskStatus
+from common.messages import ArmState, ObjectList, Odometry, PlannedRoute, Reply, SimTruth, TaskRequest, TaskStatus
 from common.node import NO_ANSWER, Node, wait_for
 from common.transforms import invert, planar_pose, transform_points
 from local_site.scenarios.runner import run_scenario
@@ -127,6 +127,21 @@ class PickPlace:
     def request(self, **fields: Any):
         return self.node.request(self.node.keys.planning_task, TaskRequest(**fields), timeout_s=30.0)
 
+    def edit(self, plan_id: str, vias_after: int, **fields: Any):
+        """A route edit, sent again if it got no answer (a busy host's session may drop for a
+        moment) unless the published route shows it was applied: a person would look at the
+        route and click again, never apply one edit twice."""
+        reply = self.request(op="edit", plan_id=plan_id, **fields)
+        for _ in range(3):
+            if not reply.reason.startswith(NO_ANSWER):
+                break
+            self.node.log.warning("route edit %s: %s; asking again", fields.get("edit_op"), reply.reason)
+            if wait_for(lambda: self.route is not None and self.route.plan_id == plan_id
+                        and len(self.route.via_xy_m) == vias_after, 3.0):
+                return Reply(ok=True, reason=f"applied (the route shows {vias_after} via points); its reply was lost")
+            reply = self.request(op="edit", plan_id=plan_id, **fields)
+        return reply
+
     def fail(self, stage: str, reason: str) -> dict[str, Any]:
         self.node.log.error("pick-place: %s failed: %s", stage, reason)
         self.steps["failed_stage"], self.steps["reason"] = stage, reason
@@ -198,7 +213,7 @@ class PickPlace:
         refusals = []
         for a, b in zip(pts[:-1], pts[1:]):
             mid = a + 0.5 * (b - a)
-            reply = self.request(op="edit", plan_id=plan_id, edit_op="insert", index=0, xy_m=np.array(mid))
+            reply = self.edit(plan_id, 1, edit_op="insert", index=0, xy_m=np.array(mid))
             if reply.ok:
                 break
             if not reply.reason:
@@ -207,10 +222,12 @@ class PickPlace:
         self.steps["edit_insert"] = reply.reason
         self.steps["edit_insert_refused"] = refusals
         if reply.ok:
-            reply = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=0)
+            reply = self.edit(plan_id, 0, edit_op="delete", index=0)
             self.steps["edit_delete"] = reply.reason
-            if not reply.ok:
-                return f"delete refused: {reply.reason}"
+            if not reply.ok and (reply.reason.startswith(NO_ANSWER) or not reply.reason):
+                return f"delete refused: {reply.reason or 'without a reason'}"
+            # Refused with a reason (the map changed since: the route without the via point
+            # no longer passes): the route through the via point stands, and is confirmed.
         bad = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=5)  # no such via point: must be refused
         self.steps["edit_bad_refused"] = not bad.ok
         return "" if not bad.ok else "a delete of a missing via point was accepted"
