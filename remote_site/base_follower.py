@@ -38,6 +38,9 @@ class FollowerConfig:
             raise ValueError("decel_share must be in (0, 1]")
 
 
+MAX_ROUTE_COORD_M = 1000.0
+
+
 def route_problem(waypoints_xy: np.ndarray, headings_rad: np.ndarray) -> str | None:
     """Why a route cannot be followed, or None."""
     p, h = np.asarray(waypoints_xy, float), np.asarray(headings_rad, float)
@@ -47,6 +50,9 @@ def route_problem(waypoints_xy: np.ndarray, headings_rad: np.ndarray) -> str | N
         return f"a route of {len(p)} waypoints needs {len(p) - 1} segment headings, got {h.shape}"
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(h))):
         return "route values must be finite"
+    if np.max(np.abs(p)) > MAX_ROUTE_COORD_M or np.max(np.abs(h)) > 4 * math.pi:
+        # finite but absurd values would overflow the follower's arithmetic into NaN speeds
+        return f"route waypoints must be within {MAX_ROUTE_COORD_M:.0f} m of the odometry origin and headings within 4 pi"
     return None
 
 
