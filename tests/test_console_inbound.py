@@ -4,12 +4,16 @@ message the scripted operators send, or is refused with its reason before anythi
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
-from common.messages import ImuButtons, PathEdit, RegistrationRequest, StopRequest, TeachCommand, decode, encode
+from common.messages import ImuButtons, PathEdit, RegistrationRequest, Reply, StopRequest, TeachCommand, decode, encode
 from local_site.console.config import ConsoleConfig
-from local_site.console.inbound import BadRequest, FrameAck, ServiceRequest, ViewChange, parse
+from local_site.console.inbound import TYPES, BadRequest, FrameAck, ServiceRequest, ViewChange, parse
+from tests.fuzzing import over_the_wire
 
 CAMERAS = ("main",)
 
@@ -88,3 +92,47 @@ def test_config_checks():
         ConsoleConfig(cameras=())
     with pytest.raises(ValueError):
         ConsoleConfig(state_rate_hz=0)
+
+
+# --- fuzzing: any JSON at all is parsed or refused with its reason, nothing else --------------
+
+MAX_BYTES = ConsoleConfig().max_request_bytes
+FIELDS = ("id", "type", "op", "camera", "u", "v", "index", "order", "command", "path", "name", "reason", "cameras",
+          "object_ids", "box_id", "algorithm", "plan_id", "edit_op", "xy_m", "layer", "frame_index", "capture_ns",
+          "shown_ms")
+_scalars = (st.none() | st.booleans() | st.integers() | st.sampled_from([2**63, -(2**63) - 1, 10**400, -(10**400)])
+            | st.floats() | st.text(max_size=20) | st.sampled_from(["main", "add", "plan", "x" * 5000, "", "é☃"]))
+_json = st.recursive(_scalars,
+                     lambda inner: (st.lists(inner, max_size=5)
+                                    | st.dictionaries(st.text(max_size=8), inner, max_size=5)),
+                     max_leaves=20)
+_requests = st.dictionaries(st.sampled_from(FIELDS), _json, max_size=8).flatmap(
+    lambda d: st.sampled_from([*TYPES, "launch", 7, None]).map(lambda t: {**d, "type": t} if t != 7 else d))
+_raw = st.sampled_from(["[" * 3000 + "]" * 3000, '{"type": "stop", "id": ' + "1" * 5000 + "}", "{" * 2000,
+                        "NaN", "-Infinity",
+                        '{"type": "edit", "u": 1e999}', "\ud800", '{"type": "task", "xy_m": [1' + "0" * 400 + ", 0]}",
+                        json.dumps({"type": "register", "cameras": ["main"] * 1900}),
+                        json.dumps({"type": "edit", "op": "reorder", "order": [0] * 4000}),
+                        json.dumps({"type": "task", "op": "plan", "object_ids": [2**64, 1]})])
+console_requests = st.one_of(
+    _requests.map(lambda d: json.dumps(d)),  # NaN and Infinity are written as the bare words JSON does not have
+    _json.map(lambda v: json.dumps(v)), _raw, st.text(max_size=200), st.binary(max_size=200))
+
+
+def check_parse(text: Any) -> Reply:
+    """Parse ``text`` as the console does: a request (that survives the wire) or its BadRequest."""
+    try:
+        parsed = parse(text, cameras=CAMERAS, max_bytes=MAX_BYTES)
+    except BadRequest as exc:
+        assert str(exc).strip() and exc.cause in ("size", "json", "type", "range"), (exc, exc.cause)
+        return Reply(ok=False, reason=f"{exc.cause}: {exc}")
+    assert isinstance(parsed, (ServiceRequest, ViewChange, FrameAck))
+    if isinstance(parsed, ServiceRequest):
+        assert over_the_wire(parsed.message) is not None, parsed  # what is sent on is decoded by the service
+    return Reply(ok=True, reason=type(parsed).__name__)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(text=console_requests)
+def test_any_json_is_parsed_or_refused_with_the_reason(text: Any) -> None:
+    check_parse(text)

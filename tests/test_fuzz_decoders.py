@@ -32,6 +32,7 @@ from common import messages
 from common.codec import pack
 from common.errors import WireError
 from common.messages import Message, decode
+from tests.fuzzing import strip_optional as _strip_optional
 
 KINDS = ("bytes", "truncated", "schema", "version", "envelope", "header", "missing", "extra",
          "wrong_type", "nan", "long_text", "bad_array", "nested", "oversize")
@@ -51,11 +52,6 @@ def message_types() -> list[type[Message]]:
 def _fields(cls: type[Message]) -> list[tuple[dataclasses.Field, Any]]:
     hints = typing.get_type_hints(cls)
     return [(f, _strip_optional(hints[f.name])) for f in dataclasses.fields(cls) if f.name not in ("stamp_ns", "seq")]
-
-
-def _strip_optional(hint: Any) -> Any:
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    return args[0] if typing.get_origin(hint) in (typing.Union, getattr(__import__("types"), "UnionType")) else hint
 
 
 def _plain(f: dataclasses.Field, hint: Any) -> Any:

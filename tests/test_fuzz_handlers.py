@@ -11,12 +11,9 @@ never leaves the joint position and velocity limits, nor the base its speed limi
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
-import typing
 from collections.abc import Iterator
-from typing import Any
 
 import numpy as np
 import pytest
@@ -24,52 +21,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common.errors import WireError
 from common.keys import Keys
-from common.messages import (BaseRoute, GripperCommand, JointTarget, JointTrajectory, Message, Reply, StopRequest,
-                             Twist, decode, encode)
+from common.messages import BaseRoute, GripperCommand, JointTarget, JointTrajectory, Message, Reply, StopRequest, Twist
 from common.node import Node
 from common.robot_model import ARM_LIMITS_RAD, ARM_VELOCITY_LIMIT_RAD_S
 from common.zenoh_session import ZenohConfig, open_session
 from remote_site.base import BaseConfig, BaseService
 from remote_site.driver import Driver, DriverConfig
-
-WORDS = ["", "open", "close", "follow", "cancel", "x" * 64, "é☃"]
-_floats = st.one_of(st.floats(-3.0, 3.0),  # often inside the limits, so commands are accepted and run
-                    st.floats(allow_nan=False, allow_infinity=False),
-                    st.sampled_from([0.0, -0.0, 1e-300, 1e300, -1e300, 5.0, -5.0, 60_000.0, 1e9]))
-
-
-def _field_strategy(f: dataclasses.Field, hint: Any) -> st.SearchStrategy:
-    if typing.get_origin(hint) in (typing.Union, getattr(__import__("types"), "UnionType")):
-        (hint,) = [a for a in typing.get_args(hint) if a is not type(None)]
-    if hint is float:
-        return _floats
-    if hint is int:
-        return st.integers(-(2**63) + 1, 2**63 - 1)
-    if hint is bool:
-        return st.booleans()
-    if hint is str:
-        return st.one_of(st.sampled_from(WORDS), st.text(max_size=f.metadata.get("max_len", 256)))
-    if hint is np.ndarray:
-        shape = st.tuples(*(st.integers(0, 12) if n is None else st.just(n) for n in f.metadata["shape"]))
-        return hnp.arrays(f.metadata["dtype"], shape, elements=_floats if f.metadata["dtype"].kind == "f" else None)
-    raise TypeError(f"no strategy for {hint}")
-
-
-def typed(cls: type[Message]) -> st.SearchStrategy[Message]:
-    """Messages of ``cls`` with any well-typed values (ranges not respected)."""
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: _field_strategy(f, hints[f.name]) for f in dataclasses.fields(cls) if f.name not in ("stamp_ns", "seq")}
-    return st.builds(cls, **fields)
-
-
-def over_the_wire(msg: Message) -> Message | None:
-    """What the receiver would get: the decoded message, or None if the decoder refuses it."""
-    try:
-        return decode(encode(msg), type(msg))
-    except WireError:
-        return None
+from tests.fuzzing import floats, over_the_wire, typed
 
 
 class Robot:
@@ -108,7 +67,7 @@ def programs(draw: st.DrawFn) -> JointTrajectory:
     """Programs the decoder accepts (times increase, one row per time) with hostile values."""
     n = draw(st.integers(1, 12))
     steps = draw(hnp.arrays(np.float64, n, elements=st.floats(1e-6, 1e6)))
-    positions = draw(hnp.arrays(np.float64, (n, 5), elements=_floats))
+    positions = draw(hnp.arrays(np.float64, (n, 5), elements=floats))
     return JointTrajectory(program_id=draw(st.text(min_size=1, max_size=128)), time_from_start_s=np.cumsum(steps),
                            position_rad=positions, ttl_ms=draw(st.floats(0.0, 60_000.0)))
 
@@ -117,9 +76,9 @@ def programs(draw: st.DrawFn) -> JointTrajectory:
 def routes(draw: st.DrawFn) -> BaseRoute:
     n = draw(st.integers(2, 10))
     return BaseRoute(route_id=draw(st.text(min_size=1, max_size=64)), op=draw(st.sampled_from(["follow", "cancel"])),
-                     waypoints_xy_m=draw(hnp.arrays(np.float64, (n, 2), elements=_floats)),
-                     headings_rad=draw(hnp.arrays(np.float64, n - 1, elements=_floats)),
-                     has_goal_yaw=draw(st.booleans()), goal_yaw_rad=draw(_floats), ttl_ms=draw(st.floats(0.0, 60_000.0)))
+                     waypoints_xy_m=draw(hnp.arrays(np.float64, (n, 2), elements=floats)),
+                     headings_rad=draw(hnp.arrays(np.float64, n - 1, elements=floats)),
+                     has_goal_yaw=draw(st.booleans()), goal_yaw_rad=draw(floats), ttl_ms=draw(st.floats(0.0, 60_000.0)))
 
 
 HANDLED = (JointTarget, JointTrajectory, GripperCommand, StopRequest, Twist, BaseRoute)

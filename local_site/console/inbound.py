@@ -78,6 +78,8 @@ def parse(text: str | bytes, *, cameras: tuple[str, ...], max_bytes: int) -> Inb
         raw = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise BadRequest(f"malformed JSON: {exc}", cause="json") from None
+    except (RecursionError, ValueError) as exc:  # nested too deep, or an integer of too many digits
+        raise BadRequest(f"malformed JSON: {str(exc)[:80]}", cause="json") from None
     if not isinstance(raw, dict):
         raise BadRequest(f"a request must be a JSON object, got {type(raw).__name__}", cause="type")
     request_id = raw.get("id", "")
@@ -137,8 +139,8 @@ class _Fields:
         value = self.raw.get(name, default)
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             raise self._bad(name, f"expected a number, got {json.dumps(value)[:32]}")
-        if not math.isfinite(value):
-            raise self._bad(name, f"{value} is not finite")
+        if not _finite(value):
+            raise self._bad(name, f"{str(value)[:32]} is not finite")
         return float(value)
 
     def integer(self, name: str, default: int) -> int:
@@ -164,7 +166,7 @@ class _Fields:
         if not isinstance(value, list) or len(value) > 4096:
             raise self._bad(name, "expected a list of integers")
         for v in value:
-            if not isinstance(v, int) or isinstance(v, bool):
+            if not isinstance(v, int) or isinstance(v, bool) or abs(v) > 2**63 - 1:
                 raise self._bad(name, "expected a list of integers")
         return value
 
@@ -173,7 +175,7 @@ class _Fields:
         if not isinstance(value, list) or len(value) > max_len:
             raise self._bad(name, f"expected a list of at most {max_len} numbers")
         for v in value:
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not _finite(v):
                 raise self._bad(name, f"expected a list of at most {max_len} finite numbers")
         return [float(v) for v in value]
 
@@ -182,3 +184,11 @@ class _Fields:
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             raise self._bad(name, "expected a list of strings")
         return value
+
+
+def _finite(value: int | float) -> bool:
+    """Finite as a float: an integer too large for one (JSON allows any) is not."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False

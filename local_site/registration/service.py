@@ -34,7 +34,7 @@ import numpy as np
 
 from common.messages import ArmState, RegistrationRequest, RegistrationResult, Reply
 from common.node import Node, new_request_id
-from common.robot_model import ARM_VELOCITY_LIMIT_RAD_S, ArmKinematics
+from common.robot_model import ARM_LIMITS_RAD, ARM_VELOCITY_LIMIT_RAD_S, ArmKinematics
 from common.service_main import run_service, start_workers
 from common.transforms import planar_pose
 from local_site.registration.capture import ArmHistory, StopCapture, StopFailed, capture_stop
@@ -43,6 +43,8 @@ from local_site.registration.solve import PoorFitError, RigidFit, SolveError, fi
 from local_site.registration.stops import TableClearance, path_violation, plan_stops, square_corners
 from local_site.rgbd_stream import RgbdStream
 from local_site.robot_client import RobotClient
+
+JOINT_LIMIT_TOLERANCE_RAD = 0.05  # a measured position past a joint limit by more than this is not trusted
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,12 @@ class RegistrationService:
             return Reply(ok=False, reason="no arm state from the robot yet")
         if state.mode == "program":
             return Reply(ok=False, reason=f"the arm is running program {state.program_id}; try again when it is done")
+        tol = JOINT_LIMIT_TOLERANCE_RAD
+        outside = [i + 1 for i, (q, (lo, hi)) in enumerate(zip(state.position_rad, ARM_LIMITS_RAD))
+                   if not lo - tol <= q <= hi + tol]  # also keeps the path check below bounded
+        if outside:
+            return Reply(ok=False, reason=f"the arm state puts joints {outside} outside their limits; "
+                                          "no registration run from there")
         try:
             self._approach_and_retreat(state.position_rad)  # refuse now rather than in the result
         except RunFailed as exc:
