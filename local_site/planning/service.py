@@ -396,12 +396,15 @@ class PlanningService:
         return verdict
 
     def current_top(self, plan: Plan, index: int) -> np.ndarray:
-        """Object ``index``'s top: its live track if that is still where the object stood
-        when planned (nudged a little at most, and on the floor), else where it stood."""
+        """Object ``index``'s top: where its live track is if that is still where the object
+        stood when planned (nudged a little at most, and on the floor), else where it stood."""
         planned = plan.tops_world[index]
         live = self.object_world(plan.object_ids[index])
         near = live is not None and np.linalg.norm(live[:2] - planned[:2]) < self.config.track_gate_m and live[2] < 0.1
-        return live if near else planned
+        # Its height as measured when planned: with the robot beside it, the arm hides part
+        # of its top face and the live reading may be centimetres low (the descent would
+        # then be aimed into the floor); a bottle standing on the floor keeps its height.
+        return np.array([live[0], live[1], planned[2]]) if near else planned
 
     def _finish(self, status: TaskStatus, state: str, reason: str) -> None:
         status.state, status.reason = state, reason
