@@ -24,6 +24,7 @@
     farside/<robot>/base/route                       local → remote   BaseRoute (query, refreshed)
     farside/<robot>/base/route/status                remote → local   RouteStatus
     farside/<robot>/perception/objects               local            ObjectList (tracked objects)
+    farside/<robot>/perception/base_pose             local            BasePose (the base seen by the overhead camera)
     farside/<robot>/planning/task                    any → local      TaskRequest (query)
     farside/<robot>/planning/route                   local            PlannedRoute
     farside/<robot>/planning/status                  local            TaskStatus
@@ -169,6 +170,10 @@ class Keys:
     @property
     def perception_objects(self) -> str:
         return f"{self.root}/perception/objects"
+
+    @property
+    def perception_base_pose(self) -> str:
+        return f"{self.root}/perception/base_pose"
 
     @property
     def planning_task(self) -> str:

@@ -611,8 +611,10 @@ def _empty_array(shape: tuple[int | None, ...], **kw: Any) -> Any:
 class BaseRoute(Message):
     """A checked route for the remote base to follow (query on base/route). "follow" with
     the same ``route_id`` again refreshes it: the base stops when refreshes stop for its
-    ``route_timeout_ms``. Waypoints in the odometry (= world) frame; ``headings_rad`` per
-    segment; ``goal_yaw_rad`` is used if ``has_goal_yaw``."""
+    ``route_timeout_ms``. Waypoints in the base's odometry frame (the planner re-expresses
+    its world route through its odometry correction); ``headings_rad`` per segment;
+    ``goal_yaw_rad`` is used if ``has_goal_yaw``. ``continues``: the id of the active route
+    this one re-expresses after the correction changed (the base keeps its progress)."""
 
     SCHEMA: ClassVar[str] = "farside.BaseRoute"
     route_id: str = text(max_len=64)
@@ -622,6 +624,7 @@ class BaseRoute(Message):
     has_goal_yaw: bool = False
     goal_yaw_rad: float = 0.0
     ttl_ms: float = 0.0
+    continues: str = text("", max_len=64)
 
     def check(self) -> None:
         _check_ttl(self)
@@ -667,6 +670,34 @@ class ObjectList(Message):
         _require(type(self), len(self.yaws_rad) in (0, n), "yaws_rad", f"needs 0 or {n} entries")
         for name in ("positions_in_world_m", "positions_in_base_m"):
             _require(type(self), len(getattr(self, name)) == n, name, f"needs {n} rows")
+
+
+@dataclass(kw_only=True)
+class BasePose(Message):
+    """The base's planar pose in the world as the overhead camera sees it (perception/base_pose,
+    per frame): a rectangle fitted to the platform in the depth image, at ``sim_time_s`` of
+    the frame. ``ok`` False with ``reason`` when the fit was refused (hidden, absent, the
+    wrong size); the planner corrects its odometry with the ok ones only."""
+
+    SCHEMA: ClassVar[str] = "farside.BasePose"
+    camera: str = text(max_len=64)
+    sim_time_s: float = 0.0
+    ok: bool = False
+    x_m: float = 0.0
+    y_m: float = 0.0
+    yaw_rad: float = 0.0
+    length_m: float = 0.0  # the fitted rectangle (the footprint is 0.58 x 0.38 m)
+    width_m: float = 0.0
+    fill: float = 0.0  # share of the rectangle the blob covers
+    reason: str = text("", max_len=512)
+
+    def check(self) -> None:
+        cls = type(self)
+        _require(cls, self.sim_time_s >= 0, "sim_time_s", "must be >= 0")
+        _require(cls, abs(self.x_m) <= 1e3 and abs(self.y_m) <= 1e3, "x_m", "position out of range (|x|, |y| <= 1000 m)")
+        _require(cls, abs(self.yaw_rad) <= math.pi + 1e-6, "yaw_rad", "must be in [-pi, pi]")
+        _require(cls, 0 <= self.length_m <= 10 and 0 <= self.width_m <= 10, "length_m", "extent must be in [0, 10] m")
+        _require(cls, 0 <= self.fill <= 1.5, "fill", "must be in [0, 1.5]")
 
 
 TASK_OPS = ("plan", "confirm", "edit", "cancel")
@@ -732,3 +763,4 @@ class TaskStatus(Message):
     replans: int = 0
     path_length_m: float = 0.0
     reason: str = text("", max_len=1024)
+    pose_corrections: int = 0  # routes re-sent because the camera moved the odometry correction

@@ -37,10 +37,31 @@ class BaseConfig:
     geometry: MecanumGeometry = MecanumGeometry()
     route: RouteKeeperConfig = RouteKeeperConfig()  # the route follower (base/route)
     route_status_hz: float = 10.0
+    # Odometry errors, for exercising the camera correction in simulation (a real base's
+    # odometry drifts; the simulated wheels do not slip): the integrated twist is scaled by
+    # 1 + odometry_scale_error (a wheel radius off by that share) and the yaw rate biased.
+    # The wheel commands and the measured twist in base/odom are not affected.
+    odometry_scale_error: float = 0.0
+    odometry_yaw_bias_rad_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0 or self.cmd_vel_timeout_ms <= 0:
             raise ValueError("rate_hz and cmd_vel_timeout_ms must be positive")
+        if not -0.5 < self.odometry_scale_error < 0.5 or abs(self.odometry_yaw_bias_rad_s) > 0.5:
+            raise ValueError("odometry_scale_error must be in (-0.5, 0.5) and |odometry_yaw_bias_rad_s| <= 0.5")
+
+
+def integrate_odometry(odom: np.ndarray, twist: np.ndarray, dt_s: float, *, scale_error: float = 0.0,
+                       yaw_bias_rad_s: float = 0.0) -> np.ndarray:
+    """The odometry pose (x, y, yaw) after moving at the base-frame ``twist`` for ``dt_s``
+    (midpoint heading), with the configured errors: twist x (1 + scale_error), yaw rate + bias."""
+    vx, vy, wz = np.asarray(twist, float) * (1.0 + scale_error)
+    wz += yaw_bias_rad_s if np.max(np.abs(twist)) > 1e-3 else 0.0  # a bias while moving, not a creep at rest
+    yaw = odom[2] + 0.5 * wz * dt_s
+    c, s = math.cos(yaw), math.sin(yaw)
+    out = np.asarray(odom, float) + np.array([c * vx - s * vy, s * vx + c * vy, wz]) * dt_s
+    out[2] = math.atan2(math.sin(out[2]), math.cos(out[2]))
+    return out
 
 
 class BaseService:
@@ -88,7 +109,8 @@ class BaseService:
                 return Reply(ok=True, request_id=msg.route_id,
                              reason=f"route {msg.route_id} cancelled" if cancelled else f"route {msg.route_id} not active")
             ok, reason = self.routes.follow(msg.route_id, msg.waypoints_xy_m, msg.headings_rad,
-                                            msg.goal_yaw_rad if msg.has_goal_yaw else None, time.monotonic())
+                                            msg.goal_yaw_rad if msg.has_goal_yaw else None, time.monotonic(),
+                                            continues=msg.continues)
         return Reply(ok=ok, request_id=msg.route_id, reason=reason)  # a refusal is counted by the node
 
     def on_stop(self, msg: StopRequest) -> Reply:
@@ -103,10 +125,8 @@ class BaseService:
         with self._lock:
             if self._last_wheel_sim_s is not None:
                 dt = max(0.0, msg.sim_time_s - self._last_wheel_sim_s)
-                yaw = self._odom[2] + 0.5 * twist[2] * dt  # midpoint heading
-                c, s = math.cos(yaw), math.sin(yaw)
-                self._odom += np.array([c * twist[0] - s * twist[1], s * twist[0] + c * twist[1], twist[2]]) * dt
-                self._odom[2] = math.atan2(math.sin(self._odom[2]), math.cos(self._odom[2]))
+                self._odom = integrate_odometry(self._odom, twist, dt, scale_error=self.config.odometry_scale_error,
+                                                yaw_bias_rad_s=self.config.odometry_yaw_bias_rad_s)
             self._last_wheel_sim_s, self._sim_time_s, self._measured = msg.sim_time_s, msg.sim_time_s, twist
 
     # --- the control tick ------------------------------------------------------------

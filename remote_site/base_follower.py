@@ -178,8 +178,12 @@ class RouteKeeper:
         self._ended: dict[str, str] = {}  # route id -> why it ended (done / cancelled ...)
 
     def follow(self, route_id: str, waypoints_xy: np.ndarray, headings_rad: np.ndarray,
-               goal_yaw_rad: float | None, now_s: float) -> tuple[bool, str]:
-        """Start or refresh a route; (accepted, reason)."""
+               goal_yaw_rad: float | None, now_s: float, continues: str = "") -> tuple[bool, str]:
+        """Start or refresh a route; (accepted, reason). ``continues``: the id of the active
+        route this one re-expresses (the same waypoints, the planner's odometry correction
+        changed): the follower keeps its segment and phase instead of starting over, so the
+        base goes on where it is. Refused if that route is no longer active (it may have
+        arrived: starting over would drive the base back)."""
         if route_id in self._ended:  # a refresh that crossed the end: harmless if it arrived, refused if cancelled
             ended = self._ended[route_id]
             return ended.startswith("done"), f"route {route_id} already ended: {ended}"
@@ -191,10 +195,17 @@ class RouteKeeper:
         problem = route_problem(waypoints_xy, headings_rad)
         if problem:
             return False, problem
+        active = self.follower is not None and self.state in ("following", "stale", "paused")
+        if continues and not (active and continues == self.route_id and len(waypoints_xy) == len(self.follower.points)):
+            ended = self._ended.get(continues, "not the active route" if continues != self.route_id else self.state)
+            return False, f"route {route_id} continues route {continues}, which is not active ({ended}) or has other waypoints"
+        resumed = (self.follower.segment, self.follower.turning) if continues and self.follower is not None else None
         if self.follower is not None and self.state in ("following", "stale", "paused"):
             self._end(f"replaced by route {route_id}", "cancelled")
         self.follower = RouteFollower(waypoints_xy, headings_rad, goal_yaw_rad=goal_yaw_rad,
                                       config=self.config.follower, limits=self.limits)
+        if resumed is not None:
+            self.follower.segment, self.follower.turning = resumed
         self.route_id, self.state, self.reason, self._refreshed_s = route_id, "following", "", now_s
         return True, f"route {route_id} accepted: {len(waypoints_xy)} waypoints, {self.follower.remaining_m:.2f} m"
 

@@ -165,3 +165,23 @@ def test_an_operator_gone_beyond_the_grace_cancels_the_route() -> None:
     assert k.state == "cancelled"
     assert k.operator(True, 3.3) is None
     assert k.twist(3.4, np.zeros(3), np.zeros(3)) is None
+
+
+def test_a_continuing_route_keeps_the_progress_and_is_refused_once_the_old_one_ended() -> None:
+    k = keeper()
+    pts, headings = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]), np.array([0.0, math.pi / 2])
+    k.follow("r1", pts, headings, None, now_s=0.0)
+    k.twist(0.05, np.array([0.0, 0.0, 0.0]), np.zeros(3))  # on its heading at rest: starts segment 0
+    k.twist(0.1, np.array([1.0, 0.0, 0.0]), np.zeros(3))  # at waypoint 1 at rest: turning there
+    assert k.follower.segment == 1 and k.follower.turning
+    shifted = pts + np.array([0.03, -0.02])  # the same route after the odometry correction moved
+    ok, reason = k.follow("r2", shifted, headings, None, now_s=0.2, continues="r1")
+    assert ok, reason
+    assert k.route_id == "r2" and k.follower.segment == 1 and k.follower.turning  # not back to the start
+    np.testing.assert_allclose(k.follower.points, shifted)
+    assert not k.follow("r1", pts, headings, None, now_s=0.3)[0]  # the old id is dead
+    ok, reason = k.follow("r3", shifted, headings, None, now_s=0.3, continues="r9")
+    assert not ok and "not active" in reason
+    k.cancel("stop requested")
+    ok, reason = k.follow("r4", shifted, headings, None, now_s=0.4, continues="r2")
+    assert not ok and "not active" in reason and k.follower is None  # nothing restarts from the first waypoint

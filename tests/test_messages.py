@@ -203,6 +203,11 @@ def _object_list() -> m.ObjectList:
                         yaws_rad=np.array([0.0, 1.2]))
 
 
+def _base_pose() -> m.BasePose:
+    return m.BasePose(camera="overhead", sim_time_s=12.5, ok=True, x_m=1.2, y_m=-0.3, yaw_rad=0.4, length_m=0.58,
+                      width_m=0.38, fill=0.8)
+
+
 def _task_request() -> m.TaskRequest:
     return m.TaskRequest(op="edit", plan_id="p-1", edit_op="insert", index=0, xy_m=np.array([0.5, 0.5]))
 
@@ -248,6 +253,7 @@ FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.BaseRoute: _base_route,
     m.RouteStatus: _route_status,
     m.ObjectList: _object_list,
+    m.BasePose: _base_pose,
     m.TaskRequest: _task_request,
     m.PlannedRoute: _planned_route,
     m.TaskStatus: _task_status,

@@ -3,8 +3,10 @@
 Listens:   camera/<camera>/{color,depth,info} (newest only), base/odom.
 Does:      calibrates the camera once from the surveyed floor markers (retrying on each
            frame until it fits), then per frame: colour + depth detection, tracking with
-           stable ids.
-Publishes: perception/objects (ObjectList: ids, labels, world and base positions), per frame.
+           stable ids; the base's pose fitted in the depth (base_pose.py), searched near
+           the odometry pose moved by the last good fit's correction.
+Publishes: perception/objects (ObjectList: ids, labels, world and base positions), per frame;
+           perception/base_pose (BasePose, ok or refused with the reason), per frame.
 """
 
 from __future__ import annotations
@@ -15,10 +17,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import ObjectList, Odometry
+from common.messages import BasePose, ObjectList, Odometry
 from common.node import Node
 from common.service_main import run_service
 from common.transforms import invert, planar_pose, transform_points
+from local_site.perception.base_pose import BasePoseConfig, base_pose_from_depth, compose, world_from_odom_of
 from local_site.perception.calibration import CalibrationError, OverheadCalibration, calibrate
 from local_site.perception.detector import ColourDepthDetector
 from local_site.perception.tracker import Tracker
@@ -45,6 +48,7 @@ class PerceptionConfig:
     marker_hsv: Ranges = MARKER_HSV
     gate_m: float = 0.08
     max_misses: int = 30
+    base_pose: BasePoseConfig = BasePoseConfig()
 
     def __post_init__(self) -> None:
         if len(self.markers_xy_m) < 4:
@@ -80,7 +84,12 @@ class PerceptionService:
         self.tracker = Tracker(gate_m=config.gate_m, max_misses=config.max_misses)
         self.odom = node.latest(node.keys.base_odom, Odometry)
         self._pose = np.zeros(3)
+        self._world_from_odom = np.zeros(3)  # from the last good base fit: where to search next
         self.out = node.publisher(node.keys.perception_objects)
+        self.base_out = node.publisher(node.keys.perception_base_pose)
+        self.fits = {"ok": 0, "refused": 0}
+        self._last_fit_ok = True
+        self._have_odom = False
 
     def run(self, stop: threading.Event) -> None:
         cal, frame = calibrate_from_stream(self.node, self.stream, self.config, stop)
@@ -93,7 +102,7 @@ class PerceptionService:
     def process(self, frame, cal: OverheadCalibration) -> None:  # frame: RgbdFrame
         odom = self.odom.take()
         if odom is not None:
-            self._pose = np.array([odom.x_m, odom.y_m, odom.yaw_rad])
+            self._pose, self._have_odom = np.array([odom.x_m, odom.y_m, odom.yaw_rad]), True
         detections = self.detector.detect(frame.rgb, frame.depth_m, frame.intrinsics, cal.world_from_camera)
         tracks = self.tracker.update(detections)
         world = np.array([t.position_in_world_m for t in tracks]).reshape(-1, 3)
@@ -102,6 +111,27 @@ class PerceptionService:
         self.out.put(ObjectList(camera=self.config.camera, frame_sim_time_s=frame.sim_time_s, ids=[t.id for t in tracks],
                                 labels=[t.label for t in tracks], positions_in_world_m=world, positions_in_base_m=base,
                                 hits=[t.hits for t in tracks], yaws_rad=np.array([t.yaw_rad for t in tracks], float)))
+        if self._have_odom:  # without odometry there is no prediction to search near
+            self.base_pose(frame, cal)
+
+    def base_pose(self, frame, cal: OverheadCalibration) -> None:
+        """Fit and publish the base's pose. The odometry pose used is the newest, not the one
+        at the frame's time: the search radius (0.6 m) covers the motion between them, and
+        the planner pairs the fit with the odometry at the frame time itself."""
+        predicted = compose(self._world_from_odom, self._pose)
+        fit = base_pose_from_depth(frame.depth_m, frame.intrinsics, cal.world_from_camera, predicted, self.config.base_pose)
+        if fit.ok:
+            self._world_from_odom = world_from_odom_of(fit.pose, self._pose)
+            self.fits["ok"] += 1
+        else:
+            self.fits["refused"] += 1
+            if self._last_fit_ok:  # log when the fits start failing, not every frame
+                self.node.log.info("base pose fit refused: %s", fit.reason)
+        self._last_fit_ok = fit.ok
+        self.node.stats.update({"base_fits_ok": float(self.fits["ok"]), "base_fits_refused": float(self.fits["refused"])})
+        self.base_out.put(BasePose(camera=self.config.camera, sim_time_s=frame.sim_time_s, ok=fit.ok, x_m=fit.x_m,
+                                   y_m=fit.y_m, yaw_rad=fit.yaw_rad, length_m=fit.length_m, width_m=fit.width_m,
+                                   fill=min(fit.fill, 1.5), reason=fit.reason[:512]))
 
 
 def body(node: Node, config: PerceptionConfig, stop: threading.Event) -> None:

@@ -7,8 +7,9 @@ Two sources, selectable, merged with ``OccupancyGrid.merge`` when both are on:
 - "hsv": the obstacle colour mask through the floor homography (seed 004). The homography
   describes the floor plane only, so an obstacle's top face lands beyond its base, away
   from the camera (parallax): safe, but it narrows passages far from the image centre.
-The robot is removed from both: everything within ``robot_radius_m`` of the base (odometry
-pose) is the robot itself, not an obstacle.
+The robot is removed from both: everything within ``robot_radius_m`` of the base (its world
+pose when the frame was taken: odometry, corrected by the camera's fits) is the robot
+itself, not an obstacle.
 """
 
 from __future__ import annotations

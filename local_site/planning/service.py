@@ -1,7 +1,8 @@
 """Mobile pick-and-place planning service (issue 4): the operator gives intent, this plans.
 
 Listens:   camera/<camera>/* (overhead RGB-D, newest only), base/odom, base/route/status,
-           perception/objects, arm state (through RobotClient), planning/task (TaskRequest, query).
+           perception/objects, perception/base_pose, arm state (through RobotClient),
+           planning/task (TaskRequest, query).
 Does:      keeps a floor occupancy grid from the overhead camera (floor_map.py, calibrated
            from the surveyed floor markers); on "plan": the stand point for the selected
            objects and the box (stand_point.py, every pick and place target checked by IK
@@ -10,6 +11,9 @@ Does:      keeps a floor occupancy grid from the overhead camera (floor_map.py, 
            fails); on "confirm": sends the route to the remote base and refreshes it while
            it drives, re-plans when the fresh grid blocks what is left of it, then picks
            and places each object (arm_task.py); on "cancel": cancels the route, stops.
+           The base's pose is its odometry corrected by the camera's fits of the base
+           (pose_correction.py); routes are planned in the world and sent in the odometry
+           frame, and re-sent, re-expressed, when the correction moves while driving.
 Publishes: planning/route (PlannedRoute, on change and 1 Hz), planning/status (TaskStatus,
            on change and 2 Hz).
 """
@@ -24,16 +28,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import BaseRoute, ObjectList, Odometry, PlannedRoute, Reply, RouteStatus, TaskRequest, TaskStatus
+from common.messages import BasePose, BaseRoute, ObjectList, Odometry, PlannedRoute, Reply, RouteStatus, TaskRequest, TaskStatus
 from common.node import NO_ANSWER, Node, new_request_id, wait_for
 from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
 from common.transforms import invert, planar_pose, transform_points
+from local_site.perception.base_pose import inverse as inverse_planar
 from local_site.perception.calibration import OverheadCalibration
 from local_site.perception.service import MARKER_HSV, MARKERS_XY_M, PerceptionConfig, Ranges, calibrate_from_stream
 from local_site.planning.arm_task import ArmTask, ArmTaskConfig
 from local_site.planning.floor_map import FloorMapConfig, floor_grid
 from local_site.planning.occupancy import OccupancyGrid
+from local_site.planning.pose_correction import PoseCorrection, PoseCorrectionConfig, route_in_odom
 from local_site.planning.route import Route, RouteEdit, RouteEditError, RouteError, min_clearance_m
 from local_site.planning.stand_point import StandPoint, StandPointError
 from local_site.planning.task_plan import (Item, TaskPlanConfig, blocked_ahead, clutter_grid, items_of, keep_off_items, plan_task,
@@ -59,6 +65,7 @@ class PlanningConfig:
     # way to each detection, and the fingers hide part of the top face: it may read low)
     lift_check_timeout_s: float = 1.5  # wait for an overhead frame taken after the ascent (the camera runs at 2 fps)
     base_silent_s: float = 10.0  # route refreshes unanswered this long: the task fails
+    pose: PoseCorrectionConfig = PoseCorrectionConfig()  # odometry corrected by the camera's base fits
     arm: ArmTaskConfig = ArmTaskConfig()
 
 
@@ -114,6 +121,9 @@ class PlanningService:
         self._task_stop = threading.Event()
         self._task: threading.Thread | None = None
         self._route_id = ""  # the route the base is (or was last) following
+        self.correction = PoseCorrection(config.pose)
+        node.subscribe(keys.base_odom, Odometry, self.correction.on_odom)
+        node.subscribe(keys.perception_base_pose, BasePose, self._on_base_pose)
         node.subscribe(keys.perception_objects, ObjectList, lambda m: setattr(self, "objects", m))
         node.subscribe(keys.base_route_status, RouteStatus, lambda m: setattr(self, "route_status", m))
         node.serve(keys.planning_task, TaskRequest, self.on_task)
@@ -122,9 +132,19 @@ class PlanningService:
 
     # --- the world as seen -------------------------------------------------------------
 
-    def pose(self) -> np.ndarray:
+    def odom_pose(self) -> np.ndarray:
         odom: Odometry | None = self.robot.odom
         return np.zeros(3) if odom is None else np.array([odom.x_m, odom.y_m, odom.yaw_rad])
+
+    def pose(self) -> np.ndarray:
+        """The base in the world: odometry through the camera's correction (identity without fits)."""
+        return self.correction.world_pose(self.odom_pose())
+
+    def _on_base_pose(self, msg: BasePose) -> None:
+        why = self.correction.on_fit(msg)
+        self.node.stats.update({f"base_pose_{k}": float(v) for k, v in self.correction.counts.items()})
+        if why and msg.ok:  # a refused fit was logged by perception
+            self.node.log.debug("camera base pose not used: %s", why)
 
     def map_worker(self, stop: threading.Event) -> None:
         cfg = self.config
@@ -133,7 +153,9 @@ class PlanningService:
             camera=cfg.camera, markers_xy_m=cfg.markers_xy_m, marker_hsv=cfg.marker_hsv), stop)
         while not stop.is_set() and cal is not None:
             if frame is not None:
-                grid = floor_grid(frame.rgb, frame.depth_m, frame.intrinsics, cal, self.pose()[:2], cfg.floor)
+                at = self.correction.odom_at(frame.sim_time_s)  # where the base was when the frame was taken
+                base = self.pose() if at is None else self.correction.world_pose(at)
+                grid = floor_grid(frame.rgb, frame.depth_m, frame.intrinsics, cal, base[:2], cfg.floor)
                 with self._lock:
                     self.grid, self.grid_count = grid, self.grid_count + 1
                 self.node.stats["occupied_cells"] = float(grid.cells.sum())
@@ -258,9 +280,13 @@ class PlanningService:
             self._finish(status, "failed", f"internal error: {exc}")
             self.robot.stop("planning task crashed")
 
-    def _send_route(self, route_id: str, route: Route, goal_yaw: float) -> Reply:
-        msg = BaseRoute(route_id=route_id, waypoints_xy_m=route.waypoints_xy, headings_rad=route.headings_rad,
-                        has_goal_yaw=True, goal_yaw_rad=goal_yaw, ttl_ms=2000.0)
+    def _send_route(self, route_id: str, route: Route, goal_yaw: float, world_from_odom: np.ndarray,
+                    continues: str = "") -> Reply:
+        """Send (or refresh) a world route, re-expressed in the base's odometry frame."""
+        points, headings, yaw = route_in_odom(inverse_planar(world_from_odom), route.waypoints_xy, route.headings_rad,
+                                              goal_yaw)
+        msg = BaseRoute(route_id=route_id, waypoints_xy_m=points, headings_rad=headings, has_goal_yaw=True,
+                        goal_yaw_rad=yaw, ttl_ms=2000.0, continues=continues)
         return self.node.request(self.node.keys.base_route, msg, timeout_s=2.0)
 
     def _drive(self, plan: Plan, stop: threading.Event, status: TaskStatus) -> str:
@@ -268,24 +294,28 @@ class PlanningService:
         cfg = self.config
         route, goal_yaw, k = plan.route, plan.stand.heading_rad, 0
         route_id = self._route_id = f"{plan.plan_id}-{k}"
+        sent_with = self.correction.world_from_odom  # the odometry correction the route was sent with
         for _ in range(3):  # the first send may meet a busy link: retry a silence, never a refusal
-            reply = self._send_route(route_id, route, goal_yaw)
+            reply = self._send_route(route_id, route, goal_yaw, sent_with)
             if reply.ok or not reply.reason.startswith(NO_ANSWER):
                 break
         if not reply.ok:
             return f"the base refused the route: {reply.reason}"
+        self.node.log.info("route %s sent with the odometry correction (%.3f, %.3f, %.2f deg)", route_id, sent_with[0],
+                           sent_with[1], math.degrees(sent_with[2]))
         deadline, answered = time.monotonic() + cfg.drive_timeout_s, time.monotonic()
         last_check, checked_grid = time.monotonic(), self.grid_count
         while not stop.wait(cfg.route_refresh_s):
             rs = self.route_status
             if rs is not None and rs.route_id == route_id:
                 if rs.state == "done":
+                    self.node.log.info("at the stand point; camera fits of the base: %s", self.correction.counts)
                     return ""
                 if rs.state == "cancelled":
                     return f"the base cancelled the route: {rs.reason}"
             if time.monotonic() > deadline:
                 return f"not at the stand point after {cfg.drive_timeout_s:.0f} s"
-            reply = self._send_route(route_id, route, goal_yaw)  # the refresh that keeps the base going
+            reply = self._send_route(route_id, route, goal_yaw, sent_with)  # the refresh that keeps the base going
             if reply.ok:
                 answered = time.monotonic()
             elif not reply.reason.startswith(NO_ANSWER):
@@ -307,10 +337,34 @@ class PlanningService:
                         plan.route, plan.revision = new, plan.revision + 1
                     self.publish_route()
                     self._set_status(status)
-                    reply = self._send_route(route_id, route, goal_yaw)
+                    sent_with = self.correction.world_from_odom
+                    reply = self._send_route(route_id, route, goal_yaw, sent_with)
                     if not reply.ok:
                         return f"the base refused the re-planned route: {reply.reason}"
+                    continue
+            if rs is not None and rs.route_id == route_id and self.correction.needs_resend(sent_with, self.odom_pose()):
+                k, sent_with = self._resend_corrected(plan, route, goal_yaw, route_id, k, status, sent_with)
+                route_id = self._route_id
         return "cancelled by the operator"
+
+    def _resend_corrected(self, plan: Plan, route: Route, goal_yaw: float, route_id: str, k: int, status: TaskStatus,
+                          sent_with: np.ndarray) -> tuple[int, np.ndarray]:
+        """The camera moved the odometry correction: the same world route, re-expressed, under
+        a new id that continues the old one (the base keeps its progress). (k, correction sent
+        with); unchanged if the base refused (the old route ended meanwhile: its status says how)."""
+        now = self.correction.world_from_odom
+        new_id = f"{plan.plan_id}-{k + 1}"
+        reply = self._send_route(new_id, route, goal_yaw, now, continues=route_id)
+        if not reply.ok:
+            self.node.log.info("pose correction not sent: %s", reply.reason)
+            return k, sent_with
+        self._route_id = new_id
+        status.pose_corrections += 1
+        self.node.stats["pose_corrections"] = float(status.pose_corrections)
+        self._set_status(status)
+        self.node.log.info("odometry correction now (%.3f, %.3f, %.2f deg): route re-sent as %s (camera fits: %s)",
+                           now[0], now[1], math.degrees(now[2]), new_id, self.correction.counts)
+        return k + 1, now
 
     def _replan_if_blocked(self, route: Route, segment: int, plan: Plan) -> Route | None:
         """A new route from here if the newest grid blocks what is left of the current one."""
@@ -415,7 +469,8 @@ class PlanningService:
 
     def _set_status(self, status: TaskStatus) -> None:
         self.status = TaskStatus(**{k: getattr(status, k) for k in ("plan_id", "state", "objects_total", "objects_placed",
-                                                                    "grasp_retries", "replans", "path_length_m", "reason")})
+                                                                    "grasp_retries", "replans", "path_length_m", "reason",
+                                                                    "pose_corrections")})
         self.status_out.put(self.status)
 
     def publish_route(self) -> None:

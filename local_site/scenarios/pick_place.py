@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import sys
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,7 +22,8 @@ from typing import Any
 import coal
 import numpy as np
 
-from common.messages import ArmState, ObjectList, Odometry, PlannedRoute, Reply, SimTruth, TaskRequest, TaskStatus
+from common.messages import (ArmState, BasePose, ObjectList, Odometry, PlannedRoute, Reply, SimTruth, TaskRequest,
+                             TaskStatus)
 from common.node import NO_ANSWER, Node, wait_for
 from common.transforms import invert, planar_pose, transform_points
 from local_site.scenarios.runner import run_scenario
@@ -114,13 +116,21 @@ class PickPlace:
         self.node.subscribe(keys.sim_truth, SimTruth, self._on_truth)
         self.odom: Odometry | None = None
         self.node.subscribe(keys.base_odom, Odometry, lambda m: setattr(self, "odom", m))
+        self.camera_pose: BasePose | None = None  # the last good camera fit of the base
+        self.recent_truth: deque[SimTruth] = deque(maxlen=400)  # to score that fit at its frame's time
+        self.node.subscribe(keys.perception_base_pose, BasePose, self._on_base_pose)
 
     def _on_alive(self, key: str, up: bool) -> None:
         name = "/".join(key.split("/")[-2:])
         (self.alive.add if up else self.alive.discard)(name)
 
+    def _on_base_pose(self, msg: BasePose) -> None:
+        if msg.ok:
+            self.camera_pose = msg
+
     def _on_truth(self, msg: SimTruth) -> None:
         self.truth = msg
+        self.recent_truth.append(msg)
         if self._recording.is_set():
             self.samples.append(msg)
 
@@ -257,10 +267,16 @@ class PickPlace:
             o = self.odom
             out["odometry_error_m"] = round(float(np.hypot(o.x_m - final.base_pose[0], o.y_m - final.base_pose[1])), 4)
             out["odometry_yaw_error_deg"] = round(math.degrees(abs(math.remainder(o.yaw_rad - final.base_pose[2], math.tau))), 3)
+        fit, truths = self.camera_pose, list(self.recent_truth)
+        if fit is not None and truths:  # the overhead camera's last fit of the base, against the truth at its frame time
+            t = min(truths, key=lambda s: abs(s.sim_time_s - fit.sim_time_s))
+            out["camera_pose_error_m"] = round(float(np.hypot(fit.x_m - t.base_pose[0], fit.y_m - t.base_pose[1])), 4)
+            out["camera_pose_yaw_error_deg"] = round(math.degrees(abs(math.remainder(fit.yaw_rad - t.base_pose[2], math.tau))), 3)
+            out["camera_pose_time_gap_s"] = round(abs(t.sim_time_s - fit.sim_time_s), 3)
         if hasattr(self, "end_sim_s"):
             out["task_time_s"] = round(self.end_sim_s - self.start_sim_s, 2)
         if status is not None:
-            out.update(replans=status.replans, grasp_retries=status.grasp_retries, task_state=status.state,
+            out.update(replans=status.replans, pose_corrections=status.pose_corrections, grasp_retries=status.grasp_retries, task_state=status.state,
                        objects_placed_reported=status.objects_placed)
         out["success"] = bool(success and out.get("objects_placed", 0) == cfg.objects and out.get("collisions", 1) == 0)
         return out
