@@ -305,6 +305,10 @@ class Node:
 
     def close(self) -> None:
         self._stop.set()
+        # The health thread may be between its wait and its put: let it finish before the
+        # publisher goes (a put on an undeclared publisher raises in that thread).
+        if self._health_thread is not threading.current_thread():
+            self._health_thread.join(timeout=2.0)
         for item in reversed(self._declared):
             try:
                 item.undeclare()
