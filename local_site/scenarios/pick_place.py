@@ -46,6 +46,7 @@ class PickPlaceConfig:
     perception_timeout_s: float = 60.0
     task_timeout_s: float = 600.0
     edit_route: bool = True  # exercise the route edits (insert a via point, delete it) before confirming
+    plan_attempts: int = 3  # a selection refused as infeasible is planned again on newer maps, this many times in all
 
 
 def _prism(x: float, y: float, yaw: float, half_x: float, half_y: float) -> tuple[coal.Box, coal.Transform3s]:
@@ -181,13 +182,21 @@ class PickPlace:
         self.steps["selected"] = {"objects": picks, "box": box, "labels": [o.labels[o.ids.index(i)] for i in picks]}
 
         reply = None
+        infeasible: list[str] = []
         for _ in range(60):  # the floor map may not be ready in the first seconds
             reply = self.request(op="plan", object_ids=picks, box_id=box, algorithm=cfg.algorithm)
             retry = ("no floor map yet", "no objects perceived yet", NO_ANSWER)  # still starting up
+            # Refused on this map: the map is remade from every overhead frame, and depth
+            # noise can close a tight spot for a frame; a person would press "plan" again.
+            if not reply.ok and reply.reason.startswith("infeasible") and len(infeasible) < cfg.plan_attempts - 1:
+                infeasible.append(reply.reason)
+                threading.Event().wait(1.0)
+                continue
             if reply.ok or not any(r in reply.reason for r in retry):
                 break
             threading.Event().wait(1.0)
         self.steps["plan"] = reply.reason
+        self.steps["plan_refused_before"] = infeasible
         if not reply.ok:
             return self.fail("plan", reply.reason)
         plan_id = reply.request_id
