@@ -14,7 +14,6 @@ from tests.sites import farside
 pytestmark = pytest.mark.integration
 
 
-@pytest.mark.xfail(strict=False, reason="issue 4 is open: pick-place is not yet reliable (5 of 9 seeded runs; this one passed 3 of 4 runs)")
 @pytest.mark.parametrize("objects, seed", [(2, 2)])
 def test_pick_place_easy_drives_through_the_clutter_and_fills_the_box(tmp_path, objects: int, seed: int) -> None:
     report_path = tmp_path / "pick_place.json"
