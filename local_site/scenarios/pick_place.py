@@ -79,6 +79,29 @@ def clearance_along(poses: np.ndarray, obstacles: list[tuple[coal.Box, coal.Tran
     return best
 
 
+def camera_pose_errors(fits: list[BasePose], truth: np.ndarray, max_gap_s: float = 0.05) -> dict[str, Any]:
+    """The camera's fits of the base against the true pose at each fit's frame time (rows of
+    ``truth``: t, x, y, yaw, in time order); fits with no truth sample within ``max_gap_s``
+    are left out. Median and worst position and yaw errors, and how many fits were scored."""
+    if not fits or len(truth) == 0:
+        return {}
+    truth = truth[np.argsort(truth[:, 0], kind="stable")]
+    times = truth[:, 0]
+    pos, yaw = [], []
+    for fit in fits:
+        k = int(np.clip(np.searchsorted(times, fit.sim_time_s), 1, len(times) - 1))
+        k = k if abs(times[k] - fit.sim_time_s) < abs(times[k - 1] - fit.sim_time_s) else k - 1
+        if abs(times[k] - fit.sim_time_s) <= max_gap_s:
+            pos.append(math.hypot(fit.x_m - truth[k, 1], fit.y_m - truth[k, 2]))
+            yaw.append(math.degrees(abs(math.remainder(fit.yaw_rad - truth[k, 3], math.tau))))
+    if not pos:
+        return {"camera_pose_fits": len(fits), "camera_pose_fits_scored": 0}
+    return {"camera_pose_fits": len(fits), "camera_pose_fits_scored": len(pos),
+            "camera_pose_error_m": round(float(np.median(pos)), 4), "camera_pose_error_max_m": round(float(max(pos)), 4),
+            "camera_pose_yaw_error_deg": round(float(np.median(yaw)), 3),
+            "camera_pose_yaw_error_max_deg": round(float(max(yaw)), 3)}
+
+
 def objects_in_box(truth: SimTruth) -> dict[str, tuple[bool, list[float]]]:
     """Per object body: inside the box (centre within the inner walls, below the rim + its
     height), and where it is in the box's frame."""
@@ -117,8 +140,8 @@ class PickPlace:
         self.node.subscribe(keys.sim_truth, SimTruth, self._on_truth)
         self.odom: Odometry | None = None
         self.node.subscribe(keys.base_odom, Odometry, lambda m: setattr(self, "odom", m))
-        self.camera_pose: BasePose | None = None  # the last good camera fit of the base
-        self.recent_truth: deque[SimTruth] = deque(maxlen=400)  # to score that fit at its frame's time
+        self.camera_fits: deque[BasePose] = deque(maxlen=2000)  # the good camera fits of the base
+        self.truth_poses: deque[tuple[float, float, float, float]] = deque(maxlen=60_000)  # (t, x, y, yaw), to score them
         self.node.subscribe(keys.perception_base_pose, BasePose, self._on_base_pose)
 
     def _on_alive(self, key: str, up: bool) -> None:
@@ -127,11 +150,11 @@ class PickPlace:
 
     def _on_base_pose(self, msg: BasePose) -> None:
         if msg.ok:
-            self.camera_pose = msg
+            self.camera_fits.append(msg)
 
     def _on_truth(self, msg: SimTruth) -> None:
         self.truth = msg
-        self.recent_truth.append(msg)
+        self.truth_poses.append((msg.sim_time_s, *map(float, msg.base_pose)))
         if self._recording.is_set():
             self.samples.append(msg)
 
@@ -276,12 +299,7 @@ class PickPlace:
             o = self.odom
             out["odometry_error_m"] = round(float(np.hypot(o.x_m - final.base_pose[0], o.y_m - final.base_pose[1])), 4)
             out["odometry_yaw_error_deg"] = round(math.degrees(abs(math.remainder(o.yaw_rad - final.base_pose[2], math.tau))), 3)
-        fit, truths = self.camera_pose, list(self.recent_truth)
-        if fit is not None and truths:  # the overhead camera's last fit of the base, against the truth at its frame time
-            t = min(truths, key=lambda s: abs(s.sim_time_s - fit.sim_time_s))
-            out["camera_pose_error_m"] = round(float(np.hypot(fit.x_m - t.base_pose[0], fit.y_m - t.base_pose[1])), 4)
-            out["camera_pose_yaw_error_deg"] = round(math.degrees(abs(math.remainder(fit.yaw_rad - t.base_pose[2], math.tau))), 3)
-            out["camera_pose_time_gap_s"] = round(abs(t.sim_time_s - fit.sim_time_s), 3)
+        out.update(camera_pose_errors(list(self.camera_fits), np.array(self.truth_poses).reshape(-1, 4)))
         if hasattr(self, "end_sim_s"):
             out["task_time_s"] = round(self.end_sim_s - self.start_sim_s, 2)
         if status is not None:

@@ -1,0 +1,34 @@
+"""The pick-place scenario's scoring against ground truth: footprint clearance and the
+camera's fits of the base, each fit against the true pose at its own frame time."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.messages import BasePose
+from local_site.scenarios.pick_place import FOOTPRINT_M, _prism, camera_pose_errors, clearance_along
+
+
+def _fit(t: float, x: float, y: float, yaw: float = 0.0) -> BasePose:
+    return BasePose(camera="overhead", sim_time_s=t, ok=True, x_m=x, y_m=y, yaw_rad=yaw)
+
+
+def test_each_fit_is_scored_against_the_truth_at_its_own_time_and_stale_ones_are_left_out() -> None:
+    t = np.arange(0.0, 10.0, 0.01)
+    truth = np.stack((t, 0.1 * t, np.zeros_like(t), np.zeros_like(t)), axis=1)  # driving along x at 0.1 m/s
+    fits = [_fit(2.0, 0.203, 0.0), _fit(5.0, 0.5, 0.004, math.radians(1.0)), _fit(30.0, 0.0, 0.0)]  # the last: no truth then
+    out = camera_pose_errors(fits, truth[::-1])  # order of arrival does not matter
+    assert out["camera_pose_fits"] == 3 and out["camera_pose_fits_scored"] == 2
+    assert math.isclose(out["camera_pose_error_max_m"], 0.004, abs_tol=1e-6)
+    assert math.isclose(out["camera_pose_yaw_error_max_deg"], 1.0, abs_tol=1e-3)
+    assert camera_pose_errors([], truth) == {}
+
+
+def test_clearance_is_the_least_footprint_to_obstacle_distance_along_the_path() -> None:
+    wall = _prism(1.0, 0.0, 0.0, 0.1, 1.0)  # its near face at x = 0.9
+    poses = np.array([[0.0, 0.0, 0.0], [0.4, 0.0, 0.0], [0.5, 0.0, math.pi / 2]])
+    # facing the wall the footprint reaches x = 0.4 + 0.29; turned sideways, 0.5 + 0.19
+    assert math.isclose(clearance_along(poses, [wall]), 0.9 - (0.4 + FOOTPRINT_M[0] / 2), abs_tol=1e-6)
+    assert clearance_along(poses, []) == math.inf
