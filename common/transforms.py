@@ -10,6 +10,9 @@ Conventions, stated once for all of farside:
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 import pinocchio as pin
 
@@ -66,6 +69,26 @@ def rotation_z(yaw_rad: float) -> np.ndarray:
 def planar_pose(x_m: float, y_m: float, yaw_rad: float) -> np.ndarray:
     """4x4 pose of a planar (x, y, yaw) configuration, as the youBot base moves."""
     return pose(rotation_z(yaw_rad), np.array([x_m, y_m, 0.0]))
+
+
+def planar_of(a_from_b: np.ndarray) -> np.ndarray:
+    """(x, y, yaw) of a planar 4x4 pose (the inverse of ``planar_pose``)."""
+    return np.array([a_from_b[0, 3], a_from_b[1, 3], math.atan2(a_from_b[1, 0], a_from_b[0, 0])])
+
+
+def compose_planar(a_from_b: Sequence[float], b_from_c: Sequence[float]) -> np.ndarray:
+    """(x, y, yaw) of a_from_c from two planar poses given as (x, y, yaw)."""
+    return planar_of(planar_pose(*a_from_b) @ planar_pose(*b_from_c))
+
+
+def invert_planar(a_from_b: Sequence[float]) -> np.ndarray:
+    """(x, y, yaw) of b_from_a."""
+    return planar_of(invert(planar_pose(*a_from_b)))
+
+
+def wrap_angle(angle_rad: float) -> float:
+    """The angle in [-pi, pi]: the short way round."""
+    return math.remainder(angle_rad, math.tau)
 
 
 def rotation_angle_rad(a_from_b: np.ndarray, c_from_d: np.ndarray) -> float:

@@ -21,9 +21,9 @@ from common.camera_model import PinholeIntrinsics, depth_to_points  # noqa: E402
 from common.keys import Keys  # noqa: E402
 from common.messages import BasePose, Odometry, WheelState  # noqa: E402
 from common.node import Node  # noqa: E402
-from common.transforms import transform_points  # noqa: E402
+from common.transforms import compose_planar, invert_planar, transform_points  # noqa: E402
 from common.zenoh_session import ZenohConfig, open_session  # noqa: E402
-from local_site.perception.base_pose import (BasePoseConfig, compose, fit_base_pose, inverse, resolve_yaw,  # noqa: E402
+from local_site.perception.base_pose import (BasePoseConfig, fit_base_pose, resolve_yaw,  # noqa: E402
                                              update_world_from_odom, world_from_odom_of)
 from local_site.perception.calibration import calibrate  # noqa: E402
 from local_site.perception.service import MARKER_HSV, MARKERS_XY_M  # noqa: E402
@@ -126,17 +126,17 @@ def test_the_correction_converges_and_ignores_jumps() -> None:
     c = np.zeros(3)
     for k in range(30):
         odom = np.array([0.05 * k, 0.02 * k, 0.01 * k])
-        c, why = update_world_from_odom(c, compose(true, odom), odom)
+        c, why = update_world_from_odom(c, compose_planar(true, odom), odom)
         assert why == ""
     np.testing.assert_allclose(c, true, atol=1e-3)
     odom = np.array([1.0, 0.0, 0.0])
-    jumped = compose(true, odom) + np.array([0.2, 0.0, 0.0])
+    jumped = compose_planar(true, odom) + np.array([0.2, 0.0, 0.0])
     kept, why = update_world_from_odom(c, jumped, odom)
     assert "from the prediction" in why and np.array_equal(kept, c)
-    turned = compose(true, odom) + np.array([0.0, 0.0, math.radians(15.0)])
+    turned = compose_planar(true, odom) + np.array([0.0, 0.0, math.radians(15.0)])
     assert "gate" in update_world_from_odom(c, turned, odom)[1]
-    np.testing.assert_allclose(world_from_odom_of(compose(true, odom), odom), true, atol=1e-12)
-    np.testing.assert_allclose(compose(inverse(true), true), np.zeros(3), atol=1e-12)
+    np.testing.assert_allclose(world_from_odom_of(compose_planar(true, odom), odom), true, atol=1e-12)
+    np.testing.assert_allclose(compose_planar(invert_planar(true), true), np.zeros(3), atol=1e-12)
 
 
 def _odom(t: float, x: float, y: float = 0.0, yaw: float = 0.0) -> Odometry:
@@ -184,9 +184,9 @@ def test_routes_are_sent_in_the_odometry_frame() -> None:
     world_from_odom = np.array([0.1, -0.05, 0.2])
     world = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
     headings, goal = np.array([0.0, math.pi / 2]), math.pi
-    pts, hd, yaw = route_in_odom(inverse(world_from_odom), world, headings, goal)
+    pts, hd, yaw = route_in_odom(invert_planar(world_from_odom), world, headings, goal)
     for p, h, q in zip(pts, np.append(hd, yaw), np.vstack((world, [[1.0, 1.0]]))):  # back to the world: the same
-        back = compose(world_from_odom, (p[0], p[1], h))
+        back = compose_planar(world_from_odom, (p[0], p[1], h))
         np.testing.assert_allclose(back[:2], q, atol=1e-12)
     np.testing.assert_allclose(hd, headings - 0.2)
     assert yaw == pytest.approx(math.remainder(goal - 0.2, math.tau))

@@ -10,8 +10,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.transforms import (
+    compose_planar,
     invert,
+    invert_planar,
     matrix_from_quat,
+    planar_of,
     planar_pose,
     pos_quat_from_pose,
     pose,
@@ -20,6 +23,7 @@ from common.transforms import (
     rotation_angle_rad,
     rotation_z,
     transform_points,
+    wrap_angle,
 )
 
 FUZZ = settings(max_examples=100, deadline=None, database=None)
@@ -251,3 +255,11 @@ def test_rotation_angle_is_symmetric_and_within_pi(seed: int) -> None:
     assert rotation_angle_rad(b, a) == pytest.approx(angle, abs=1e-9)
     q = quat_from_matrix(a[:3, :3].T @ b[:3, :3])
     assert angle == pytest.approx(2 * math.acos(min(1.0, q[0])), abs=1e-6)
+
+
+def test_planar_of_undoes_planar_pose_and_planar_poses_compose_like_their_matrices() -> None:
+    a, b = (0.3, -1.2, 2.9), (-0.5, 0.4, -2.0)
+    np.testing.assert_allclose(planar_of(planar_pose(*a)), a, atol=1e-12)
+    np.testing.assert_allclose(planar_pose(*compose_planar(a, b)), planar_pose(*a) @ planar_pose(*b), atol=1e-12)
+    np.testing.assert_allclose(planar_pose(*invert_planar(a)), invert(planar_pose(*a)), atol=1e-12)
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2) and wrap_angle(-0.1) == pytest.approx(-0.1)

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from common.camera_model import PinholeIntrinsics, back_project_many, project
-from common.transforms import invert, planar_pose, transform_points
+from common.transforms import compose_planar, invert, invert_planar, transform_points, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -65,16 +65,12 @@ class BasePoseFit:
         return np.array([self.x_m, self.y_m, self.yaw_rad])
 
 
-def _wrap(angle: float) -> float:
-    return math.remainder(angle, math.tau)
-
-
 def resolve_yaw(rect_angle_deg: float, rect_w: float, rect_h: float, predicted_yaw_rad: float) -> float:
     """The base's yaw from an OpenCV rotated rectangle: the direction of its long side
     (``cv2.minAreaRect``'s angle is that of its ``w`` side), the one of the two opposite
     directions nearer the predicted yaw."""
     long_axis = math.radians(rect_angle_deg) + (0.0 if rect_w >= rect_h else math.pi / 2)
-    return min((_wrap(long_axis), _wrap(long_axis + math.pi)), key=lambda a: abs(_wrap(a - predicted_yaw_rad)))
+    return min((wrap_angle(long_axis), wrap_angle(long_axis + math.pi)), key=lambda a: abs(wrap_angle(a - predicted_yaw_rad)))
 
 
 def fit_base_pose(points_world: np.ndarray, predicted: Sequence[float], config: BasePoseConfig = BasePoseConfig()) -> BasePoseFit:
@@ -154,24 +150,9 @@ def base_pose_from_depth(depth_m: np.ndarray, intrinsics: PinholeIntrinsics, wor
 # --- the odometry correction -----------------------------------------------------------
 
 
-def planar_of(a_from_b: np.ndarray) -> np.ndarray:
-    """(x, y, yaw) of a planar 4x4 pose."""
-    return np.array([a_from_b[0, 3], a_from_b[1, 3], math.atan2(a_from_b[1, 0], a_from_b[0, 0])])
-
-
-def compose(a_from_b: Sequence[float], b_from_c: Sequence[float]) -> np.ndarray:
-    """(x, y, yaw) of a_from_c from two planar poses."""
-    return planar_of(planar_pose(*a_from_b) @ planar_pose(*b_from_c))
-
-
-def inverse(a_from_b: Sequence[float]) -> np.ndarray:
-    """(x, y, yaw) of b_from_a."""
-    return planar_of(invert(planar_pose(*a_from_b)))
-
-
 def world_from_odom_of(world_base: Sequence[float], odom_base: Sequence[float]) -> np.ndarray:
     """The correction one fit implies: world_from_base (camera) @ inverse(odom_from_base) (odometry)."""
-    return compose(world_base, inverse(odom_base))
+    return compose_planar(world_base, invert_planar(odom_base))
 
 
 @dataclass(frozen=True)
@@ -192,13 +173,13 @@ def update_world_from_odom(world_from_odom: Sequence[float], fit_world_base: Seq
     ``gain`` of the way to the one this fit implies (translation and yaw separately, the
     yaw the short way round)."""
     current = np.asarray(world_from_odom, float)
-    predicted = compose(current, odom_base)
+    predicted = compose_planar(current, odom_base)
     jump = np.asarray(fit_world_base, float) - predicted
-    jump_m, jump_rad = float(np.hypot(jump[0], jump[1])), abs(_wrap(float(jump[2])))
+    jump_m, jump_rad = float(np.hypot(jump[0], jump[1])), abs(wrap_angle(float(jump[2])))
     if jump_m > config.gate_m or jump_rad > config.gate_rad:
         return current.copy(), (f"the camera pose is {jump_m:.3f} m / {math.degrees(jump_rad):.1f} deg from the "
                                 f"prediction (gate {config.gate_m:.2f} m / {math.degrees(config.gate_rad):.0f} deg)")
     target = world_from_odom_of(fit_world_base, odom_base)
     out = current + config.gain * (target - current)
-    out[2] = _wrap(float(current[2] + config.gain * _wrap(float(target[2] - current[2]))))
+    out[2] = wrap_angle(float(current[2] + config.gain * wrap_angle(float(target[2] - current[2]))))
     return out, ""

@@ -20,8 +20,8 @@ import numpy as np
 from common.messages import BasePose, ObjectList, Odometry
 from common.node import Node
 from common.service_main import run_service
-from common.transforms import invert, planar_pose, transform_points
-from local_site.perception.base_pose import BasePoseConfig, base_pose_from_depth, compose, world_from_odom_of
+from common.transforms import compose_planar, invert, planar_pose, transform_points
+from local_site.perception.base_pose import BasePoseConfig, base_pose_from_depth, world_from_odom_of
 from local_site.perception.calibration import CalibrationError, OverheadCalibration, calibrate
 from local_site.perception.detector import ColourDepthDetector
 from local_site.perception.tracker import Tracker
@@ -118,7 +118,7 @@ class PerceptionService:
         """Fit and publish the base's pose. The odometry pose used is the newest, not the one
         at the frame's time: the search radius (0.6 m) covers the motion between them, and
         the planner pairs the fit with the odometry at the frame time itself."""
-        predicted = compose(self._world_from_odom, self._pose)
+        predicted = compose_planar(self._world_from_odom, self._pose)
         fit = base_pose_from_depth(frame.depth_m, frame.intrinsics, cal.world_from_camera, predicted, self.config.base_pose)
         if fit.ok:
             self._world_from_odom = world_from_odom_of(fit.pose, self._pose)

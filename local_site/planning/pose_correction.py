@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.messages import BasePose, Odometry
-from common.transforms import planar_pose, transform_points
-from local_site.perception.base_pose import CorrectionConfig, compose, inverse, update_world_from_odom, world_from_odom_of
+from common.transforms import compose_planar, invert_planar, planar_pose, transform_points, wrap_angle
+from local_site.perception.base_pose import CorrectionConfig, update_world_from_odom, world_from_odom_of
 
 
 @dataclass(frozen=True)
@@ -44,13 +44,13 @@ def route_in_odom(odom_from_world: np.ndarray, waypoints_xy: np.ndarray, heading
     wp = np.asarray(waypoints_xy, float).reshape(-1, 2)
     pts = transform_points(planar_pose(*odom_from_world), np.hstack((wp, np.zeros((len(wp), 1)))))[:, :2]
     turn = float(odom_from_world[2])
-    headings = (np.asarray(headings_rad, float).reshape(-1) + turn + math.pi) % math.tau - math.pi
-    return pts, headings, math.remainder(goal_yaw_rad + turn, math.tau)
+    headings = np.array([wrap_angle(h + turn) for h in np.asarray(headings_rad, float).reshape(-1)])
+    return pts, headings, wrap_angle(goal_yaw_rad + turn)
 
 
 def moved(a: np.ndarray, b: np.ndarray, odom_pose: np.ndarray) -> tuple[float, float]:
     """(metres, radians) the base at ``odom_pose`` moves in the world from correction a to b."""
-    d = compose(inverse(compose(a, odom_pose)), compose(b, odom_pose))
+    d = compose_planar(invert_planar(compose_planar(a, odom_pose)), compose_planar(b, odom_pose))
     return float(np.hypot(d[0], d[1])), abs(float(d[2]))
 
 
@@ -65,7 +65,6 @@ class PoseCorrection:
         self._world_from_odom = np.zeros(3)
         self.counts = {"fits": 0, "used": 0, "gated": 0, "unpaired": 0, "refused": 0, "resets": 0}
         self._gated: list[np.ndarray] = []  # the corrections implied by the fits gated in a row
-        self.last_fit: BasePose | None = None  # the last ok fit, for the report
 
     @property
     def world_from_odom(self) -> np.ndarray:
@@ -114,8 +113,6 @@ class PoseCorrection:
             else:
                 self._gated.clear()
         self.counts["gated" if why else "used"] += 1
-        if not why:
-            self.last_fit = msg
         return why
 
     def _reset_if_consistent(self, implied: np.ndarray, odom: np.ndarray, why: str) -> str:
@@ -135,7 +132,7 @@ class PoseCorrection:
 
     def world_pose(self, odom_pose: np.ndarray) -> np.ndarray:
         """The base's world (x, y, yaw) from its odometry pose."""
-        return compose(self.world_from_odom, odom_pose)
+        return compose_planar(self.world_from_odom, odom_pose)
 
     def needs_resend(self, sent_with: np.ndarray, odom_pose: np.ndarray) -> bool:
         """Has the correction moved the base (at ``odom_pose``) enough, since a route was sent

@@ -32,8 +32,7 @@ from common.messages import BasePose, BaseRoute, ObjectList, Odometry, PlannedRo
 from common.node import NO_ANSWER, Node, new_request_id, wait_for
 from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
-from common.transforms import invert, planar_pose, transform_points
-from local_site.perception.base_pose import inverse as inverse_planar
+from common.transforms import invert, invert_planar, planar_pose, transform_points
 from local_site.perception.calibration import OverheadCalibration
 from local_site.perception.service import MARKER_HSV, MARKERS_XY_M, PerceptionConfig, Ranges, calibrate_from_stream
 from local_site.planning.arm_task import ArmTask, ArmTaskConfig
@@ -283,7 +282,7 @@ class PlanningService:
     def _send_route(self, route_id: str, route: Route, goal_yaw: float, world_from_odom: np.ndarray,
                     continues: str = "") -> Reply:
         """Send (or refresh) a world route, re-expressed in the base's odometry frame."""
-        points, headings, yaw = route_in_odom(inverse_planar(world_from_odom), route.waypoints_xy, route.headings_rad,
+        points, headings, yaw = route_in_odom(invert_planar(world_from_odom), route.waypoints_xy, route.headings_rad,
                                               goal_yaw)
         msg = BaseRoute(route_id=route_id, waypoints_xy_m=points, headings_rad=headings, has_goal_yaw=True,
                         goal_yaw_rad=yaw, ttl_ms=2000.0, continues=continues)

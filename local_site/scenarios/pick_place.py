@@ -25,7 +25,7 @@ import numpy as np
 from common.messages import (ArmState, BasePose, ObjectList, Odometry, PlannedRoute, Reply, SimTruth, TaskRequest,
                              TaskStatus)
 from common.node import NO_ANSWER, Node, wait_for
-from common.transforms import invert, planar_pose, transform_points
+from common.transforms import invert, planar_of, planar_pose, transform_points, wrap_angle
 from local_site.scenarios.runner import run_scenario
 
 REMOTE = ("driver", "base", "camera_overhead")
@@ -64,8 +64,8 @@ def obstacle_prisms(truth: SimTruth, keep: Callable[[str], bool]) -> list[tuple[
     out = []
     for name, world_from_box, half in zip(truth.box_names, truth.world_from_boxes, truth.box_half_sizes_m):
         if keep(name):
-            yaw = math.atan2(world_from_box[1, 0], world_from_box[0, 0])
-            out.append(_prism(world_from_box[0, 3], world_from_box[1, 3], yaw, half[0], half[1]))
+            x, y, yaw = planar_of(world_from_box)
+            out.append(_prism(x, y, yaw, half[0], half[1]))
     return out
 
 
@@ -93,7 +93,7 @@ def camera_pose_errors(fits: list[BasePose], truth: np.ndarray, max_gap_s: float
         k = k if abs(times[k] - fit.sim_time_s) < abs(times[k - 1] - fit.sim_time_s) else k - 1
         if abs(times[k] - fit.sim_time_s) <= max_gap_s:
             pos.append(math.hypot(fit.x_m - truth[k, 1], fit.y_m - truth[k, 2]))
-            yaw.append(math.degrees(abs(math.remainder(fit.yaw_rad - truth[k, 3], math.tau))))
+            yaw.append(math.degrees(abs(wrap_angle(fit.yaw_rad - truth[k, 3]))))
     if not pos:
         return {"camera_pose_fits": len(fits), "camera_pose_fits_scored": 0}
     return {"camera_pose_fits": len(fits), "camera_pose_fits_scored": len(pos),
