@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -73,17 +74,16 @@ class RobotClient:
         """
         pid = program_id or new_request_id()
         times, positions = np.asarray(times_s, float), np.asarray(positions_rad, float)
-        reply = Reply(ok=False, reason="not sent")
-        for attempt in range(attempts):
+
+        def send() -> Reply:
             msg = JointTrajectory(program_id=pid, time_from_start_s=times, position_rad=positions,
                                   ttl_ms=REQUEST_TTL_MS)  # a fresh stamp each time
             sent_ns = time.time_ns()
             reply = self.node.request(self.node.keys.arm_program, msg, timeout_s=timeout_s)
             self.node.rerun.scalars("command", {"program_rtt_ms": (time.time_ns() - sent_ns) / 1e6}, stamp_ns=sent_ns)
-            if reply.ok or not reply.reason.startswith(NO_ANSWER):  # a refusal is final; silence is retried
-                return pid, reply
-            time.sleep(min(0.1 * 2**attempt, 1.0))
-        return pid, reply
+            return reply
+
+        return pid, _until_answered(send, attempts)
 
     def wait_program(self, program_id: str, timeout_s: float) -> ProgramStatus | None:
         """The program's final status (done or aborted), or None on timeout."""
@@ -100,14 +100,9 @@ class RobotClient:
     def gripper(self, command: str, timeout_s: float = 2.0, attempts: int = 3) -> Reply:
         """Open or close the gripper. Unanswered requests are sent again: open and close are
         idempotent, so a retry over a lossy link (or a busy host) is safe."""
-        reply = Reply(ok=False, reason="not sent")
-        for attempt in range(attempts):
-            reply = self.node.request(self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS),
-                                      timeout_s=timeout_s)
-            if reply.ok or not reply.reason.startswith(NO_ANSWER):
-                return reply
-            time.sleep(min(0.1 * 2**attempt, 1.0))
-        return reply
+        return _until_answered(lambda: self.node.request(
+            self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS), timeout_s=timeout_s),
+            attempts)
 
     # --- base ------------------------------------------------------------------------
 
@@ -134,3 +129,14 @@ class RobotClient:
 
         return wait_for(settled, timeout_s)
 
+
+def _until_answered(send: Callable[[], Reply], attempts: int) -> Reply:
+    """``send()`` until a service answers (a refusal is final; silence is retried, with
+    backoff), at most ``attempts`` times; only for requests that are safe to repeat."""
+    reply = Reply(ok=False, reason="not sent")
+    for attempt in range(attempts):
+        reply = send()
+        if reply.ok or not reply.reason.startswith(NO_ANSWER):
+            return reply
+        time.sleep(min(0.1 * 2**attempt, 1.0))
+    return reply
