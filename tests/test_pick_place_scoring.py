@@ -9,6 +9,7 @@ import numpy as np
 
 from common.messages import BasePose
 from local_site.scenarios.pick_place import FOOTPRINT_M, _prism, camera_pose_errors, clearance_along
+from local_site.scenarios.sweep import summarise
 
 
 def _fit(t: float, x: float, y: float, yaw: float = 0.0) -> BasePose:
@@ -32,3 +33,14 @@ def test_clearance_is_the_least_footprint_to_obstacle_distance_along_the_path() 
     # facing the wall the footprint reaches x = 0.4 + 0.29; turned sideways, 0.5 + 0.19
     assert math.isclose(clearance_along(poses, [wall]), 0.9 - (0.4 + FOOTPRINT_M[0] / 2), abs_tol=1e-6)
     assert clearance_along(poses, []) == math.inf
+
+
+def test_the_sweep_summary_counts_successes_and_names_each_failure_with_its_stage() -> None:
+    ok = {"success": True, "seed": 0, "objects_total": 3, "objects_placed": 3, "collisions": 0, "min_clearance_m": 0.2,
+          "task_time_s": 50.0, "path_length_m": 2.5, "replans": 1, "grasp_retries": 0}
+    failed = {"success": False, "seed": 1, "objects_total": 3, "objects_placed": 0, "steps": {"failed_stage": "plan"}}
+    lost = {"success": False, "seed": 2, "error": "no report after 900 s"}
+    s = summarise([ok, failed, lost])
+    assert (s["runs"], s["success"], s["objects_placed"], s["objects_total"]) == (3, 1, 3, 6)
+    assert s["min_clearance_m"] == 0.2 and s["task_time_s_mean"] == 50.0 and s["path_length_m_mean"] == 2.5
+    assert s["failed"] == {"1": "plan", "2": "no report after 900 s"}

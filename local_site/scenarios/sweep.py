@@ -64,7 +64,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
     ok = [r for r in runs if r.get("success")]
     times = np.array([r["task_time_s"] for r in ok if "task_time_s" in r], dtype=float)
-    clearance, collisions = values("min_clearance_m"), values("collisions")
+    clearance, collisions, paths = values("min_clearance_m"), values("collisions"), values("path_length_m")
     return {
         "runs": len(runs),
         "success": len(ok),
@@ -76,7 +76,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "min_clearance_m": round(float(clearance.min()), 3) if clearance.size else None,
         "task_time_s_mean": round(float(times.mean()), 1) if times.size else None,
         "task_time_s_max": round(float(times.max()), 1) if times.size else None,
-        "path_length_m_mean": round(float(values("path_length_m").mean()), 2) if values("path_length_m").size else None,
+        "path_length_m_mean": round(float(paths.mean()), 2) if paths.size else None,
         "replans": int(values("replans").sum()),
         "grasp_retries": int(values("grasp_retries").sum()),
         "failed": {str(r["seed"]): r.get("steps", {}).get("failed_stage") or r.get("task_state") or r.get("error", "?")
