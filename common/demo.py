@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from common.health_watch import HealthWatch
+from common.keys import Keys
 from common.processes import farside_command, free_port, stop_process
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile
@@ -25,6 +27,7 @@ from common.rerun.launcher import RerunLauncher, cameras_of
 from common.rerun.spec import RerunSpec
 from common.security.certs import CertDir
 from common.supervisor import DEPLOY_DIR, load_site
+from common.zenoh_session import ZenohConfig, open_session
 
 log = logging.getLogger("farside.demo")
 
@@ -85,7 +88,11 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
             "--name", f"scenario_{scenario.replace('-', '_')}", "--seed", str(seed), "--log-level", log_level,
             "--settings", json.dumps(settings), *rerun.child.args(),
         ], env=env)  # fmt: skip
+        watch_session = health = None
         try:
+            # CPU per service for the report, from every service's health (a listener, not a service).
+            watch_session = open_session(ZenohConfig(mode="client", connect=(local_ep,)))
+            health = HealthWatch(watch_session, Keys())
             while check.poll() is None and not stop.wait(0.2):
                 if proxy is not None:
                     rerun.link_stats(proxy.stats())
@@ -95,6 +102,11 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
             else:
                 stop.wait(max(0.0, duration_s - (time.monotonic() - start_s)))
         finally:
+            cpu_percent = health.cpu_percent() if health is not None else {}
+            if health is not None:
+                health.close()
+            if watch_session is not None:
+                watch_session.close()
             stop_process(check, name="check")
             stop_process(local, name="local site")
             stop_process(remote, name="remote site")
@@ -104,6 +116,7 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
         report = json.loads(check_report.read_text()) if check_report.exists() else {"success": False, "error": "the check wrote no report"}
     report["duration_s"] = round(time.monotonic() - start_s, 1)
     report["seed"] = seed
+    report["cpu_percent"] = cpu_percent  # per "site/service", % of one core, mean over the run
     report["scenario"] = scenario
     report["remote_overrides"] = list(remote_overrides)
     report["secure"] = secure is not None

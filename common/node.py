@@ -5,6 +5,15 @@ every receiver handles bad input the same way: the message is dropped, counted u
 "<key>: <cause>", logged once per cause, and a request is answered with the reason.
 Before anything is copied or decoded, a payload over its type's ``MAX_BYTES`` and a
 message beyond its key's rate limit (``common.limits``) are refused the same way.
+
+One subscription per key per process: ``subscribe``, ``subscribe_raw`` and ``latest`` on a
+key this Node already subscribes add a handler to that key's fan-out instead of a second
+Zenoh subscriber. A sample is then copied once, decoded once per message type, and checked
+(size, rate, schema, expiry) once: two handlers of a frame key cost one decode, and a bad
+sample is counted once, not once per handler.
+
+Each Node's health carries ``cpu_percent``: the process's CPU time (user + system, as in
+/proc/self/stat) over the last health period, in % of one core. A service is one process.
 """
 
 from __future__ import annotations
@@ -15,6 +24,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import Executor
 from typing import Generic, TypeVar
 
 import zenoh
@@ -87,15 +97,11 @@ class Latest(Generic[M]):
         self.received = 0
         self.overwritten = 0  # samples replaced before anyone took them
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        too_big = oversize_reason(self._key, sample.payload, self._type.MAX_BYTES)
-        if too_big:
-            self._rejections.add(self._key, too_big, cause="size")
-            return
+    def _put(self, payload: bytes) -> None:  # from the key's fan-out, size already checked
         with self._cond:
             if self._payload is not None:
                 self.overwritten += 1
-            self._payload = sample.payload.to_bytes()
+            self._payload = payload
             self.received += 1
             self._cond.notify_all()
 
@@ -114,6 +120,107 @@ class Latest(Generic[M]):
             return None
 
 
+class Subscription:
+    """One handler registered on a key; ``undeclare`` removes it (the last one removes the
+    Zenoh subscriber)."""
+
+    def __init__(self, fanout: _Fanout, handler: object) -> None:
+        self._fanout, self._handler = fanout, handler
+
+    def undeclare(self) -> None:
+        self._fanout.remove(self._handler)
+
+
+class _Fanout:
+    """The one Zenoh subscriber of a key in this process, and every handler registered on it.
+
+    Per sample: the Latest slots get the bytes (each checks its own size limit); then one
+    rate-limit token is taken for all the other handlers; raw handlers get the bytes; and
+    the sample is decoded once per message type, every typed handler of that type getting
+    the same message. A rejection is counted once per sample and cause, however many
+    handlers would have seen it.
+    """
+
+    def __init__(self, node: Node, key: str) -> None:
+        self.node, self.key = node, key
+        self.bucket = node._bucket(key)
+        self._lock = threading.Lock()
+        self.slots: list[Latest] = []
+        self.raw: list[tuple[Callable[[bytes], None], int]] = []  # (callback, max_bytes)
+        self.typed: dict[type[Message], list[Callable[[Message], None]]] = {}
+        self.subscriber: zenoh.Subscriber | None = node.session.declare_subscriber(key, self.on_sample)
+
+    def add(self, handler: object, kind: str, extra: object = None) -> Subscription:
+        with self._lock:
+            if kind == "slot":
+                self.slots = [*self.slots, handler]
+            elif kind == "raw":
+                self.raw = [*self.raw, (handler, extra)]
+            else:
+                self.typed = {**self.typed, extra: [*self.typed.get(extra, []), handler]}
+        return Subscription(self, handler)
+
+    def remove(self, handler: object) -> None:
+        with self.node._fanout_lock, self._lock:  # copy-on-write: on_sample iterates without the lock
+            self.slots = [s for s in self.slots if s is not handler]
+            self.raw = [r for r in self.raw if r[0] is not handler]
+            self.typed = {t: hs for t, hs in ((t, [h for h in hs if h is not handler]) for t, hs in self.typed.items()) if hs}
+            empty = not (self.slots or self.raw or self.typed)
+            subscriber, self.subscriber = (self.subscriber, None) if empty else (None, self.subscriber)
+            if subscriber is not None:
+                self.node._fanouts.pop(self.key, None)
+        if subscriber is not None:
+            try:
+                subscriber.undeclare()
+            except zenoh.ZError:
+                pass  # already gone with the session
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        key, payload, rejections = self.key, sample.payload, self.node.rejections
+        slots, raw, typed = self.slots, self.raw, self.typed
+        size = len(payload)
+        data: bytes | None = None
+        oversize_counted = False
+
+        def fits(max_bytes: int) -> bool:
+            nonlocal oversize_counted
+            if size <= max_bytes:
+                return True
+            if not oversize_counted:
+                rejections.add(key, oversize_reason(key, payload, max_bytes), cause="size")
+                oversize_counted = True
+            return False
+
+        for slot in slots:
+            if fits(slot._type.MAX_BYTES):
+                data = payload.to_bytes() if data is None else data
+                slot._put(data)
+        if not (raw or typed):
+            return
+        if self.bucket is not None and not self.bucket.take():
+            rejections.add(key, self.bucket.reason(key), cause="rate")
+            return
+        for callback, max_bytes in raw:
+            if fits(max_bytes):
+                data = payload.to_bytes() if data is None else data
+                self.node._guarded(key, callback, data)
+        for msg_type, handlers in typed.items():
+            if not fits(msg_type.MAX_BYTES):
+                continue
+            data = payload.to_bytes() if data is None else data
+            try:
+                msg = decode(data, msg_type)
+            except WireError as exc:
+                rejections.add(key, exc)
+                continue
+            late = expired_reason(msg)
+            if late:  # never act on a command late (e.g. queued behind a dead link)
+                rejections.add(key, late, cause="expired")
+                continue
+            for handler in handlers:
+                self.node._guarded(key, handler, msg)
+
+
 class Node:
     """A service's Zenoh declarations. Close it (or use ``with``) to undeclare everything."""
 
@@ -125,6 +232,8 @@ class Node:
         self.rerun = rerun if rerun is not None else RerunLog.off()  # this process's Rerun logging
         self._rate_limits = rate_limits(keys)
         self._declared: list[object] = []
+        self._fanouts: dict[str, _Fanout] = {}  # key -> its one Zenoh subscriber in this process
+        self._fanout_lock = threading.Lock()
         self._token = session.liveliness().declare_token(keys.alive(site, name))
         self._health = self.publisher(keys.health(site, name))
         self._stop = threading.Event()
@@ -151,41 +260,28 @@ class Node:
         self._declared.append(pub)
         return Outlet(pub)
 
-    def subscribe(self, key: str, msg_type: type[M], callback: Callable[[M], None]) -> None:
-        """Decode each sample and hand it to ``callback`` on Zenoh's thread."""
-        bucket = self._bucket(key)
+    def subscribe(self, key: str, msg_type: type[M], callback: Callable[[M], None]) -> Subscription:
+        """Decode each sample and hand it to ``callback`` on Zenoh's thread (decoded once per
+        sample for every callback of this type on ``key`` in this process)."""
+        return self._register(key, callback, "typed", msg_type)
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            if self._refused_early(key, sample.payload, msg_type.MAX_BYTES, bucket):
-                return
-            try:
-                msg = decode(sample.payload.to_bytes(), msg_type)
-            except WireError as exc:
-                self.rejections.add(key, exc)
-                return
-            late = expired_reason(msg)
-            if late:  # never act on a command late (e.g. queued behind a dead link)
-                self.rejections.add(key, late, cause="expired")
-                return
-            self._guarded(key, callback, msg)
-
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
-
-    def subscribe_raw(self, key: str, callback: Callable[[bytes], None], *, max_bytes: int = DEFAULT_MAX_BYTES) -> None:
+    def subscribe_raw(self, key: str, callback: Callable[[bytes], None], *,
+                      max_bytes: int = DEFAULT_MAX_BYTES) -> Subscription:
         """Hand each sample's bytes to ``callback`` undecoded (for large payloads decoded later)."""
-        bucket = self._bucket(key)
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            if not self._refused_early(key, sample.payload, max_bytes, bucket):
-                self._guarded(key, callback, sample.payload.to_bytes())
-
-        self._declared.append(self.session.declare_subscriber(key, on_sample))
+        return self._register(key, callback, "raw", max_bytes)
 
     def latest(self, key: str, msg_type: type[M]) -> Latest[M]:
-        """A newest-only subscription to pull from (video, world state)."""
+        """A newest-only subscription to pull from (video, world state); not rate-limited."""
         slot: Latest[M] = Latest(key, msg_type, self.rejections)
-        self._declared.append(self.session.declare_subscriber(key, slot._on_sample))
+        self._register(key, slot, "slot")
         return slot
+
+    def _register(self, key: str, handler: object, kind: str, extra: object = None) -> Subscription:
+        with self._fanout_lock:
+            fanout = self._fanouts.get(key)
+            if fanout is None:
+                fanout = self._fanouts[key] = _Fanout(self, key)
+            return fanout.add(handler, kind, extra)
 
     def watch_liveliness(self, pattern: str, callback: Callable[[str, bool], None]) -> None:
         """Call ``callback(key, alive)`` for each token matching ``pattern``, present ones first."""
@@ -195,9 +291,23 @@ class Node:
 
         self._declared.append(self.session.liveliness().declare_subscriber(pattern, on_sample, history=True))
 
-    def serve(self, key: str, msg_type: type[M], handler: Callable[[M], Reply]) -> None:
-        """Answer requests on ``key``; malformed ones get a Reply with ok=False and why."""
+    def serve(self, key: str, msg_type: type[M], handler: Callable[[M], Reply], *,
+              lane: Callable[[M], Executor | None] | None = None) -> None:
+        """Answer requests on ``key``; malformed ones get a Reply with ok=False and why.
+
+        A handler runs on Zenoh's receive thread, which also carries every other sample of
+        the session: a handler that may take long names a ``lane``, the executor a decoded
+        request runs on (None: inline), and its Reply is sent from there when it is done.
+        """
         bucket = self._bucket(key)
+
+        def answer(query: zenoh.Query, msg: M) -> None:
+            reply = self._guarded(key, handler, msg)
+            if reply is None:
+                reply = Reply(ok=False, reason="internal error while handling the request")
+            elif not reply.ok:
+                self.rejections.add(key, reply.reason, cause="refused")
+            self._reply(query, reply)
 
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload
@@ -218,12 +328,14 @@ class Node:
                 self.rejections.add(key, late, cause="expired")
                 self._reply(query, Reply(ok=False, reason=late))
                 return
-            reply = self._guarded(key, handler, msg)
-            if reply is None:
-                reply = Reply(ok=False, reason="internal error while handling the request")
-            elif not reply.ok:
-                self.rejections.add(key, reply.reason, cause="refused")
-            self._reply(query, reply)
+            executor = None if lane is None else self._guarded(key, lane, msg)
+            if executor is None:
+                answer(query, msg)
+                return
+            try:
+                executor.submit(answer, query, msg)
+            except RuntimeError:  # the executor is shut down: the service is stopping
+                self._reply(query, Reply(ok=False, reason=f"the {self.name} service is stopping"))
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 
@@ -299,7 +411,11 @@ class Node:
             self.log.debug("could not reply on %s: %s", query.key_expr, exc)
 
     def _publish_health(self) -> None:
+        cpu_s, wall_s = time.process_time(), time.monotonic()
         while not self._stop.wait(1.0):
+            cpu_now_s, wall_now_s = time.process_time(), time.monotonic()
+            self.stats["cpu_percent"] = 100.0 * (cpu_now_s - cpu_s) / max(wall_now_s - wall_s, 1e-3)
+            cpu_s, wall_s = cpu_now_s, wall_now_s
             stats = {k: float(v) for k, v in {**self.stats, **self.rerun.stats()}.items() if math.isfinite(v)}  # nothing measured yet: left out
             self._health.put(ServiceHealth(site=self.site, service=self.name, rejected=dict(self.rejections.counts), stats=stats))
 
@@ -309,7 +425,10 @@ class Node:
         # publisher goes (a put on an undeclared publisher raises in that thread).
         if self._health_thread is not threading.current_thread():
             self._health_thread.join(timeout=2.0)
-        for item in reversed(self._declared):
+        with self._fanout_lock:
+            subscribers = [f.subscriber for f in self._fanouts.values() if f.subscriber is not None]
+            self._fanouts.clear()
+        for item in [*reversed(self._declared), *subscribers]:
             try:
                 item.undeclare()
             except zenoh.ZError:

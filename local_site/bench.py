@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from common.health_watch import HealthWatch
 from common.impairment.profile import parse_profile
 from common.impairment.proxy import ImpairmentProxy
 from common.keys import Keys
@@ -57,6 +58,8 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, rerun: RerunLaunch
         observer = stack.enter_context(Node(rs, keys=Keys(), site="remote", name="bench_observer"))
         here, there = RobotClient(operator), RobotClient(observer)
         health: dict[str, ServiceHealth] = {}
+        watch = HealthWatch(ls, operator.keys)  # both sites' health reaches the local router
+        stack.callback(watch.close)
         operator.subscribe(f"{operator.keys.root}/health/local/monitor", ServiceHealth, lambda m: health.__setitem__("monitor", m))
         # The driver repeats a program's last end each second (its original stamp kept):
         # completions are distinct (id, stamp) pairs, so a second run would still show.
@@ -94,6 +97,7 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, rerun: RerunLaunch
             "programs": {"submitted": len(ids), "executed": sum(1 for i in ids if completions[i] >= 1),
                          "executed_twice": sum(1 for i in ids if completions[i] > 1)},
         }
+        result["cpu_percent"] = watch.cpu_percent()  # before the cut: the streams' steady cost
         result["safe_stop_ms"], result["reconnect_s"] = _cut_and_restore(proxy, here, there)
         result["realised"] = {d: {"delay_ms": link[d]["delay_ms"], "loss_rate": round(link[d]["loss"]["rate"], 4),
                                   "throughput_mbit": link[d]["throughput_mbit"]} for d in ("to_remote", "to_local")}

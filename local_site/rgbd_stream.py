@@ -2,8 +2,10 @@
 
 Colour and depth travel on separate keys; this pairs them by frame index, keeps only the
 newest pair (older ones are dropped, never queued), and decodes JPEG and PNG in parallel.
-Every local service that looks at images takes them from here. Arriving samples are only
-kept as bytes: a service that takes few frames (or none, while idle) pays for no others.
+Every local service that looks at images takes them from here. Arriving messages come
+from the Node's fan-out (decoded once per process, shared with e.g. the monitor's
+FeedbackMeter; ~15 µs for a 220 KB frame); the images in them are decoded only when
+taken, so a service that takes few frames (or none, while idle) pays for no others.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 from common.camera_model import PinholeIntrinsics
 from common.errors import WireError
 from common.image_codec import decode_color_jpeg, decode_depth_png, depth_mm_to_m
-from common.messages import CameraInfo, ColorFrame, DepthFrame, decode
+from common.messages import CameraInfo, ColorFrame, DepthFrame
 from common.node import Node
 
 
@@ -39,39 +41,31 @@ class RgbdStream:
         keys = node.keys
         self.node, self.camera = node, camera
         self._cond = threading.Condition()
-        self._color: bytes | None = None  # newest payloads, decoded only when taken
-        self._depth: bytes | None = None
+        self._color: ColorFrame | None = None  # newest messages; their images decoded only when taken
+        self._depth: DepthFrame | None = None
         self.intrinsics: PinholeIntrinsics | None = None
         self.skipped = 0  # frames that arrived but were replaced by newer ones before use
         self._last_index: int | None = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"jpeg-{camera}")
-        node.subscribe_raw(keys.camera_color(camera), self._on_color)
-        node.subscribe_raw(keys.camera_depth(camera), self._on_depth)
+        node.subscribe(keys.camera_color(camera), ColorFrame, self._on_color)
+        node.subscribe(keys.camera_depth(camera), DepthFrame, self._on_depth)
         node.subscribe(keys.camera_info(camera), CameraInfo, self._on_info)
 
     def _on_info(self, msg: CameraInfo) -> None:
         self.intrinsics = PinholeIntrinsics(msg.width, msg.height, msg.fx, msg.fy, msg.cx, msg.cy)
 
-    def _on_color(self, payload: bytes) -> None:
+    def _on_color(self, msg: ColorFrame) -> None:
         with self._cond:
-            self._color = payload
+            self._color = msg
             self._cond.notify_all()
 
-    def _on_depth(self, payload: bytes) -> None:
+    def _on_depth(self, msg: DepthFrame) -> None:
         with self._cond:
-            self._depth = payload
+            self._depth = msg
             self._cond.notify_all()
-
-    def _decoded(self, payload: bytes, msg_type: type, key: str) -> ColorFrame | DepthFrame | None:
-        try:
-            return decode(payload, msg_type)
-        except WireError as exc:
-            self.node.rejections.add(key, exc)
-            return None
 
     def _take_pair(self, timeout_s: float) -> tuple[ColorFrame, DepthFrame] | None:
         deadline = time.monotonic() + timeout_s
-        keys = self.node.keys
         color = depth = None
         while True:
             with self._cond:
@@ -80,9 +74,8 @@ class RgbdStream:
                     if remaining <= 0:
                         return None
                     self._cond.wait(remaining)
-                raw_c, raw_d, self._color, self._depth = self._color, self._depth, None, None
-            color = self._decoded(raw_c, ColorFrame, keys.camera_color(self.camera)) if raw_c else color
-            depth = self._decoded(raw_d, DepthFrame, keys.camera_depth(self.camera)) if raw_d else depth
+                new_c, new_d, self._color, self._depth = self._color, self._depth, None, None
+            color, depth = new_c or color, new_d or depth
             if color is not None and depth is not None:
                 if color.frame_index == depth.frame_index:
                     return color, depth

@@ -1,8 +1,12 @@
 """What one camera's stream looks like on arrival, summarised for the camera to fit the link.
 
 Every colour and depth sample that reaches this site is counted (bytes, arrival time,
-frame index), whether or not a service later takes it. A frame is complete when both
-halves arrived; its latency is from capture at the camera to its later half here.
+frame index), whether or not a service later takes it. It takes the messages from the
+Node's fan-out, the same decoded message the RgbdStream of this process gets, and never
+decodes an image. Bytes are the image bytes (the envelope's ~100 B left out).
+
+A frame is complete when both halves arrived; its latency is from capture at the camera
+to its later half here.
 
 Queueing shows up as latency above the least latency seen lately (the base delay of the
 path plus one frame's serialisation). Using that difference, not the latency itself, keeps
@@ -20,8 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.errors import WireError
-from common.messages import ColorFrame, DepthFrame, StreamFeedback, decode
+from common.messages import ColorFrame, DepthFrame, StreamFeedback
 from common.node import Node
 
 WINDOW_S = 1.0
@@ -49,24 +52,19 @@ class FeedbackMeter:
         self._complete: deque[Arrival] = deque()
         self._base: deque[tuple[float, float]] = deque()  # (at_s, latency_ms), increasing latency
         keys = node.keys
-        for key, msg_type in ((keys.camera_color(camera), ColorFrame), (keys.camera_depth(camera), DepthFrame)):
-            node.subscribe_raw(key, lambda payload, k=key, t=msg_type: self._on_sample(k, t, payload))
+        node.subscribe(keys.camera_color(camera), ColorFrame, lambda m: self._on_sample(m, len(m.jpeg)))
+        node.subscribe(keys.camera_depth(camera), DepthFrame, lambda m: self._on_sample(m, len(m.png)))
 
-    def _on_sample(self, key: str, msg_type: type, payload: bytes) -> None:
-        try:
-            msg = decode(payload, msg_type)
-        except WireError as exc:
-            self.node.rejections.add(key, exc)
-            return
+    def _on_sample(self, msg: ColorFrame | DepthFrame, size: int) -> None:
         now_ns, now_s = time.time_ns(), time.monotonic()
         with self._lock:
             first = self._halves.pop(msg.frame_index, None)
             if first is None:
-                self._halves[msg.frame_index] = (len(payload), msg.capture_ns)
+                self._halves[msg.frame_index] = (size, msg.capture_ns)
                 while len(self._halves) > _PENDING_LIMIT:
                     self._halves.pop(min(self._halves))
                 return
-            arrival = Arrival(now_s, msg.frame_index, (now_ns - msg.capture_ns) / 1e6, first[0] + len(payload))
+            arrival = Arrival(now_s, msg.frame_index, (now_ns - msg.capture_ns) / 1e6, first[0] + size)
             self._complete.append(arrival)
             self._note_base(arrival)
             self._forget_before(now_s)

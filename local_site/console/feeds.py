@@ -12,11 +12,9 @@ import asyncio
 import threading
 import time
 
-import zenoh
-
 from common.errors import WireError
 from common.messages import ColorFrame, decode
-from common.node import Node
+from common.node import Node, Subscription
 from common.stats import Window
 
 
@@ -26,7 +24,7 @@ class JpegFeed:
         self._lock = threading.Lock()
         self._payload: bytes | None = None
         self._arrival_ns = 0
-        self._subscriber: zenoh.Subscriber | None = None
+        self._subscriber: Subscription | None = None
         self._viewers = 0
         self.version = 0  # bumped on the loop for each arrival
         self._event = asyncio.Event()
@@ -37,7 +35,7 @@ class JpegFeed:
     def acquire(self) -> None:
         self._viewers += 1
         if self._subscriber is None:
-            self._subscriber = self.node.session.declare_subscriber(self.key, self._on_sample)
+            self._subscriber = self.node.subscribe_raw(self.key, self._on_sample, max_bytes=ColorFrame.MAX_BYTES)
 
     def release(self) -> None:
         self._viewers = max(0, self._viewers - 1)
@@ -53,9 +51,9 @@ class JpegFeed:
 
     # --- frames --------------------------------------------------------------------------
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:  # Zenoh's thread
+    def _on_sample(self, payload: bytes) -> None:  # Zenoh's thread, through the Node's fan-out
         with self._lock:
-            self._payload, self._arrival_ns = sample.payload.to_bytes(), time.time_ns()
+            self._payload, self._arrival_ns = payload, time.time_ns()
         try:
             self._loop.call_soon_threadsafe(self._bump)
         except RuntimeError:
