@@ -402,6 +402,9 @@ class DepthFrame(Message):
     png: bytes = blob(max_len=MAX_IMAGE_BYTES)
 
 
+CAMERA_STREAMS = ("color", "depth")
+
+
 @dataclass(kw_only=True)
 class StreamFeedback(Message):
     """How one camera's stream arrives at the local site, for the camera to fit the link.
@@ -413,14 +416,16 @@ class StreamFeedback(Message):
     SCHEMA: ClassVar[str] = "farside.StreamFeedback"
     camera: str = text(max_len=64)
     window_s: float  # the span these figures cover
-    frames: int  # complete frames (colour and depth) received in the window
-    frames_lost: int  # frame indices in the window that never arrived
+    frames: int  # frames of this stream received in the window
+    frames_lost: int  # frames of this stream in the window that never arrived (gaps in its publisher's seq)
     bytes_received: int
     latency_p50_ms: float
     queue_delay_ms: float
+    stream: str = text("color", max_len=16)  # which of the camera's streams: colour and depth have their own rates
 
     def check(self) -> None:
         cls = type(self)
+        _require(cls, self.stream in CAMERA_STREAMS, "stream", f"{self.stream!r} is not one of {CAMERA_STREAMS}")
         _require(cls, 0 < self.window_s <= 60, "window_s", "must be in (0, 60] s")
         _require(cls, self.frames >= 0 and self.frames_lost >= 0 and self.bytes_received >= 0, "frames",
                  "counts must be >= 0")
@@ -564,6 +569,10 @@ class TeachCommand(Message):
     SCHEMA: ClassVar[str] = "farside.TeachCommand"
     command: str = text(max_len=32)
     path: str = text("", max_len=1024)  # file for save/load/export/import
+    # simulate/execute: the path revision the operator saw; another is refused, so what
+    # runs is what was shown. -1: not checked (scripts that just taught the path).
+    revision: int = -1
+    overwrite: bool = False  # save/export: replace a file this service did not write
 
     def check(self) -> None:
         _require(type(self), self.command in TEACH_COMMANDS, "command", f"{self.command!r} is not one of {TEACH_COMMANDS}")

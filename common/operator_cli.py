@@ -37,6 +37,9 @@ def add_parsers(sub: argparse._SubParsersAction, default_connect: str) -> None:
     teach.add_argument("--v", type=float, default=0.0, help="pixel row of the click")
     teach.add_argument("--index", type=int, default=-1)
     teach.add_argument("--order", default="", help="new order for reorder, e.g. 2,0,1")
+    teach.add_argument("--overwrite", action="store_true", help="save/export-xml: replace a file that is not a path file")
+    teach.add_argument("--revision", type=int, default=-1,
+                       help="simulate/execute: only if the path is still at this revision (see teach show)")
     for p in (reg, teach):
         p.add_argument("--connect", default=default_connect, help="the local site's router")
         p.add_argument("--robot", default="youbot")
@@ -92,5 +95,6 @@ def teach(node: Node, args: argparse.Namespace) -> int:
         order = [int(x) for x in args.order.split(",")] if args.order else []
         edit = PathEdit(op=args.action, camera=args.camera, u=args.u, v=args.v, index=args.index, order=order)
         return _print_reply(node.request(node.keys.teach_edit, edit, timeout_s=args.timeout))
-    command = TeachCommand(command=COMMANDS[args.action], path=args.file)
+    command = TeachCommand(command=COMMANDS[args.action], path=args.file, overwrite=args.overwrite,
+                           revision=args.revision)
     return _print_reply(node.request(node.keys.teach_command, command, timeout_s=args.timeout))

@@ -177,17 +177,14 @@ def test_the_teach_cli_shows_the_path_and_reports_refusals(teacher, tmp_path):
     assert refused.returncode == 1 and "refused" in refused.stdout
 
 
-def test_a_program_through_the_table_is_refused_and_nothing_moves(teacher, files_dir):
+def test_a_path_file_through_the_table_is_refused_at_load_and_nothing_moves(teacher, files_dir):
+    """A file gets the checks a click gets: the point under the table top is named, the path stays."""
     file = files_dir / "through_table.json"
     file.write_text(json.dumps({
         "schema": "farside.taught_path", "version": 1, "speed_scale": 1.0, "metadata": {},
-        "points": [{"position_m": [0.45, -0.05, 0.05], "quat_wxyz": [0.0, 0.70710678, 0.70710678, 0.0]},
+        "points": [{"position_m": [0.45, -0.05, 0.15], "quat_wxyz": [0.0, 0.70710678, 0.70710678, 0.0]},
                    {"position_m": [0.45, 0.05, 0.05], "quat_wxyz": [0.0, 0.70710678, 0.70710678, 0.0]}],
     }))
-    loaded = teacher.command("load", str(file))
-    assert loaded.ok, loaded.reason
     held = teacher.robot.arm_state.position_rad.copy()
-    for command in ("simulate", "execute"):
-        reply = teacher.command(command)
-        assert not reply.ok and ("collision" in reply.reason or "reach" in reply.reason), reply.reason
+    _unchanged_after(teacher, teacher.command("load", str(file)), "point 1 at (450, 50, 50) mm is out of reach")
     assert not wait_for(lambda: np.max(np.abs(teacher.robot.arm_state.position_rad - held)) > 0.01, 1.0)

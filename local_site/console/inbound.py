@@ -109,7 +109,8 @@ def _service_message(kind: str, f: _Fields, cameras: tuple[str, ...]) -> Message
         return PathEdit(op=f.text("op", ""), camera=f.text("camera", ""), u=f.number("u", 0.0), v=f.number("v", 0.0),
                         index=f.integer("index", -1), order=f.integers("order"))
     if kind == "teach":
-        return TeachCommand(command=f.text("command", ""), path=f.text("path", "", max_len=1024))
+        return TeachCommand(command=f.text("command", ""), path=f.text("path", "", max_len=1024),
+                            revision=f.integer("revision", -1))
     if kind == "button":
         return ImuButtons(held=[], pressed=[f.choice("name", IMU_BUTTONS)])
     if kind == "stop":

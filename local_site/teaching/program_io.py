@@ -13,31 +13,34 @@ XML (seed 001 Fig. 11; metres, quaternion w first in the file as in ours)::
       <orientation><qw/><qx/><qy/><qz/></orientation>
     </point>...</trajectory>
 
-Loading is strict: unknown or missing fields, wrong types, NaN/inf, non-unit quaternions
-and oversized files raise ``ProgramFileError`` naming the first problem. XML with a DOCTYPE
-or ENTITY declaration is refused outright (defusedxml is not installed here, and a path
-file never needs them), which rules out entity-expansion attacks.
+Loading is strict: unknown or missing fields, wrong types, NaN/inf, non-unit quaternions,
+more points than a taught path may hold, and files over ``MAX_FILE_BYTES`` (checked before
+parsing) raise ``ProgramFileError`` naming the first problem. XML is parsed by expat with
+a handler that refuses any DOCTYPE or ENTITY declaration: expat decodes the file first, so
+no encoding (UTF-16, say) hides one, and entity-expansion attacks never start. Files are
+written whole or not at all (a temporary file, then a rename).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import re
+import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
+from xml.parsers import expat
 
 import numpy as np
 
+from local_site.teaching.taught_path import MAX_POINTS
+
 SCHEMA = "farside.taught_path"
 VERSION = 1
-MAX_POINTS = 10_000
-MAX_FILE_BYTES = 8 * 1024 * 1024
+MAX_FILE_BYTES = 1024 * 1024  # a full path of MAX_POINTS is ~60 KB in either format
 QUAT_NORM_TOLERANCE = 1e-3
 _POSITION_TAGS = ("x", "y", "z")
 _ORIENTATION_TAGS = ("qw", "qx", "qy", "qz")
-_DECLARATION = re.compile(rb"<!\s*(DOCTYPE|ENTITY)", re.IGNORECASE)
 
 
 class ProgramFileError(ValueError):
@@ -184,12 +187,7 @@ def loads_xml(data: bytes | str) -> SavedPath:
     raw = data.encode("utf-8") if isinstance(data, str) else data
     if len(raw) > MAX_FILE_BYTES:
         raise ProgramFileError(f"file of {len(raw)} bytes exceeds {MAX_FILE_BYTES}")
-    if _DECLARATION.search(raw):
-        raise ProgramFileError("DOCTYPE / ENTITY declarations are not allowed in a trajectory file")
-    try:
-        root = ET.fromstring(raw)
-    except ET.ParseError as exc:
-        raise ProgramFileError(f"not well-formed XML: {exc}") from exc
+    root = _parse_without_declarations(raw)
     if root.tag != "trajectory":
         raise ProgramFileError(f"root element is <{root.tag}>, expected <trajectory>")
     positions, quats = [], []
@@ -202,6 +200,40 @@ def loads_xml(data: bytes | str) -> SavedPath:
         quats.append([_float(e, f"point {i} <{e.tag}>")
                       for e in _children(orientation, _ORIENTATION_TAGS, f"point {i} <orientation>")])
     return SavedPath(np.array(positions).reshape(-1, 3), np.array(quats).reshape(-1, 4))
+
+
+def _parse_without_declarations(raw: bytes) -> ET.Element:
+    """The element tree of ``raw``, built by expat; any DTD or entity declaration is refused."""
+    def refuse(*_args: object) -> None:
+        raise ProgramFileError("DOCTYPE / ENTITY declarations are not allowed in a trajectory file")
+
+    parser = expat.ParserCreate()
+    builder = ET.TreeBuilder()
+    parser.StartDoctypeDeclHandler = refuse
+    parser.EntityDeclHandler = refuse
+    parser.UnparsedEntityDeclHandler = refuse
+    parser.ExternalEntityRefHandler = refuse
+    parser.StartElementHandler = builder.start
+    parser.EndElementHandler = builder.end
+    parser.CharacterDataHandler = builder.data
+    try:
+        parser.Parse(raw, True)
+        return builder.close()
+    except expat.ExpatError as exc:
+        raise ProgramFileError(f"not well-formed XML: {exc}") from None
+    except ValueError as exc:  # e.g. a declared multi-byte encoding without a byte-order mark
+        raise ProgramFileError(f"XML in an encoding this reader refuses: {exc}") from None
+    except AssertionError:  # TreeBuilder: no root element was closed
+        raise ProgramFileError("not well-formed XML: no root element") from None
+
+
+def is_path_file(file: Path) -> bool:
+    """True if ``file`` reads as a path file of ours (JSON or XML): save may replace it."""
+    try:
+        (load_json if Path(file).suffix == ".json" else import_xml)(file)
+    except ProgramFileError:
+        return False
+    return True
 
 
 def export_xml(file: Path, path: SavedPath) -> None:
@@ -223,7 +255,10 @@ def _read(file: Path) -> bytes:
 
 
 def _write(file: Path, text: str) -> None:
+    temporary = Path(file).with_name(f".{Path(file).name}.{os.getpid()}.tmp")
     try:
-        Path(file).write_text(text, encoding="utf-8")
+        temporary.write_text(text, encoding="utf-8")
+        os.replace(temporary, file)  # a reader never sees half a file
     except OSError as exc:
+        temporary.unlink(missing_ok=True)
         raise ProgramFileError(f"cannot write {file}: {exc}") from exc

@@ -1,11 +1,15 @@
 """Teaching service: the operator programs the remote arm from the local site.
 
-Listens:   teach/edit (PathEdit, query), teach/command (TeachCommand, query),
+Listens:   teach/edit (PathEdit, query), teach/command (TeachCommand, query), each handled
+           off Zenoh's thread: edits and quick commands on one lane, planning (simulate,
+           execute) on another, one plan at a time within ``plan_budget_s``, so a Save or
+           an edit never waits behind a plan, and neither do the frames;
            camera/<cam>/{color,depth,info} (newest frames, decoded at ``pump_rate_hz``),
            registration/camera/<cam> (the camera poses), arm/state, imu/attitude, imu/buttons.
 Does:      a click (camera, u, v) → a point in the base frame (depth window, fused over the
            last frames, through the registered camera pose), checked for reach; edits the
-           taught path without ever half-applying; attitude teaching: the virtual robot runs
+           taught path without ever half-applying, and checks every point that enters
+           it, by click or from a file, the same way (``_accept``); attitude teaching: the virtual robot runs
            along the path at the buttons' speed and each point takes the handheld device's
            attitude (eq. 8), projected onto what the 5-DOF arm can reach; plans the program
            (IK, timing, limits, collisions) and sends it with an idempotent id.
@@ -19,6 +23,7 @@ import collections
 import sys
 import threading
 import time
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +40,9 @@ from common.messages import (
     TeachCommand,
 )
 from common.messages import TaughtPath as TaughtPathMsg
+from common.messages import encode
 from common.node import Node, new_request_id, wait_for
+from common.paths import user_data_dir
 from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
 from local_site.rgbd_stream import RgbdFrame, RgbdStream
@@ -47,7 +54,7 @@ from local_site.teaching.collision import CollisionChecker, workcell_obstacles
 from local_site.teaching.ik import ArmIk, project_attitude
 from local_site.teaching.pixel_to_base import ClickError, fuse_points, point_from_click, reach_violation
 from local_site.teaching.reach import nearest_reachable
-from local_site.teaching.taught_path import PathEditError, TaughtPath, TaughtPoint
+from local_site.teaching.taught_path import MAX_POINTS, PathEditError, TaughtPath, TaughtPoint
 from local_site.teaching.tool import WELD_REFERENCE_WXYZ, ee_pose_for_tip, tip_from_ee
 from local_site.teaching.trajectory import PlanError, PlannedProgram, TrajectoryPlanner
 
@@ -71,13 +78,20 @@ class TeachingConfig:
     teach_speed_m_s: float = 0.03  # virtual robot speed along the path during attitude teaching
     speed_step: float = 1.25  # faster/slower buttons multiply/divide the speed
     workcell: tuple[WorkcellBox, ...] = ()
-    files_dir: str = "."  # save/load paths are relative to this
+    files_dir: str = ""  # save/load names are relative to this; "" = the user's farside data dir, teaching/
+    plan_budget_s: float = 5.0  # a path that cannot be planned in this long is refused with the reason
 
     def __post_init__(self) -> None:
         if self.frames_per_click < 1 or self.pump_rate_hz <= 0 or self.preview_rate_hz <= 0:
             raise ValueError("frames_per_click >= 1 and positive rates are required")
+        if self.plan_budget_s <= 0:
+            raise ValueError("plan_budget_s must be positive")
         if self.preview_camera not in self.cameras:
             raise ValueError(f"preview_camera {self.preview_camera!r} is not one of {self.cameras}")
+
+
+PLAN_COMMANDS = ("simulate", "execute")  # the long ones: run on the planning lane, one at a time
+FILE_SUFFIXES = {"save": ".json", "load": ".json", "export_xml": ".xml", "import_xml": ".xml"}
 
 
 @dataclass
@@ -110,16 +124,25 @@ class TeachingService:
         self.kinematics = ArmKinematics()
         self.ik = ArmIk(self.kinematics)
         obstacles = workcell_obstacles([(b.name, b.center_m, b.half_size_m) for b in config.workcell])
-        self.planner = TrajectoryPlanner(kinematics=self.kinematics, ik=self.ik,
-                                         collisions=CollisionChecker(self.kinematics, obstacles, finger_opening_m=0.0))
+        # The planner runs on its own lane, beside edits and the preview: Pinocchio data is not
+        # shared across threads, so it has kinematics and IK of its own.
+        plan_kinematics = ArmKinematics()
+        self.planner = TrajectoryPlanner(kinematics=plan_kinematics, ik=ArmIk(plan_kinematics),
+                                         collisions=CollisionChecker(plan_kinematics, obstacles, finger_opening_m=0.0))
         self.overlay = RobotOverlay()
         self.robot = RobotClient(node)
+        self.files_dir = Path(config.files_dir or user_data_dir() / "teaching").resolve()
+        self.files_dir.mkdir(parents=True, exist_ok=True)
+        self._quick = ThreadPoolExecutor(max_workers=2, thread_name_prefix="teach-quick")
+        self._planning = ThreadPoolExecutor(max_workers=2, thread_name_prefix="teach-plan")
+        self._plan_slot = threading.Lock()  # held by the one plan running
+        self._plan_running = ("", 0.0)  # (command, monotonic start) of that plan, for the refusal
         for cam in config.cameras:
             node.subscribe(keys.registration(cam), RegistrationResult, self.on_registration)
         node.subscribe(keys.imu_attitude, ImuAttitude, self.on_imu)
         node.subscribe(keys.imu_buttons, ImuButtons, self.on_buttons)
-        node.serve(keys.teach_edit, PathEdit, self.on_edit)
-        node.serve(keys.teach_command, TeachCommand, self.on_command)
+        node.serve(keys.teach_edit, PathEdit, self.on_edit, lane=lambda _msg: self._quick)
+        node.serve(keys.teach_command, TeachCommand, self.on_command, lane=self._lane)
         self.path_out = node.publisher(keys.teach_path, drop=False)
         self.preview_out = node.publisher(keys.teach_preview(config.preview_camera))
 
@@ -154,7 +177,7 @@ class TeachingService:
                 if self._teaching.is_set():
                     raise PathEditError("attitude teaching is running; wait for it to finish")
                 new, what = self._apply(msg)
-                self.path, self.planned = new, None
+                self._accept(new)
         except (PathEditError, ClickError) as exc:
             return Reply(ok=False, reason=str(exc))
         self.publish_path()
@@ -195,12 +218,41 @@ class TeachingService:
         return TaughtPoint(position_m=point, quat_wxyz=attitude.quat_wxyz, attitude_residual_deg=attitude.residual_deg,
                            camera=camera, pixel=(float(u), float(v)))
 
+    def _accept(self, new: TaughtPath) -> None:
+        """Make ``new`` the path, if it passes the checks every way in shares (click, edit,
+        load, import): the point limit, reach and workspace, and a published path that fits
+        its message, so the console always shows the path that would run. Call under the lock."""
+        if len(new) > MAX_POINTS:
+            raise PathEditError(f"a path holds at most {MAX_POINTS} points, this one has {len(new)}")
+        for i, point in enumerate(new.points):
+            reason = reach_violation(point.position_m)
+            if reason:
+                x, y, z = 1000 * np.asarray(point.position_m, float)
+                raise PathEditError(f"point {i} at ({x:.0f}, {y:.0f}, {z:.0f}) mm is out of reach: {reason}")
+        size = len(encode(self._path_message(new)))
+        if size > TaughtPathMsg.MAX_BYTES:
+            raise PathEditError(f"the path would publish as {size} bytes, over its limit of {TaughtPathMsg.MAX_BYTES}")
+        self.path, self.planned = new, None
+
     # --- commands ------------------------------------------------------------------------
+
+    def _lane(self, msg: TeachCommand) -> Executor:
+        return self._planning if msg.command in PLAN_COMMANDS else self._quick
 
     def on_command(self, msg: TeachCommand) -> Reply:
         handler = getattr(self, f"cmd_{msg.command}")
         try:
-            return handler(msg)
+            if msg.command not in PLAN_COMMANDS:
+                return handler(msg)
+            if not self._plan_slot.acquire(blocking=False):  # one plan at a time: a second is refused, not queued
+                command, started = self._plan_running
+                return Reply(ok=False, reason=f"a {command} is still planning (started {time.monotonic() - started:.1f} s"
+                                              " ago); wait for its answer, then try again")
+            try:
+                self._plan_running = (msg.command, time.monotonic())
+                return handler(msg)
+            finally:
+                self._plan_slot.release()
         except (PlanError, PathEditError, program_io.ProgramFileError, ValueError) as exc:
             return Reply(ok=False, reason=str(exc))
 
@@ -227,15 +279,15 @@ class TeachingService:
         threading.Thread(target=self._run_attitude_teaching, name="attitude-teaching", daemon=True).start()
         return Reply(ok=True, reason="attitude teaching started: the virtual robot follows the path")
 
-    def cmd_simulate(self, _msg: TeachCommand) -> Reply:
-        planned = self._plan()
+    def cmd_simulate(self, msg: TeachCommand) -> Reply:
+        planned, _ = self._plan(msg.revision)
         return Reply(ok=True, reason=f"program ok: {len(planned.times_s)} waypoints, {planned.duration_s:.1f} s")
 
-    def cmd_execute(self, _msg: TeachCommand) -> Reply:
-        planned = self._plan()
+    def cmd_execute(self, msg: TeachCommand) -> Reply:
+        planned, revision = self._plan(msg.revision)
         # One id per execute: the request and any retry of it carry it, so the driver runs
         # it at most once; a later execute is a new intent and gets a new id.
-        program_id = f"teach-{self.path.revision}-{new_request_id()}"
+        program_id = f"teach-{revision}-{new_request_id()}"
         gripper = self.robot.gripper("close")  # the closed fingers are the tool: checked closed, run closed
         if not gripper.ok:
             return Reply(ok=False, reason=f"could not close the gripper: {gripper.reason}")
@@ -245,12 +297,14 @@ class TeachingService:
         return Reply(ok=reply.ok, reason=reply.reason, request_id=pid)
 
     def cmd_save(self, msg: TeachCommand) -> Reply:
-        program_io.save_json(self._file(msg), self._saved())
-        return Reply(ok=True, reason=f"saved {len(self.path)} points to {self._file(msg)}")
+        file = self._file_to_write(msg)
+        program_io.save_json(file, self._saved())
+        return Reply(ok=True, reason=f"saved {len(self.path)} points to {file}")
 
     def cmd_export_xml(self, msg: TeachCommand) -> Reply:
-        program_io.export_xml(self._file(msg), self._saved())
-        return Reply(ok=True, reason=f"exported {len(self.path)} points to {self._file(msg)}")
+        file = self._file_to_write(msg)
+        program_io.export_xml(file, self._saved())
+        return Reply(ok=True, reason=f"exported {len(self.path)} points to {file}")
 
     def cmd_load(self, msg: TeachCommand) -> Reply:
         return self._replace_path(program_io.load_json(self._file(msg)), self._file(msg))
@@ -259,13 +313,23 @@ class TeachingService:
         return self._replace_path(program_io.import_xml(self._file(msg)), self._file(msg))
 
     def _file(self, msg: TeachCommand) -> Path:
-        """``msg.path`` inside ``files_dir``: whoever reaches this service may not write elsewhere."""
+        """``msg.path`` inside the teaching files directory, with the command's suffix:
+        whoever reaches this service may not read or write anything else."""
         if not msg.path:
             raise PathEditError("give a file path")
-        root = Path(self.config.files_dir).resolve()
-        path = (root / msg.path).resolve()
-        if not path.is_relative_to(root):
-            raise PathEditError(f"{msg.path!r} is outside the teaching files directory")
+        path = (self.files_dir / msg.path).resolve()
+        if not path.is_relative_to(self.files_dir):
+            raise PathEditError(f"{msg.path!r} is outside the teaching files directory {self.files_dir}")
+        suffix = FILE_SUFFIXES[msg.command]
+        if path.suffix != suffix:
+            raise PathEditError(f"{msg.command} takes a {suffix} file name, got {msg.path!r}")
+        return path
+
+    def _file_to_write(self, msg: TeachCommand) -> Path:
+        """Like ``_file``; an existing file is replaced only if it is a path file (or ``overwrite``)."""
+        path = self._file(msg)
+        if path.exists() and not msg.overwrite and not program_io.is_path_file(path):
+            raise PathEditError(f"{path} exists and is not a path file; send overwrite to replace it")
         return path
 
     def _saved(self) -> program_io.SavedPath:
@@ -278,8 +342,8 @@ class TeachingService:
             if self._teaching.is_set():
                 raise PathEditError("attitude teaching is running")
             points = [TaughtPoint(position_m=p, quat_wxyz=q) for p, q in zip(saved.positions_m, saved.quats_wxyz)]
-            self.path = TaughtPath(tuple(points), self.path.revision + 1)
-            self.speed_scale, self.planned = saved.speed_scale, None
+            self._accept(TaughtPath(tuple(points), self.path.revision + 1))
+            self.speed_scale = saved.speed_scale
         self.publish_path()
         return Reply(ok=True, reason=f"loaded {len(points)} points from {file}")
 
@@ -331,20 +395,37 @@ class TeachingService:
             self._teaching.clear()
             self.publish_path()
 
-    def _plan(self) -> PlannedProgram:
+    def _plan(self, seen_revision: int = -1) -> tuple[PlannedProgram, int]:
+        """Plan the path as it stands, if it is the revision the operator saw (-1: any);
+        returns the program and the revision it was planned from."""
         with self._lock:
             if len(self.path) == 0:
                 raise PathEditError("the path is empty")
-            tips, quats = self.path.positions_m, self.path.quats_wxyz
+            revision, tips, quats = self.path.revision, self.path.positions_m, self.path.quats_wxyz
+        if seen_revision >= 0 and seen_revision != revision:
+            raise PathEditError(f"the path changed since it was shown (revision {seen_revision}, now {revision});"
+                                " look at it again, then send the command again")
+        self.status = f"planning {len(tips)} points (budget {self.config.plan_budget_s:g} s)"
+        self.publish_path()
         ee = [ee_pose_for_tip(p, q) for p, q in zip(tips, quats)]
-        planned = self.planner.plan(np.array([e[0] for e in ee]), np.array([e[1] for e in ee]),
-                                    start_q_rad=self._current_q(), speed_scale=self.speed_scale)
-        if not planned.ok:
-            more = f" (and {len(planned.problems) - 3} more)" if len(planned.problems) > 3 else ""
-            raise PlanError("the program was not sent: " + "; ".join(planned.problems[:3]) + more)
-        self.planned = planned
-        self.planned_tips = np.array([tip_from_ee(self.kinematics.frame_in_base(q)) for q in planned.q_rad])
-        return planned
+        try:
+            planned = self.planner.plan(np.array([e[0] for e in ee]), np.array([e[1] for e in ee]),
+                                        start_q_rad=self._current_q(), speed_scale=self.speed_scale,
+                                        budget_s=self.config.plan_budget_s)
+            if not planned.ok:
+                more = f" (and {len(planned.problems) - 3} more)" if len(planned.problems) > 3 else ""
+                raise PlanError("the program was not sent: " + "; ".join(planned.problems[:3]) + more)
+        except PlanError as exc:
+            self.status = f"not planned: {exc}"[:1000]
+            self.publish_path()
+            raise
+        with self._lock:
+            if self.path.revision == revision:  # an edit during the plan leaves the new path unplanned
+                self.planned = planned
+                self.planned_tips = np.array([tip_from_ee(self.planner.kinematics.frame_in_base(q)) for q in planned.q_rad])
+        self.status = f"planned: {len(planned.times_s)} waypoints, {planned.duration_s:.1f} s"
+        self.publish_path()
+        return planned, revision
 
     def _current_q(self) -> np.ndarray:
         state = self.robot.arm_state
@@ -363,10 +444,13 @@ class TeachingService:
                 self.executing = ""
         with self._lock:
             path = self.path
-        self.path_out.put(TaughtPathMsg(revision=path.revision, positions_m=path.positions_m, quats_wxyz=path.quats_wxyz,
-                                        attitude_residual_deg=path.residuals_deg, speed_scale=self.speed_scale,
-                                        status=self.status))
+        self.path_out.put(self._path_message(path))
         self.node.rerun.taught_path(path.positions_m, self.planned_tips if self.planned is not None else None)
+
+    def _path_message(self, path: TaughtPath) -> TaughtPathMsg:
+        return TaughtPathMsg(revision=path.revision, positions_m=path.positions_m, quats_wxyz=path.quats_wxyz,
+                             attitude_residual_deg=path.residuals_deg, speed_scale=self.speed_scale,
+                             status=self.status[:1000])
 
     def pump(self, stop: threading.Event) -> None:
         """Decode the newest frames of every camera (at most ``pump_rate_hz``); draw the preview."""
@@ -403,6 +487,8 @@ class TeachingService:
         while not stop.wait(1.0):
             self.publish_path()
             self.node.stats.update({"points": float(len(self.path)), "speed_scale": self.speed_scale})
+        for lane in (self._quick, self._planning):  # requests still queued are answered "stopping" by the Node
+            lane.shutdown(wait=False, cancel_futures=True)
         join()
 
 

@@ -19,6 +19,9 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -107,8 +110,9 @@ def joint_accelerations_rad_s2(times_s: np.ndarray, q_rad: np.ndarray) -> np.nda
 
 
 def time_path(q_rad: np.ndarray, ds_m: np.ndarray, speed_cap_m_s: np.ndarray, stops: np.ndarray, *,
-              config: PlannerConfig) -> tuple[np.ndarray, bool]:
+              config: PlannerConfig, check_budget: Callable[[str], None] = lambda _done: None) -> tuple[np.ndarray, bool]:
     """Waypoint times for a path with segment lengths ``ds_m`` (path metric); see module doc.
+    ``check_budget`` is called each pass and may raise to stop a plan that takes too long.
 
     Returns (times (N,), whether the acceleration limit could be met everywhere).
     """
@@ -120,7 +124,8 @@ def time_path(q_rad: np.ndarray, ds_m: np.ndarray, speed_cap_m_s: np.ndarray, st
     alpha = np.minimum(config.cartesian_accel_m_s2, 0.9 * np.min(amax * ds[:, None] / dq, axis=1))
     bound = np.minimum(np.concatenate([[0.0], cap]), np.concatenate([cap, [0.0]]))
     bound[stops] = 0.0
-    for _ in range(300):
+    for iteration in range(300):
+        check_budget(f"timing pass {iteration + 1}")
         w = bound.copy()
         for k in range(len(ds)):  # forward: accelerate no faster than alpha
             w[k + 1] = min(w[k + 1], np.sqrt(w[k] ** 2 + 2 * alpha[k] * ds[k]))
@@ -151,10 +156,16 @@ class TrajectoryPlanner:
                  config: PlannerConfig | None = None) -> None:
         self.kinematics, self.ik, self.collisions = kinematics, ik, collisions
         self.config = config if config is not None else PlannerConfig()
+        self._deadline: float | None = None  # of the plan in progress (one at a time per planner)
+        self._budget_s: float | None = None
 
     def plan(self, positions_m: np.ndarray, quats_wxyz: np.ndarray, *, start_q_rad: np.ndarray,
-             speed_scale: float = 1.0) -> PlannedProgram:
+             speed_scale: float = 1.0, budget_s: float | None = None) -> PlannedProgram:
+        """Plan the program; with ``budget_s``, a plan that takes longer raises PlanError
+        (checked per IK sample and per collision check: a hopeless path cannot hold a worker)."""
         cfg = self.config
+        self._deadline = None if budget_s is None else time.monotonic() + budget_s
+        self._budget_s = budget_s
         positions = np.asarray(positions_m, dtype=float).reshape(-1, 3)
         quats = np.asarray(quats_wxyz, dtype=float).reshape(-1, 4)
         start = np.asarray(start_q_rad, dtype=float).reshape(5)
@@ -183,7 +194,8 @@ class TrajectoryPlanner:
             problems += self._collision_problems(q_all, len(lead), segment)
         if len(q_all) < 2:
             return PlannedProgram(np.zeros(1), q_all, ee, residual_deg, taught_index, problems)
-        times, accel_ok = time_path(q_all, ds, speed_cap, taught_index, config=cfg)
+        times, accel_ok = time_path(q_all, ds, speed_cap, taught_index, config=cfg,
+                                     check_budget=self._check_budget)
         if not accel_ok:
             problems.append("could not time the path within the joint acceleration limits")
         return PlannedProgram(times, q_all, ee, residual_deg, taught_index, problems)
@@ -209,6 +221,7 @@ class TrajectoryPlanner:
         q_prev, out, residual_rad, failed = start, [], [], {}
         taught_set = set(taught_sample.tolist())
         for k, (position, quat) in enumerate(targets):
+            self._check_budget(f"{k} of {len(targets)} path samples solved")
             result = self.ik.solve(position, quat, q_seed_rad=q_prev, restarts=(k == 0))
             lost = k > 0 and not result.converged and (k - 1) not in failed
             if lost or (not result.converged and k in taught_set):  # warm start lost: try the restarts
@@ -231,6 +244,11 @@ class TrajectoryPlanner:
                 problems.append(f"segment {segment[k] + 1}->{segment[k] + 2}: {reason}")
         return np.array(out), np.degrees(np.array(residual_rad)[taught_sample])
 
+    def _check_budget(self, done: str) -> None:
+        if self._deadline is not None and time.monotonic() > self._deadline:
+            raise PlanError(f"planning stopped at its budget of {self._budget_s:g} s ({done}): "
+                            "shorten the path or move its points closer together")
+
     def _lead_in(self, start: np.ndarray, first: np.ndarray) -> np.ndarray:
         """Joint-space samples from the start angles up to (not including) the first pose."""
         n = int(np.ceil(np.max(np.abs(first - start)) / self.config.lead_in_step_rad))
@@ -239,6 +257,7 @@ class TrajectoryPlanner:
     def _collision_problems(self, q_all: np.ndarray, n_lead: int, segment: np.ndarray) -> list[str]:
         out: dict[str, set[str]] = {}
         for k, q in enumerate(q_all):
+            self._check_budget(f"{k} of {len(q_all)} waypoints checked for collisions")
             hits = self.collisions.collisions(q)
             if hits:
                 seg = -2 if k < n_lead else segment[k - n_lead]
