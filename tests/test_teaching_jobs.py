@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from common.keys import Keys
-from common.messages import PathEdit, Reply, TaughtPath, TeachCommand, encode
+from common.messages import ImuButtons, PathEdit, Reply, StopRequest, TaughtPath, TeachCommand, encode
 from common.node import Node, wait_for
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.teaching import program_io
@@ -175,3 +175,18 @@ def test_the_xml_import_refuses_a_dtd_in_any_encoding(served: Served, encoding: 
     if encoding in ("utf-8", "utf-16"):
         assert "DOCTYPE / ENTITY declarations are not allowed" in reply.reason
     assert served.svc.path is before
+
+
+def test_the_handheld_stop_button_stops_a_running_program(served: Served) -> None:
+    """The device's stop press pauses attitude teaching and, while a program of ours runs,
+    sends the robot's STOP (answered here by a queryable standing for the driver)."""
+    stops: list[StopRequest] = []
+    served.client.serve(served.client.keys.stop, StopRequest,
+                        lambda m: stops.append(m) or Reply(ok=True, reason="arm holding"))
+    buttons = served.client.publisher(served.client.keys.imu_buttons, drop=False)
+    buttons.put(ImuButtons(held=[], pressed=["stop"]))
+    assert wait_for(lambda: served.svc._paused.is_set(), 3.0)
+    assert not wait_for(lambda: stops, 0.5), "no program ran, yet the robot was stopped"
+    served.svc.executing = "teach-1-abc"
+    buttons.put(ImuButtons(held=[], pressed=["stop"]))
+    assert wait_for(lambda: stops, 3.0) and "handheld" in stops[0].reason

@@ -164,10 +164,18 @@ class TeachingService:
                     self.speed_scale = max(self.speed_scale / self.config.speed_step, 0.25)
                 elif button == "stop":
                     self._paused.set()
+                    if self.executing:  # a program of ours is running on the real arm: stop it too
+                        threading.Thread(target=self._stop_robot, name="device-stop", daemon=True).start()
                 elif button == "start":
                     self._paused.clear()
             self.node.log.info("button %s: speed x%.2f%s", button, self.speed_scale, " (paused)" if self._paused.is_set() else "")
         self.publish_path()
+
+    def _stop_robot(self) -> None:
+        """The device's stop button during execution: the robot's own STOP (highest priority),
+        on a thread of its own, never behind a plan or Zenoh's receive thread."""
+        replies = self.robot.stop(reason="stop button on the handheld device")
+        self.node.log.info("device stop: %s", "; ".join(r.reason for r in replies) or "no service answered")
 
     # --- editing the path ----------------------------------------------------------------
 
