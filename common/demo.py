@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from common.health_watch import HealthWatch
+from common.health_watch import HealthWatch, stream_figures
 from common.keys import Keys
 from common.processes import farside_command, free_port, stop_process
 from common.signals import stop_on_signals
@@ -103,6 +103,10 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
                 stop.wait(max(0.0, duration_s - (time.monotonic() - start_s)))
         finally:
             cpu_percent = health.cpu_percent() if health is not None else {}
+            monitor = health.latest.get("local/monitor") if health is not None else None
+            streams = {cam: stream_figures(monitor.stats, cam) for cam in cameras_of(
+                [s.settings for s in load_site(DEPLOY_DIR / "remote_site.toml").services])
+                if f"camera/{cam}/frames" in monitor.stats} if monitor else {}
             if health is not None:
                 health.close()
             if watch_session is not None:
@@ -117,6 +121,7 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
     report["duration_s"] = round(time.monotonic() - start_s, 1)
     report["seed"] = seed
     report["cpu_percent"] = cpu_percent  # per "site/service", % of one core, mean over the run
+    report["streams"] = streams  # per camera: colour and depth fps, Mbit/s, latency (the monitor's)
     report["scenario"] = scenario
     report["remote_overrides"] = list(remote_overrides)
     report["secure"] = secure is not None

@@ -3,7 +3,8 @@
 Per profile: the remote site, an impairment proxy on the router-to-router link, the local
 site, and two measuring clients, one on each router. It measures frame latency (capture →
 decoded at the local site, from the monitor), delivered fps and frames skipped, the camera
-bandwidth on the link, program round trip, exactly-once programs, the time to a safe hold
+bandwidth on the link, per stream (colour; depth with its colour) fps, Mbit/s and latency,
+every service's CPU %, program round trip, exactly-once programs, the time to a safe hold
 after the cable is pulled, the time to reconnect after it is back, and the realised
 impairment. Prints a table and writes JSON.
 
@@ -24,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from common.health_watch import HealthWatch
+from common.health_watch import HealthWatch, stream_figures
 from common.impairment.profile import parse_profile
 from common.impairment.proxy import ImpairmentProxy
 from common.keys import Keys
@@ -97,6 +98,7 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, rerun: RerunLaunch
             "programs": {"submitted": len(ids), "executed": sum(1 for i in ids if completions[i] >= 1),
                          "executed_twice": sum(1 for i in ids if completions[i] > 1)},
         }
+        result["streams"] = stream_figures(stats, "main")
         result["cpu_percent"] = watch.cpu_percent()  # before the cut: the streams' steady cost
         result["safe_stop_ms"], result["reconnect_s"] = _cut_and_restore(proxy, here, there)
         result["realised"] = {d: {"delay_ms": link[d]["delay_ms"], "loss_rate": round(link[d]["loss"]["rate"], 4),
@@ -124,7 +126,8 @@ def _cut_and_restore(proxy: ImpairmentProxy, here: RobotClient, there: RobotClie
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    head = f"{'profile':<34} {'frames p50/p95/p99 ms':>22} {'fps':>5} {'skip':>5} {'Mbit/s':>7} {'rtt p50/p99':>12} {'once':>7} {'stop ms':>8} {'reconn s':>8}"
+    head = (f"{'profile':<34} {'frames p50/p95/p99 ms':>22} {'fps':>5} {'skip':>5} {'Mbit/s':>7} {'rtt p50/p99':>12} {'once':>7} "
+            f"{'stop ms':>8} {'reconn s':>8} {'colour fps/Mbit/p50':>20} {'depth fps/Mbit/p50':>19}")
     rows = [head, "-" * len(head)]
     for r in results:
         if "error" in r:
@@ -133,8 +136,13 @@ def table(results: list[dict[str, Any]]) -> str:
         f, c, p = r["frames_latency_ms"], r["command_rtt_ms"], r["programs"]
         rows.append(f"{r['profile'][:34]:<34} {f['p50']:>6}/{f['p95']}/{f['p99']:<7} {r['fps']:>5} {r['frames_skipped']:>5} "
                     f"{r['camera_mbit_s']:>7} {c['p50']:>5}/{c['p99']:<6} {p['executed']}/{p['submitted']:<4} "
-                    f"{r['safe_stop_ms']:>8} {r['reconnect_s']:>8}")
+                    f"{r['safe_stop_ms']:>8} {r['reconnect_s']:>8} {_stream_cell(r['streams']['color']):>20} "
+                    f"{_stream_cell(r['streams']['depth']):>19}")
     return "\n".join(rows)
+
+
+def _stream_cell(s: dict[str, float]) -> str:
+    return f"{s['fps']:.1f}/{s['mbit_s']:.1f}/{s['latency_p50_ms']:.0f}"
 
 
 def bench_scenario(args: argparse.Namespace) -> int:

@@ -2,11 +2,16 @@
 
 Listens:   camera/<cam>/{color,depth,info} (newest only), arm/state, base/odom,
            the liveliness tokens of both sites.
-Does:      decodes every colour and depth frame it takes, measures frame rate, frames
-           lost and capture-to-decoded latency; notes services arriving and leaving.
-Publishes: camera/<cam>/feedback (StreamFeedback, 5 Hz): how each stream arrives, so the
-           camera fits its rate to the link; its measurements in its health stats
-           (``camera/<cam>/fps`` and so on), and a status line in the log every ``report_period_s``.
+Does:      decodes every colour and depth frame it takes (each once), measures per
+           stream the frame rate, frames lost and capture-to-decoded latency; notes
+           services arriving and leaving.
+Publishes: camera/<cam>/feedback (StreamFeedback, 5 Hz per stream, colour and depth): how
+           each stream arrives, so the camera fits each rate to the link; its measurements
+           in its health stats, and a status line in the log every ``report_period_s``:
+           ``camera/<cam>/{fps,latency_p50_ms,...}`` for RGB-D frames (colour and depth
+           decoded, at the depth's rate), ``camera/<cam>/color/{fps,latency_p50_ms,...}``
+           for the colour alone, ``camera/<cam>/<stream>/{arrived_fps,mbit_s,queue_delay_ms}``
+           for what arrives of each stream.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ import time
 from dataclasses import dataclass
 
 from common.keys import parse_alive_key
-from common.messages import ArmState, Odometry, StreamFeedback
+from common.messages import CAMERA_STREAMS, ArmState, Odometry, StreamFeedback
 from common.node import Node
 from common.service_main import run_service, start_workers
 from common.stats import RateMeter, Window
@@ -40,11 +45,22 @@ class CameraStream:
         self.stream = RgbdStream(node, camera)
         self.arrivals = FeedbackMeter(node, camera)
         self.feedback_out = node.publisher(node.keys.camera_feedback(camera))
-        self.feedback: StreamFeedback | None = None
-        self.rate = RateMeter()
-        self.latency_ms = Window()
+        self.feedback: dict[str, StreamFeedback] = {}
+        self.rate, self.color_rate = RateMeter(), RateMeter()
+        self.latency_ms, self.color_latency_ms = Window(), Window()
         self.last_frame_s: float | None = None
         self.stale = False
+
+    def pump_color(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            frame = self.stream.next_color(timeout_s=0.2)
+            if frame is not None:
+                self.color_rate.tick()
+                latency_ms = (frame.decoded_ns - frame.capture_ns) / 1e6
+                self.color_latency_ms.add(latency_ms)
+                self.node.rerun.scalars(f"camera/{self.camera}/color", {"latency_ms": latency_ms},
+                                        sim_time_s=frame.sim_time_s, stamp_ns=frame.capture_ns)
+                self.last_frame_s = time.monotonic()
 
     def pump(self, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -60,8 +76,9 @@ class CameraStream:
         self.stream.close()
 
     def publish_feedback(self) -> None:
-        self.feedback = self.arrivals.feedback()
-        self.feedback_out.put(self.feedback)
+        for stream in CAMERA_STREAMS:
+            self.feedback[stream] = self.arrivals.feedback(stream)
+            self.feedback_out.put(self.feedback[stream])
 
     def age_ms(self) -> float:
         return float("nan") if self.last_frame_s is None else 1000.0 * (time.monotonic() - self.last_frame_s)
@@ -78,19 +95,26 @@ class CameraStream:
 
     def stats(self) -> dict[str, float]:
         p50, p95, p99 = self.latency_ms.percentiles(50, 95, 99)
+        c50, c95, c99 = self.color_latency_ms.percentiles(50, 95, 99)
         prefix = f"camera/{self.camera}"
         return {f"{prefix}/frames": float(self.rate.count), f"{prefix}/fps": self.rate.rate_hz,
                 f"{prefix}/latency_p50_ms": p50, f"{prefix}/latency_p95_ms": p95, f"{prefix}/latency_p99_ms": p99,
-                f"{prefix}/frames_skipped": float(self.stream.skipped),
+                f"{prefix}/frames_skipped": float(self.stream.skipped), f"{prefix}/unpaired": float(self.stream.unpaired),
+                f"{prefix}/color/frames": float(self.color_rate.count), f"{prefix}/color/fps": self.color_rate.rate_hz,
+                f"{prefix}/color/latency_p50_ms": c50, f"{prefix}/color/latency_p95_ms": c95,
+                f"{prefix}/color/latency_p99_ms": c99,
                 f"{prefix}/age_ms": self.age_ms(), f"{prefix}/stale": float(self.stale),
                 **self._arrival_stats(prefix)}
 
     def _arrival_stats(self, prefix: str) -> dict[str, float]:
-        fb = self.feedback
-        if fb is None:
-            return {}
-        return {f"{prefix}/arrived_fps": fb.frames / fb.window_s, f"{prefix}/queue_delay_ms": fb.queue_delay_ms,
-                f"{prefix}/mbit_s": fb.bytes_received * 8 / 1e6 / fb.window_s}
+        out: dict[str, float] = {}
+        for stream, fb in self.feedback.items():
+            out.update({f"{prefix}/{stream}/arrived_fps": fb.frames / fb.window_s,
+                        f"{prefix}/{stream}/queue_delay_ms": fb.queue_delay_ms,
+                        f"{prefix}/{stream}/mbit_s": fb.bytes_received * 8 / 1e6 / fb.window_s})
+        if self.feedback:  # the camera's whole stream, as before the split
+            out[f"{prefix}/mbit_s"] = sum(out[f"{prefix}/{s}/mbit_s"] for s in self.feedback)
+        return out
 
 
 class Monitor:
@@ -114,7 +138,7 @@ class Monitor:
             self.node.log.warning("service gone: %s", name)
 
     def run(self, stop: threading.Event) -> None:
-        join = start_workers(stop, *[s.pump for s in self.streams])
+        join = start_workers(stop, *[p for s in self.streams for p in (s.pump, s.pump_color)])
         next_report = time.monotonic() + self.config.report_period_s
         while not stop.wait(0.2):
             stats = {"arm_state_hz": self.arm_rate.rate_hz, "odom_hz": self.odom_rate.rate_hz}
@@ -128,7 +152,8 @@ class Monitor:
             if time.monotonic() >= next_report:
                 next_report += self.config.report_period_s
                 cams = ", ".join(
-                    f"{s.camera} {s.rate.rate_hz:.1f} fps p50 {s.latency_ms.percentiles(50)[0]:.1f} ms"
+                    f"{s.camera} colour {s.color_rate.rate_hz:.1f} fps p50 {s.color_latency_ms.percentiles(50)[0]:.1f} ms, "
+                    f"RGB-D {s.rate.rate_hz:.1f} fps p50 {s.latency_ms.percentiles(50)[0]:.1f} ms"
                     + (f" STALE {s.age_ms():.0f} ms" if s.stale else "") for s in self.streams
                 )
                 self.node.log.info("%s | arm state %.0f Hz | alive: %s", cams, self.arm_rate.rate_hz, " ".join(sorted(self.alive)))

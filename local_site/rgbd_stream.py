@@ -1,17 +1,22 @@
-"""Newest-only RGB-D frames of one remote camera, decoded and paired at the local site.
+"""Newest-only frames of one remote camera, decoded (and paired) at the local site.
 
-Colour and depth travel on separate keys; this pairs them by frame index, keeps only the
-newest pair (older ones are dropped, never queued), and decodes JPEG and PNG in parallel.
-Every local service that looks at images takes them from here. Arriving messages come
-from the Node's fan-out (decoded once per process, shared with e.g. the monitor's
-FeedbackMeter; ~15 µs for a 220 KB frame); the images in them are decoded only when
-taken, so a service that takes few frames (or none, while idle) pays for no others.
+Colour and depth travel on separate keys at their own rates (the depth may come at a
+fraction of the colour's rate, and later, being larger). ``next`` pairs the newest depth
+frame with the colour frame of the same index (both were rendered together) and decodes
+both; ``next_color`` gives the newest colour alone (what an operator watches). Older
+frames are dropped, never queued. Every local service that looks at images takes them
+from here. Arriving messages come from the Node's fan-out (decoded once per process,
+shared with e.g. the monitor's FeedbackMeter; ~15 µs for a 220 KB frame); the images in
+them are decoded only when taken, and a colour image decoded for ``next_color`` is reused
+by ``next`` rather than decoded twice.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -22,6 +27,9 @@ from common.errors import WireError
 from common.image_codec import decode_color_jpeg, decode_depth_png, depth_mm_to_m
 from common.messages import CameraInfo, ColorFrame, DepthFrame
 from common.node import Node
+
+RECENT_COLOR_FRAMES = 32  # colour messages kept for a later depth to pair with (~1 s at 30 fps)
+DECODED_COLOR_FRAMES = 4  # decoded colour images kept for reuse
 
 
 @dataclass(frozen=True)
@@ -36,16 +44,28 @@ class RgbdFrame:
     intrinsics: PinholeIntrinsics
 
 
+@dataclass(frozen=True)
+class ColorImage:
+    camera: str
+    frame_index: int
+    sim_time_s: float
+    capture_ns: int
+    decoded_ns: int
+    rgb: np.ndarray  # (H, W, 3) uint8
+
+
 class RgbdStream:
     def __init__(self, node: Node, camera: str) -> None:
         keys = node.keys
         self.node, self.camera = node, camera
         self._cond = threading.Condition()
-        self._color: ColorFrame | None = None  # newest messages; their images decoded only when taken
-        self._depth: DepthFrame | None = None
+        self._colors: OrderedDict[int, ColorFrame] = OrderedDict()  # recent, by frame index
+        self._newest_color: ColorFrame | None = None  # not yet taken by next_color
+        self._depth: DepthFrame | None = None  # newest, not yet taken by next
+        self._rgb: OrderedDict[int, np.ndarray] = OrderedDict()  # decoded colour, by frame index
         self.intrinsics: PinholeIntrinsics | None = None
-        self.skipped = 0  # frames that arrived but were replaced by newer ones before use
-        self._last_index: int | None = None
+        self.skipped = 0  # depth frames (so RGB-D frames) that arrived but were replaced by newer ones before use
+        self.unpaired = 0  # depth frames whose colour never came (or came too long before)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"jpeg-{camera}")
         node.subscribe(keys.camera_color(camera), ColorFrame, self._on_color)
         node.subscribe(keys.camera_depth(camera), DepthFrame, self._on_depth)
@@ -56,50 +76,95 @@ class RgbdStream:
 
     def _on_color(self, msg: ColorFrame) -> None:
         with self._cond:
-            self._color = msg
+            if self._colors and msg.frame_index < next(reversed(self._colors)):
+                self._colors.clear()  # the camera restarted: its indices begin again
+            self._colors[msg.frame_index] = msg
+            while len(self._colors) > RECENT_COLOR_FRAMES:
+                self._colors.popitem(last=False)
+            self._newest_color = msg
             self._cond.notify_all()
 
     def _on_depth(self, msg: DepthFrame) -> None:
         with self._cond:
+            if self._depth is not None:
+                self.skipped += 1
             self._depth = msg
             self._cond.notify_all()
 
+    def _wait(self, ready: Callable[[], bool], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not (ready() and self.intrinsics):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            self._cond.wait(remaining)
+        return True
+
+    def _rgb_of(self, color: ColorFrame) -> np.ndarray:
+        """The decoded colour image of ``color`` (reused if decoded before); WireError if bad."""
+        with self._cond:
+            rgb = self._rgb.get(color.frame_index)
+        if rgb is None:
+            k = self.intrinsics
+            rgb = decode_color_jpeg(color.jpeg, (k.height, k.width))
+            with self._cond:
+                self._rgb[color.frame_index] = rgb
+                while len(self._rgb) > DECODED_COLOR_FRAMES:
+                    self._rgb.popitem(last=False)
+        return rgb
+
+    def next_color(self, timeout_s: float = 1.0) -> ColorImage | None:
+        """The newest colour frame not yet returned here, decoded; None if none came in time."""
+        with self._cond:
+            if not self._wait(lambda: self._newest_color is not None, timeout_s):
+                return None
+            color, self._newest_color = self._newest_color, None
+        try:
+            rgb = self._rgb_of(color)
+        except WireError as exc:
+            self.node.rejections.add(self.node.keys.camera_color(self.camera), exc)
+            return None
+        return ColorImage(self.camera, color.frame_index, color.sim_time_s, color.capture_ns, time.time_ns(), rgb)
+
     def _take_pair(self, timeout_s: float) -> tuple[ColorFrame, DepthFrame] | None:
         deadline = time.monotonic() + timeout_s
-        color = depth = None
         while True:
             with self._cond:
-                while (self._color is None and color is None) or (self._depth is None and depth is None) or not self.intrinsics:
-                    remaining = deadline - time.monotonic()
-                    if remaining <= 0:
-                        return None
-                    self._cond.wait(remaining)
-                new_c, new_d, self._color, self._depth = self._color, self._depth, None, None
-            color, depth = new_c or color, new_d or depth
-            if color is not None and depth is not None:
-                if color.frame_index == depth.frame_index:
+                if not self._wait(lambda: self._depth is not None, deadline - time.monotonic()):
+                    return None
+                depth = self._depth
+                color = self._colors.get(depth.frame_index)
+                if color is not None or (self._colors and next(reversed(self._colors)) > depth.frame_index + 2):
+                    self._depth = None  # paired, or its colour is not coming: the next depth then
+                if color is not None:
                     return color, depth
-                # Keep the newer half; wait for its partner.
-                color, depth = (None, depth) if color.frame_index < depth.frame_index else (color, None)
+                if self._depth is None:
+                    self.unpaired += 1
+                    continue
+                # Its colour may still be on its way (the two keys are not ordered): wait a little.
+                self._cond.wait(min(0.05, max(0.0, deadline - time.monotonic())))
+                if time.monotonic() >= deadline:
+                    return None
 
     def next(self, timeout_s: float = 1.0) -> RgbdFrame | None:
-        """The newest complete frame not yet returned, or None if none came in time."""
+        """The newest complete (colour + depth) frame not yet returned, or None if none came in time."""
         pair = self._take_pair(timeout_s)
         if pair is None:
             return None
         color, depth = pair
         k = self.intrinsics
-        hw = (k.height, k.width)
+        keys = self.node.keys
+        rgb = self._pool.submit(self._rgb_of, color)
         try:
-            rgb = self._pool.submit(decode_color_jpeg, color.jpeg, hw)
-            depth_m = depth_mm_to_m(decode_depth_png(depth.png, hw))
+            depth_m = depth_mm_to_m(decode_depth_png(depth.png, (k.height, k.width)))
+        except WireError as exc:
+            self.node.rejections.add(keys.camera_depth(self.camera), exc)
+            return None
+        try:
             rgb = rgb.result()
         except WireError as exc:
-            self.node.rejections.add(self.node.keys.camera_color(self.camera), exc)
+            self.node.rejections.add(keys.camera_color(self.camera), exc)
             return None
-        if self._last_index is not None and color.frame_index > self._last_index + 1:
-            self.skipped += color.frame_index - self._last_index - 1
-        self._last_index = color.frame_index
         return RgbdFrame(self.camera, color.frame_index, color.sim_time_s, color.capture_ns, time.time_ns(), rgb, depth_m, k)
 
     def close(self) -> None:

@@ -4,11 +4,15 @@ Listens:   sim/world (SimWorld, newest only): the simulator's state, mirrored in
            process's own MjData, so rendering never slows the physics;
            camera/<cam>/feedback (StreamFeedback): how the frames arrive at the local site.
 Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.py), renders
-           colour and metric depth in one pass, adds Kinect-like depth noise, encodes colour
-           as JPEG and depth as 16-bit PNG millimetres. Rendering and encoding run in two
-           threads (OpenCV releases the GIL), newest frame only.
-Publishes: camera/<cam>/color (ColorFrame), camera/<cam>/depth (DepthFrame), both stamped
-           with the sim time of the state they show; camera/<cam>/info (CameraInfo) each second.
+           colour and metric depth in one pass and encodes colour as JPEG; at up to
+           ``depth_fps`` of those frames also adds Kinect-like depth noise and encodes depth
+           as 16-bit PNG millimetres. Colour and depth have their own rates: on a thin link
+           the depth slows first. Rendering and encoding run in two threads (OpenCV releases
+           the GIL), newest frame only; the colour goes out before its depth is encoded.
+Publishes: camera/<cam>/color (ColorFrame, priority DATA), camera/<cam>/depth (DepthFrame,
+           priority DATA_LOW: queued colour overtakes it), stamped with the frame index and
+           sim time of the state they show (a depth frame and its colour share the index);
+           camera/<cam>/info (CameraInfo) each second.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; befor
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
 
 from common.image_codec import depth_m_to_mm, encode_color_jpeg, encode_depth_png  # noqa: E402
 from common.messages import CameraInfo, ColorFrame, DepthFrame, SimWorld, StreamFeedback  # noqa: E402
@@ -32,7 +37,7 @@ from common.service_main import run_service, start_workers  # noqa: E402
 from common.stats import RateMeter, Window  # noqa: E402
 from remote_site.depth_noise import DepthNoise, DepthNoiseConfig  # noqa: E402
 from remote_site.rendering import RgbdRenderer  # noqa: E402
-from remote_site.stream_rate import StreamRate, StreamRateConfig  # noqa: E402
+from remote_site.stream_rate import ColorDepthRates, StreamRateConfig  # noqa: E402
 from remote_site.world import load_scene  # noqa: E402
 
 DEPTH_SCALE_M = 0.001
@@ -47,18 +52,27 @@ class CameraConfig:
     jpeg_quality: int = 85
     depth_noise: bool = True
     world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
-    adaptive: bool = True  # fit the frame rate to the link from the local site's feedback
+    adaptive: bool = True  # fit the frame rates to the link from the local site's feedback
     min_fps: float = 1.0
+    depth_fps: float = 0.0  # the depth's own top rate; 0: the colour's (``fps``)
+    min_depth_fps: float = 0.5
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100:
             raise ValueError("fps must be positive and jpeg_quality in 1..100")
-        self.stream_rate_config()  # validates the pair
+        if not 0 <= self.depth_fps <= self.fps:
+            raise ValueError(f"depth_fps must be in [0, fps = {self.fps}] (0: the colour's rate), got {self.depth_fps}")
+        self.stream_rate_config()  # validates the pairs
+        self.depth_rate_config()
 
     def stream_rate_config(self) -> StreamRateConfig:
         # A camera set slower than the floor (an overhead map camera at 0.2 fps) is its own floor.
         return StreamRateConfig(max_fps=self.fps, min_fps=min(self.min_fps, self.fps))
+
+    def depth_rate_config(self) -> StreamRateConfig:
+        top = self.depth_fps or self.fps
+        return StreamRateConfig(max_fps=top, min_fps=min(self.min_depth_fps, top))
 
 
 @dataclass
@@ -75,8 +89,8 @@ class CameraService:
         self.node, self.config = node, config
         keys, cam = node.keys, config.camera
         self.world = node.latest(keys.sim_world, SimWorld)
-        self.color_out = node.publisher(keys.camera_color(cam))
-        self.depth_out = node.publisher(keys.camera_depth(cam))
+        self.color_out = node.publisher(keys.camera_color(cam), priority=zenoh.Priority.DATA)
+        self.depth_out = node.publisher(keys.camera_depth(cam), priority=zenoh.Priority.DATA_LOW)
         self.info_out = node.publisher(keys.camera_info(cam))
         self.noise = DepthNoise(DepthNoiseConfig(enabled=config.depth_noise), seed=config.seed)
         self.model = load_scene(world=config.world)
@@ -84,10 +98,12 @@ class CameraService:
         self.info: CameraInfo | None = None
         self._handoff = threading.Condition()
         self._pending: RawFrame | None = None
-        self.render_ms, self.encode_ms, self.rate = Window(), Window(), RateMeter()
+        self.render_ms, self.encode_ms, self.depth_encode_ms = Window(), Window(), Window()
+        self.rate, self.depth_rate = RateMeter(), RateMeter()
         self.dropped = 0  # rendered frames replaced before the encoder took them
-        self.stream_rate = StreamRate(config.stream_rate_config())
-        self._last_sent_s = -float("inf")
+        self.rates = ColorDepthRates(config.stream_rate_config(), config.depth_rate_config())
+        self._last_sent_s = {"color": -float("inf"), "depth": -float("inf")}
+        self._last_depth_capture_ns = -(1 << 62)
         if config.adaptive:
             node.subscribe(keys.camera_feedback(cam), StreamFeedback, self.on_feedback)
 
@@ -97,12 +113,15 @@ class CameraService:
                                      f"feedback for camera {fb.camera!r}", "camera")
             return
         now_s = time.monotonic()
-        before, was_congested = self.stream_rate.fps, self.stream_rate.congested
-        self.stream_rate.on_feedback(fb, now_s, sending=now_s - self._last_sent_s < fb.window_s)
-        if self.stream_rate.congested and not was_congested:
-            log = self.node.log.debug if self.stream_rate.decreases > 1 else self.node.log.warning  # once; then health
-            log("link congested at %.1f fps (queueing %.0f ms, %d of %d frames lost, %d arrived): frame rate now %.1f",
-                before, fb.queue_delay_ms, fb.frames_lost, fb.frames + fb.frames_lost, fb.frames, self.stream_rate.fps)
+        rates = self.rates
+        before, was_congested = (rates.color.fps, rates.depth.fps), rates.congested
+        rates.on_feedback(fb, now_s, sending=now_s - self._last_sent_s[fb.stream] < fb.window_s)
+        if rates.congested and not was_congested:
+            decreases = rates.color.decreases + rates.depth.decreases
+            log = self.node.log.debug if decreases > 1 else self.node.log.warning  # once; then health
+            log("link congested at %.1f / %.1f fps colour / depth (%s: queueing %.0f ms, %d of %d frames lost, %d arrived): "
+                "now %.1f / %.1f fps", *before, fb.stream, fb.queue_delay_ms, fb.frames_lost, fb.frames + fb.frames_lost,
+                fb.frames, rates.color.fps, rates.depth.fps)
 
     # --- render thread ---------------------------------------------------------------
 
@@ -115,7 +134,7 @@ class CameraService:
             index, sim_time_s = 0, None
             next_s = time.monotonic()
             while not stop.is_set():
-                period_s = 1.0 / self.stream_rate.fps
+                period_s = 1.0 / self.rates.color.fps
                 world = self.world.take(timeout_s=0.0 if sim_time_s is not None else 0.5)
                 if world is not None and world.qpos.shape == (self.model.nq,):
                     self.data.qpos[:] = world.qpos
@@ -148,8 +167,8 @@ class CameraService:
 
     def encode_loop(self, stop: threading.Event) -> None:
         cam = self.config.camera
-        # JPEG in a second thread while this one does the depth: OpenCV releases the GIL.
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="jpeg") as jpeg_pool:
+        # Depth in a second thread while this one does the colour: OpenCV releases the GIL.
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="depth") as depth_pool:
             while not stop.is_set():
                 with self._handoff:
                     if self._pending is None:
@@ -158,16 +177,33 @@ class CameraService:
                 if frame is None:
                     continue
                 t0 = time.perf_counter()
-                jpeg = jpeg_pool.submit(encode_color_jpeg, frame.rgb, self.config.jpeg_quality)
-                depth_mm = depth_m_to_mm(self.noise.apply(frame.depth_m))
-                png = encode_depth_png(depth_mm)
+                depth = depth_pool.submit(self._encode_depth, frame) if self._depth_due(frame) else None
+                jpeg = encode_color_jpeg(frame.rgb, self.config.jpeg_quality)
                 header = dict(camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
-                self.color_out.put(ColorFrame(jpeg=jpeg.result(), **header))
-                self.depth_out.put(DepthFrame(png=png, **header))
-                self.node.rerun.camera_frame(cam, jpeg.result(), depth_mm, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
-                self.encode_ms.add((time.perf_counter() - t0) * 1000)
-                self.rate.tick()
-                self._last_sent_s = time.monotonic()
+                self.color_out.put(ColorFrame(jpeg=jpeg, **header))
+                self._sent("color", self.rate, t0, self.encode_ms)
+                depth_mm = None
+                if depth is not None:
+                    depth_mm, png = depth.result()
+                    self.depth_out.put(DepthFrame(png=png, **header))
+                    self._sent("depth", self.depth_rate, t0, self.depth_encode_ms)
+                self.node.rerun.camera_frame(cam, jpeg, depth_mm, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
+
+    def _depth_due(self, frame: RawFrame) -> bool:
+        # 0.9 of the period: a depth rate equal to the colour's takes every frame despite jitter.
+        if frame.capture_ns - self._last_depth_capture_ns < 0.9e9 / self.rates.depth.fps:
+            return False
+        self._last_depth_capture_ns = frame.capture_ns
+        return True
+
+    def _encode_depth(self, frame: RawFrame) -> tuple[np.ndarray, bytes]:
+        depth_mm = depth_m_to_mm(self.noise.apply(frame.depth_m))
+        return depth_mm, encode_depth_png(depth_mm)
+
+    def _sent(self, stream: str, rate: RateMeter, t0: float, took_ms: Window) -> None:
+        took_ms.add((time.perf_counter() - t0) * 1000)
+        rate.tick()
+        self._last_sent_s[stream] = time.monotonic()
 
     # --- the service -----------------------------------------------------------------
 
@@ -177,10 +213,14 @@ class CameraService:
             if self.info is not None:
                 self.info_out.put(self.info)
                 self.node.rerun.camera_info(self.info)  # logged once
+            rates = self.rates
             self.node.stats.update({
                 "fps": self.rate.rate_hz, "frames": float(self.rate.count), "dropped_before_encode": float(self.dropped),
                 "render_p50_ms": self.render_ms.percentiles(50)[0], "encode_p50_ms": self.encode_ms.percentiles(50)[0],
-                "fps_target": self.stream_rate.fps, "rate_decreases": float(self.stream_rate.decreases),
+                "fps_target": rates.color.fps, "rate_decreases": float(rates.color.decreases + rates.depth.decreases),
+                "depth_fps": self.depth_rate.rate_hz, "depth_frames": float(self.depth_rate.count),
+                "depth_fps_target": rates.depth.fps, "depth_encode_p50_ms": self.depth_encode_ms.percentiles(50)[0],
+                "color_rate_decreases": float(rates.color.decreases), "depth_rate_decreases": float(rates.depth.decreases),
             })  # fmt: skip
         join()
 

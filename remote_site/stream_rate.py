@@ -1,11 +1,12 @@
-"""The camera's frame rate, fitted to the link from the local site's feedback (AIMD).
+"""The camera's frame rates, fitted to the link from the local site's feedback (AIMD).
 
 A link that cannot carry the stream shows it as queueing delay, lost frames or, at worst,
 no frames at all. Then the rate drops to a fraction of what actually arrived, so the queue
 drains instead of growing (video lag that builds up is the failure this exists to stop).
 While the link keeps up, the rate creeps back up towards the configured one, never far
-above what actually arrives. Without any
-feedback (no local site measuring) the camera keeps its configured rate.
+above what actually arrives. Without any feedback (no local site measuring) the camera
+keeps its configured rate. Colour and depth each have a rate (``ColorDepthRates``); on a
+thin link the depth slows first, so the colour the operator watches keeps its rate.
 """
 
 from __future__ import annotations
@@ -50,24 +51,81 @@ class StreamRate:
         self._last_feedback_s: float | None = None
         self._last_decrease_s = -math.inf
 
+    def judge(self, fb: StreamFeedback, *, sending: bool) -> bool:
+        """Whether this feedback shows congestion: queueing, losses, or nothing arriving while sent."""
+        cfg = self.config
+        total = fb.frames + fb.frames_lost
+        return (fb.queue_delay_ms > cfg.target_queue_ms
+                or (total > 0 and fb.frames_lost / total > cfg.max_loss)
+                or (fb.frames == 0 and sending))
+
+    def decrease(self, arrived_fps: float, now_s: float) -> None:
+        self.fps = max(self.config.min_fps, self.config.decrease * min(self.fps, arrived_fps))
+        self._last_decrease_s = now_s
+        self.decreases += 1
+
+    def increase(self, arrived_fps: float, dt_s: float) -> None:
+        # Probe gently, and only a little beyond what arrives: the feedback lags by a window
+        # plus the link's delay, and an eager probe overshoots into a queue before it shows.
+        cfg = self.config
+        step = (cfg.increase_fps_per_s + cfg.increase_share_per_s * self.fps) * dt_s
+        ceiling = cfg.probe_above_arrived * arrived_fps + 1.0
+        self.fps = max(self.fps, min(cfg.max_fps, self.fps + step, ceiling))
+
+    def holding(self, now_s: float) -> bool:
+        """Within ``hold_s`` of the last decrease: its effect may not show in the feedback yet."""
+        return now_s - self._last_decrease_s < self.config.hold_s
+
     def on_feedback(self, fb: StreamFeedback, now_s: float, *, sending: bool = True) -> None:
         """``sending``: the camera published frames over the feedback's window (not idle)."""
-        cfg = self.config
         dt = 0.0 if self._last_feedback_s is None else min(now_s - self._last_feedback_s, 1.0)
         self._last_feedback_s = now_s
         arrived_fps = fb.frames / fb.window_s
-        total = fb.frames + fb.frames_lost
-        self.congested = (fb.queue_delay_ms > cfg.target_queue_ms
-                          or (total > 0 and fb.frames_lost / total > cfg.max_loss)
-                          or (fb.frames == 0 and sending))
+        self.congested = self.judge(fb, sending=sending)
+        if self.holding(now_s):
+            return
         if self.congested:
-            if now_s - self._last_decrease_s >= cfg.hold_s:
-                self.fps = max(cfg.min_fps, cfg.decrease * min(self.fps, arrived_fps))
-                self._last_decrease_s = now_s
-                self.decreases += 1
-        elif now_s - self._last_decrease_s >= cfg.hold_s:
-            # Probe gently, and only a little beyond what arrives: the feedback lags by a window
-            # plus the link's delay, and an eager probe overshoots into a queue before it shows.
-            step = (cfg.increase_fps_per_s + cfg.increase_share_per_s * self.fps) * dt
-            ceiling = cfg.probe_above_arrived * arrived_fps + 1.0
-            self.fps = max(self.fps, min(cfg.max_fps, self.fps + step, ceiling))
+            self.decrease(arrived_fps, now_s)
+        else:
+            self.increase(arrived_fps, dt)
+
+
+class ColorDepthRates:
+    """Colour and depth at their own rates on one link, colour first.
+
+    Both streams share the link, so congestion seen on either is the link's: the depth
+    (~10x the colour's bytes) gives way first, down to its floor, and only then the colour.
+    While the link keeps up, the colour climbs back to its rate first, then the depth. One
+    decrease per ``hold_s`` for the pair, so the feedback of one can show before the next.
+    """
+
+    def __init__(self, color: StreamRateConfig, depth: StreamRateConfig) -> None:
+        self.color, self.depth = StreamRate(color), StreamRate(depth)
+        self._arrived_fps = {"color": color.max_fps, "depth": depth.max_fps}
+        self._congested = {"color": False, "depth": False}
+        self._last_feedback_s: float | None = None
+        self._last_decrease_s = -math.inf
+
+    @property
+    def congested(self) -> bool:
+        return any(self._congested.values())
+
+    def on_feedback(self, fb: StreamFeedback, now_s: float, *, sending: bool = True) -> None:
+        """``fb.stream`` says which stream it measured; ``sending``: that stream was published
+        over the feedback's window."""
+        own = self.color if fb.stream == "color" else self.depth
+        dt = 0.0 if self._last_feedback_s is None else min(now_s - self._last_feedback_s, 1.0)
+        self._last_feedback_s = now_s
+        self._arrived_fps[fb.stream] = fb.frames / fb.window_s
+        self._congested[fb.stream] = own.congested = own.judge(fb, sending=sending)
+        if now_s - self._last_decrease_s < max(self.color.config.hold_s, self.depth.config.hold_s):
+            return
+        if self._congested[fb.stream]:
+            gives_way = self.depth if self.depth.fps > self.depth.config.min_fps else self.color
+            gives_way.decrease(self._arrived_fps["depth" if gives_way is self.depth else "color"], now_s)
+            self._last_decrease_s = now_s
+        elif not self.congested:
+            if self.color.fps < self.color.config.max_fps:
+                self.color.increase(self._arrived_fps["color"], dt)
+            else:
+                self.depth.increase(self._arrived_fps["depth"], dt)

@@ -2,7 +2,8 @@
 
 The RGB-D stream is ~55 Mbit/s at 30 fps (the noisy depth PNG is most of it). Through a
 10 Mbit/s cap most frames used to be torn by congestion drops, with the latency of a full
-queue. With the local site's feedback the camera sends what fits.
+queue. With the local site's feedback the camera sends what fits, and colour and depth
+have their own rates: the depth slows, the colour (~4 Mbit/s) keeps its rate.
 """
 
 from __future__ import annotations
@@ -37,10 +38,11 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
             client = RobotClient(node)
             assert wait_for(lambda: arrivals.feedback().frames > 0 and client.arm_state is not None, 90.0)
             time.sleep(8.0)  # the camera finds the link's rate
-            samples = []
+            samples, color_samples = [], []
             for _ in range(12):
                 time.sleep(1.0)
-                samples.append(arrivals.feedback())
+                samples.append(arrivals.feedback("depth"))
+                color_samples.append(arrivals.feedback("color"))
             rtt_ms = []
             for _ in range(9):  # small replies ride the same congested direction as the frames
                 hold = client.arm_state.position_rad
@@ -60,4 +62,9 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
     # Replies are not stuck behind the full video backlog (~600 ms without the feedback); a
     # loaded CI machine measured medians of 100-420 ms with it, so the bound is that backlog.
     assert np.median(rtt_ms) < 600, rtt_ms
-    assert camera.get("rate_decreases", 0) >= 1 and camera["fps_target"] < 20, camera
+    assert camera.get("depth_rate_decreases", 0) >= 1 and camera["depth_fps_target"] < 20, camera
+    # The colour is not what gives way: it stays at its configured rate (the depth slowed instead)
+    # and arrives faster than the depth. What it reaches in fps is the CPU's matter, not asserted.
+    assert camera["color_rate_decreases"] == 0 and camera["fps_target"] == 30.0, camera
+    color_fps = np.mean([fb.frames / fb.window_s for fb in color_samples])
+    assert color_fps > 1.5 * np.mean(arrived_fps), (color_fps, arrived_fps)

@@ -281,7 +281,8 @@ FLOAT_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dty
 BOOL_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dtype"].kind == "b")
 # str fields whose value check() restricts to a fixed set
 ENUM_STR_FIELDS = {(m.GripperCommand, "command"), (m.PathEdit, "op"), (m.TeachCommand, "command"),
-                   (m.BaseRoute, "op"), (m.TaskRequest, "op"), (m.TaskRequest, "algorithm"), (m.TaskRequest, "edit_op")}
+                   (m.BaseRoute, "op"), (m.TaskRequest, "op"), (m.TaskRequest, "algorithm"), (m.TaskRequest, "edit_op"),
+                   (m.StreamFeedback, "stream")}
 LIST_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is list)
 DICT_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is dict)
 

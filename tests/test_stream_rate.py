@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from common.messages import StreamFeedback
-from remote_site.stream_rate import StreamRate, StreamRateConfig
+from remote_site.stream_rate import ColorDepthRates, StreamRate, StreamRateConfig
 
 
 def feedback(*, frames: int, lost: int = 0, queue_ms: float = 0.0, window_s: float = 1.0) -> StreamFeedback:
@@ -80,3 +80,38 @@ def test_the_probe_stays_near_what_arrives():
 def test_bad_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         StreamRateConfig(**kwargs)
+
+
+def stream_feedback(stream: str, *, frames: int, queue_ms: float = 0.0) -> StreamFeedback:
+    return StreamFeedback(camera="main", stream=stream, window_s=1.0, frames=frames, frames_lost=0,
+                          bytes_received=frames * 20_000, latency_p50_ms=30.0 + queue_ms, queue_delay_ms=queue_ms)
+
+
+def test_on_a_thin_link_the_depth_slows_first_and_the_colour_keeps_its_rate():
+    rates = ColorDepthRates(StreamRateConfig(max_fps=30), StreamRateConfig(max_fps=30, min_fps=0.5))
+    t = 0.0
+    for _ in range(40):  # the link carries the colour and ~3 depth frames a second: depth queues
+        t += 0.1
+        rates.on_feedback(stream_feedback("color", frames=30, queue_ms=200), now_s=t)
+        rates.on_feedback(stream_feedback("depth", frames=3, queue_ms=200), now_s=t)
+    assert rates.color.fps == 30 and rates.color.decreases == 0
+    assert rates.depth.fps < 3 and rates.depth.decreases >= 2
+
+
+def test_the_colour_gives_way_only_once_the_depth_is_at_its_floor_and_recovers_first():
+    rates = ColorDepthRates(StreamRateConfig(max_fps=30, hold_s=1.0), StreamRateConfig(max_fps=30, min_fps=0.5, hold_s=1.0))
+    t = 0.0
+    while rates.depth.fps > 0.5:  # still congested with the depth at its floor
+        t += 1.0
+        rates.on_feedback(stream_feedback("depth", frames=1, queue_ms=300), now_s=t)
+    assert rates.color.fps == 30
+    t += 1.0
+    rates.on_feedback(stream_feedback("color", frames=20, queue_ms=300), now_s=t)
+    assert rates.color.fps == pytest.approx(0.8 * 20) and rates.depth.fps == 0.5
+    for _ in range(200):  # the link keeps up again: the colour climbs back first, then the depth
+        t += 0.2
+        rates.on_feedback(stream_feedback("color", frames=int(rates.color.fps), queue_ms=0), now_s=t)
+        rates.on_feedback(stream_feedback("depth", frames=int(rates.depth.fps) + 1, queue_ms=0), now_s=t)
+        if rates.color.fps < 30:
+            assert rates.depth.fps == 0.5
+    assert rates.color.fps == 30 and rates.depth.fps > 0.5

@@ -79,8 +79,10 @@ class Scene:
                 width=-(-int(info.width) // s), height=-(-int(info.height) // s), camera_xyz=rr.ViewCoordinates.RDF,
                 image_plane_distance=0.3), static=True)
 
-    def camera_frame(self, camera: str, jpeg: bytes, depth_mm: np.ndarray, stride: int) -> None:
+    def camera_frame(self, camera: str, jpeg: bytes, depth_mm: np.ndarray | None, stride: int) -> None:
         self.rec.log(ent.camera_color(camera), rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+        if depth_mm is None:
+            return
         small = np.ascontiguousarray(depth_mm[::stride, ::stride])
         self.rec.log(ent.camera_depth(camera), rr.DepthImage(small, meter=1000.0, colormap="turbo"))
 

@@ -84,8 +84,9 @@ class RerunLog:
         if self._due(f"info/{info.camera}", 0.0, once=True):
             self._put(_Item("camera_info", (info, self.rates.depth_stride), None, None))
 
-    def camera_frame(self, camera: str, jpeg: bytes, depth_mm: np.ndarray, *, sim_time_s: float, capture_ns: int) -> None:
-        """Colour as the JPEG we already have; depth downsampled (16-bit mm)."""
+    def camera_frame(self, camera: str, jpeg: bytes, depth_mm: np.ndarray | None, *, sim_time_s: float, capture_ns: int) -> None:
+        """Colour as the JPEG we already have; depth downsampled (16-bit mm), None when the
+        frame went without depth (the depth runs at its own, lower rate)."""
         if self._due(f"frame/{camera}", self.rates.image_hz):
             self._put(_Item("camera_frame", (camera, jpeg, depth_mm, self.rates.depth_stride), sim_time_s, capture_ns))
 
