@@ -19,7 +19,8 @@ from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile, parse_profile
 from common.impairment.proxy import ImpairmentProxy, parse_hostport
 from common.security.certs import CertDir
-from common.security.site import host_port, make_secure_dir, require_loopback, router_settings, tls_endpoint
+from common.security.site import (beyond_loopback, host_port, make_secure_dir, require_loopback, router_settings,
+                                  tls_endpoint)
 from common.rerun import add_rerun_flags, parse_rerun
 from common.rerun.launcher import RerunLauncher, cameras_of, demo_rerun_spec
 from common.supervisor import DEPLOY_DIR, SiteSpec, Supervisor, load_site, with_overrides
@@ -62,6 +63,8 @@ def run_site(site: str, args: argparse.Namespace) -> int:
         raise ValueError(f"farside {site} needs a --listen endpoint for its services")
     profile = impairment_for(args)
     certs = CertDir(Path(args.secure)) if getattr(args, "secure", None) else None
+    if certs is None:
+        check_clear_listen(site, listen, insecure=args.insecure)
     extra: dict[str, object] = {}
     if certs is not None:  # TLS on the link between the sites; services stay on loopback TCP
         listen = tuple(map(tls_endpoint, listen)) if site == "remote" else require_loopback(listen)
@@ -84,6 +87,25 @@ def run_site(site: str, args: argparse.Namespace) -> int:
                 listen = (*listen, services_endpoint)
             log.info("%s site: secure, TLS with certificates from %s", site, certs.path)
         return _serve_site(site, args, spec, listen, connect, services_endpoint, extra)
+
+
+def check_clear_listen(site: str, listen: tuple[str, ...], *, insecure: bool) -> None:
+    """Refuse plain listeners beyond loopback (ValueError), unless --insecure (then warn, every start).
+
+    Whoever reaches such a port joins the site's router with no identity and no access
+    control, and so can command the robot; Redis's protected mode and Jupyter's token
+    make the same default.
+    """
+    open_ = beyond_loopback(listen)
+    if not open_:
+        return
+    if not insecure:
+        raise ValueError(
+            f"refusing to listen on {', '.join(open_)}: beyond loopback without TLS, anyone who reaches the port "
+            f"could command the robot. Make certificates with `farside certs DIR` and run `farside {site} --secure DIR` "
+            "(README, Security), listen on loopback (tcp/127.0.0.1:PORT), or pass --insecure on a network you trust")
+    log.warning("%s site: --insecure: listening in the clear beyond loopback on %s; anyone who reaches it can "
+                "command the robot (use --secure DIR)", site, ", ".join(open_))
 
 
 def _serve_site(site: str, args: argparse.Namespace, spec: SiteSpec, listen: tuple[str, ...],
@@ -120,6 +142,9 @@ def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
     _impair_flag(p)
     _rerun_flags(p)
     _secure_flag(p)
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a plain (not TLS) --listen endpoint beyond loopback: no authentication, no access "
+                        "control; only on a network you trust (logged as a warning at every start)")
     p.add_argument("--set", action="append", default=[], metavar="SERVICE.KEY=VALUE",
                    help="override one service setting, VALUE in JSON (e.g. camera_main.fps=15)")
 
@@ -171,6 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     certs.add_argument("dir", help="directory to write them to")
     certs.add_argument("--host", action="append", default=[],
                        help="a name or address the local site uses to reach the remote site (repeatable)")
+    certs.add_argument("--console-host", action="append", default=[],
+                       help="a name or address browsers use to reach the operator console over HTTPS (repeatable)")
     certs.add_argument("--robot", default="youbot", help="robot name in the access-control keys")
     certs.add_argument("--force", action="store_true", help="replace certificates already in DIR")
     sub.add_parser("bench", help="both sites over each link profile: latency, fps, round trip, exactly-once, safe stop",
@@ -194,7 +221,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("remote", "local"):
             return run_site(args.command, args)
         if args.command == "certs":
-            for path in make_secure_dir(Path(args.dir), keys=Keys(args.robot), hosts=tuple(args.host), force=args.force):
+            for path in make_secure_dir(Path(args.dir), keys=Keys(args.robot), hosts=tuple(args.host),
+                                        console_hosts=tuple(args.console_host), force=args.force):
                 print(path)
             return 0
         impairment = impairment_for(args) if args.command == "demo" else None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import threading
 import time
 import urllib.request
@@ -102,10 +103,17 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     reason = _skip_reason()
     if reason:
         pytest.skip(reason)
-    recording, port = tmp_path_factory.mktemp("console") / "local.rrd", free_port()
+    here = tmp_path_factory.mktemp("console")
+    recording, port, token = here / "local.rrd", free_port(), secrets.token_urlsafe(32)
+    # The console's login token, known to the test: from an owner-only token file (its
+    # printed login URL is checked in test_console_security.py).
+    token_file = here / "console.token"
+    token_file.write_text(token)
+    token_file.chmod(0o600)
     # The local site as deployed, with its console on a port of this run's own and its
     # services logging into a saved Rerun recording (checked by the last test).
-    yield from _console(recording, port, ("--set", f"console.port={port}", "--rerun", "save", str(recording)))
+    yield from _console(recording, port, token, ("--set", f"console.port={port}", "--set", f"console.token_file={token_file}",
+                                                 "--rerun", "save", str(recording)))
 
 
 def _console_pid(sites: Sites) -> int | None:
@@ -116,7 +124,7 @@ def _console_pid(sites: Sites) -> int | None:
     return None
 
 
-def _console(recording: Path, port: int, local_args: tuple[str, ...]) -> Iterator[Console]:
+def _console(recording: Path, port: int, token: str, local_args: tuple[str, ...]) -> Iterator[Console]:
     with running_sites(test_name="console_browser_test", local_args=local_args) as sites:
         url = f"http://127.0.0.1:{port}/"
         assert wait_for(lambda: _serves(url), 60.0, period_s=0.5), "the console does not serve its page"
@@ -130,8 +138,12 @@ def _console(recording: Path, port: int, local_args: tuple[str, ...]) -> Iterato
         assert wait_for(lambda: infos and robot.arm_state is not None, 30.0)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox"])
-            page = browser.new_page(viewport={"width": 1400, "height": 1000})
-            page.goto(url)
+            # Playwright evaluates the tests' string predicates with eval, which the console's
+            # Content-Security-Policy forbids (as it should): the harness bypasses it here, and
+            # test_console_security.py runs the page under its real policy.
+            page = browser.new_page(viewport={"width": 1400, "height": 1000}, bypass_csp=True)
+            page.goto(f"{url}?token={token}")  # the login URL: the page then holds a session cookie
+            assert page.url == url  # redirected, the token gone from the address bar
             yield Console(sites, page, process_id, robot, truth, infos[-1], recording)
             browser.close()
 

@@ -20,7 +20,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 # identity name -> certificate common name
-IDENTITIES = {"remote": "farside-remote", "local": "farside-local", "monitor": "farside-monitor"}
+IDENTITIES = {"remote": "farside-remote", "local": "farside-local", "monitor": "farside-monitor",
+              "console": "farside-console"}  # the console's HTTPS server certificate; no Zenoh rights
 CA_NAME = "farside-ca"
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")  # the remote router's names for one-host runs
 VALID_DAYS = 365
@@ -91,7 +92,8 @@ def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
 
 
 def _sign(subject: x509.Name, public_key: ec.EllipticCurvePublicKey, issuer: x509.Name,
-          issuer_key: ec.EllipticCurvePrivateKey, *, ca: bool, hosts: tuple[str, ...] = ()) -> x509.Certificate:
+          issuer_key: ec.EllipticCurvePrivateKey, *, ca: bool, hosts: tuple[str, ...] = (),
+          server_only: bool = False) -> x509.Certificate:
     now = datetime.datetime.now(datetime.timezone.utc)
     builder = (
         x509.CertificateBuilder()
@@ -107,16 +109,20 @@ def _sign(subject: x509.Name, public_key: ec.EllipticCurvePublicKey, issuer: x50
             data_encipherment=False, key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
     else:
         # Every site is a TLS server or client depending on which side connects: allow both.
-        builder = builder.add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+        # The console only ever serves browsers: it cannot log in to a router as a client.
+        usages = [ExtendedKeyUsageOID.SERVER_AUTH] if server_only else [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+        builder = builder.add_extension(x509.ExtendedKeyUsage(usages), critical=False)
         builder = builder.add_extension(_san(hosts), critical=False)
     return builder.sign(issuer_key, hashes.SHA256())
 
 
-def make_certs(directory: Path, *, hosts: tuple[str, ...] = (), ca_name: str = CA_NAME) -> CertDir:
+def make_certs(directory: Path, *, hosts: tuple[str, ...] = (), console_hosts: tuple[str, ...] = (),
+               ca_name: str = CA_NAME) -> CertDir:
     """Write a new CA and a certificate + key per identity into ``directory``.
 
     ``hosts`` are the names or addresses the local site uses to reach the remote router
-    (its TLS name is checked against them), added to localhost and 127.0.0.1.
+    (its TLS name is checked against them), added to localhost and 127.0.0.1;
+    ``console_hosts`` those the operator's browsers use to reach the console.
     """
     directory.mkdir(parents=True, exist_ok=True)
     ca_key = ec.generate_private_key(ec.SECP256R1())
@@ -124,9 +130,18 @@ def make_certs(directory: Path, *, hosts: tuple[str, ...] = (), ca_name: str = C
     (directory / "ca.pem").write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
     _write_key(directory / "ca.key", ca_key)  # kept to issue more identities; keep it off the robot
     all_hosts = tuple(dict.fromkeys((*DEFAULT_HOSTS, *hosts)))
+    console = tuple(dict.fromkeys((*DEFAULT_HOSTS, *console_hosts)))
     for name, common_name in IDENTITIES.items():
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = _sign(_name(common_name), key.public_key(), ca_cert.subject, ca_key, ca=False, hosts=all_hosts)
+        cert = _sign(_name(common_name), key.public_key(), ca_cert.subject, ca_key, ca=False,
+                     hosts=console if name == "console" else all_hosts, server_only=name == "console")
         (directory / f"{name}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
         _write_key(directory / f"{name}.key", key)
     return CertDir(directory)
+
+
+def host_names(certificate: Path) -> tuple[str, ...]:
+    """The DNS names and addresses a certificate is valid for (its subject alternative names)."""
+    cert = x509.load_pem_x509_certificate(certificate.read_bytes())
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    return (*names.get_values_for_type(x509.DNSName), *(str(a) for a in names.get_values_for_type(x509.IPAddress)))

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from common.limits import RateLimit
+
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")  # served to this machine only
 
 
 @dataclass(frozen=True)
 class ConsoleConfig:
-    host: str = "127.0.0.1"  # 0.0.0.0 serves other hosts too: the page can move the robot, so only on a trusted network
+    host: str = "127.0.0.1"  # beyond loopback (e.g. 0.0.0.0) only with tls_dir: the page moves the robot
     port: int = 8080
     cameras: tuple[str, ...] = ("main",)
     state_rate_hz: float = 5.0  # state pushed to each page
@@ -19,6 +23,18 @@ class ConsoleConfig:
     max_request_bytes: int = 16_384  # a browser request is small; anything bigger is refused
     frame_ack_timeout_s: float = 2.0  # a page that stops acknowledging frames gets the next one anyway
     health_stale_s: float = 3.0  # a service whose health (1 Hz) is older than this is shown stale
+    request_workers: int = 8  # threads waiting on the services' answers, shared by the pages
+    stop_workers: int = 4  # threads of STOP's own: a stop never waits behind other requests
+    page_max_in_flight: int = 4  # a page's requests waiting at once; more are refused "busy"
+    # Each page's own budget, below the services' per-key limits (common/limits.py), so a
+    # flooding page is throttled here and the other pages keep theirs. STOP is exempt.
+    page_rate_limit: RateLimit = field(default_factory=lambda: RateLimit(rate_hz=10.0, burst=30))
+    # Who may use the page (access.py): its own origin and a logged-in session only, since
+    # any other web site open in the operator's browser could otherwise drive the robot.
+    origins: tuple[str, ...] = ()  # origins allowed besides the console's own, e.g. "https://ops.example:8080"
+    token_file: str = ""  # an owner-only file holding the login token or password (else a new token per start)
+    tls_dir: str = ""  # a `farside certs` directory: HTTPS with its console identity (needed beyond loopback)
+    max_sessions: int = 32  # logged-in browsers kept; the oldest is forgotten beyond this
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -29,5 +45,17 @@ class ConsoleConfig:
                      "bind_retry_s", "frame_ack_timeout_s", "health_stale_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
+        if min(self.request_workers, self.stop_workers, self.page_max_in_flight) < 1:
+            raise ValueError("request_workers, stop_workers and page_max_in_flight must be at least 1")
         if self.max_request_bytes < 256:
             raise ValueError("max_request_bytes must be at least 256")
+        if self.max_sessions < 1:
+            raise ValueError("max_sessions must be at least 1")
+        if self.host not in LOOPBACK_HOSTS and not self.tls_dir:
+            raise ValueError(f"host {self.host!r} serves other machines: the console then needs HTTPS, so the login and "
+                             "the robot's commands cannot be read or forged on the way; set tls_dir to a "
+                             "`farside certs` directory (see the README's console section), or keep host = \"127.0.0.1\"")
+        for origin in self.origins:
+            scheme, sep, rest = origin.partition("://")
+            if scheme not in ("http", "https") or not sep or not rest or "/" in rest:
+                raise ValueError(f"origins: {origin!r} is not an origin like \"https://host:port\" (no path)")

@@ -14,7 +14,9 @@ import time
 
 from aiohttp import web
 
+from common.limits import TokenBucket
 from common.stats import Window
+from local_site.console.access import Operator
 from local_site.console.feeds import JpegFeed
 from local_site.console.inbound import FrameAck
 
@@ -22,8 +24,12 @@ FPS_WINDOW = 60  # frames over which the shown rate is taken
 
 
 class PageSession:
-    def __init__(self, ws: web.WebSocketResponse, *, ack_timeout_s: float) -> None:
+    def __init__(self, ws: web.WebSocketResponse, *, ack_timeout_s: float, budget: TokenBucket,
+                 operator: Operator) -> None:
         self.ws, self.ack_timeout_s = ws, ack_timeout_s
+        self.operator = operator  # the logged-in session this page belongs to (a control lease binds here)
+        self.budget = budget  # this page's own rate limit: one page cannot spend another's
+        self.in_flight = 0  # requests sent on and not yet answered
         self.feed: JpegFeed | None = None
         self.view: tuple[str, str] | None = None
         self._view_changed = asyncio.Event()

@@ -2,7 +2,9 @@
 
 Listens:   what ConsoleView lists (path, registration, camera info, arm, health, liveliness),
            and, while a page watches, camera/<cam>/color or teach/preview/<cam>.
-Does:      serves the page (static/) and one websocket per page: state pushed at
+Does:      serves the page (static/) to a logged-in browser of its own origin only (access.py:
+           a login token, a session cookie, the Origin checked before the websocket upgrade,
+           HTTPS with the site's certificates beyond loopback), and one websocket per page: state pushed at
            ``state_rate_hz``, the watched image as binary JPEG messages, and the page's
            requests, validated (inbound.py) and sent on as farside messages (actions.py);
            every answer, refusals included, goes back to the page that asked.
@@ -13,17 +15,22 @@ Publishes: imu/buttons (the console's start/stop/faster/slower), requests on tea
 from __future__ import annotations
 
 import asyncio
+import ssl
 import sys
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from aiohttp import WSMsgType, web
 
+from common.limits import TokenBucket
 from common.messages import Reply
 from common.node import Node
+from common.security.certs import CertDir, host_names
 from common.service_main import run_service
+from local_site.console.access import SECURITY_HEADERS, Access, Refused, url_host
 from local_site.console.actions import Actions
-from local_site.console.config import ConsoleConfig
+from local_site.console.config import LOOPBACK_HOSTS, ConsoleConfig
 from local_site.console.feeds import JpegFeed
 from local_site.console.inbound import LAYERS, BadRequest, FrameAck, ServiceRequest, ViewChange, parse
 from local_site.console.page import PageSession
@@ -32,6 +39,8 @@ from local_site.robot_client import RobotClient
 
 STATIC = Path(__file__).parent / "static"
 WS_KEY = "console/ws"  # how the page's rejected requests are counted in the health message
+ACCESS_KEY = "console/access"  # how refused logins, origins and sessions are counted
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 
 
 class Console:
@@ -45,25 +54,71 @@ class Console:
         self.feeds = {(cam, layer): JpegFeed(node, key[layer](cam), loop) for cam in config.cameras for layer in LAYERS}
         self.pages: set[PageSession] = set()
         self._requests: set[asyncio.Task] = set()  # requests waiting for their answers (the loop keeps only weak refs)
-        self.url = ""
+        # STOP has threads of its own: it never waits behind a Simulate or a flood holding
+        # the shared workers. Both pools are bounded, and each page may hold only a few
+        # requests in flight, so one page cannot take every worker.
+        self._stop_pool = ThreadPoolExecutor(max_workers=config.stop_workers, thread_name_prefix="console-stop")
+        self._pool = ThreadPoolExecutor(max_workers=config.request_workers, thread_name_prefix="console-request")
+        self.access = Access.new(token_file=config.token_file, origins=config.origins, max_sessions=config.max_sessions)
+        self.tls = _tls_context(config.tls_dir) if config.tls_dir else None
+        self.url = ""  # without the token: safe to log and to show
 
     # --- the web app ---------------------------------------------------------------------
 
     def app(self) -> web.Application:
         app = web.Application(client_max_size=self.config.max_request_bytes)
         app.router.add_get("/", self._index)
+        app.router.add_post("/login", self._login)
         app.router.add_get("/ws", self._websocket)
         app.router.add_static("/static", STATIC)
+        app.on_response_prepare.append(_security_headers)
         app.on_shutdown.append(self._close_pages)
         return app
 
-    async def _index(self, _request: web.Request) -> web.FileResponse:
+    async def _index(self, request: web.Request) -> web.StreamResponse:
+        if "token" in request.query:  # the login URL the console printed
+            return self._log_in(request, request.query["token"])
+        if self.access.session_of(request) is None:
+            return web.FileResponse(STATIC / "login.html")
         return web.FileResponse(STATIC / "index.html")
 
-    async def _websocket(self, request: web.Request) -> web.WebSocketResponse:
+    async def _login(self, request: web.Request) -> web.StreamResponse:
+        """The login form: the token (or the token file's password) typed in."""
+        try:
+            self.access.check_origin(request)  # a login posted by another site is refused too
+        except Refused as exc:
+            return self._refused(request, exc)
+        form = await request.post()
+        token = form.get("token")
+        return self._log_in(request, token if isinstance(token, str) else "")
+
+    def _log_in(self, request: web.Request, token: str) -> web.StreamResponse:
+        if not self.access.token_ok(token):
+            return self._refused(request, Refused("wrong or stale token: use the login URL the console printed "
+                                                  "at its last start", cause="bad token"))
+        response = web.Response(status=303, headers={"Location": "/"})  # the token leaves the address bar
+        operator = self.access.login(response, secure=self.tls is not None)
+        self.node.log.info("%s logged in from %s", operator.operator_id, request.remote)
+        return response
+
+    def _refused(self, request: web.Request, exc: Refused) -> web.Response:
+        """Refused before anything else is read: counted, logged once per cause, answered with why."""
+        self.node.rejections.add(ACCESS_KEY, f"{exc} (from {request.remote}, {request.method} {request.path})",
+                                 cause=exc.cause)
+        response = web.Response(status=exc.status, text=f"farside console refused the request: {exc}\n")
+        response.force_close()  # nothing more is read from a refused connection (e.g. frames sent behind it)
+        return response
+
+    async def _websocket(self, request: web.Request) -> web.StreamResponse:
+        try:  # before the upgrade: a refused page never gets a websocket to send on
+            operator = self.access.authorize(request)
+        except Refused as exc:
+            return self._refused(request, exc)
         ws = web.WebSocketResponse(max_msg_size=self.config.max_request_bytes, heartbeat=10.0)
         await ws.prepare(request)
-        page = PageSession(ws, ack_timeout_s=self.config.frame_ack_timeout_s)
+        self.node.log.info("page of %s connected (%s)", operator.operator_id, operator.via)
+        page = PageSession(ws, ack_timeout_s=self.config.frame_ack_timeout_s,
+                           budget=TokenBucket(self.config.page_rate_limit), operator=operator)
         self.pages.add(page)
         sender = asyncio.create_task(page.send_frames())
         try:
@@ -95,20 +150,35 @@ class Console:
             page.watch((request.camera, request.layer), self.feeds[(request.camera, request.layer)])
             await page.send_json({"type": "reply", "id": request.request_id, "kind": "view", "ok": True,
                                   "replies": [{"ok": True, "reason": f"watching {request.camera} {request.layer}"}]})
+        elif request.kind == "stop":  # never refused for the page's budget, never queued behind other work
+            self._start(page, request, self._stop_pool)
+        elif not page.budget.take():
+            await self._refuse(page, BadRequest(page.budget.reason("this page"), cause="rate",
+                                                request_id=request.request_id))
+        elif page.in_flight >= self.config.page_max_in_flight:
+            await self._refuse(page, BadRequest(
+                f"{page.in_flight} requests of this page are still waiting for their answers; try again when one ends",
+                cause="busy", request_id=request.request_id))
         else:
-            task = asyncio.create_task(self._forward(page, request))  # the page may send more while this one waits
-            self._requests.add(task)
-            task.add_done_callback(self._requests.discard)
+            self._start(page, request, self._pool)
 
-    async def _forward(self, page: PageSession, request: ServiceRequest) -> None:
+    def _start(self, page: PageSession, request: ServiceRequest, pool: ThreadPoolExecutor) -> None:
+        task = asyncio.create_task(self._forward(page, request, pool))  # the page may send more while this one waits
+        self._requests.add(task)
+        task.add_done_callback(self._requests.discard)
+
+    async def _forward(self, page: PageSession, request: ServiceRequest, pool: ThreadPoolExecutor) -> None:
+        page.in_flight += 1
         try:
-            replies = await self.loop.run_in_executor(None, self.actions.run, request)
+            replies = await self.loop.run_in_executor(pool, self.actions.run, request)
         except Exception as exc:  # e.g. the Zenoh session closing under it: the page still gets an answer
             self.node.log.exception("sending %s failed", request.kind)
             replies = [Reply(ok=False, reason=f"the console could not send the request: {exc}")]
+        finally:
+            page.in_flight -= 1
         for r in replies:
-            if not r.ok:
-                self.node.log.info("%s refused: %s", request.kind, r.reason)
+            if not r.ok:  # counted, logged once per cause (the service that refused logs its own first one)
+                self.node.rejections.add(WS_KEY, r.reason, cause=f"{request.kind} refused")
         await page.send_json({"type": "reply", "id": request.request_id, "kind": request.kind,
                               "ok": all(r.ok for r in replies),
                               "replies": [{"ok": r.ok, "reason": r.reason, "request_id": r.request_id}
@@ -162,13 +232,15 @@ class Console:
             await runner.cleanup()
             for feed in self.feeds.values():
                 feed.close()
+            for pool in (self._pool, self._stop_pool):
+                pool.shutdown(wait=False, cancel_futures=True)
 
     async def _bind(self, runner: web.AppRunner, stop: threading.Event) -> None:
         """Listen on host:port; a busy port is retried (and said once), never a crash loop."""
         said = False
         while not stop.is_set():
             try:
-                await web.TCPSite(runner, self.config.host, self.config.port).start()
+                await web.TCPSite(runner, self.config.host, self.config.port, ssl_context=self.tls).start()
             except OSError as exc:
                 if not said:
                     self.node.log.warning("cannot listen on %s:%d (%s); retrying every %.0f s", self.config.host,
@@ -177,13 +249,41 @@ class Console:
                 self.node.stats["http_listening"] = 0.0
                 await asyncio.sleep(self.config.bind_retry_s)
                 continue
-            host, port = runner.addresses[0][:2]
-            self.url = f"http://{host}:{port}/"
+            port = runner.addresses[0][1]
+            scheme, names = ("https" if self.tls else "http"), self._names()
+            self.access.serving_at(scheme, names, port)
+            self.url = f"{scheme}://{url_host(names[0])}:{port}/"
             self.node.stats["http_listening"] = 1.0
             self.node.stats["http_port"] = float(port)
-            self.node.log.info("console at %s", self.url)
-            print(f"farside console: {self.url}", flush=True)  # the operator's link, on the site's terminal
+            self.node.log.info("console at %s, accepting pages of %s", self.url, ", ".join(sorted(self.access.origins)))
+            # The operator's link, on the site's terminal only (never in the log): it logs in.
+            login = (f"{self.url} (log in with the token in {self.config.token_file})" if self.config.token_file
+                     else f"{self.url}?token={self.access.token}")
+            print(f"farside console: {login}", flush=True)
             return
+
+    def _names(self) -> tuple[str, ...]:
+        """The host names a browser may reach the console by; the first is the one printed."""
+        host = self.config.host
+        cert = host_names(CertDir(Path(self.config.tls_dir)).identity("console").certificate) if self.tls else ()
+        if host in WILDCARD_HOSTS:  # every interface: the names in its certificate, and loopback
+            remote = tuple(n for n in cert if n not in LOOPBACK_HOSTS)
+            return tuple(dict.fromkeys((*remote, "127.0.0.1", "localhost", *cert)))
+        if host in LOOPBACK_HOSTS:
+            return tuple(dict.fromkeys((host, "127.0.0.1", "localhost")))
+        return tuple(dict.fromkeys((host, *cert)))
+
+
+def _tls_context(tls_dir: str) -> ssl.SSLContext:
+    """HTTPS with the console identity of a `farside certs` directory (a missing file says so)."""
+    identity = CertDir(Path(tls_dir)).identity("console")
+    context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    context.load_cert_chain(identity.certificate, identity.private_key)
+    return context
+
+
+async def _security_headers(_request: web.Request, response: web.StreamResponse) -> None:
+    response.headers.update(SECURITY_HEADERS)
 
 
 def body(node: Node, config: ConsoleConfig, stop: threading.Event) -> None:

@@ -293,14 +293,18 @@ $("layer").addEventListener("change", watch);
 $("show-points").addEventListener("change", drawOverlay);
 
 function connect() {
-  const ws = new WebSocket(`ws://${location.host}/ws`);
+  // the session cookie goes with it; the console refuses the upgrade without one
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
   ws.binaryType = "arraybuffer";
   console_.ws = ws;
-  ws.onopen = () => { $("connection").textContent = "connected"; $("connection").className = "ok"; };
+  let opened = false;
+  ws.onopen = () => { opened = true; $("connection").textContent = "connected"; $("connection").className = "ok"; };
   ws.onclose = () => {
-    $("connection").textContent = "disconnected: retrying";
+    // Never opened: the console is down, or refused this page (a restart forgets every
+    // session): log in again with the URL it printed.
+    $("connection").textContent = opened ? "disconnected: retrying" : "not connected: retrying (if the console restarted, log in again)";
     $("connection").className = "bad";
-    setTimeout(connect, 1000);
+    setTimeout(connect, opened ? 1000 : 3000);
   };
   ws.onmessage = (event) => {
     if (typeof event.data !== "string") { onFrame(event.data); return; }
