@@ -113,6 +113,8 @@ class LinkModel:
             self.last_done_s: float | None = None
             self.max_queue_bytes = 0.0
             self.held_bytes = self.max_held_bytes = 0
+            self.queue_drops = 0  # datagrams dropped at a full bottleneck queue
+            self.last_release_s = 0.0
 
     def read_size(self) -> int:
         rate = self.link.rate_bytes_per_s
@@ -146,6 +148,35 @@ class LinkModel:
             self.held_bytes += n_bytes
             self.max_held_bytes = max(self.max_held_bytes, self.held_bytes)
             release_s = max(sent_s + delay_ms / 1000.0, after_s)
+            self.planned_ms.append((release_s - read_s) * 1000.0)
+            return release_s
+
+    def schedule_datagram(self, n_bytes: int, read_s: float) -> float | None:
+        """The release time of a datagram read at ``read_s``, or None if the link drops it:
+        lost (``loss_pct`` per datagram), or its bottleneck queue already holds more than
+        ``queue_limit_ms`` (a router's drop-tail buffer: datagrams, unlike a TCP stream's
+        bytes, can be dropped). Datagrams are not reordered: never before the previous one."""
+        with self.lock:
+            link = self.link
+            if self.first_read_s is None:
+                self.first_read_s = read_s
+            self.transmissions += 1
+            if link.loss_pct and self.rng.random() < link.loss_pct / 100.0:
+                self.loss_events += 1
+                return None
+            sent_s = read_s
+            rate = link.rate_bytes_per_s
+            if rate is not None:
+                if (self.free_s - read_s) * 1000.0 > self.queue_limit_ms:
+                    self.queue_drops += 1
+                    return None
+                self.free_s = max(read_s, self.free_s) + n_bytes / rate
+                sent_s = self.free_s
+                self.max_queue_bytes = max(self.max_queue_bytes, (self.free_s - read_s) * rate)
+            release_s = max(sent_s + max(0.0, link.latency_ms + self._jitter_ms(link)) / 1000.0, self.last_release_s)
+            self.last_release_s = release_s
+            self.held_bytes += n_bytes
+            self.max_held_bytes = max(self.max_held_bytes, self.held_bytes)
             self.planned_ms.append((release_s - read_s) * 1000.0)
             return release_s
 
@@ -207,6 +238,7 @@ class LinkModel:
                     "transmissions": self.transmissions,
                     "rate": self.loss_events / self.transmissions if self.transmissions else 0.0,
                     "delayed_chunks": self.delayed_chunks,
+                    "queue_drops": self.queue_drops,
                     "retransmit_timeout_ms": retransmit_timeout_ms(self.link),
                 },
                 "throughput_bytes_per_s": round(throughput, 1),
