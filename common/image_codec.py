@@ -1,7 +1,9 @@
 """The one place images are encoded and decoded for the wire (OpenCV codecs).
 
-Colour travels as JPEG (RGB in, RGB out; OpenCV works in BGR internally). Depth travels as
-a lossless 16-bit grayscale PNG of millimetres (0 = invalid). Decoders check the container
+Colour travels as JPEG (RGB in, RGB out; OpenCV works in BGR internally). Depth travels
+lossless as uint16 millimetres (0 = invalid), in one of ``DEPTH_CODECS``: ``zstd`` (Blosc2:
+byte shuffle then zstd level 1, through imagecodecs; chosen by measurement, see the README)
+or a 16-bit grayscale ``png``. Decoders check the container
 header before handing bytes to OpenCV, so malformed, truncated, oversized or wrong-kind
 images are rejected with ``WireError`` and never reach a decoder that might allocate
 gigabytes or return a half-decoded picture.
@@ -12,9 +14,11 @@ from __future__ import annotations
 import struct
 
 import cv2
+import imagecodecs
 import numpy as np
 
 from common.errors import WireError
+from common.messages import DEPTH_CODECS
 
 # Measured here on a 640x480 depth frame: levels 1/2/3 encode a noisy frame in ~8/8.4/12 ms
 # (171/171/164 KiB) and a clean one in 3.5/3.6/3.9 ms (21/20/19 KiB); decode ~1.5-2.8 ms.
@@ -91,6 +95,49 @@ def decode_depth_png(data: bytes, expected_hw: tuple[int, int] | None = None) ->
         raise WireError(f"PNG decoded to {_describe(depth)}, expected ({height}, {width}) uint16",
                         cause="dtype")
     return depth
+
+
+_BLOSC2_HEADER = struct.Struct("<BBBBiii")  # version, versionlz, flags, typesize, nbytes, blocksize, cbytes
+
+
+def encode_depth(depth_mm: np.ndarray, codec: str) -> bytes:
+    """(H, W) uint16 millimetres -> bytes in ``codec`` (one of DEPTH_CODECS), lossless."""
+    if codec == "png":
+        return encode_depth_png(depth_mm)
+    if codec != "zstd":
+        raise ValueError(f"depth codec {codec!r} is not one of {DEPTH_CODECS}")
+    if not isinstance(depth_mm, np.ndarray) or depth_mm.dtype != np.uint16 or depth_mm.ndim != 2:
+        raise ValueError(f"expected an (H, W) uint16 array, got {_describe(depth_mm)}")
+    # One thread: the camera already runs colour and depth in parallel on a 2-core host.
+    return bytes(imagecodecs.blosc2_encode(np.ascontiguousarray(depth_mm), level=1, compressor="zstd",
+                                           shuffle="shuffle", typesize=2, numthreads=1))
+
+
+def decode_depth(data: bytes, codec: str, expected_hw: tuple[int, int]) -> np.ndarray:
+    """Bytes in ``codec`` -> (H, W) uint16 of the expected size. Raises WireError on anything else.
+
+    A zstd frame carries no image size, so the receiver's (from CameraInfo) is required; its
+    header's sizes are checked against it before anything is decompressed."""
+    if codec == "png":
+        return decode_depth_png(data, expected_hw)
+    if codec != "zstd":
+        raise WireError(f"depth codec {codec!r} is not one of {DEPTH_CODECS}", cause="codec")
+    data = _as_bytes(data, "zstd")
+    height, width = expected_hw
+    _check_size(height, width, None)
+    if len(data) < _BLOSC2_HEADER.size:
+        raise WireError(f"zstd depth of {len(data)} bytes is shorter than its header", cause="zstd")
+    _version, _lz, _flags, typesize, nbytes, _block, cbytes = _BLOSC2_HEADER.unpack_from(data)
+    if typesize != 2 or nbytes != height * width * 2 or cbytes != len(data):
+        raise WireError(f"zstd depth header says {nbytes} bytes of {typesize}-byte items in {cbytes} bytes; "
+                        f"expected {height * width * 2} of 2 in {len(data)}", cause="zstd")
+    try:
+        raw = imagecodecs.blosc2_decode(data, numthreads=1)
+    except imagecodecs.Blosc2Error as exc:
+        raise WireError(f"zstd depth does not decode: {exc}", cause="zstd") from exc
+    if len(raw) != height * width * 2:
+        raise WireError(f"zstd depth decoded to {len(raw)} bytes, expected {height * width * 2}", cause="zstd")
+    return np.frombuffer(raw, dtype=np.uint16).reshape(height, width)
 
 
 def depth_m_to_mm(depth_m: np.ndarray) -> np.ndarray:

@@ -389,17 +389,26 @@ class ColorFrame(Message):
     jpeg: bytes = blob(max_len=MAX_IMAGE_BYTES)
 
 
+DEPTH_CODECS = ("zstd", "png")  # common.image_codec encodes and decodes them
+
+
 @dataclass(kw_only=True)
 class DepthFrame(Message):
-    """A 16-bit PNG depth image (units of CameraInfo.depth_scale_m, 0 = no reading)."""
+    """A lossless uint16 depth image (units of CameraInfo.depth_scale_m, 0 = no reading),
+    encoded as ``codec`` says (zstd: Blosc2 byte shuffle + zstd; png: 16-bit grayscale)."""
 
     SCHEMA: ClassVar[str] = "farside.DepthFrame"
+    VERSION: ClassVar[int] = 2  # 2: ``codec`` added, the image moved from ``png`` to ``data``
     MAX_BYTES: ClassVar[int] = MAX_IMAGE_BYTES + 4096
     camera: str = text(max_len=64)
     frame_index: int
     sim_time_s: float
     capture_ns: int
-    png: bytes = blob(max_len=MAX_IMAGE_BYTES)
+    codec: str = text("zstd", max_len=16)
+    data: bytes = blob(max_len=MAX_IMAGE_BYTES)
+
+    def check(self) -> None:
+        _require(type(self), self.codec in DEPTH_CODECS, "codec", f"{self.codec!r} is not one of {DEPTH_CODECS}")
 
 
 CAMERA_STREAMS = ("color", "depth")

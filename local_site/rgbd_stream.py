@@ -3,7 +3,7 @@
 Colour and depth travel on separate keys at their own rates (the depth may come at a
 fraction of the colour's rate, and later, being larger). ``next`` pairs the newest depth
 frame with the colour frame of the same index (both were rendered together) and decodes
-both; ``next_color`` gives the newest colour alone (what an operator watches). Older
+both (JPEG; zstd or PNG depth); ``next_color`` gives the newest colour alone (what an operator watches). Older
 frames are dropped, never queued. Every local service that looks at images takes them
 from here. Arriving messages come from the Node's fan-out (decoded once per process,
 shared with e.g. the monitor's FeedbackMeter; ~15 µs for a 220 KB frame); the images in
@@ -24,7 +24,7 @@ import numpy as np
 
 from common.camera_model import PinholeIntrinsics
 from common.errors import WireError
-from common.image_codec import decode_color_jpeg, decode_depth_png, depth_mm_to_m
+from common.image_codec import decode_color_jpeg, decode_depth, depth_mm_to_m
 from common.messages import CameraInfo, ColorFrame, DepthFrame
 from common.node import Node
 
@@ -156,7 +156,7 @@ class RgbdStream:
         keys = self.node.keys
         rgb = self._pool.submit(self._rgb_of, color)
         try:
-            depth_m = depth_mm_to_m(decode_depth_png(depth.png, (k.height, k.width)))
+            depth_m = depth_mm_to_m(decode_depth(depth.data, depth.codec, (k.height, k.width)))
         except WireError as exc:
             self.node.rejections.add(keys.camera_depth(self.camera), exc)
             return None

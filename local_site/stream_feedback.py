@@ -72,7 +72,7 @@ class FeedbackMeter:
         self._streams = {stream: _StreamArrivals() for stream in CAMERA_STREAMS}
         keys = node.keys
         node.subscribe(keys.camera_color(camera), ColorFrame, lambda m: self._on_sample("color", m, len(m.jpeg)))
-        node.subscribe(keys.camera_depth(camera), DepthFrame, lambda m: self._on_sample("depth", m, len(m.png)))
+        node.subscribe(keys.camera_depth(camera), DepthFrame, lambda m: self._on_sample("depth", m, len(m.data)))
 
     def _on_sample(self, stream: str, msg: ColorFrame | DepthFrame, size: int) -> None:
         now_ns, now_s = time.time_ns(), time.monotonic()

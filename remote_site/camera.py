@@ -6,7 +6,7 @@ Listens:   sim/world (SimWorld, newest only): the simulator's state, mirrored in
 Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.py), renders
            colour and metric depth in one pass and encodes colour as JPEG; at up to
            ``depth_fps`` of those frames also adds Kinect-like depth noise and encodes depth
-           as 16-bit PNG millimetres. Colour and depth have their own rates: on a thin link
+           as uint16 millimetres, lossless (``depth_codec``: zstd or png). Colour and depth have their own rates: on a thin link
            the depth slows first. Rendering and encoding run in two threads (OpenCV releases
            the GIL), newest frame only; the colour goes out before its depth is encoded.
 Publishes: camera/<cam>/color (ColorFrame, priority DATA), camera/<cam>/depth (DepthFrame,
@@ -30,8 +30,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
-from common.image_codec import depth_m_to_mm, encode_color_jpeg, encode_depth_png  # noqa: E402
-from common.messages import CameraInfo, ColorFrame, DepthFrame, SimWorld, StreamFeedback  # noqa: E402
+from common.image_codec import depth_m_to_mm, encode_color_jpeg, encode_depth  # noqa: E402
+from common.messages import DEPTH_CODECS, CameraInfo, ColorFrame, DepthFrame, SimWorld, StreamFeedback  # noqa: E402
 from common.node import Node  # noqa: E402
 from common.service_main import run_service, start_workers  # noqa: E402
 from common.stats import RateMeter, Window  # noqa: E402
@@ -51,6 +51,7 @@ class CameraConfig:
     fps: float = 30.0
     jpeg_quality: int = 85
     depth_noise: bool = True
+    depth_codec: str = "zstd"  # one of common.messages.DEPTH_CODECS (lossless; measured in the README)
     world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
     adaptive: bool = True  # fit the frame rates to the link from the local site's feedback
     min_fps: float = 1.0
@@ -61,6 +62,8 @@ class CameraConfig:
     def __post_init__(self) -> None:
         if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100:
             raise ValueError("fps must be positive and jpeg_quality in 1..100")
+        if self.depth_codec not in DEPTH_CODECS:
+            raise ValueError(f"depth_codec must be one of {DEPTH_CODECS}, got {self.depth_codec!r}")
         if not 0 <= self.depth_fps <= self.fps:
             raise ValueError(f"depth_fps must be in [0, fps = {self.fps}] (0: the colour's rate), got {self.depth_fps}")
         self.stream_rate_config()  # validates the pairs
@@ -184,8 +187,8 @@ class CameraService:
                 self._sent("color", self.rate, t0, self.encode_ms)
                 depth_mm = None
                 if depth is not None:
-                    depth_mm, png = depth.result()
-                    self.depth_out.put(DepthFrame(png=png, **header))
+                    depth_mm, data = depth.result()
+                    self.depth_out.put(DepthFrame(codec=self.config.depth_codec, data=data, **header))
                     self._sent("depth", self.depth_rate, t0, self.depth_encode_ms)
                 self.node.rerun.camera_frame(cam, jpeg, depth_mm, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
 
@@ -198,7 +201,7 @@ class CameraService:
 
     def _encode_depth(self, frame: RawFrame) -> tuple[np.ndarray, bytes]:
         depth_mm = depth_m_to_mm(self.noise.apply(frame.depth_m))
-        return depth_mm, encode_depth_png(depth_mm)
+        return depth_mm, encode_depth(depth_mm, self.config.depth_codec)
 
     def _sent(self, stream: str, rate: RateMeter, t0: float, took_ms: Window) -> None:
         took_ms.add((time.perf_counter() - t0) * 1000)

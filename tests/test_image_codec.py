@@ -2,16 +2,19 @@ import struct
 import zlib
 
 import cv2
+import imagecodecs
 import numpy as np
 import pytest
 
 from common.errors import WireError
 from common.image_codec import (
     decode_color_jpeg,
+    decode_depth,
     decode_depth_png,
     depth_m_to_mm,
     depth_mm_to_m,
     encode_color_jpeg,
+    encode_depth,
     encode_depth_png,
 )
 
@@ -144,3 +147,35 @@ def test_encoders_reject_wrong_arrays() -> None:
         encode_color_jpeg(np.zeros((4, 4, 3), np.float32))
     with pytest.raises(ValueError):
         encode_depth_png(np.zeros((4, 4), np.float32))
+
+
+@pytest.mark.parametrize("codec", ["zstd", "png"])
+def test_depth_codecs_are_lossless(codec: str) -> None:
+    rng = np.random.default_rng(3)
+    depth = rng.integers(0, 65535, size=(48, 64), dtype=np.uint16)
+    depth[:10] = 0  # no reading
+    assert np.array_equal(decode_depth(encode_depth(depth, codec), codec, (48, 64)), depth)
+
+
+ZSTD = encode_depth(np.full((48, 64), 1234, np.uint16), "zstd")
+BAD_ZSTD = {
+    "empty": b"",
+    "short": ZSTD[:10],
+    "truncated": ZSTD[:-3],
+    "wrong size for the camera": encode_depth(np.zeros((10, 10), np.uint16), "zstd"),
+    "bytes not uint16": bytes(imagecodecs.blosc2_encode(np.zeros((48, 64 * 2), np.uint8), typesize=1)),
+    "corrupt body": ZSTD[:16] + bytes(len(ZSTD) - 16),
+    "random": bytes(np.random.default_rng(0).integers(0, 256, 400, dtype=np.uint8)),
+}
+
+
+@pytest.mark.parametrize("name", BAD_ZSTD)
+def test_decode_depth_zstd_refuses_with_a_cause(name: str) -> None:
+    with pytest.raises(WireError) as err:
+        decode_depth(BAD_ZSTD[name], "zstd", (48, 64))
+    assert err.value.cause in ("zstd", "shape")
+
+
+def test_an_unknown_depth_codec_is_refused() -> None:
+    with pytest.raises(WireError, match="codec"):
+        decode_depth(ZSTD, "rvl", (48, 64))

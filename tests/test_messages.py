@@ -105,7 +105,7 @@ def _color_frame() -> m.ColorFrame:
 
 
 def _depth_frame() -> m.DepthFrame:
-    return m.DepthFrame(camera="wrist", frame_index=7, sim_time_s=0.2, capture_ns=123, png=b"\x89PNG\r\n\x1a\nfake")
+    return m.DepthFrame(camera="wrist", frame_index=7, sim_time_s=0.2, capture_ns=123, codec="png", data=b"\x89PNG\r\n\x1a\nfake")
 
 
 def _sim_world() -> m.SimWorld:
@@ -282,7 +282,7 @@ BOOL_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dtyp
 # str fields whose value check() restricts to a fixed set
 ENUM_STR_FIELDS = {(m.GripperCommand, "command"), (m.PathEdit, "op"), (m.TeachCommand, "command"),
                    (m.BaseRoute, "op"), (m.TaskRequest, "op"), (m.TaskRequest, "algorithm"), (m.TaskRequest, "edit_op"),
-                   (m.StreamFeedback, "stream")}
+                   (m.StreamFeedback, "stream"), (m.DepthFrame, "codec")}
 LIST_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is list)
 DICT_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is dict)
 

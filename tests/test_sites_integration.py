@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from common.image_codec import decode_color_jpeg, decode_depth_png
+from common.image_codec import decode_color_jpeg, decode_depth
 from common.keys import Keys
 from common.messages import (
     ArmState,
@@ -61,7 +61,7 @@ def test_rgbd_frames_arrive_decode_and_match_camera_info(sites):
     c, d = color.take(timeout_s=5.0), depth.take(timeout_s=5.0)
     assert c is not None and d is not None
     rgb = decode_color_jpeg(c.jpeg, expected_hw=(infos[0].height, infos[0].width))
-    depth_mm = decode_depth_png(d.png, expected_hw=(infos[0].height, infos[0].width))
+    depth_mm = decode_depth(d.data, d.codec, (infos[0].height, infos[0].width))
     assert rgb.shape == (480, 640, 3)
     valid = depth_mm[depth_mm > 0]
     assert valid.size > 0.5 * depth_mm.size  # the floor and the robot fill most of the view
