@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from common.security.certs import make_certs
 from tests.sites import pid_alive, wait_gone
 
 SCRIPT = Path(__file__).resolve().parents[1] / "deploy" / "lab" / "two_hosts.sh"
@@ -108,7 +109,8 @@ def test_sites_run_in_their_namespaces_and_restart(lab):
     while (not calls.exists() or len(calls.read_text().splitlines()) < 2) and time.monotonic() < deadline:
         time.sleep(0.05)
     lines = set(calls.read_text().splitlines())
-    assert lines == {"remote --listen tcp/10.77.0.1:7447 --seed 3", "local --connect tcp/10.77.0.1:7447"}
+    # Plain TCP on the lab's private veth needs --insecure (the real-sites test runs --secure).
+    assert lines == {"remote --listen tcp/10.77.0.1:7447 --insecure --seed 3", "local --connect tcp/10.77.0.1:7447"}
     assert namespace_of(remote_pid) == os.stat("/run/netns/farside-remote").st_ino
     assert namespace_of(local_pid) == os.stat("/run/netns/farside-local").st_ino
 
@@ -120,7 +122,7 @@ def test_sites_run_in_their_namespaces_and_restart(lab):
     deadline = time.monotonic() + 10
     while calls.read_text().count("--seed 3") < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert calls.read_text().count("remote --listen tcp/10.77.0.1:7447 --seed 3") == 2  # same arguments
+    assert calls.read_text().count("remote --listen tcp/10.77.0.1:7447 --insecure --seed 3") == 2  # same arguments
     # The recorded PID went through setsid and `ip netns exec` by exec: it is the site's process.
     assert new_pid != remote_pid and namespace_of(new_pid) == os.stat("/run/netns/farside-remote").st_ino
 
@@ -138,14 +140,19 @@ def test_bad_usage_says_why(lab):
 PROBE = r'''
 import json, sys, threading, time
 import numpy as np
+from pathlib import Path
 from common.keys import Keys
 from common.messages import ProgramStatus
 from common.node import Node, wait_for
+from common.security.certs import CertDir
+from common.security.zenoh_tls import client_settings
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
 
 endpoint, site, action = sys.argv[1:4]
-with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as session, \
+# With a certificate directory: a TLS client with the read-only monitor identity.
+extra = client_settings(CertDir(Path(sys.argv[4])), "monitor") if len(sys.argv) > 4 else {}
+with open_session(ZenohConfig(mode="client", connect=(endpoint,), extra=extra)) as session, \
         Node(session, keys=Keys(), site=site, name=f"lab_probe_{site}") as node:
     robot = RobotClient(node)
     ends = set()
@@ -167,10 +174,10 @@ with open_session(ZenohConfig(mode="client", connect=(endpoint,))) as session, \
 class Probe:
     """A farside client inside one of the lab's namespaces, reporting what it sees as JSON lines."""
 
-    def __init__(self, run_env: dict, tmp_path: Path, site: str, endpoint: str, action: str) -> None:
+    def __init__(self, run_env: dict, tmp_path: Path, site: str, endpoint: str, action: str, *extra: str) -> None:
         script = tmp_path / "probe.py"
         script.write_text(PROBE)
-        self.proc = subprocess.Popen([str(SCRIPT), "exec", site, sys.executable, str(script), endpoint, site, action],
+        self.proc = subprocess.Popen([str(SCRIPT), "exec", site, sys.executable, str(script), endpoint, site, action, *extra],
                                      env=run_env, stdout=subprocess.PIPE, text=True)
         self.lines: list[dict] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -198,8 +205,10 @@ class Probe:
 
 
 def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_path):
+    """Both sites --secure, as on two real hosts: TLS with mutual authentication over the veth."""
+    certs = make_certs(tmp_path / "certs", hosts=("10.77.0.1",))  # the name the local site dials
     env = {**os.environ, "STATE_DIR": str(tmp_path / "state"), "PYTHON": sys.executable,
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LAB_SECURE": str(certs.path)}
     env.pop("FARSIDE", None)  # the real `python -m common.cli`
 
     def run(*args: str) -> None:
@@ -212,7 +221,9 @@ def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_p
         run("up")
         run("run-remote", "-d", "--set", "camera_main.fps=5")
         run("run-local", "-d")
-        robot = Probe(env, tmp_path, "remote", "tcp/10.77.0.1:7447", "watch")
+        # Beside the robot, over the TLS listener as the read-only monitor (the site's own
+        # plain listener is on a loopback port of its choosing).
+        robot = Probe(env, tmp_path, "remote", "tls/10.77.0.1:7447", "watch", str(certs.path))
         operator = Probe(env, tmp_path, "local", "tcp/127.0.0.1:7448", "program")
         probes += [robot, operator]
         submitted = operator.first(lambda line: "program" in line, 150.0)

@@ -12,8 +12,12 @@
 # Needs root (ip netns). Usage: deploy/lab/two_hosts.sh COMMAND [ARGS]
 #   up                          make both namespaces and the link (removes leftovers first)
 #   down                        stop every process in both namespaces, remove them
-#   run-remote [-d] [ARGS...]   farside remote --listen tcp/10.77.0.1:7447 ARGS, in farside-remote
-#   run-local  [-d] [ARGS...]   farside local --connect tcp/10.77.0.1:7447 ARGS, in farside-local
+#   run-remote [-d] [ARGS...]   farside remote --listen tcp/10.77.0.1:7447 LINK ARGS, in farside-remote
+#   run-local  [-d] [ARGS...]   farside local --connect tcp/10.77.0.1:7447 LINK ARGS, in farside-local
+#                               LINK: --secure $LAB_SECURE when set (a `farside certs` directory made
+#                               with --host 10.77.0.1: TLS, mutual authentication, the remote's ACL),
+#                               else --insecure for the remote (plain TCP; the veth pair is a private
+#                               /30 between two namespaces of this machine, reachable from nowhere else)
 #                               (-d: detached, log in $STATE_DIR/SITE.log; else in the foreground)
 #   exec remote|local CMD...    any command inside a site's namespace (an operator tool, a client)
 #   cut | restore               link down (both veth ends) / up again
@@ -30,10 +34,12 @@
 # bring it back: `restart-router SITE` (repeats the ARGS of the last run-SITE), or run
 # `run-SITE [ARGS]` yourself. The other site keeps running and reconnects by itself.
 #
-# Adapting this to two real hosts: skip `up`/`down`; on the robot's host run
-#   farside remote --listen tcp/<robot-ip>:7447
+# Adapting this to two real hosts: skip `up`/`down`; make certificates once
+# (`farside certs certs/ --host <robot-ip>`, see the README's Security section), then on the
+# robot's host run
+#   farside remote --secure certs/ --listen tcp/<robot-ip>:7447
 # and on the operator's host
-#   farside local --connect tcp/<robot-ip>:7447
+#   farside local --secure certs/ --connect tls/<robot-ip>:7447
 # (the Zenoh JSON5 files in deploy/zenoh/ hold the router settings). For `cut`/`restore`
 # use `ip link set <iface> down|up` on a link you are not logged in through, or
 #   iptables -I INPUT -s <peer-ip> -j DROP   /   iptables -D INPUT -s <peer-ip> -j DROP
@@ -49,7 +55,8 @@ ADDR_REMOTE=${ADDR_REMOTE:-10.77.0.1}
 ADDR_LOCAL=${ADDR_LOCAL:-10.77.0.2}
 PREFIX_LEN=${PREFIX_LEN:-30}               # a private /30: exactly these two hosts
 PORT=${PORT:-7447}                         # the remote router's port
-LAB_CONNECT=${LAB_CONNECT:-tcp/$ADDR_REMOTE:$PORT}   # what the local router connects to
+LAB_CONNECT=${LAB_CONNECT:-tcp/$ADDR_REMOTE:$PORT}   # what the local router connects to (tls/ with LAB_SECURE)
+LAB_SECURE=${LAB_SECURE:-}                 # a `farside certs` directory: both sites run --secure with it
 STATE_DIR=${STATE_DIR:-/run/farside-lab}   # pid files, saved arguments, logs
 REPO_DIR=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 PYTHON=${PYTHON:-python3}
@@ -111,10 +118,14 @@ down() {
 
 site_command() {  # sets SITE_CMD: the farside command line of a site, with the user's ARGS
   local site=$1; shift
+  local link=()
+  if [[ -n $LAB_SECURE ]]; then link=(--secure "$LAB_SECURE")
+  elif [[ $site == remote ]]; then link=(--insecure)  # a plain listener beyond loopback is refused without it
+  fi
   if [[ $site == remote ]]; then
-    SITE_CMD=("${FARSIDE_CMD[@]}" remote --listen "tcp/$ADDR_REMOTE:$PORT" "$@")
+    SITE_CMD=("${FARSIDE_CMD[@]}" remote --listen "tcp/$ADDR_REMOTE:$PORT" "${link[@]}" "$@")
   else
-    SITE_CMD=("${FARSIDE_CMD[@]}" local --connect "$LAB_CONNECT" "$@")
+    SITE_CMD=("${FARSIDE_CMD[@]}" local --connect "$LAB_CONNECT" "${link[@]}" "$@")
   fi
 }
 
