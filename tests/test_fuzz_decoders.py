@@ -31,6 +31,7 @@ from hypothesis import strategies as st
 from common import messages
 from common.codec import pack
 from common.errors import WireError
+from common.image_codec import decode_color_jpeg, decode_depth, encode_color_jpeg, encode_depth
 from common.messages import Message, decode
 from tests.fuzzing import strip_optional as _strip_optional
 
@@ -205,6 +206,43 @@ def test_arbitrary_msgpack_never_crashes_a_decoder(cls: type[Message], data: Any
 @given(cls=st.sampled_from(TYPES), payload=st.binary(max_size=256))
 def test_arbitrary_bytes_never_crash_a_decoder(cls: type[Message], payload: bytes) -> None:
     refusal(cls, payload)
+
+
+# --- image payloads inside valid messages: the decoders behind the message decoder ------
+
+_HW = (48, 64)
+_DEPTH = np.random.default_rng(5).integers(300, 4000, size=_HW, dtype=np.uint16)
+_IMAGES = {
+    "zstd": encode_depth(_DEPTH, "zstd"),
+    "png": encode_depth(_DEPTH, "png"),
+    "jpeg": encode_color_jpeg(np.dstack([_DEPTH.astype(np.uint8)] * 3)),
+}
+
+
+def _decode_image(codec: str, data: bytes) -> np.ndarray:
+    if codec == "jpeg":
+        return decode_color_jpeg(data, _HW)
+    return decode_depth(data, codec, _HW)
+
+
+@settings(max_examples=300, deadline=None)
+@given(codec=st.sampled_from(sorted(_IMAGES)), cut=st.integers(0, 10_000),
+       flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=8))
+def test_truncated_or_corrupt_images_are_refused_or_decode_to_the_right_size(codec: str, cut: int,
+                                                                          flips: list[tuple[int, int]]) -> None:
+    """A corrupt image never crashes a decoder: it is refused with a cause (WireError), or,
+    if the damage leaves a well-formed image (a flipped bit in compressed pixels may), it
+    decodes to an image of the camera's size; never anything else."""
+    data = bytearray(_IMAGES[codec][: max(0, len(_IMAGES[codec]) - cut % (len(_IMAGES[codec]) + 1))])
+    for at, xor in flips:
+        if data:
+            data[at % len(data)] ^= xor
+    try:
+        image = _decode_image(codec, bytes(data))
+    except WireError as exc:
+        assert exc.cause
+        return
+    assert image.shape[:2] == _HW
 
 
 def long_run(per_type: int, seed: int) -> dict[str, Any]:
