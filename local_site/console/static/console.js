@@ -187,6 +187,7 @@ function changed(key, value) {
 
 function fmt(x, digits = 1) { return x === null || x === undefined || Number.isNaN(x) ? "–" : Number(x).toFixed(digits); }
 
+let shownRevision = -1; // the path revision on screen: simulate/execute name it, so what runs is what was shown
 function showPath(path) {
   if (!changed("path", path && [path.revision, path.status, path.speed_scale, path.points.map((p) => [p.xyz_mm, p.residual_deg])])) return;
   const body = $("points").tBodies[0];
@@ -195,6 +196,7 @@ function showPath(path) {
   $("path-status").textContent = path.status || "–";
   $("speed").textContent = fmt(path.speed_scale, 2);
   $("revision").textContent = path.revision;
+  shownRevision = path.revision;
   for (const p of path.points) {
     const row = body.insertRow();
     row.dataset.index = p.index;
@@ -283,7 +285,7 @@ function onState(state) {
 
 // --- buttons and the connection --------------------------------------------------------
 
-document.querySelectorAll("[data-teach]").forEach((b) => b.addEventListener("click", () => send({ type: "teach", command: b.dataset.teach })));
+document.querySelectorAll("[data-teach]").forEach((b) => b.addEventListener("click", () => send({ type: "teach", command: b.dataset.teach, revision: shownRevision })));
 document.querySelectorAll("[data-button]").forEach((b) => b.addEventListener("click", () => send({ type: "button", name: b.dataset.button })));
 $("stop").addEventListener("click", () => send({ type: "stop", reason: "operator stop from the console" }));
 $("clear").addEventListener("click", () => send({ type: "edit", op: "clear" }));
