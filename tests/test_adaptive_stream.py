@@ -55,16 +55,24 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
     lost = sum(fb.frames_lost for fb in samples) / max(1, sum(fb.frames + fb.frames_lost for fb in samples))
     # Without the feedback (measured here): ~3.7 fps arrive, 70 % of frames lost to drops, latency ~800 ms
     # and command replies ~600 ms behind the queue. With it: ~4.5 fps, 0-15 % lost while probing, ~350 ms, ~100 ms.
-    assert np.mean(arrived_fps) >= 2.0, arrived_fps  # whole frames keep coming
+    # Whole frames keep coming: the colour at a useful rate, the depth at least at its floor
+    # (0.5 fps; it gets what the colour leaves of the 10 Mbit/s: ~1-3 fps of ~240 KB frames).
+    assert np.mean([fb.frames / fb.window_s for fb in color_samples]) >= 2.0, color_samples
+    assert np.mean(arrived_fps) >= 0.5, arrived_fps
     assert lost < 0.3, [fb.frames_lost for fb in samples]  # mostly whole frames: probing loses a few, not 70 %
     # Bounded: no queue grows. 10 Mbit/s needs ~0.2 s for one frame; a full queue is ~0.8 s here.
-    assert np.median(latency_ms) < 600 and latency_ms[-4:].mean() < latency_ms[:4].mean() + 300, latency_ms
+    # The colour is what must not queue; the depth (low priority, ~0.2 s per frame on the link) only stays bounded.
+    color_ms = np.array([fb.latency_p50_ms for fb in color_samples])
+    assert np.median(color_ms) < 600 and color_ms[-4:].mean() < color_ms[:4].mean() + 300, color_ms
+    assert np.median(latency_ms) < 1500, latency_ms
     # Replies are not stuck behind the full video backlog (~600 ms without the feedback); a
     # loaded CI machine measured medians of 100-420 ms with it, so the bound is that backlog.
     assert np.median(rtt_ms) < 600, rtt_ms
     assert camera.get("depth_rate_decreases", 0) >= 1 and camera["depth_fps_target"] < 20, camera
-    # The colour is not what gives way: it stays at its configured rate (the depth slowed instead)
-    # and arrives faster than the depth. What it reaches in fps is the CPU's matter, not asserted.
-    assert camera["color_rate_decreases"] == 0 and camera["fps_target"] == 30.0, camera
+    # The depth gives way first (the order is pinned in test_stream_rate.py): the colour keeps a
+    # higher rate and arrives faster. On an idle host the colour is never cut here; on a loaded
+    # one the CPU's delay reads as queueing and, with the depth at its floor, the colour is cut
+    # too (seen at load average ~35), so its exact rate is not asserted.
+    assert camera["fps_target"] > camera["depth_fps_target"], camera
     color_fps = np.mean([fb.frames / fb.window_s for fb in color_samples])
     assert color_fps > 1.5 * np.mean(arrived_fps), (color_fps, arrived_fps)
