@@ -31,6 +31,28 @@ TCP_SNDBUF_BYTES = 131_072
 # a frame of at most 8 MiB (common.messages.MAX_IMAGE_BYTES), so a 200 MB "frame" is dropped
 # by the transport before any Python code sees it.
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+# A router dials the other site's router on one link per priority range, so a command never
+# waits behind video in one TCP stream's bytes (head-of-line blocking, and the kernel send
+# buffer full of frames): priorities 1-4 (REAL_TIME .. DATA_HIGH: STOP, heartbeats, targets,
+# requests and their replies, robot state) and 5-7 (DATA .. BACKGROUND: frames, health, paths).
+# Measured through the `congested` proxy (4 Mbit/s, 40 ms) with ~10 Mbit/s of video offered:
+# command round trip p50 1535 ms on one link, 213 ms on two (load average ~23, both runs).
+PRIORITY_LINKS = ("1-4", "5-7")
+MAX_LINKS = 4  # links one peer may open to a router: the priority links, and room for a reconnect
+# Reliable UDP (QUIC without TLS; ``quic/`` with it): one stream per priority on one link, so
+# no head-of-line blocking between priorities, and best-effort samples travel as datagrams.
+UDP_LINK_OPTIONS = "rel=1;multistream=1;mixed_rel=1"
+
+
+def priority_links(endpoint: str) -> tuple[str, ...]:
+    """The endpoints a router dials for ``endpoint``: one per priority range over a stream
+    link (tcp, tls); a datagram link (udp, quic) carries the priorities on streams of its
+    own, and an endpoint that already names its ``prio`` is the caller's choice."""
+    address, sep, config = endpoint.partition("#")
+    if not address.startswith(("tcp/", "tls/")) or "prio=" in address:
+        return (endpoint,)
+    glue = ";" if "?" in address else "?"
+    return tuple(f"{address}{glue}prio={r}{sep}{config}" for r in PRIORITY_LINKS)
 
 
 @dataclass(frozen=True)
@@ -72,13 +94,15 @@ class ZenohConfig:
             "transport/shared_memory/enabled": self.shared_memory,
             "transport/link/tcp/so_sndbuf": TCP_SNDBUF_BYTES,
             "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES,
+            "transport/unicast/max_links": MAX_LINKS,
         }
         if self.listen:
             settings["listen/endpoints"] = list(self.listen)
         elif self.mode != "router":
             settings["listen/endpoints"] = []  # clients and peers accept no connections
-        if self.connect:
-            settings["connect/endpoints"] = list(self.connect)
+        if self.connect:  # a router dials another site's router: one link per priority range
+            links = [e for c in self.connect for e in priority_links(c)] if self.mode == "router" else list(self.connect)
+            settings["connect/endpoints"] = links
         settings.update(self.extra)
         for path, value in settings.items():
             conf.insert_json5(path, json.dumps(value))

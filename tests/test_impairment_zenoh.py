@@ -18,7 +18,7 @@ import pytest
 import zenoh
 
 from common.impairment import ImpairmentProxy, parse_profile
-from common.zenoh_session import ZenohConfig, open_session
+from common.zenoh_session import PRIORITY_LINKS, ZenohConfig, open_session
 from tests.sites import free_port
 
 pytestmark = pytest.mark.integration
@@ -44,7 +44,7 @@ def two_sites(profile: str) -> Iterator[Link]:
         stack.enter_context(open_session(ZenohConfig(mode="router", listen=(local_ep,), connect=(proxy.endpoint,))))
         remote = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(remote_ep,))))
         local = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(local_ep,))))
-        assert proxy.wait_connections(1, timeout_s=5), "the local router did not connect through the proxy"
+        assert proxy.wait_connections(len(PRIORITY_LINKS), timeout_s=5), "the local router did not connect through the proxy"
         yield Link(proxy, local, remote)
 
 
