@@ -64,8 +64,8 @@ class CameraConfig:
             raise ValueError("fps must be positive and jpeg_quality in 1..100")
         if self.depth_codec not in DEPTH_CODECS:
             raise ValueError(f"depth_codec must be one of {DEPTH_CODECS}, got {self.depth_codec!r}")
-        if not 0 <= self.depth_fps <= self.fps:
-            raise ValueError(f"depth_fps must be in [0, fps = {self.fps}] (0: the colour's rate), got {self.depth_fps}")
+        if self.depth_fps < 0:
+            raise ValueError(f"depth_fps must be >= 0 (0: the colour's rate), got {self.depth_fps}")
         self.stream_rate_config()  # validates the pairs
         self.depth_rate_config()
 
@@ -74,7 +74,7 @@ class CameraConfig:
         return StreamRateConfig(max_fps=self.fps, min_fps=min(self.min_fps, self.fps))
 
     def depth_rate_config(self) -> StreamRateConfig:
-        top = self.depth_fps or self.fps
+        top = min(self.depth_fps or self.fps, self.fps)  # depth rides on colour frames: never faster than they come
         return StreamRateConfig(max_fps=top, min_fps=min(self.min_depth_fps, top))
 
 
