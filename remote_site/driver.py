@@ -118,6 +118,7 @@ class Driver:
             earlier = self._answered.get(msg.program_id)
             if earlier is not None:  # a retry of a request we already answered: never run twice
                 return earlier
+            replaced = self.arm.program
             reason = self.arm.start_program(msg.program_id, msg.time_from_start_s, msg.position_rad, time.monotonic())
             reply = Reply(ok=reason is None, request_id=msg.program_id,
                           reason=reason or f"program {msg.program_id} accepted: {len(msg.time_from_start_s)} waypoints, "
@@ -126,6 +127,9 @@ class Driver:
             while len(self._answered) > 1000:
                 self._answered.popitem(last=False)
         if reply.ok:
+            if replaced is not None:  # the newest program wins, and the one it replaced ends, said so
+                self.report_status(ProgramStatus(program_id=replaced.program_id, state="aborted", progress=0.0,
+                                                 reason=f"replaced by program {msg.program_id}"))
             self.report_status(ProgramStatus(program_id=msg.program_id, state="running", progress=0.0))
         return reply
 

@@ -78,6 +78,20 @@ def test_program_runs_and_reports_done(robot):
     assert robot.wait_settled(goal, tolerance_rad=0.01, timeout_s=3.0)
 
 
+def test_a_program_replaced_by_a_newer_one_ends_aborted_and_says_by_which(robot):
+    """The newest program wins; the one it replaced gets an end of its own, never silence
+    (a client waiting on it would wait forever; the bench counted it as never run)."""
+    here = robot.arm_state.position_rad
+    first, reply = robot.run_program(np.array([3.0]), (here + np.array([0.3, 0, 0, 0, 0]))[None, :])
+    assert reply.ok, reply.reason
+    second, reply = robot.run_program(np.array([0.5]), here[None, :])
+    assert reply.ok, reply.reason
+    ended = robot.wait_program(first, 3.0)
+    assert ended is not None and ended.state == "aborted" and f"replaced by program {second}" in ended.reason, ended
+    done = robot.wait_program(second, 6.0)
+    assert done is not None and done.state == "done"
+
+
 def test_same_program_id_is_never_run_twice(robot):
     here = robot.arm_state.position_rad
     pid, first = robot.run_program(np.array([0.3]), here[None, :])
