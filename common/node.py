@@ -340,7 +340,7 @@ class Node:
         self._declared.append(self.session.declare_queryable(key, on_query))
 
     def request(self, key: str, msg: Message, *, timeout_s: float = 2.0,
-                priority: zenoh.Priority = zenoh.Priority.DATA) -> Reply:
+                priority: zenoh.Priority = zenoh.Priority.INTERACTIVE_HIGH) -> Reply:
         """Send a request and wait for its Reply. No answer is a Reply with ok=False."""
         started = time.monotonic()
         replies = self.request_all(key, msg, timeout_s=timeout_s, priority=priority, everyone=False)
@@ -352,8 +352,11 @@ class Node:
         return Reply(ok=False, reason=f"{NO_ANSWER}: no service answered on {key} {why}")
 
     def request_all(self, key: str, msg: Message, *, timeout_s: float = 2.0,
-                    priority: zenoh.Priority = zenoh.Priority.DATA, everyone: bool = True) -> list[Reply]:
-        """Send a request to every service serving ``key`` and collect their Replies."""
+                    priority: zenoh.Priority = zenoh.Priority.INTERACTIVE_HIGH, everyone: bool = True) -> list[Reply]:
+        """Send a request to every service serving ``key`` and collect their Replies.
+
+        Requests (and so their replies, which take the query's priority) default to
+        INTERACTIVE_HIGH: the control link between the sites, never behind video."""
         replies = self.session.get(
             key,
             payload=encode(msg),

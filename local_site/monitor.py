@@ -21,6 +21,8 @@ import threading
 import time
 from dataclasses import dataclass
 
+import zenoh
+
 from common.keys import parse_alive_key
 from common.messages import CAMERA_STREAMS, ArmState, Odometry, StreamFeedback
 from common.node import Node
@@ -44,7 +46,8 @@ class CameraStream:
         self.node, self.camera, self.stale_ms = node, camera, stale_ms
         self.stream = RgbdStream(node, camera)
         self.arrivals = FeedbackMeter(node, camera)
-        self.feedback_out = node.publisher(node.keys.camera_feedback(camera))
+        # The camera's rate control acts on this: it rides the control link, not behind the video it steers.
+        self.feedback_out = node.publisher(node.keys.camera_feedback(camera), priority=zenoh.Priority.DATA_HIGH)
         self.feedback: dict[str, StreamFeedback] = {}
         self.rate, self.color_rate = RateMeter(), RateMeter()
         self.latency_ms, self.color_latency_ms = Window(), Window()
