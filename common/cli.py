@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import dataclasses
 import logging
+import os
 import sys
 import threading
 from pathlib import Path
@@ -211,9 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, rest = parser.parse_known_args(argv)
     if args.command == "bench":  # the benchmark is a local-site program with flags of its own
-        import subprocess
-
-        return subprocess.call([sys.executable, "-m", "local_site.bench", *rest])
+        # In place of this process (same pid): a signal to `farside bench` reaches it, and no parent is left to die.
+        os.execv(sys.executable, [sys.executable, "-m", "local_site.bench", *rest])
     if rest:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     setup_logging(args.log_level)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -19,7 +18,7 @@ from typing import Any
 
 from common.health_watch import HealthWatch, stream_figures
 from common.keys import Keys
-from common.processes import farside_command, free_port, stop_process
+from common.processes import farside_command, free_port, start_child, stop_processes
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile
 from common.impairment.proxy import ImpairmentProxy
@@ -30,6 +29,11 @@ from common.supervisor import DEPLOY_DIR, load_site
 from common.zenoh_session import ZenohConfig, open_session
 
 log = logging.getLogger("farside.demo")
+
+# A backstop for a hung process, not the way the demo stops in time: each process honours
+# SIGTERM at once (1-2 s for all), and killing a site early would orphan its services,
+# still writing their Rerun parts, for PDEATHSIG to end.
+STOP_TIMEOUT_S = 10.0
 
 # What each scenario runs as its operator; it reports on the demo's behalf.
 SCENARIOS = {
@@ -68,7 +72,7 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     sets = [arg for o in remote_overrides for arg in ("--set", o)]
     secure_args = ("--secure", str(secure.path)) if secure else ()
-    remote = subprocess.Popen(farside_command("remote", "--listen", remote_ep, "--seed", str(seed), *sets, *secure_args,
+    remote = start_child(farside_command("remote", "--listen", remote_ep, "--seed", str(seed), *sets, *secure_args,
                                               *rerun.site_args(), log_level=log_level), env=env)
     proxy = None
     link_ep = remote_ep
@@ -77,13 +81,13 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
         proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", port), profile=impairment).start()
         link_ep = proxy.endpoint
         log.info("demo: link impaired by %s", impairment.describe())
-    local = subprocess.Popen(farside_command("local", "--connect", link_ep, "--listen", local_ep, "--seed", str(seed), *secure_args,
+    local = start_child(farside_command("local", "--connect", link_ep, "--listen", local_ep, "--seed", str(seed), *secure_args,
                                              *rerun.site_args(), log_level=log_level), env=env)
     log.info("demo: remote site router on %s, local site router on %s", remote_ep, local_ep)
     with tempfile.TemporaryDirectory() as tmp:
         check_report = Path(tmp) / "check.json"
         settings = {"report_path": str(check_report), **(scenario_settings or {})}
-        check = subprocess.Popen([
+        check = start_child([
             sys.executable, "-m", SCENARIOS[scenario], "--connect", local_ep, "--site", "local",
             "--name", f"scenario_{scenario.replace('-', '_')}", "--seed", str(seed), "--log-level", log_level,
             "--settings", json.dumps(settings), *rerun.child.args(),
@@ -111,13 +115,15 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
                 health.close()
             if watch_session is not None:
                 watch_session.close()
-            stop_process(check, name="check")
-            stop_process(local, name="local site")
-            stop_process(remote, name="remote site")
+            # All at once: the operator writes its report from what it holds, and neither
+            # site needs the other to stop. Each honours SIGTERM in well under a second.
+            stop_processes({"check": check, "local site": local, "remote site": remote}, timeout_s=STOP_TIMEOUT_S)
             if proxy is not None:
                 link_stats = proxy.stats()
                 proxy.stop()
         report = json.loads(check_report.read_text()) if check_report.exists() else {"success": False, "error": "the check wrote no report"}
+    # Stopped before the scenario finished: its own report says so, or there is none.
+    report.setdefault("interrupted", stop.is_set())
     report["duration_s"] = round(time.monotonic() - start_s, 1)
     report["seed"] = seed
     report["cpu_percent"] = cpu_percent  # per "site/service", % of one core, mean over the run
@@ -134,4 +140,6 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
         Path(report_path).write_text(text + "\n")
         log.info("demo: report written to %s", report_path)
     print(text)
+    if report["interrupted"]:
+        return 130  # as a shell reports a program ended by Ctrl-C
     return 0 if report.get("success") else 1

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from common.impairment.profile import ImpairmentProfile
 from common.impairment.proxy import ImpairmentProxy
-from common.processes import farside_command, free_port, stop_process
+from common.processes import farside_command, free_port, start_child, stop_processes
 
 
 @dataclass
@@ -39,7 +39,7 @@ def linked_sites(*, impairment: ImpairmentProfile | None = None, seed: int = 0, 
     remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     seeded = ("--seed", str(seed))
-    remote = subprocess.Popen(farside_command("remote", "--listen", remote_ep, *seeded, *remote_args,
+    remote = start_child(farside_command("remote", "--listen", remote_ep, *seeded, *remote_args,
                                               log_level=log_level), env=env)
     proxy = local = None
     try:
@@ -48,13 +48,13 @@ def linked_sites(*, impairment: ImpairmentProfile | None = None, seed: int = 0, 
             proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", _port(remote_ep)),
                                     profile=impairment).start()
             link_ep = proxy.endpoint
-        local = subprocess.Popen(farside_command("local", "--connect", link_ep, "--listen", local_ep, *seeded,
+        local = start_child(farside_command("local", "--connect", link_ep, "--listen", local_ep, *seeded,
                                                  *local_args, log_level=log_level), env=env)
         sites = LinkedSites(remote_ep, local_ep, remote, local, proxy)
         yield sites
     finally:
-        clean = stop_process(local, name="local site") if local is not None else True
-        clean = stop_process(remote, name="remote site") and clean
+        clean = all(stop_processes({"local site": local, "remote site": remote} if local is not None
+                                   else {"remote site": remote}, timeout_s=15.0).values())
         if proxy is not None:
             proxy.stop()
         if local is not None:

@@ -7,10 +7,8 @@ Children get SIGTERM from the kernel if this process dies abruptly, so none is o
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
-import signal
 import subprocess
 import sys
 import threading
@@ -21,11 +19,11 @@ from pathlib import Path
 from typing import Any
 
 from common.keys import SITES
+from common.processes import start_child, stop_processes
 
 log = logging.getLogger("farside.supervisor")
 
 DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy"
-_PR_SET_PDEATHSIG = 1
 
 
 @dataclass(frozen=True)
@@ -99,11 +97,6 @@ def with_overrides(spec: SiteSpec, overrides: list[str] | tuple[str, ...]) -> Si
     return replace(spec, services=tuple(services[s.name] for s in spec.services))
 
 
-def _die_with_parent() -> None:
-    libc = ctypes.CDLL("libc.so.6", use_errno=True)
-    libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
 @dataclass
 class _Child:
     spec: ServiceSpec
@@ -135,7 +128,7 @@ class Supervisor:
         ]  # fmt: skip
 
     def _start(self, child: _Child) -> None:
-        child.process = subprocess.Popen(self.command(child.spec), preexec_fn=_die_with_parent)
+        child.process = start_child(self.command(child.spec))
         log.info("%s site: started %s (pid %d)", self.spec.site, child.spec.name, child.process.pid)
 
     def run(self, stop: threading.Event) -> None:
@@ -164,15 +157,6 @@ class Supervisor:
             child.process, child.next_start_s = None, now + delay_s
 
     def shutdown(self, timeout_s: float = 5.0) -> None:
-        running = [c.process for c in self.children if c.process is not None and c.process.poll() is None]
-        for p in running:
-            p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        for p in running:
-            try:
-                p.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                log.warning("%s site: pid %d did not stop in %.0f s; killing it", self.spec.site, p.pid, timeout_s)
-                p.kill()
-                p.wait()
+        stop_processes({f"{self.spec.site} site: {c.spec.name}": c.process for c in self.children if c.process is not None},
+                       timeout_s=timeout_s)
         log.info("%s site: all services stopped", self.spec.site)

@@ -35,8 +35,10 @@ REQUEST_TTL_MS = 2000.0
 
 
 class RobotClient:
-    def __init__(self, node: Node) -> None:
+    def __init__(self, node: Node, *, stop: threading.Event | None = None) -> None:
+        """``stop``: the caller's stop event; it ends every wait early (the caller sees why)."""
         self.node = node
+        self._stop = stop or threading.Event()
         keys = node.keys
         self._lock = threading.Lock()
         self.arm_state: ArmState | None = None
@@ -83,7 +85,7 @@ class RobotClient:
             self.node.rerun.scalars("command", {"program_rtt_ms": (time.time_ns() - sent_ns) / 1e6}, stamp_ns=sent_ns)
             return reply
 
-        return pid, _until_answered(send, attempts)
+        return pid, _until_answered(send, attempts, self._stop)
 
     def wait_program(self, program_id: str, timeout_s: float) -> ProgramStatus | None:
         """The program's final status (done or aborted), or None on timeout."""
@@ -91,7 +93,7 @@ class RobotClient:
             status = self.program_status.get(program_id)
             return status is not None and status.state in ("done", "aborted")
 
-        wait_for(ended, timeout_s)
+        self._wait(ended, timeout_s)
         return self.program_status.get(program_id)
 
     def stream_target(self, position_rad: np.ndarray) -> None:
@@ -102,7 +104,7 @@ class RobotClient:
         idempotent, so a retry over a lossy link (or a busy host) is safe."""
         return _until_answered(lambda: self.node.request(
             self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS), timeout_s=timeout_s),
-            attempts)
+            attempts, self._stop)
 
     # --- base ------------------------------------------------------------------------
 
@@ -117,7 +119,7 @@ class RobotClient:
                                      priority=zenoh.Priority.REAL_TIME)
 
     def wait_arm_state(self, timeout_s: float) -> ArmState | None:
-        wait_for(lambda: self.arm_state is not None, timeout_s)
+        self._wait(lambda: self.arm_state is not None, timeout_s)
         return self.arm_state
 
     def wait_settled(self, position_rad: np.ndarray, *, tolerance_rad: float, timeout_s: float) -> bool:
@@ -127,16 +129,20 @@ class RobotClient:
             return s is not None and bool(np.max(np.abs(s.position_rad - position_rad)) < tolerance_rad
                                           and np.max(np.abs(s.velocity_rad_s)) < 0.01)
 
-        return wait_for(settled, timeout_s)
+        return self._wait(settled, timeout_s)
+
+    def _wait(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        return wait_for(lambda: self._stop.is_set() or predicate(), timeout_s) and predicate()
 
 
-def _until_answered(send: Callable[[], Reply], attempts: int) -> Reply:
+def _until_answered(send: Callable[[], Reply], attempts: int, stop: threading.Event) -> Reply:
     """``send()`` until a service answers (a refusal is final; silence is retried, with
-    backoff), at most ``attempts`` times; only for requests that are safe to repeat."""
+    backoff), at most ``attempts`` times or until ``stop``; only for requests that are safe to repeat."""
     reply = Reply(ok=False, reason="not sent")
     for attempt in range(attempts):
         reply = send()
         if reply.ok or not reply.reason.startswith(NO_ANSWER):
             return reply
-        time.sleep(min(0.1 * 2**attempt, 1.0))
+        if stop.wait(min(0.1 * 2**attempt, 1.0)):
+            break
     return reply

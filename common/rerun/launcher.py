@@ -14,19 +14,23 @@ blueprint once, and at the end merges the saved parts into one recording:
 from __future__ import annotations
 
 import logging
+import os
+import shutil
+import socket
 import subprocess
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from common.processes import free_port
+from common.processes import free_port, start_child, stop_process
 from common.rerun.spec import APPLICATION_ID, RerunSpec, display_available, merge_parts_dir, parse_rerun, parts_dir
 from common.rerun.stream import RerunLog
 
 log = logging.getLogger("farside.rerun")
 
 DEFAULT_WEB_PORT = 9090
+VIEWER_START_TIMEOUT_S = 10.0
 
 
 class RerunLauncher:
@@ -39,6 +43,7 @@ class RerunLauncher:
         self.child = RerunSpec()  # what every child process gets
         self.log = RerunLog.off()  # the launcher's own logging (blueprint, link impairment)
         self._server: Any = None  # keeps the in-process gRPC server alive (serve)
+        self._viewer: subprocess.Popen | None = None  # the native viewer (spawn)
         self.url = ""
         self._merge = spec.mode == "save"  # the top launcher merges the parts of every process
 
@@ -59,9 +64,7 @@ class RerunLauncher:
             import rerun as rr  # only launchers that show a viewer need it here
 
             if spec.mode == "spawn":
-                port = free_port()
-                rr.spawn(port=port, connect=False)
-                self.url = f"rerun+http://127.0.0.1:{port}/proxy"
+                self.url = self._spawn_viewer()
             else:  # serve: a gRPC server in this process, and a web viewer reading from it
                 self._server = rr.RecordingStream(APPLICATION_ID, recording_id=rid)
                 self.url = self._server.serve_grpc(grpc_port=free_port())
@@ -73,6 +76,20 @@ class RerunLauncher:
             self.log.blueprint(self.cameras)
         log.info("rerun: %s, recording id %s", self.describe(), rid)
         return self
+
+    def _spawn_viewer(self) -> str:
+        """The native viewer as a child that dies with this launcher (``rr.spawn`` detaches
+        it, and a viewer left behind keeps its port); its gRPC URL once it listens."""
+        port = free_port()
+        self._viewer = start_child([shutil.which("rerun") or "rerun", "--port", str(port), "--memory-limit", "75%"],
+                                   env={**os.environ, "RERUN_APP_ONLY": "true"})
+        deadline = time.monotonic() + VIEWER_START_TIMEOUT_S
+        while self._viewer.poll() is None and time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    return f"rerun+http://127.0.0.1:{port}/proxy"
+            time.sleep(0.05)
+        raise RuntimeError(f"the Rerun viewer did not listen on port {port} within {VIEWER_START_TIMEOUT_S:.0f} s")
 
     def site_args(self) -> list[str]:
         """Flags for a site launcher under this one: the same sink (our parts directory), no second blueprint."""
@@ -94,6 +111,8 @@ class RerunLauncher:
 
     def __exit__(self, *_exc: object) -> None:
         self.log.close()
+        if self._viewer is not None:  # it would die with us anyway; this is the orderly way
+            stop_process(self._viewer, name="rerun viewer", timeout_s=2.0)
         if self._merge:
             try:
                 merged = merge_parts_dir(self.spec.target)

@@ -16,11 +16,12 @@ import argparse
 import logging
 import os
 import shutil
-import subprocess
 import sys
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
+
+from common.processes import run_child
 
 log = logging.getLogger("farside.rerun")
 
@@ -90,8 +91,8 @@ def merge_parts(out: str | Path, parts: list[Path]) -> Path:
     if not parts:
         raise FileNotFoundError(f"no Rerun parts to merge into {out}")
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    done = subprocess.run([sys.executable, "-m", "rerun", "rrd", "merge", "--continue-on-error", *map(str, parts),
-                           "-o", str(out)], capture_output=True, text=True, timeout=300)
+    done = run_child([sys.executable, "-m", "rerun", "rrd", "merge", "--continue-on-error", *map(str, parts),
+                      "-o", str(out)], capture_output=True, text=True, timeout_s=300)
     if done.returncode != 0:
         raise RuntimeError(f"rerun rrd merge failed: {done.stderr.strip()[-500:]}")
     return Path(out)

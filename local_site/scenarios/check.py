@@ -17,11 +17,11 @@ import numpy as np
 
 from common.keys import parse_alive_key
 from common.messages import ServiceHealth
-from common.node import Node, wait_for
+from common.node import Node
 from common.robot_model import GRIPPER_OPEN_M
 from common.stats import Window
 from local_site.robot_client import RobotClient
-from local_site.scenarios.runner import run_scenario
+from local_site.scenarios.runner import Pace, run_scenario
 
 POSES_RAD = np.array([
     [0.6, 0.3, 0.5, 0.4, 0.5],
@@ -49,13 +49,14 @@ class Check:
 
     node: Node
     config: CheckConfig
+    pace: Pace
     robot: RobotClient = None
     steps: dict[str, dict[str, Any]] = field(default_factory=dict)
     alive: set[str] = field(default_factory=set)
     health: dict[str, ServiceHealth] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.robot = RobotClient(self.node)
+        self.robot = RobotClient(self.node, stop=self.pace.stop)
         self.node.watch_liveliness(self.node.keys.alive_pattern("*"), self._on_alive)
         self.node.subscribe(f"{self.node.keys.root}/health/**", ServiceHealth, self._on_health)
 
@@ -75,9 +76,9 @@ class Check:
 
     def wait_for_sites(self) -> bool:
         wanted = {f"remote/{s}" for s in self.config.remote_services} | {f"local/{s}" for s in self.config.local_services}
-        up = wait_for(lambda: wanted <= self.alive, self.config.startup_timeout_s)
+        up = self.pace.wait_for(lambda: wanted <= self.alive, self.config.startup_timeout_s)
         state = self.robot.wait_arm_state(10.0)
-        frames = wait_for(lambda: all(self._stat("local/monitor", f"camera/{c}/frames") > 0 for c in self.config.cameras), 30.0)
+        frames = self.pace.wait_for(lambda: all(self._stat("local/monitor", f"camera/{c}/frames") > 0 for c in self.config.cameras), 30.0)
         return self.step("sites_up", up and state is not None and frames, missing=sorted(wanted - self.alive))
 
     def arm_by_program(self) -> bool:
@@ -90,6 +91,7 @@ class Check:
             settled = self.robot.wait_settled(pose, tolerance_rad=0.01, timeout_s=3.0)
             error = float(np.max(np.abs(self.robot.arm_state.position_rad - pose)))
             errors.append(round(error, 5))
+            self.pace.check()
             ok &= reply.ok and status is not None and status.state == "done" and settled
         return self.step("arm_program", ok, max_error_rad=errors)
 
@@ -100,13 +102,13 @@ class Check:
         while (t := time.monotonic() - t0) < 3.0:
             target = start + np.array([0.3, 0.15, 0.2, 0.1, 0.4]) * math.sin(math.pi * t / 1.5)
             self.robot.stream_target(target)
-            time.sleep(0.02)
+            self.pace.sleep(0.02)
             state = self.robot.arm_state
             if t > 0.5:  # tracking error includes the link latency times the joint speed
                 worst = max(worst, float(np.max(np.abs(state.position_rad - target))))
                 followed += state.mode == "streaming"
         # Stop streaming: the deadman must put the arm on hold.
-        held = wait_for(lambda: self.robot.arm_state.mode == "hold", 1.0)
+        held = self.pace.wait_for(lambda: self.robot.arm_state.mode == "hold", 1.0)
         ok = held and followed > 0 and worst < 0.1
         return self.step("arm_streaming", ok, max_tracking_error_rad=round(worst, 4), deadman_hold=held)
 
@@ -114,7 +116,7 @@ class Check:
         results = {}
         for command, target in (("close", 0.0), ("open", 2 * GRIPPER_OPEN_M)):
             reply = self.robot.gripper(command)
-            reached = wait_for(lambda: abs(self.robot.arm_state.gripper_width_m - target) < 0.002, 3.0)
+            reached = self.pace.wait_for(lambda: abs(self.robot.arm_state.gripper_width_m - target) < 0.002, 3.0)
             results[command] = {"accepted": reply.ok, "width_m": round(self.robot.arm_state.gripper_width_m, 4), "reached": reached}
         return self.step("gripper", all(r["accepted"] and r["reached"] for r in results.values()), **results)
 
@@ -128,7 +130,7 @@ class Check:
         for vx, vy in legs:
             self._drive(vx, vy, side / v)
             corners.append((round(self.robot.odom.x_m, 3), round(self.robot.odom.y_m, 3)))
-        wait_for(lambda: abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01, 3.0)
+        self.pace.wait_for(lambda: abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01, 3.0)
         back = math.hypot(self.robot.odom.x_m - odom0.x_m, self.robot.odom.y_m - odom0.y_m)
         far = max(math.hypot(x - odom0.x_m, y - odom0.y_m) for x, y in corners)
         return self.step("base_square", back < 0.05 and far > 0.7 * side * math.sqrt(2),
@@ -141,11 +143,11 @@ class Check:
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:  # the ramps up and down add and lose the same distance
             self.robot.cmd_vel(vx, vy, 0.0)
-            time.sleep(0.03)
+            self.pace.sleep(0.03)
         t1 = time.monotonic()
         while time.monotonic() - t1 < ramp_s + 0.3:
             self.robot.cmd_vel(0.0, 0.0, 0.0)
-            time.sleep(0.03)
+            self.pace.sleep(0.03)
 
     def command_rtt(self) -> dict[str, float]:
         rtt = Window()
@@ -157,7 +159,7 @@ class Check:
             if not reply.ok:
                 self.step("command_rtt", False, reason=reply.reason)
                 break
-            time.sleep(0.01)
+            self.pace.sleep(0.01)
         self.robot.stop("demo check done")
         return rtt.summary()
 
@@ -166,7 +168,7 @@ class Check:
         before = self.robot.arm_state.position_rad.copy()
         _pid, reply = self.robot.run_program(np.array([1.0]), np.array([[0, 0, 9.0, 0, 0]]))
         self.robot.stream_target(np.array([math.nan] * 5))
-        time.sleep(0.3)
+        self.pace.sleep(0.3)
         moved = float(np.max(np.abs(self.robot.arm_state.position_rad - before)))
         return self.step("bad_input_refused", not reply.ok and moved < 0.01, reason=reply.reason, moved_rad=moved)
 
@@ -198,15 +200,20 @@ class Check:
         if not self.wait_for_sites():
             return self.report({})
         for step in (self.arm_by_program, self.arm_by_streaming, self.gripper, self.base_square, self.bad_input_survives):
+            self.pace.stage = step.__name__
             step()
+        self.pace.stage = "command_rtt"
         rtt = self.command_rtt()
-        time.sleep(1.2)  # one more health period, so the stats cover the whole run
+        self.pace.stage = "final_stats"
+        self.pace.sleep(1.2)  # one more health period, so the stats cover the whole run
         return self.report(rtt)
+
+    def report_so_far(self) -> dict[str, Any]:
+        return self.report({})
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_scenario(argv, config_type=CheckConfig, scenario=lambda node, cfg: Check(node, cfg).run(),
-                        name="scenario_check")
+    return run_scenario(argv, config_type=CheckConfig, scenario=Check, name="scenario_check")
 
 
 if __name__ == "__main__":

@@ -24,9 +24,9 @@ import numpy as np
 
 from common.messages import (ArmState, BasePose, ObjectList, Odometry, PlannedRoute, Reply, SimTruth, TaskRequest,
                              TaskStatus)
-from common.node import NO_ANSWER, Node, wait_for
+from common.node import NO_ANSWER, Node
 from common.transforms import invert, planar_of, planar_pose, transform_points, wrap_angle
-from local_site.scenarios.runner import run_scenario
+from local_site.scenarios.runner import Pace, run_scenario
 
 REMOTE = ("driver", "base", "camera_overhead")
 LOCAL = ("perception", "planning")
@@ -120,6 +120,7 @@ def objects_in_box(truth: SimTruth) -> dict[str, tuple[bool, list[float]]]:
 class PickPlace:
     node: Node
     config: PickPlaceConfig
+    pace: Pace
     steps: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -159,7 +160,9 @@ class PickPlace:
             self.samples.append(msg)
 
     def request(self, **fields: Any):
-        return self.node.request(self.node.keys.planning_task, TaskRequest(**fields), timeout_s=30.0)
+        reply = self.node.request(self.node.keys.planning_task, TaskRequest(**fields), timeout_s=30.0)
+        self.pace.check()
+        return reply
 
     def edit(self, plan_id: str, vias_after: int, **fields: Any):
         """A route edit, sent again if it got no answer (a busy host's session may drop for a
@@ -170,7 +173,7 @@ class PickPlace:
             if not reply.reason.startswith(NO_ANSWER):
                 break
             self.node.log.warning("route edit %s: %s; asking again", fields.get("edit_op"), reply.reason)
-            if wait_for(lambda: self.route is not None and self.route.plan_id == plan_id
+            if self.pace.wait_for(lambda: self.route is not None and self.route.plan_id == plan_id
                         and len(self.route.via_xy_m) == vias_after, 3.0):
                 return Reply(ok=True, reason=f"applied (the route shows {vias_after} via points); its reply was lost")
             reply = self.request(op="edit", plan_id=plan_id, **fields)
@@ -186,7 +189,7 @@ class PickPlace:
     def run(self) -> dict[str, Any]:
         cfg = self.config
         wanted = {f"remote/{s}" for s in REMOTE} | {f"local/{s}" for s in LOCAL}
-        if not wait_for(lambda: wanted <= self.alive and self.arm is not None and self.truth is not None,
+        if not self.pace.wait_for(lambda: wanted <= self.alive and self.arm is not None and self.truth is not None,
                         cfg.startup_timeout_s, period_s=0.1):
             return self.fail("startup", f"missing: {sorted(wanted - self.alive)}")
 
@@ -197,13 +200,15 @@ class PickPlace:
             seen = [h for label, h in zip(o.labels, o.hits) if label != "box" and h >= 2]
             return len(seen) >= cfg.objects and any(label == "box" for label in o.labels)
 
-        if not wait_for(perceived, cfg.perception_timeout_s, period_s=0.2):
+        self.pace.stage = "perception"
+        if not self.pace.wait_for(perceived, cfg.perception_timeout_s, period_s=0.2):
             return self.fail("perception", f"objects seen: {self.objects.labels if self.objects else 'none'}")
         o = self.objects
         picks = [i for i, label in zip(o.ids, o.labels) if label != "box"]
         box = next(i for i, label in zip(o.ids, o.labels) if label == "box")
         self.steps["selected"] = {"objects": picks, "box": box, "labels": [o.labels[o.ids.index(i)] for i in picks]}
 
+        self.pace.stage = "planning"
         reply = None
         infeasible: list[str] = []
         for _ in range(60):  # the floor map may not be ready in the first seconds
@@ -213,33 +218,35 @@ class PickPlace:
             # noise can close a tight spot for a frame; a person would press "plan" again.
             if not reply.ok and reply.reason.startswith("infeasible") and len(infeasible) < cfg.plan_attempts - 1:
                 infeasible.append(reply.reason)
-                threading.Event().wait(1.0)
+                self.pace.sleep(1.0)
                 continue
             if reply.ok or not any(r in reply.reason for r in retry):
                 break
-            threading.Event().wait(1.0)
+            self.pace.sleep(1.0)
         self.steps["plan"] = reply.reason
         self.steps["plan_refused_before"] = infeasible
         if not reply.ok:
             return self.fail("plan", reply.reason)
         plan_id = reply.request_id
-        if not wait_for(lambda: self.route is not None and self.route.plan_id == plan_id, 10.0):
+        if not self.pace.wait_for(lambda: self.route is not None and self.route.plan_id == plan_id, 10.0):
             return self.fail("plan", "the planned route was not published")
         self.steps["planned_length_m"] = round(self.route.length_m, 3)
         if cfg.edit_route:
+            self.pace.stage = "route_edit"
             error = self.edit_route(plan_id)
             if error:
                 return self.fail("route_edit", error)
 
+        self.pace.stage = "task"  # driving, picking and placing
         self.start_sim_s = self.arm.sim_time_s
         self._recording.set()
         reply = self.request(op="confirm", plan_id=plan_id)
         if not reply.ok:
             return self.fail("confirm", reply.reason)
-        ended = wait_for(lambda: self.status is not None and self.status.plan_id == plan_id
+        ended = self.pace.wait_for(lambda: self.status is not None and self.status.plan_id == plan_id
                          and self.status.state in ("done", "failed", "cancelled"), cfg.task_timeout_s, period_s=0.2)
         self.end_sim_s = self.arm.sim_time_s
-        threading.Event().wait(1.5)  # let the last object settle in the box
+        self.pace.sleep(1.5)  # let the last object settle in the box
         self._recording.clear()
         if not ended:
             self.request(op="cancel")
@@ -276,6 +283,9 @@ class PickPlace:
 
     # --- scoring -----------------------------------------------------------------------
 
+    def report_so_far(self) -> dict[str, Any]:
+        return self.report(success=False)
+
     def report(self, *, success: bool) -> dict[str, Any]:
         cfg = self.config
         status = self.status
@@ -310,7 +320,7 @@ class PickPlace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_scenario(argv, config_type=PickPlaceConfig, scenario=lambda node, cfg: PickPlace(node, cfg).run(),
+    return run_scenario(argv, config_type=PickPlaceConfig, scenario=PickPlace,
                         name="scenario_pick_place")
 
 

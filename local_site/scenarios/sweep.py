@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from common.processes import farside_command
+from common.processes import farside_command, run_child
 
 log = logging.getLogger("farside.bench.sweep")
 
@@ -43,7 +43,7 @@ def run_one(clutter: str, seed: int, *, objects: int, timeout_s: float, log_path
                               log_level="info" if log_path else "warning")
         started = time.monotonic()
         try:
-            out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+            out = run_child(cmd, capture_output=True, text=True, timeout_s=timeout_s)
         except subprocess.TimeoutExpired:
             return {"success": False, "clutter": clutter, "seed": seed, "error": f"no report after {timeout_s:.0f} s"}
         wall_s = round(time.monotonic() - started, 1)

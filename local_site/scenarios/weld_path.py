@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
 import sys
 import threading
 import time
@@ -31,10 +30,11 @@ from common.messages import (
     TaughtPath,
     TeachCommand,
 )
-from common.node import Node, wait_for
+from common.node import Node
+from common.processes import start_child, stop_process
 from common.transforms import invert, pose_from_pos_quat, rotation_angle_rad, transform_points
 from local_site.robot_client import RobotClient
-from local_site.scenarios.runner import run_scenario
+from local_site.scenarios.runner import Pace, run_scenario
 from local_site.scenarios.scoring import (
     box_top_corners,
     distance_to_polyline_m,
@@ -90,13 +90,14 @@ def imu_script(yaw_deg: float) -> list[dict[str, Any]]:
 class WeldPath:
     node: Node
     config: WeldPathConfig
+    pace: Pace
     steps: dict[str, Any] = field(default_factory=dict)
     durations: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         keys = self.node.keys
         self.truth = TruthView(self.node)
-        self.robot = RobotClient(self.node)
+        self.robot = RobotClient(self.node, stop=self.pace.stop)
         self.alive: set[str] = set()
         self.infos: dict[str, CameraInfo] = {}
         self.registrations: dict[str, RegistrationResult] = {}
@@ -134,17 +135,19 @@ class WeldPath:
     def run(self) -> dict[str, Any]:
         cam = self.config.camera
         wanted = {f"remote/{s}" for s in REMOTE} | {f"local/{s}" for s in LOCAL}
-        if not wait_for(lambda: wanted <= self.alive and cam in self.infos and self.robot.arm_state is not None,
+        if not self.pace.wait_for(lambda: wanted <= self.alive and cam in self.infos and self.robot.arm_state is not None,
                         self.config.startup_timeout_s):
             return self.fail("startup", f"missing: {sorted(wanted - self.alive)}")
         self.truth.wait()
 
+        self.pace.stage = "registration"
         t0 = time.monotonic()
         requested_ns = time.time_ns()
         reply = self.node.request(self.node.keys.registration_run, RegistrationRequest(cameras=[cam]), timeout_s=10.0)
+        self.pace.check()
         if not reply.ok:
             return self.fail("registration", reply.reason)
-        if not wait_for(lambda: cam in self.registrations and self.registrations[cam].stamp_ns > requested_ns,
+        if not self.pace.wait_for(lambda: cam in self.registrations and self.registrations[cam].stamp_ns > requested_ns,
                         self.config.registration_timeout_s, period_s=0.2):
             return self.fail("registration", "no result in time")
         self._timed("registration", t0)
@@ -152,17 +155,20 @@ class WeldPath:
         if not registration.ok:
             return self.fail("registration", registration.reason)
 
+        self.pace.stage = "position_teaching"
         t0 = time.monotonic()
         clicks, truth_points = self.click_plan()
         for u, v in clicks:
             reply = self.node.request(self.node.keys.teach_edit, PathEdit(op="add", camera=cam, u=u, v=v), timeout_s=5.0)
+            self.pace.check()
             if not reply.ok:
                 return self.fail("teaching", f"click ({u:.1f}, {v:.1f}) refused: {reply.reason}")
-        if not wait_for(lambda: self.path is not None and len(self.path.positions_m) == len(clicks), 5.0):
+        if not self.pace.wait_for(lambda: self.path is not None and len(self.path.positions_m) == len(clicks), 5.0):
             return self.fail("teaching", "the taught path did not arrive")
         taught = self.path.positions_m.copy()
         self._timed("position_teaching", t0)
 
+        self.pace.stage = "attitude_teaching"
         t0 = time.monotonic()
         outcome = self.teach_attitude()
         if outcome:
@@ -171,7 +177,9 @@ class WeldPath:
 
         t0 = time.monotonic()
         for command in ("simulate", "execute"):
+            self.pace.stage = {"simulate": "simulation", "execute": "execution"}[command]
             reply = self.node.request(self.node.keys.teach_command, TeachCommand(command=command), timeout_s=30.0)
+            self.pace.check()
             self.steps[command] = reply.reason
             if not reply.ok:
                 return self.fail(command, reply.reason)
@@ -181,6 +189,7 @@ class WeldPath:
                 self._recording.set()
         status = self.robot.wait_program(reply.request_id, 300.0)
         self._recording.clear()
+        self.pace.check()
         self._timed("execution", t0)
         if status is None or status.state != "done":
             return self.fail("execution", f"program ended as {status.state if status else 'nothing'}")
@@ -207,28 +216,33 @@ class WeldPath:
     def teach_attitude(self) -> str:
         """Run the simulated handheld device (real MAVLink over UDP) and teach with it."""
         script = json.dumps(imu_script(self.config.device_yaw_deg))
-        device = subprocess.Popen([sys.executable, "-m", "local_site.devices.sim_imu", "--target", self.config.imu_target,
-                                   "--script", script, "--rate-hz", "100"])
+        # Dies with this process even if it is killed (and with this thread, which waits for it here).
+        device = start_child([sys.executable, "-m", "local_site.devices.sim_imu", "--target", self.config.imu_target,
+                              "--script", script, "--rate-hz", "100"])
         try:
             # The device is level for its first two seconds: calibrate then.
-            if not wait_for(lambda: self.imu is not None and not self.imu.stale, 10.0):
+            if not self.pace.wait_for(lambda: self.imu is not None and not self.imu.stale, 10.0):
                 return "the simulated handheld device sent nothing the bridge accepted"
             reply = self.node.request(self.node.keys.teach_command, TeachCommand(command="calibrate_imu"), timeout_s=5.0)
+            self.pace.check()
             self.steps["calibrate_imu"] = reply.reason
             if not reply.ok:
                 return reply.reason
             reply = self.node.request(self.node.keys.teach_command, TeachCommand(command="teach_attitude"), timeout_s=5.0)
+            self.pace.check()
             if not reply.ok:
                 return reply.reason
-            done = wait_for(lambda: self.path is not None and self.path.status.startswith("attitude taught"),
+            done = self.pace.wait_for(lambda: self.path is not None and self.path.status.startswith("attitude taught"),
                             self.config.teaching_timeout_s, period_s=0.1)
             self.steps["attitude_teaching"] = self.path.status if self.path else ""
             return "" if done else f"attitude teaching did not finish: {self.steps['attitude_teaching']}"
         finally:
-            device.terminate()
-            device.wait(5.0)
+            stop_process(device, name="simulated IMU", timeout_s=2.0)
 
     # --- scoring ---------------------------------------------------------------------------
+
+    def report_so_far(self) -> dict[str, Any]:
+        return self.report(success=False)
 
     def report(self, *, success: bool, registration: RegistrationResult | None = None,
                taught: np.ndarray | None = None, truth_points: np.ndarray | None = None) -> dict[str, Any]:
@@ -270,7 +284,7 @@ class WeldPath:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_scenario(argv, config_type=WeldPathConfig, scenario=lambda node, cfg: WeldPath(node, cfg).run(),
+    return run_scenario(argv, config_type=WeldPathConfig, scenario=WeldPath,
                         name="scenario_weld_path")
 
 
