@@ -4,7 +4,15 @@ Listens:   the device, through pymavlink: ``udpin:HOST:PORT`` or a serial device
            (Bluetooth SPP, USB). ATTITUDE_QUATERNION is preferred; ATTITUDE is used only
            when no valid ATTITUDE_QUATERNION came within the last second; MANUAL_CONTROL
            carries the buttons (bit i of ``buttons`` is ``button_map[i]``).
-Does:      rejects and counts bad frames (pymavlink's BAD_DATA: bad prefix, bad CRC) and
+Does:      follows one device: the sender (MAVLink system and component id) of the first
+           HEARTBEAT heard, not from a ground station or onboard computer (autopilot
+           MAV_AUTOPILOT_INVALID); what comes before it is ignored (counted). While it is
+           followed, everything from any other sender on the same port is refused, counted per sender, and
+           each sender is logged once: a second device never moves the robot or presses a
+           button. Another sender is followed only after the followed one has been silent
+           for ``relock_after_ms`` or its serial port was lost and reopened (a swapped
+           device), and then only from its own HEARTBEAT.
+           Rejects and counts bad frames (pymavlink's BAD_DATA: bad prefix, bad CRC) and
            attitudes that are not finite unit quaternions; marks the attitude stale after
            ``stale_ms`` without one; releases held buttons when MANUAL_CONTROL stops for
            ``stale_ms``; reopens a failed serial port with backoff.
@@ -28,7 +36,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -52,14 +60,15 @@ class ImuBridgeConfig:
     stale_ms: float = 500.0
     publish_rate_hz: float = 50.0
     button_map: tuple[str, ...] = IMU_BUTTONS  # bit i -> name; "" leaves a bit unused
+    relock_after_ms: float = 3000.0  # silence of the followed device before another may take over (3 heartbeats)
 
     def __post_init__(self) -> None:
         if not (self.device.startswith("udpin:") or self.device.startswith("/")):
             raise ValueError(f"device {self.device!r} must be udpin:HOST:PORT or a serial device path")
         if not self.device.startswith("udpin:") and importlib.util.find_spec("serial") is None:
             raise ValueError("a serial device needs pyserial (pip install pyserial)")
-        if self.baud <= 0 or self.stale_ms <= 0 or self.publish_rate_hz <= 0:
-            raise ValueError("baud, stale_ms and publish_rate_hz must be positive")
+        if self.baud <= 0 or self.stale_ms <= 0 or self.publish_rate_hz <= 0 or self.relock_after_ms <= 0:
+            raise ValueError("baud, stale_ms, publish_rate_hz and relock_after_ms must be positive")
         named = [b for b in self.button_map if b]
         if len(self.button_map) > 16 or not set(named) <= set(IMU_BUTTONS) or len(set(named)) != len(named):
             raise ValueError(f"button_map: at most 16 distinct names from {IMU_BUTTONS} (or ''), got {self.button_map}")
@@ -187,6 +196,29 @@ class DeviceLink:
                 self._log.debug("closing %s: %s", self.device, exc)
 
 
+# --- the device followed --------------------------------------------------------------
+
+
+class Sender(NamedTuple):
+    """A MAVLink sender, from the header of each of its messages."""
+
+    system_id: int
+    component_id: int
+
+
+@dataclass
+class Followed:
+    """The device the bridge takes attitudes and buttons from."""
+
+    ids: Sender
+    heard_s: float  # its newest message, monotonic
+    reopens: int  # the link's reopen count when it was locked onto
+
+    def released(self, now_s: float, relock_after_s: float, reopens: int) -> bool:
+        """Another device may take over: this one is silent, or its serial port was lost."""
+        return now_s - self.heard_s >= relock_after_s or reopens != self.reopens
+
+
 # --- the service ---------------------------------------------------------------------
 
 
@@ -203,8 +235,9 @@ class ImuBridge:
         self._held: tuple[str, ...] = ()
         self._buttons_at_s = -math.inf
         self._stale = False
-        self._seen_heartbeat = False
+        self.followed: Followed | None = None  # set by the reader thread only
         self.messages_total = self.bad_messages = self.attitudes = 0
+        self.other_messages = self.unannounced_messages = 0  # refused: another sender; before any heartbeat
         self._rate_mark = (time.monotonic(), 0)
 
     # --- the device (reader thread) ---------------------------------------------------
@@ -231,16 +264,46 @@ class ImuBridge:
             self.node.rejections.add(self.config.device, f"bad MAVLink frame: {msg.reason}", cause=cause)
             return
         self.messages_total += 1
+        if not self._from_followed(msg, now_s):
+            return
         if kind == "ATTITUDE_QUATERNION":
             self._on_attitude(lambda: quat_from_device((msg.q1, msg.q2, msg.q3, msg.q4)), now_s, quaternion=True)
         elif kind == "ATTITUDE" and now_s - self._quaternion_at_s > QUATERNION_PREFERRED_S:
             self._on_attitude(lambda: quat_from_rpy_rad(msg.roll, msg.pitch, msg.yaw), now_s, quaternion=False)
         elif kind == "MANUAL_CONTROL":
             self._on_buttons(held_from_mask(msg.buttons, self.config.button_map), now_s)
-        elif kind == "HEARTBEAT" and not self._seen_heartbeat:
-            self._seen_heartbeat = True
-            self.node.log.info("device heartbeat: system %d component %d type %d autopilot %d",
-                               msg.get_srcSystem(), msg.get_srcComponent(), msg.type, msg.autopilot)
+
+    def _from_followed(self, msg: Any, now_s: float) -> bool:
+        """True if ``msg`` comes from the device this bridge follows, locking onto (or
+        moving to) its sender if it is a device's HEARTBEAT and the lock is free."""
+        sender = Sender(msg.get_srcSystem(), msg.get_srcComponent())
+        followed = self.followed
+        if followed is not None and sender == followed.ids:
+            followed.heard_s = now_s
+            return True
+        free = followed is None or followed.released(now_s, self.config.relock_after_ms / 1000.0, self.link.reopens)
+        if free and msg.get_type() == "HEARTBEAT" and msg.autopilot != mavutil.mavlink.MAV_AUTOPILOT_INVALID:
+            if followed is None:
+                self.node.log.info("following the device system %d component %d (type %d autopilot %d)",
+                                   *sender, msg.type, msg.autopilot)
+            else:
+                self.node.log.warning("device system %d component %d silent for %.1f s or its port reopened: "
+                                      "now following system %d component %d", *followed.ids,
+                                      now_s - followed.heard_s, *sender)
+            self.followed = Followed(sender, heard_s=now_s, reopens=self.link.reopens)
+            return True
+        if free:  # joined mid-stream, or a sender that never announces itself: not an error
+            if not self.unannounced_messages:
+                self.node.log.info("waiting for a device's heartbeat; ignoring %s from system %d component %d until then",
+                                   msg.get_type(), *sender)
+            self.unannounced_messages += 1
+            return False
+        # Cause per sender: each one is logged once and counted apart.
+        self.node.rejections.add(self.config.device, f"{msg.get_type()} from system {sender[0]} component {sender[1]}, "
+                                 f"not the device followed (system {followed.ids[0]} component {followed.ids[1]})",
+                                 cause=f"sender_{sender[0]}_{sender[1]}")
+        self.other_messages += 1
+        return False
 
     def _on_attitude(self, convert: Callable[[], np.ndarray], now_s: float, *, quaternion: bool) -> None:
         try:
@@ -296,6 +359,9 @@ class ImuBridge:
         self.node.stats.update(
             messages_total=float(self.messages_total), bad_messages=float(self.bad_messages),
             stale=float(self._stale), device_open=float(self.link.is_open), reopens=float(self.link.reopens),
+            other_sender_messages=float(self.other_messages), unannounced_messages=float(self.unannounced_messages),
+            device_system_id=float(self.followed.ids[0] if self.followed else -1),
+            device_component_id=float(self.followed.ids[1] if self.followed else -1),
         )  # fmt: skip
 
     def publish(self, stop: threading.Event) -> None:

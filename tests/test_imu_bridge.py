@@ -233,12 +233,14 @@ def test_bad_quaternions_are_rejected(router: str) -> None:
     with running_bridge(router, config) as bridge:
         device = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1)
         good = quat_from_rpy_deg(POSE_A)
+        heartbeat = (mavutil.mavlink.MAV_TYPE_GENERIC, mavutil.mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0)
 
         def all_seen() -> bool:
             causes = bridge.causes()
             return bool(bridge.attitudes) and causes.get("nan", 0) >= 1 and causes.get("not_unit", 0) >= 1
 
         def send_round() -> bool:  # the bridge's socket may not be bound yet at the first rounds
+            device.mav.heartbeat_send(*heartbeat)  # the bridge follows only a device it heard
             for q in ([float("nan"), 0, 0, 0], [2.0, 0, 0, 0], good):
                 device.mav.attitude_quaternion_send(0, *map(float, q), 0, 0, 0)
             return bridge.wait(all_seen, 0.2)
@@ -285,4 +287,75 @@ def test_serial_device_through_a_pty_and_its_return(router: str, tmp_path: Path)
         with sim_device(f"pty:{link}", [{"t": 0, "rpy_deg": POSE_B}]):
             bridge.wait_attitude(fresh_near(POSE_B), 8.0)
             assert bridge.node.stats["reopens"] >= 1
+        assert bridge.node.rejections.total == 0, bridge.node.rejections.counts
+
+
+# --- one device followed; others refused -------------------------------------------------
+
+
+def test_a_second_device_is_refused_until_the_first_is_gone(router: str) -> None:
+    """Two devices on one port (the orphaned simulator of issue 18): the bridge follows the
+    first, refuses, counts and names the second; the attitude and the buttons are the
+    first's alone. The second is followed only after the first has been silent."""
+    target, config = udp_config(relock_after_ms=1000.0)
+    first = [{"t": 0.0, "rpy_deg": POSE_A, "buttons": []}]
+    second = [{"t": 0.0, "rpy_deg": POSE_B, "buttons": ["start", "faster"]}, {"t": 0.5, "buttons": ["slower"]},
+              {"t": 1.0, "buttons": ["start", "faster"]}]
+    comp = mavutil.mavlink.MAV_COMP_ID_IMU
+    with running_bridge(router, config) as bridge, sim_device(target, first) as device_a:
+        bridge.wait_attitude(fresh_near(POSE_A))
+        with sim_device(target, second, "--system-id", "2", "--loop"):
+            assert bridge.wait(lambda: bridge.causes().get(f"sender_2_{comp}", 0) > 100, 5.0), bridge.causes()
+            assert all(angle_deg(a.quat_wxyz, POSE_A) < 1.0 for a in bridge.attitudes), "the second device moved it"
+            assert bridge.buttons == [], [b.pressed for b in bridge.buttons]
+            assert bridge.node.stats["device_system_id"] == 1 and bridge.node.stats["other_sender_messages"] > 100
+            assert set(bridge.causes()) == {f"sender_2_{comp}"}, bridge.causes()
+            device_a.send_signal(signal.SIGTERM)  # the first device goes away; after 1 s of silence...
+            device_a.wait(5.0)
+            taken = bridge.wait_attitude(fresh_near(POSE_B), 4.0)  # ...the second is followed
+            assert bridge.node.stats.get("device_system_id") == 2 or bridge.wait(
+                lambda: bridge.node.stats.get("device_system_id") == 2, 1.0)
+            assert bridge.wait(lambda: any(b.pressed for b in bridge.buttons), 3.0)
+    assert taken is not None
+
+
+def test_nothing_counts_before_a_heartbeat(router: str) -> None:
+    """Attitudes from a sender never heard announcing itself are ignored (counted, not an
+    error); a ground station's heartbeat (autopilot INVALID) does not make it a device."""
+    port = free_port(socket.SOCK_DGRAM)
+    config = ImuBridgeConfig(device=f"udpin:127.0.0.1:{port}")
+    m = mavutil.mavlink
+    with running_bridge(router, config) as bridge:
+        gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+
+        def refused() -> bool:
+            gcs.mav.heartbeat_send(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            gcs.mav.attitude_quaternion_send(0, *map(float, quat_from_rpy_deg(POSE_B)), 0, 0, 0)
+            return bridge.wait(lambda: bridge.node.stats.get("unannounced_messages", 0) >= 4, 0.2)
+
+        assert any(refused() for _ in range(25)), bridge.node.stats
+        assert bridge.attitudes == [] and bridge.node.stats["device_system_id"] == -1
+        assert bridge.node.rejections.total == 0  # not an error: nothing to follow yet
+        gcs.close()
+
+
+def test_a_swapped_serial_device_is_followed_at_once(router: str, tmp_path: Path) -> None:
+    """A device unplugged and another (a different system id) plugged into the same serial
+    port: the port was lost and reopened, so the new device is followed without waiting."""
+    try:
+        for fd in os.openpty():
+            os.close(fd)
+    except OSError as exc:
+        pytest.skip(f"no pseudo-terminals on this machine: {exc}")
+    link = tmp_path / "imu0"
+    config = ImuBridgeConfig(device=str(link), baud=115200, relock_after_ms=60_000.0)
+    with running_bridge(router, config) as bridge:
+        with sim_device(f"pty:{link}", [{"t": 0, "rpy_deg": POSE_A}]) as proc:
+            bridge.wait_attitude(fresh_near(POSE_A), 8.0)
+            proc.kill()
+            proc.wait()
+            assert bridge.wait(lambda: bridge.node.stats.get("device_open") == 0.0, 2.0)
+        with sim_device(f"pty:{link}", [{"t": 0, "rpy_deg": POSE_B}], "--system-id", "9"):
+            bridge.wait_attitude(fresh_near(POSE_B), 8.0)  # well before relock_after_ms
+            assert bridge.wait(lambda: bridge.node.stats.get("device_system_id") == 9, 2.0)
         assert bridge.node.rejections.total == 0, bridge.node.rejections.counts
