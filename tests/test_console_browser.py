@@ -60,6 +60,7 @@ class Console:
     truth: TruthView
     info: CameraInfo
     recording: Path  # where the local site saves its Rerun recording when it stops
+    login_url: str  # the URL with the token: another browser context logs in as another operator
     first_point_mm: list[float] | None = None
 
     def pixel_to_page(self, u: float, v: float) -> tuple[float, float]:
@@ -100,20 +101,24 @@ class Console:
 
 @pytest.fixture(scope="module")
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
+    # The local site's services log into a saved Rerun recording (checked by the last test).
+    here = tmp_path_factory.mktemp("console")
+    yield from logged_in_console(here, "--rerun", "save", str(here / "local.rrd"))
+
+
+def logged_in_console(here: Path, *local_args: str) -> Iterator[Console]:
+    """Both sites as deployed, the console on a port of this run's own, and a page logged in."""
     reason = _skip_reason()
     if reason:
         pytest.skip(reason)
-    here = tmp_path_factory.mktemp("console")
     recording, port, token = here / "local.rrd", free_port(), secrets.token_urlsafe(32)
     # The console's login token, known to the test: from an owner-only token file (its
     # printed login URL is checked in test_console_security.py).
     token_file = here / "console.token"
     token_file.write_text(token)
     token_file.chmod(0o600)
-    # The local site as deployed, with its console on a port of this run's own and its
-    # services logging into a saved Rerun recording (checked by the last test).
     yield from _console(recording, port, token, ("--set", f"console.port={port}", "--set", f"console.token_file={token_file}",
-                                                 "--rerun", "save", str(recording)))
+                                                 *local_args))
 
 
 def _console_pid(sites: Sites) -> int | None:
@@ -144,7 +149,7 @@ def _console(recording: Path, port: int, token: str, local_args: tuple[str, ...]
             page = browser.new_page(viewport={"width": 1400, "height": 1000}, bypass_csp=True)
             page.goto(f"{url}?token={token}")  # the login URL: the page then holds a session cookie
             assert page.url == url  # redirected, the token gone from the address bar
-            yield Console(sites, page, process_id, robot, truth, infos[-1], recording)
+            yield Console(sites, page, process_id, robot, truth, infos[-1], recording, f"{url}?token={token}")
             browser.close()
 
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from common.messages import ImuButtons, PathEdit, RegistrationRequest, Reply, StopRequest, TeachCommand, decode, encode
 from local_site.console.config import ConsoleConfig
-from local_site.console.inbound import TYPES, BadRequest, FrameAck, ServiceRequest, ViewChange, parse
+from local_site.console.inbound import TYPES, BadRequest, Control, Drive, FrameAck, Jog, ServiceRequest, ViewChange, parse
 from tests.fuzzing import over_the_wire
 
 CAMERAS = ("main",)
@@ -99,7 +99,7 @@ def test_config_checks():
 MAX_BYTES = ConsoleConfig().max_request_bytes
 FIELDS = ("id", "type", "op", "camera", "u", "v", "index", "order", "command", "path", "name", "reason", "cameras",
           "object_ids", "box_id", "algorithm", "plan_id", "edit_op", "xy_m", "layer", "frame_index", "capture_ns",
-          "shown_ms")
+          "shown_ms", "vx", "vy", "wz", "frame", "velocity", "sent_ms")
 _scalars = (st.none() | st.booleans() | st.integers() | st.sampled_from([2**63, -(2**63) - 1, 10**400, -(10**400)])
             | st.floats() | st.text(max_size=20) | st.sampled_from(["main", "add", "plan", "x" * 5000, "", "é☃"]))
 _json = st.recursive(_scalars,
@@ -126,7 +126,7 @@ def check_parse(text: Any) -> Reply:
     except BadRequest as exc:
         assert str(exc).strip() and exc.cause in ("size", "json", "type", "range"), (exc, exc.cause)
         return Reply(ok=False, reason=f"{exc.cause}: {exc}")
-    assert isinstance(parsed, (ServiceRequest, ViewChange, FrameAck))
+    assert isinstance(parsed, (ServiceRequest, ViewChange, FrameAck, Drive, Jog, Control))
     if isinstance(parsed, ServiceRequest):
         assert over_the_wire(parsed.message) is not None, parsed  # what is sent on is decoded by the service
     return Reply(ok=True, reason=type(parsed).__name__)

@@ -8,7 +8,10 @@ clicks and buttons as the same Zenoh messages the scripted operators send.
     page.py      one open page: its websocket, its video (one frame in flight), its figures
     view.py      what the console knows from Zenoh (path, registration, health, liveliness, arm)
     actions.py   requests sent on to the services (PathEdit, TeachCommand, StopRequest, ...)
+    teleop.py    direct teleoperation: the holder's held keys and jog buttons as cmd_vel and arm targets
+    lease.py     the control lease: one page of one session moves the robot, the others watch
+    jog.py       arm jog steps (joint, tool in the base frame) stopped at the limits and the reach
     server.py    the aiohttp app (page, websocket) and the service's main
     static/      the page: index.html, console.js (image, taught path, health), task.js (pick and
-                 place, base route map), console.css
+                 place, base route map), teleop.js (drive, jog, control), console.css
 """

@@ -30,6 +30,8 @@ class Actions:
             return [self.node.request(keys.planning_task, msg, timeout_s=c.command_timeout_s)]
         if request.kind == "register":
             return [self.node.request(keys.registration_run, msg, timeout_s=c.request_timeout_s)]
+        if request.kind == "gripper":  # blocks until the driver answers (retried while unanswered)
+            return [self.robot.gripper(msg.command)]
         if request.kind == "stop":
             replies = self.robot.stop(reason=msg.reason, timeout_s=c.stop_timeout_s)
             return replies or [Reply(ok=False, reason="no answer: no service on the remote site answered the stop")]

@@ -35,6 +35,17 @@ class ConsoleConfig:
     token_file: str = ""  # an owner-only file holding the login token or password (else a new token per start)
     tls_dir: str = ""  # a `farside certs` directory: HTTPS with its console identity (needed beyond loopback)
     max_sessions: int = 32  # logged-in browsers kept; the oldest is forgotten beyond this
+    # Direct teleoperation (teleop.py). The base is the authority on its envelope (0.8 m/s,
+    # 0.5 m/s², 1 rad/s: remote_site/base_limits.py); the console refuses beyond these.
+    control_timeout_s: float = 1.0  # the control lease lapses after this long without input or heartbeat
+    drive_max_linear_m_s: float = 0.8
+    drive_max_angular_rad_s: float = 1.0
+    jog_joint_rad_s: float = 0.5  # a joint jog at full speed scale (below every joint's velocity limit)
+    jog_tool_m_s: float = 0.05  # a tool jog at full speed scale
+    jog_restart_s: float = 0.5  # a jog after this long idle starts again from the measured joints
+    teleop_max_hz: float = 50.0  # cmd_vel and arm targets go out at most this often (newest wins)
+    # Teleop messages stream at ~20 Hz while a key is held: a budget of their own, not page_rate_limit.
+    teleop_rate_limit: RateLimit = field(default_factory=lambda: RateLimit(rate_hz=200.0, burst=100))
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -42,7 +53,9 @@ class ConsoleConfig:
         if not self.cameras:
             raise ValueError("at least one camera is required")
         for name in ("state_rate_hz", "edit_timeout_s", "command_timeout_s", "request_timeout_s", "stop_timeout_s",
-                     "bind_retry_s", "frame_ack_timeout_s", "health_stale_s"):
+                     "bind_retry_s", "frame_ack_timeout_s", "health_stale_s", "control_timeout_s",
+                     "drive_max_linear_m_s", "drive_max_angular_rad_s", "jog_joint_rad_s", "jog_tool_m_s",
+                     "jog_restart_s", "teleop_max_hz"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
         if min(self.request_workers, self.stop_workers, self.page_max_in_flight) < 1:

@@ -2,9 +2,11 @@
 
 Each request is an object with a ``type`` and an optional ``id`` (echoed in the answer).
 Requests for services become the farside messages the scripted operators send
-(PathEdit, TeachCommand, ImuButtons, StopRequest, RegistrationRequest, TaskRequest) and are checked
-with those messages' own ``check()``; the rest steer this page's video. Anything else
-raises BadRequest with the reason, before anything is sent.
+(PathEdit, TeachCommand, ImuButtons, StopRequest, RegistrationRequest, TaskRequest,
+GripperCommand) and are checked with those messages' own ``check()``; direct teleoperation
+streams (drive, jog) and the control lease (control) become Drive, Jog and Control; the
+rest steer this page's video. Anything else raises BadRequest with the reason, before
+anything is sent.
 """
 
 from __future__ import annotations
@@ -18,7 +20,9 @@ import numpy as np
 
 from common.errors import WireError
 from common.messages import (
+    GRIPPER_COMMANDS,
     IMU_BUTTONS,
+    GripperCommand,
     ImuButtons,
     Message,
     PathEdit,
@@ -29,8 +33,11 @@ from common.messages import (
 )
 
 LAYERS = ("color", "preview")  # the live camera image, or the teaching service's AR preview of it
-SERVICE_REQUESTS = ("edit", "teach", "button", "stop", "register", "task")
-TYPES = (*SERVICE_REQUESTS, "view", "frame_ack")
+SERVICE_REQUESTS = ("edit", "teach", "button", "stop", "register", "task", "gripper")
+TELEOP = ("drive", "jog", "control")  # streamed by a held key or button: their own path, not the request budget
+TYPES = (*SERVICE_REQUESTS, *TELEOP, "view", "frame_ack")
+JOG_FRAMES = {"joint": 5, "base": 3}  # jog axes: the five joints, or the tool's x, y, z in the base frame
+CONTROL_OPS = ("take", "release", "heartbeat")
 ID_MAX_CHARS = 64
 
 
@@ -67,7 +74,44 @@ class FrameAck:
     shown_ms: float
 
 
-Inbound = ServiceRequest | ViewChange | FrameAck
+@dataclass(frozen=True)
+class Drive:
+    """The page's held drive keys as a base twist (m/s, rad/s; base frame); all zero = released."""
+
+    request_id: str
+    vx_m_s: float
+    vy_m_s: float
+    wz_rad_s: float
+
+    @property
+    def moving(self) -> bool:
+        return any((self.vx_m_s, self.vy_m_s, self.wz_rad_s))
+
+
+@dataclass(frozen=True)
+class Jog:
+    """The page's held jog buttons: per axis a share of the jog speed in [-1, 1]; all zero = released."""
+
+    request_id: str
+    frame: str  # one of JOG_FRAMES
+    velocity: tuple[float, ...]
+
+    @property
+    def moving(self) -> bool:
+        return any(self.velocity)
+
+
+@dataclass(frozen=True)
+class Control:
+    """Take or release the control lease, or keep it (heartbeat; ``sent_ms`` is echoed)."""
+
+    request_id: str
+    op: str
+    sent_ms: float
+
+
+Teleop = Drive | Jog | Control
+Inbound = ServiceRequest | ViewChange | FrameAck | Teleop
 
 
 def parse(text: str | bytes, *, cameras: tuple[str, ...], max_bytes: int) -> Inbound:
@@ -96,6 +140,18 @@ def parse(text: str | bytes, *, cameras: tuple[str, ...], max_bytes: int) -> Inb
                         fields.number("shown_ms", 0.0))
     if kind == "view":
         return ViewChange(request_id, fields.choice("camera", cameras), fields.choice("layer", LAYERS))
+    if kind == "drive":
+        return Drive(request_id, fields.number("vx", 0.0), fields.number("vy", 0.0), fields.number("wz", 0.0))
+    if kind == "jog":
+        frame = fields.choice("frame", tuple(JOG_FRAMES))
+        n = JOG_FRAMES[frame]
+        velocity = fields.numbers("velocity", max_len=n)
+        if len(velocity) != n or max(abs(v) for v in velocity) > 1.0:
+            raise BadRequest(f"jog.velocity: expected {n} numbers in [-1, 1] for frame {frame!r}, got {velocity}",
+                             cause="range", request_id=request_id)
+        return Jog(request_id, frame, tuple(velocity))
+    if kind == "control":
+        return Control(request_id, fields.choice("op", CONTROL_OPS), fields.number("sent_ms", 0.0))
     message = _service_message(kind, fields, cameras)
     try:
         message.check()  # the same range checks the receiving service applies
@@ -115,6 +171,8 @@ def _service_message(kind: str, f: _Fields, cameras: tuple[str, ...]) -> Message
         return ImuButtons(held=[], pressed=[f.choice("name", IMU_BUTTONS)])
     if kind == "stop":
         return StopRequest(reason=f.text("reason", "operator stop from the console"))
+    if kind == "gripper":
+        return GripperCommand(command=f.choice("command", GRIPPER_COMMANDS))
     if kind == "task":
         return TaskRequest(op=f.text("op", ""), object_ids=f.integers("object_ids"), box_id=f.integer("box_id", -1),
                            algorithm=f.text("algorithm", "astar"), plan_id=f.text("plan_id", ""),

@@ -19,16 +19,20 @@ from common.stats import Window
 from local_site.console.access import Operator
 from local_site.console.feeds import JpegFeed
 from local_site.console.inbound import FrameAck
+from local_site.console.lease import Holder
 
 FPS_WINDOW = 60  # frames over which the shown rate is taken
 
 
 class PageSession:
     def __init__(self, ws: web.WebSocketResponse, *, ack_timeout_s: float, budget: TokenBucket,
-                 operator: Operator) -> None:
+                 teleop_budget: TokenBucket, operator: Operator, page_id: int) -> None:
         self.ws, self.ack_timeout_s = ws, ack_timeout_s
-        self.operator = operator  # the logged-in session this page belongs to (a control lease binds here)
+        self.operator = operator  # the logged-in session this page belongs to
+        self.holder = Holder(operator.operator_id, page_id)  # what the control lease binds to
         self.budget = budget  # this page's own rate limit: one page cannot spend another's
+        self.teleop_budget = teleop_budget  # its streamed drive/jog/control messages, apart from requests
+        self.teleop_said: tuple[str, bool, str] | None = None  # the last teleop answer shown (said once, not at 20 Hz)
         self.in_flight = 0  # requests sent on and not yet answered
         self.feed: JpegFeed | None = None
         self.view: tuple[str, str] | None = None

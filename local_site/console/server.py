@@ -7,14 +7,18 @@ Does:      serves the page (static/) to a logged-in browser of its own origin on
            HTTPS with the site's certificates beyond loopback), and one websocket per page: state pushed at
            ``state_rate_hz``, the watched image as binary JPEG messages, and the page's
            requests, validated (inbound.py) and sent on as farside messages (actions.py);
-           every answer, refusals included, goes back to the page that asked.
+           every answer, refusals included, goes back to the page that asked. Direct
+           teleoperation (teleop.py): the held keys and jog buttons of the page holding the
+           control lease stream as cmd_vel and arm targets, on a path of their own.
 Publishes: imu/buttons (the console's start/stop/faster/slower), requests on teach/edit,
-           teach/command, registration/run and stop; its figures in its health stats.
+           teach/command, registration/run, arm/gripper and stop; base/cmd_vel and arm/target
+           (teleoperation); its figures in its health stats.
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import ssl
 import sys
 import threading
@@ -32,8 +36,20 @@ from local_site.console.access import SECURITY_HEADERS, Access, Refused, url_hos
 from local_site.console.actions import Actions
 from local_site.console.config import LOOPBACK_HOSTS, ConsoleConfig
 from local_site.console.feeds import JpegFeed
-from local_site.console.inbound import LAYERS, BadRequest, FrameAck, ServiceRequest, ViewChange, parse
+from local_site.console.inbound import (
+    LAYERS,
+    BadRequest,
+    Control,
+    Drive,
+    FrameAck,
+    Jog,
+    ServiceRequest,
+    Teleop,
+    ViewChange,
+    parse,
+)
 from local_site.console.page import PageSession
+from local_site.console.teleop import Teleop as TeleopService
 from local_site.console.view import ConsoleView
 from local_site.robot_client import RobotClient
 
@@ -49,6 +65,8 @@ class Console:
         self.robot = RobotClient(node)
         self.view = ConsoleView(node, self.robot, cameras=config.cameras, health_stale_s=config.health_stale_s)
         self.actions = Actions(node, self.robot, config)
+        self.teleop = TeleopService(node, self.robot, config, loop)
+        self._page_ids = itertools.count(1)
         keys = node.keys
         key = {"color": keys.camera_color, "preview": keys.teach_preview}
         self.feeds = {(cam, layer): JpegFeed(node, key[layer](cam), loop) for cam in config.cameras for layer in LAYERS}
@@ -118,11 +136,14 @@ class Console:
         await ws.prepare(request)
         self.node.log.info("page of %s connected (%s)", operator.operator_id, operator.via)
         page = PageSession(ws, ack_timeout_s=self.config.frame_ack_timeout_s,
-                           budget=TokenBucket(self.config.page_rate_limit), operator=operator)
+                           budget=TokenBucket(self.config.page_rate_limit),
+                           teleop_budget=TokenBucket(self.config.teleop_rate_limit), operator=operator,
+                           page_id=next(self._page_ids))
         self.pages.add(page)
         sender = asyncio.create_task(page.send_frames())
         try:
-            await page.send_json({"type": "hello", "cameras": list(self.config.cameras), "layers": list(LAYERS)})
+            await page.send_json({"type": "hello", "cameras": list(self.config.cameras), "layers": list(LAYERS),
+                                  "page": page.holder.label, "teleop": self._teleop_settings()})
             await page.send_json(self.view.snapshot())
             async for msg in ws:
                 if msg.type == WSMsgType.TEXT:
@@ -133,6 +154,7 @@ class Console:
                 elif msg.type == WSMsgType.ERROR:  # e.g. a message above max_msg_size: aiohttp closes the socket
                     self.node.rejections.add(WS_KEY, f"websocket error: {ws.exception()}", cause="websocket")
         finally:
+            self.teleop.page_closed(page.holder)  # its held keys stop the base at once, not after the timeout
             sender.cancel()
             page.close()
             self.pages.discard(page)
@@ -150,8 +172,13 @@ class Console:
             page.watch((request.camera, request.layer), self.feeds[(request.camera, request.layer)])
             await page.send_json({"type": "reply", "id": request.request_id, "kind": "view", "ok": True,
                                   "replies": [{"ok": True, "reason": f"watching {request.camera} {request.layer}"}]})
+        elif isinstance(request, (Drive, Jog, Control)):  # streamed while held: never queued, newest wins
+            await self._on_teleop(page, request)
         elif request.kind == "stop":  # never refused for the page's budget, never queued behind other work
+            self.teleop.on_stop()
             self._start(page, request, self._stop_pool)
+        elif request.kind == "gripper" and (reason := self.teleop.lease.claim(page.holder)):
+            await self._refuse(page, BadRequest(reason, cause="control", request_id=request.request_id))
         elif not page.budget.take():
             await self._refuse(page, BadRequest(page.budget.reason("this page"), cause="rate",
                                                 request_id=request.request_id))
@@ -161,6 +188,31 @@ class Console:
                 cause="busy", request_id=request.request_id))
         else:
             self._start(page, request, self._pool)
+
+    async def _on_teleop(self, page: PageSession, request: Teleop) -> None:
+        kind = type(request).__name__.lower()
+        if not page.teleop_budget.take():
+            outcome_ok, reason, cause = False, page.teleop_budget.reason("this page's drive and jog stream"), "rate"
+            extra: dict = {}
+        else:
+            outcome = self.teleop.handle(page.holder, request)
+            outcome_ok, reason, cause, extra = outcome.ok, outcome.reason, outcome.cause, outcome.extra
+        if not outcome_ok:  # every refusal counted; logged once per cause
+            self.node.rejections.add(WS_KEY, reason, cause=f"{kind} {cause}")
+        if isinstance(request, Control) and request.op == "heartbeat":
+            await page.send_json({"type": "heartbeat", **extra})
+            return
+        said = (kind, outcome_ok, reason)
+        if isinstance(request, Control) or said != page.teleop_said:  # a stream's answer is said when it changes
+            page.teleop_said = said
+            await page.send_json({"type": "reply", "id": request.request_id, "kind": kind, "ok": outcome_ok,
+                                  "replies": [{"ok": outcome_ok, "reason": reason}]})
+
+    def _teleop_settings(self) -> dict[str, float]:
+        c = self.config
+        return {"max_linear_m_s": c.drive_max_linear_m_s, "max_angular_rad_s": c.drive_max_angular_rad_s,
+                "jog_joint_rad_s": c.jog_joint_rad_s, "jog_tool_m_s": c.jog_tool_m_s,
+                "control_timeout_s": c.control_timeout_s}
 
     def _start(self, page: PageSession, request: ServiceRequest, pool: ThreadPoolExecutor) -> None:
         task = asyncio.create_task(self._forward(page, request, pool))  # the page may send more while this one waits
@@ -217,17 +269,26 @@ class Console:
             self.node.stats.update(figures)
             if self.pages:
                 state = {**self.view.snapshot(), "console": {k: round(v, 2) for k, v in figures.items()}}
-                await asyncio.gather(*(p.send_json(state) for p in list(self.pages)))
+                await asyncio.gather(*(p.send_json({**state, "control": self.teleop.status(p.holder)})
+                                       for p in list(self.pages)))
+
+    async def _watch_lease(self, stop: threading.Event) -> None:
+        """A silent holder loses control within a tenth of the lease timeout."""
+        while not stop.is_set():
+            await asyncio.sleep(self.config.control_timeout_s / 10)
+            self.teleop.tick()
 
     async def serve(self, stop: threading.Event) -> None:
         runner = web.AppRunner(self.app(), access_log=None)  # no log line per request
         await runner.setup()
         try:
             await self._bind(runner, stop)
-            pusher = asyncio.create_task(self._push_state(stop))
+            tasks = [asyncio.create_task(self._push_state(stop)), asyncio.create_task(self._watch_lease(stop))]
             while not stop.is_set():
                 await asyncio.sleep(0.2)
-            pusher.cancel()
+            for task in tasks:
+                task.cancel()
+            self.teleop.stop_motion("the console is stopping")
         finally:
             await runner.cleanup()
             for feed in self.feeds.values():

@@ -1,6 +1,7 @@
 // The farside console page: one websocket to the console service. It receives the state
 // (JSON text, a few times a second) and the watched image (binary: 4-byte header length,
 // JSON header, JPEG), and sends the operator's requests as JSON. Every answer is shown.
+// Driving and jogging live in teleop.js.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -316,13 +317,21 @@ function connect() {
       const current = select.value;
       select.replaceChildren(...msg.cameras.map((c) => new Option(c, c)));
       if (msg.cameras.includes(current)) select.value = current;
+      onTeleopHello(msg);
       watch();
     } else if (msg.type === "state") {
       onState(msg);
+      showControl(msg);
+    } else if (msg.type === "heartbeat") {
+      onHeartbeat(msg);
+    } else if (msg.type === "reply" && ["drive", "jog", "control"].includes(msg.kind)) {
+      onTeleopReply(msg);
     } else if (msg.type === "reply") {
       if (msg.kind !== "view" || !msg.ok) showEvent(msg);
     }
   };
 }
 
-connect();
+// Once every script of the page has run: a message arriving while a later script still
+// loads would otherwise find its handler (task.js, teleop.js) missing.
+document.addEventListener("DOMContentLoaded", connect);
