@@ -2,6 +2,7 @@
 
     farside/<robot>/camera/<cam>/{color,depth,info}   remote → local   frames, intrinsics
     farside/<robot>/camera/<cam>/feedback            local → remote   StreamFeedback (the camera fits the link)
+    farside/<robot>/camera/<cam>/keyframe            local → remote   KeyframeRequest (an H.264 receiver joined or lost a picture)
     farside/<robot>/arm/state                        remote → local   ArmState
     farside/<robot>/arm/target                       local → remote   JointTarget (stream)
     farside/<robot>/arm/program                      local → remote   JointTrajectory (query)
@@ -76,6 +77,14 @@ class Keys:
     def camera_feedback_pattern(self) -> str:
         """Key expression matching every camera's feedback key."""
         return f"{self.root}/camera/*/feedback"
+
+    def camera_keyframe(self, camera: str) -> str:
+        return f"{self.root}/camera/{_checked('camera', camera)}/keyframe"
+
+    @property
+    def camera_keyframe_pattern(self) -> str:
+        """Key expression matching every camera's keyframe-request key."""
+        return f"{self.root}/camera/*/keyframe"
 
     @property
     def arm_state(self) -> str:

@@ -5,7 +5,7 @@ checked by ``common.node`` before a payload is even copied out of Zenoh; rates a
 here, per key, with a token bucket each receiver applies before decoding, so a flood
 costs one comparison per message. The limits sit well above what the local site sends
 (targets and cmd_vel stream at <= 100 Hz, heartbeats at 20 Hz, stream feedback at 5 Hz
-per camera; requests are rare).
+per camera; keyframe requests <= 2 Hz per receiving process and camera; requests are rare).
 """
 
 from __future__ import annotations
@@ -44,6 +44,8 @@ def rate_limits(keys: Keys) -> dict[str, RateLimit]:
         keys.stop: RateLimit(rate_hz=50.0, burst=100),
         keys.base_route: RateLimit(rate_hz=20.0, burst=40),
         keys.camera_feedback_pattern: RateLimit(rate_hz=50.0, burst=50),  # sent at 5 Hz per camera
+        # each receiving process asks at most twice a second per camera; the camera honours a few a second
+        keys.camera_keyframe_pattern: RateLimit(rate_hz=20.0, burst=20),
         # The local site's requests come from a person or a scripted operator: a few a second.
         keys.teach_edit: RateLimit(rate_hz=50.0, burst=200),
         keys.teach_command: RateLimit(rate_hz=50.0, burst=200),

@@ -376,17 +376,38 @@ class CameraInfo(Message):
         _require(cls, self.depth_scale_m > 0, "depth_scale_m", "must be positive")
 
 
+COLOR_CODECS = ("jpeg", "h264")  # common.image_codec (JPEG) and common.video_codec (H.264)
+
+
 @dataclass(kw_only=True)
 class ColorFrame(Message):
-    """A JPEG colour image, stamped with the sim time of the state it shows."""
+    """A colour image, stamped with the sim time of the state it shows, in ``codec``: a
+    JPEG in ``jpeg``, or one H.264 access unit in ``data`` (decoded in order: a picture may
+    refer to the ones before it, back to the last ``keyframe``; the publisher's ``seq``
+    tells a gap). The codec's field must hold the image; the other is ignored."""
 
     SCHEMA: ClassVar[str] = "farside.ColorFrame"
+    VERSION: ClassVar[int] = 2  # 2: ``codec``, ``keyframe`` and ``data`` (H.264) added
     MAX_BYTES: ClassVar[int] = MAX_IMAGE_BYTES + 4096
     camera: str = text(max_len=64)
     frame_index: int
     sim_time_s: float
     capture_ns: int  # wall clock when the rendered state was taken
-    jpeg: bytes = blob(max_len=MAX_IMAGE_BYTES)
+    jpeg: bytes = field(default=b"", metadata={"max_len": MAX_IMAGE_BYTES})
+    codec: str = text("jpeg", max_len=16)
+    keyframe: bool = True  # decodable on its own (every JPEG; an H.264 IDR)
+    data: bytes = field(default=b"", metadata={"max_len": MAX_IMAGE_BYTES})
+
+    def check(self) -> None:
+        cls = type(self)
+        _require(cls, self.codec in COLOR_CODECS, "codec", f"{self.codec!r} is not one of {COLOR_CODECS}")
+        _require(cls, bool(self.image_bytes), "jpeg" if self.codec == "jpeg" else "data",
+                 f"a {self.codec} frame without its image")
+
+    @property
+    def image_bytes(self) -> bytes:
+        """The encoded image, whichever the codec."""
+        return self.jpeg if self.codec == "jpeg" else self.data
 
 
 DEPTH_CODECS = ("zstd", "png")  # common.image_codec encodes and decodes them
@@ -439,6 +460,16 @@ class StreamFeedback(Message):
         _require(cls, self.frames >= 0 and self.frames_lost >= 0 and self.bytes_received >= 0, "frames",
                  "counts must be >= 0")
         _require(cls, self.queue_delay_ms >= 0, "queue_delay_ms", "must be >= 0")
+
+
+@dataclass(kw_only=True)
+class KeyframeRequest(Message):
+    """A receiver asks a camera for an H.264 keyframe: it joined the stream, or lost a
+    picture (or could not decode one) and refuses the rest until a keyframe comes."""
+
+    SCHEMA: ClassVar[str] = "farside.KeyframeRequest"
+    camera: str = text(max_len=64)
+    reason: str = text("", max_len=256)
 
 
 # --- simulation (remote site internal) ------------------------------------------------

@@ -3,12 +3,15 @@
 Colour and depth travel on separate keys at their own rates (the depth may come at a
 fraction of the colour's rate, and later, being larger). ``next`` pairs the newest depth
 frame with the colour frame of the same index (both were rendered together) and decodes
-both (JPEG; zstd or PNG depth); ``next_color`` gives the newest colour alone (what an operator watches). Older
+both (JPEG or H.264 colour; zstd or PNG depth); ``next_color`` gives the newest colour alone (what an operator watches). Older
 frames are dropped, never queued. Every local service that looks at images takes them
 from here. Arriving messages come from the Node's fan-out (decoded once per process,
-shared with e.g. the monitor's FeedbackMeter; ~15 µs for a 220 KB frame); the images in
-them are decoded only when taken, and a colour image decoded for ``next_color`` is reused
-by ``next`` rather than decoded twice.
+shared with e.g. the monitor's FeedbackMeter; ~15 µs for a 220 KB frame). JPEG and depth
+images are decoded only when taken; H.264 pictures are decoded as they arrive, in order,
+by this stream's one ``H264Receiver`` (a picture it refuses is never shown, and the camera
+is asked for a keyframe), and turned into RGB only when taken. A colour image decoded for
+``next_color`` is reused by ``next`` rather than decoded twice. Make one RgbdStream per
+camera per process: each is a decoder.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import av
 import numpy as np
 
 from common.camera_model import PinholeIntrinsics
@@ -27,8 +31,10 @@ from common.errors import WireError
 from common.image_codec import decode_color_jpeg, decode_depth, depth_mm_to_m
 from common.messages import CameraInfo, ColorFrame, DepthFrame
 from common.node import Node
+from common.video_codec import to_rgb
+from local_site.h264_receiver import H264Receiver
 
-RECENT_COLOR_FRAMES = 32  # colour messages kept for a later depth to pair with (~1 s at 30 fps)
+RECENT_COLOR_FRAMES = 32  # colour messages (with their H.264 pictures: ~0.46 MB each at 640x480) kept for a later depth (~1 s at 30 fps)
 DECODED_COLOR_FRAMES = 4  # decoded colour images kept for reuse
 
 
@@ -42,6 +48,12 @@ class RgbdFrame:
     rgb: np.ndarray  # (H, W, 3) uint8
     depth_m: np.ndarray  # (H, W) float32 metres, 0 = no reading
     intrinsics: PinholeIntrinsics
+
+
+@dataclass(frozen=True)
+class _Color:
+    msg: ColorFrame
+    picture: av.VideoFrame | None  # H.264: the decoded picture (YUV); JPEG: None, decoded when taken
 
 
 @dataclass(frozen=True)
@@ -59,14 +71,16 @@ class RgbdStream:
         keys = node.keys
         self.node, self.camera = node, camera
         self._cond = threading.Condition()
-        self._colors: OrderedDict[int, ColorFrame] = OrderedDict()  # recent, by frame index
-        self._newest_color: ColorFrame | None = None  # not yet taken by next_color
+        # Recent colour by frame index: the message and, for H.264, its decoded picture.
+        self._colors: OrderedDict[int, _Color] = OrderedDict()
+        self._newest_color: _Color | None = None  # not yet taken by next_color
         self._depth: DepthFrame | None = None  # newest, not yet taken by next
         self._rgb: OrderedDict[int, np.ndarray] = OrderedDict()  # decoded colour, by frame index
         self.intrinsics: PinholeIntrinsics | None = None
         self.skipped = 0  # depth frames (so RGB-D frames) that arrived but were replaced by newer ones before use
         self.unpaired = 0  # depth frames whose colour never came (or came too long before)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"jpeg-{camera}")
+        self.h264: H264Receiver | None = None  # made at the first H.264 frame
         node.subscribe(keys.camera_color(camera), ColorFrame, self._on_color)
         node.subscribe(keys.camera_depth(camera), DepthFrame, self._on_depth)
         node.subscribe(keys.camera_info(camera), CameraInfo, self._on_info)
@@ -75,13 +89,23 @@ class RgbdStream:
         self.intrinsics = PinholeIntrinsics(msg.width, msg.height, msg.fx, msg.fy, msg.cx, msg.cy)
 
     def _on_color(self, msg: ColorFrame) -> None:
+        if msg.codec != "h264":
+            self._keep_color(_Color(msg, None))
+            return
+        if self.h264 is None:
+            self.h264 = H264Receiver(self.node, self.camera, lambda m, picture, _arrival_ns: self._keep_color(_Color(m, picture)))
+        self.h264.put(msg)
+
+    def _keep_color(self, color: _Color) -> None:
+        index = color.msg.frame_index
         with self._cond:
-            if self._colors and msg.frame_index < next(reversed(self._colors)):
+            if self._colors and index < next(reversed(self._colors)):
                 self._colors.clear()  # the camera restarted: its indices begin again
-            self._colors[msg.frame_index] = msg
+                self._rgb.clear()
+            self._colors[index] = color
             while len(self._colors) > RECENT_COLOR_FRAMES:
                 self._colors.popitem(last=False)
-            self._newest_color = msg
+            self._newest_color = color
             self._cond.notify_all()
 
     def _on_depth(self, msg: DepthFrame) -> None:
@@ -100,15 +124,22 @@ class RgbdStream:
             self._cond.wait(remaining)
         return True
 
-    def _rgb_of(self, color: ColorFrame) -> np.ndarray:
+    def _rgb_of(self, color: _Color) -> np.ndarray:
         """The decoded colour image of ``color`` (reused if decoded before); WireError if bad."""
+        index = color.msg.frame_index
         with self._cond:
-            rgb = self._rgb.get(color.frame_index)
+            rgb = self._rgb.get(index)
         if rgb is None:
             k = self.intrinsics
-            rgb = decode_color_jpeg(color.jpeg, (k.height, k.width))
+            if color.picture is None:
+                rgb = decode_color_jpeg(color.msg.jpeg, (k.height, k.width))
+            elif (color.picture.height, color.picture.width) != (k.height, k.width):
+                raise WireError(f"H.264 picture is {color.picture.width}x{color.picture.height}, "
+                                f"the camera's {k.width}x{k.height}", cause="shape")
+            else:
+                rgb = to_rgb(color.picture)
             with self._cond:
-                self._rgb[color.frame_index] = rgb
+                self._rgb[index] = rgb
                 while len(self._rgb) > DECODED_COLOR_FRAMES:
                     self._rgb.popitem(last=False)
         return rgb
@@ -124,9 +155,10 @@ class RgbdStream:
         except WireError as exc:
             self.node.rejections.add(self.node.keys.camera_color(self.camera), exc)
             return None
-        return ColorImage(self.camera, color.frame_index, color.sim_time_s, color.capture_ns, time.time_ns(), rgb)
+        msg = color.msg
+        return ColorImage(self.camera, msg.frame_index, msg.sim_time_s, msg.capture_ns, time.time_ns(), rgb)
 
-    def _take_pair(self, timeout_s: float) -> tuple[ColorFrame, DepthFrame] | None:
+    def _take_pair(self, timeout_s: float) -> tuple[_Color, DepthFrame] | None:
         deadline = time.monotonic() + timeout_s
         while True:
             with self._cond:
@@ -165,7 +197,10 @@ class RgbdStream:
         except WireError as exc:
             self.node.rejections.add(keys.camera_color(self.camera), exc)
             return None
-        return RgbdFrame(self.camera, color.frame_index, color.sim_time_s, color.capture_ns, time.time_ns(), rgb, depth_m, k)
+        msg = color.msg
+        return RgbdFrame(self.camera, msg.frame_index, msg.sim_time_s, msg.capture_ns, time.time_ns(), rgb, depth_m, k)
 
     def close(self) -> None:
         self._pool.shutdown(wait=False)
+        if self.h264 is not None:
+            self.h264.close()

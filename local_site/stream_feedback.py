@@ -71,7 +71,7 @@ class FeedbackMeter:
         self._lock = threading.Lock()
         self._streams = {stream: _StreamArrivals() for stream in CAMERA_STREAMS}
         keys = node.keys
-        node.subscribe(keys.camera_color(camera), ColorFrame, lambda m: self._on_sample("color", m, len(m.jpeg)))
+        node.subscribe(keys.camera_color(camera), ColorFrame, lambda m: self._on_sample("color", m, len(m.image_bytes)))
         node.subscribe(keys.camera_depth(camera), DepthFrame, lambda m: self._on_sample("depth", m, len(m.data)))
 
     def _on_sample(self, stream: str, msg: ColorFrame | DepthFrame, size: int) -> None:

@@ -3,8 +3,11 @@
 Listens:   sim/world (SimWorld, newest only): the simulator's state, mirrored into this
            process's own MjData, so rendering never slows the physics;
            camera/<cam>/feedback (StreamFeedback): how the frames arrive at the local site.
+Listens:   camera/<cam>/keyframe (KeyframeRequest): an H.264 receiver joined or lost a picture.
 Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.py), renders
-           colour and metric depth in one pass and encodes colour as JPEG; at up to
+           colour and metric depth in one pass and encodes colour (``codec``: H.264 with
+           libx264, low latency, a keyframe at start, every ``keyframe_interval_s`` and when
+           asked, at most one per ``min_keyframe_gap_s``; or JPEG); at up to
            ``depth_fps`` of those frames also adds Kinect-like depth noise and encodes depth
            as uint16 millimetres, lossless (``depth_codec``: zstd or png). Colour and depth have their own rates: on a thin link
            the depth slows first. Rendering and encoding run in two threads (OpenCV releases
@@ -31,10 +34,20 @@ import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from common.image_codec import depth_m_to_mm, encode_color_jpeg, encode_depth  # noqa: E402
-from common.messages import DEPTH_CODECS, CameraInfo, ColorFrame, DepthFrame, SimWorld, StreamFeedback  # noqa: E402
+from common.messages import (  # noqa: E402
+    COLOR_CODECS,
+    DEPTH_CODECS,
+    CameraInfo,
+    ColorFrame,
+    DepthFrame,
+    KeyframeRequest,
+    SimWorld,
+    StreamFeedback,
+)
 from common.node import Node  # noqa: E402
 from common.service_main import run_service, start_workers  # noqa: E402
 from common.stats import RateMeter, Window  # noqa: E402
+from common.video_codec import H264Encoder  # noqa: E402
 from remote_site.depth_noise import DepthNoise, DepthNoiseConfig  # noqa: E402
 from remote_site.rendering import RgbdRenderer  # noqa: E402
 from remote_site.stream_rate import ColorDepthRates, StreamRateConfig  # noqa: E402
@@ -49,7 +62,11 @@ class CameraConfig:
     width: int = 640
     height: int = 480
     fps: float = 30.0
+    codec: str = "h264"  # colour: one of common.messages.COLOR_CODECS (measured in the README)
     jpeg_quality: int = 85
+    h264_bitrate_kbps: int = 2000  # at the top fps: each picture gets bitrate / fps bits, whatever the rate
+    keyframe_interval_s: float = 2.0
+    min_keyframe_gap_s: float = 0.25  # keyframe requests (many receivers, or a flood) come no closer than this
     depth_noise: bool = True
     depth_codec: str = "zstd"  # one of common.messages.DEPTH_CODECS (lossless; measured in the README)
     world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
@@ -62,6 +79,12 @@ class CameraConfig:
     def __post_init__(self) -> None:
         if self.fps <= 0 or not 1 <= self.jpeg_quality <= 100:
             raise ValueError("fps must be positive and jpeg_quality in 1..100")
+        if self.codec not in COLOR_CODECS:
+            raise ValueError(f"codec must be one of {COLOR_CODECS}, got {self.codec!r}")
+        if self.h264_bitrate_kbps <= 0 or self.keyframe_interval_s <= 0 or self.min_keyframe_gap_s < 0:
+            raise ValueError("h264_bitrate_kbps and keyframe_interval_s must be positive, min_keyframe_gap_s >= 0")
+        if self.codec == "h264" and (self.width % 2 or self.height % 2):
+            raise ValueError(f"H.264 needs an even image size, got {self.width}x{self.height}")
         if self.depth_codec not in DEPTH_CODECS:
             raise ValueError(f"depth_codec must be one of {DEPTH_CODECS}, got {self.depth_codec!r}")
         if self.depth_fps < 0:
@@ -107,6 +130,11 @@ class CameraService:
         self.rates = ColorDepthRates(config.stream_rate_config(), config.depth_rate_config())
         self._last_sent_s = {"color": -float("inf"), "depth": -float("inf")}
         self._last_depth_capture_ns = -(1 << 62)
+        self.keyframe_requests = 0
+        self._keyframe_asked = False
+        self.keyframes = 0
+        self._last_keyframe_s = -float("inf")
+        node.subscribe(keys.camera_keyframe(cam), KeyframeRequest, self.on_keyframe_request)
         if config.adaptive:
             node.subscribe(keys.camera_feedback(cam), StreamFeedback, self.on_feedback)
 
@@ -125,6 +153,14 @@ class CameraService:
             log("link congested at %.1f / %.1f fps colour / depth (%s: queueing %.0f ms, %d of %d frames lost, %d arrived): "
                 "now %.1f / %.1f fps", *before, fb.stream, fb.queue_delay_ms, fb.frames_lost, fb.frames + fb.frames_lost,
                 fb.frames, rates.color.fps, rates.depth.fps)
+
+    def on_keyframe_request(self, req: KeyframeRequest) -> None:
+        if req.camera != self.config.camera:
+            self.node.rejections.add(self.node.keys.camera_keyframe(self.config.camera),
+                                     f"keyframe request for camera {req.camera!r}", "camera")
+            return
+        self.keyframe_requests += 1
+        self._keyframe_asked = True  # honoured by the encoder at its next picture (min_keyframe_gap_s apart)
 
     # --- render thread ---------------------------------------------------------------
 
@@ -171,6 +207,7 @@ class CameraService:
     def encode_loop(self, stop: threading.Event) -> None:
         cam = self.config.camera
         # Depth in a second thread while this one does the colour: OpenCV releases the GIL.
+        encoder = self._color_encoder()
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="depth") as depth_pool:
             while not stop.is_set():
                 with self._handoff:
@@ -181,16 +218,42 @@ class CameraService:
                     continue
                 t0 = time.perf_counter()
                 depth = depth_pool.submit(self._encode_depth, frame) if self._depth_due(frame) else None
-                jpeg = encode_color_jpeg(frame.rgb, self.config.jpeg_quality)
                 header = dict(camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
-                self.color_out.put(ColorFrame(jpeg=jpeg, **header))
+                color = self._encode_color(frame, encoder, header)
+                self.color_out.put(color)
                 self._sent("color", self.rate, t0, self.encode_ms)
                 depth_mm = None
                 if depth is not None:
                     depth_mm, data = depth.result()
                     self.depth_out.put(DepthFrame(codec=self.config.depth_codec, data=data, **header))
                     self._sent("depth", self.depth_rate, t0, self.depth_encode_ms)
-                self.node.rerun.camera_frame(cam, jpeg, depth_mm, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
+                if color.codec == "h264":  # every sample: each picture may be the next one's reference
+                    self.node.rerun.camera_video(cam, color.data, color.keyframe, sim_time_s=frame.sim_time_s,
+                                                 capture_ns=frame.capture_ns)
+                self.node.rerun.camera_frame(cam, color.jpeg or None, depth_mm, sim_time_s=frame.sim_time_s,
+                                             capture_ns=frame.capture_ns)
+        if encoder is not None:
+            encoder.close()
+
+    def _color_encoder(self) -> H264Encoder | None:
+        cfg = self.config
+        if cfg.codec != "h264":
+            return None
+        return H264Encoder(cfg.width, cfg.height, fps=cfg.fps, bitrate_kbps=cfg.h264_bitrate_kbps,
+                           keyframe_interval_s=cfg.keyframe_interval_s)
+
+    def _encode_color(self, frame: RawFrame, encoder: H264Encoder | None, header: dict) -> ColorFrame:
+        if encoder is None:
+            return ColorFrame(jpeg=encode_color_jpeg(frame.rgb, self.config.jpeg_quality), **header)
+        now_s = time.monotonic()
+        if self._keyframe_asked and now_s - self._last_keyframe_s >= self.config.min_keyframe_gap_s:
+            self._keyframe_asked = False
+            encoder.request_keyframe()
+        picture = encoder.encode(frame.rgb)
+        if picture.keyframe:
+            self.keyframes += 1
+            self._last_keyframe_s = now_s
+        return ColorFrame(codec="h264", data=picture.data, keyframe=picture.keyframe, **header)
 
     def _depth_due(self, frame: RawFrame) -> bool:
         # 0.9 of the period: a depth rate equal to the colour's takes every frame despite jitter.
@@ -224,6 +287,7 @@ class CameraService:
                 "depth_fps": self.depth_rate.rate_hz, "depth_frames": float(self.depth_rate.count),
                 "depth_fps_target": rates.depth.fps, "depth_encode_p50_ms": self.depth_encode_ms.percentiles(50)[0],
                 "color_rate_decreases": float(rates.color.decreases), "depth_rate_decreases": float(rates.depth.decreases),
+                "keyframes": float(self.keyframes), "keyframe_requests": float(self.keyframe_requests),
             })  # fmt: skip
         join()
 

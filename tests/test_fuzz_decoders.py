@@ -33,6 +33,7 @@ from common.codec import pack
 from common.errors import WireError
 from common.image_codec import decode_color_jpeg, decode_depth, encode_color_jpeg, encode_depth
 from common.messages import Message, decode
+from common.video_codec import H264Decoder, H264Encoder
 from tests.fuzzing import strip_optional as _strip_optional
 
 KINDS = ("bytes", "truncated", "schema", "version", "envelope", "header", "missing", "extra",
@@ -243,6 +244,47 @@ def test_truncated_or_corrupt_images_are_refused_or_decode_to_the_right_size(cod
         assert exc.cause
         return
     assert image.shape[:2] == _HW
+
+
+# --- H.264: a stateful decoder, damaged anywhere in a short stream -----------------------
+
+_H264_HW = (48, 64)
+
+
+def _h264_stream() -> list[bytes]:
+    y, x = np.mgrid[0 : _H264_HW[0], 0 : _H264_HW[1]]
+    encoder = H264Encoder(_H264_HW[1], _H264_HW[0], fps=30, bitrate_kbps=500, keyframe_interval_s=3600)
+    return [encoder.encode(np.dstack([(x * 4 + i * 8) % 256, (y * 5) % 256, (x + y) % 256]).astype(np.uint8)).data
+            for i in range(4)]
+
+
+_H264 = _h264_stream()
+
+
+@settings(max_examples=300, deadline=None)
+@given(which=st.integers(0, 3), cut=st.integers(0, 10_000),
+       flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=8),
+       hostile=st.one_of(st.none(), st.binary(max_size=512)))
+def test_truncated_corrupt_or_hostile_h264_is_refused_or_decodes_to_the_right_size(
+        which: int, cut: int, flips: list[tuple[int, int]], hostile: bytes | None) -> None:
+    """One access unit of a keyframe + 3 P-frames stream is cut, has bytes flipped, or is
+    replaced by arbitrary bytes (behind a start code): every message is refused with a
+    cause (WireError) or decodes to a whole picture of the camera's size; nothing else.
+    H.264 has no checksum, so a flip may leave a valid picture, as in PNG or zstd."""
+    decoder = H264Decoder(_H264_HW)
+    for seq, original in enumerate(_H264, start=1):
+        data = bytearray(original)
+        if seq - 1 == which:
+            data = bytearray(b"\x00\x00\x00\x01" + hostile) if hostile is not None else data[: max(0, len(data) - cut % (len(data) + 1))]
+            for at, xor in flips:
+                if data:
+                    data[at % len(data)] ^= xor
+        try:
+            picture = decoder.decode(bytes(data), seq=seq)
+        except WireError as exc:
+            assert exc.cause
+            continue
+        assert (picture.height, picture.width) == _H264_HW
 
 
 def long_run(per_type: int, seed: int) -> dict[str, Any]:

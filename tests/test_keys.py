@@ -9,7 +9,8 @@ import pytest
 from common.keys import SITES, Keys, parse_alive_key
 
 K = Keys()
-CAMERA_BUILDERS = ("camera_color", "camera_depth", "camera_info", "camera_feedback", "registration", "teach_preview")
+CAMERA_BUILDERS = ("camera_color", "camera_depth", "camera_info", "camera_feedback", "camera_keyframe", "registration",
+                   "teach_preview")
 
 BAD_NAMES = ["", "a/b", "/", "cam/", "*", "**", "cam*", "a b", " ", "cam ", "$*", "a?b", "a#b", "ü", "a.b", "a\tb"]
 
@@ -107,6 +108,8 @@ def test_default_robot_and_root() -> None:
         (K.alive_pattern("remote"), "farside/youbot/alive/remote/*"),
         (K.alive_pattern("local"), "farside/youbot/alive/local/*"),
         (K.camera_feedback_pattern, "farside/youbot/camera/*/feedback"),
+        (K.camera_keyframe("main"), "farside/youbot/camera/main/keyframe"),
+        (K.camera_keyframe_pattern, "farside/youbot/camera/*/keyframe"),
     ],
 )
 def test_documented_keys(key: str, expected: str) -> None:
@@ -115,7 +118,7 @@ def test_documented_keys(key: str, expected: str) -> None:
 
 def test_every_public_builder_is_covered() -> None:
     public = {n for n in dir(Keys) if not n.startswith("_")} - {"robot", "root", "alive_pattern", "camera_feedback_pattern",
-                                                                   "command_keys"}
+                                                                   "camera_keyframe_pattern", "command_keys"}
     covered = set(CAMERA_BUILDERS) | {"health", "alive"} | {n for n in _all_keys(K) if "(" not in n}
     assert public == covered
 

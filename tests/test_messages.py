@@ -104,6 +104,10 @@ def _color_frame() -> m.ColorFrame:
     return m.ColorFrame(camera="main", frame_index=42, sim_time_s=1.4, capture_ns=1_700_000_000_000_000_000, jpeg=b"\xff\xd8\xff\xe0fakejpeg\xff\xd9")
 
 
+def _keyframe_request() -> m.KeyframeRequest:
+    return m.KeyframeRequest(camera="main", reason="joined")
+
+
 def _depth_frame() -> m.DepthFrame:
     return m.DepthFrame(camera="wrist", frame_index=7, sim_time_s=0.2, capture_ns=123, codec="png", data=b"\x89PNG\r\n\x1a\nfake")
 
@@ -239,6 +243,7 @@ FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.StreamFeedback: _stream_feedback,
     m.ColorFrame: _color_frame,
     m.DepthFrame: _depth_frame,
+    m.KeyframeRequest: _keyframe_request,
     m.SimWorld: _sim_world,
     m.SimTruth: _sim_truth,
     m.ImuAttitude: _imu_attitude,
@@ -282,7 +287,8 @@ BOOL_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dtyp
 # str fields whose value check() restricts to a fixed set
 ENUM_STR_FIELDS = {(m.GripperCommand, "command"), (m.PathEdit, "op"), (m.TeachCommand, "command"),
                    (m.BaseRoute, "op"), (m.TaskRequest, "op"), (m.TaskRequest, "algorithm"), (m.TaskRequest, "edit_op"),
-                   (m.StreamFeedback, "stream"), (m.DepthFrame, "codec")}
+                   (m.StreamFeedback, "stream"), (m.DepthFrame, "codec"),
+                   (m.ColorFrame, "codec")}
 LIST_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is list)
 DICT_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is dict)
 

@@ -122,6 +122,24 @@ def test_every_kind_of_item_logs_in_strict_mode(tmp_path):
     assert len(RrdReader(str(path)).blueprints()) == 1
 
 
+def test_h264_colour_logs_as_video_stream_samples_in_strict_mode(tmp_path):
+    """Every access unit goes to Rerun as sent (no re-encode, not thinned); the depth of the
+    same frames still goes as images."""
+    from common.video_codec import H264Encoder
+
+    path = tmp_path / "video.rrd"
+    encoder = H264Encoder(64, 48, fps=30, bitrate_kbps=300)
+    log = RerunLog(RerunSpec("save", str(path), "rid-video"), strict=True)
+    for i in range(5):
+        p = encoder.encode(np.full((48, 64, 3), 40 * i, np.uint8))
+        log.camera_video("main", p.data, p.keyframe, sim_time_s=i / 30, capture_ns=time.time_ns())
+        log.camera_frame("main", None, np.full((48, 64), 900, np.uint16), sim_time_s=i / 30, capture_ns=time.time_ns())
+    log.close(drain_s=60.0)
+    assert log.errors == 0 and log.dropped == 0
+    assert log.logged == 5 + 1  # five samples; the depth thinned to one at 5 Hz
+    assert {"/world/camera/main/color", "/world/camera/main/depth"} <= set(_entities(path))
+
+
 def test_flags_parse_into_specs_and_bad_ones_are_refused_with_why():
     assert parse_rerun(None) == RerunSpec()
     assert parse_rerun(["save", "x.rrd"], "id1").args() == ["--rerun", "save", "x.rrd", "--rerun-id", "id1"]

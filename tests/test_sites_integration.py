@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from common.image_codec import decode_color_jpeg, decode_depth
+from common.image_codec import decode_depth
 from common.keys import Keys
 from common.messages import (
     ArmState,
@@ -24,6 +24,7 @@ from common.messages import (
     encode,
 )
 from common.node import wait_for
+from local_site.rgbd_stream import RgbdStream
 from local_site.robot_client import RobotClient
 from tests.sites import running_sites
 
@@ -60,13 +61,30 @@ def test_rgbd_frames_arrive_decode_and_match_camera_info(sites):
     assert wait_for(lambda: infos, 5.0), "no camera info"
     c, d = color.take(timeout_s=5.0), depth.take(timeout_s=5.0)
     assert c is not None and d is not None
-    rgb = decode_color_jpeg(c.jpeg, expected_hw=(infos[0].height, infos[0].width))
+    assert c.codec == "h264" and c.data  # the main camera's colour, as deployed
     depth_mm = decode_depth(d.data, d.codec, (infos[0].height, infos[0].width))
-    assert rgb.shape == (480, 640, 3)
     valid = depth_mm[depth_mm > 0]
     assert valid.size > 0.5 * depth_mm.size  # the floor and the robot fill most of the view
     assert 300 < np.median(valid) < 6000  # millimetres, within the sensor's range
     assert c.sim_time_s > 0 and c.capture_ns > 0
+
+
+def test_h264_colour_reaches_the_local_site_decoded(sites):
+    """A receiver joining the running H.264 stream gets whole pictures (from the first
+    keyframe: its own request's, or another receiver's, or the periodic one); the local
+    site's monitor decodes the colour too."""
+    stream = RgbdStream(sites.node, "main")
+    try:
+        frame = stream.next_color(timeout_s=10.0)
+        assert frame is not None and frame.rgb.shape == (480, 640, 3)
+        assert 20 < float(frame.rgb.mean()) < 235  # a rendered scene, not a blank or grey concealment
+        assert stream.h264 is not None and stream.h264.decoded >= 1
+        rgbd = stream.next(timeout_s=10.0)
+        assert rgbd is not None and rgbd.rgb.shape == (480, 640, 3) and rgbd.depth_m.shape == (480, 640)
+    finally:
+        stream.close()
+    assert wait_for(lambda: sites.health.get("local/monitor") is not None
+                    and sites.health["local/monitor"].stats.get("camera/main/color/frames", 0) > 0, 10.0)
 
 
 def test_program_runs_and_reports_done(robot):

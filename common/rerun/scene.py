@@ -57,6 +57,7 @@ class Scene:
         self._robot = None  # loaded on the first arm state (Pinocchio), in this thread
         self._executed: list[np.ndarray] = []
         self._executed_program = ""
+        self._video_streams: set[str] = set()  # cameras whose VideoStream codec is logged
 
     def apply(self, kind: str, args: tuple[Any, ...], *, sim_time_s: float | None, stamp_ns: int | None) -> None:
         rec = self.rec
@@ -79,12 +80,20 @@ class Scene:
                 width=-(-int(info.width) // s), height=-(-int(info.height) // s), camera_xyz=rr.ViewCoordinates.RDF,
                 image_plane_distance=0.3), static=True)
 
-    def camera_frame(self, camera: str, jpeg: bytes, depth_mm: np.ndarray | None, stride: int) -> None:
-        self.rec.log(ent.camera_color(camera), rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+    def camera_frame(self, camera: str, jpeg: bytes | None, depth_mm: np.ndarray | None, stride: int) -> None:
+        if jpeg is not None:
+            self.rec.log(ent.camera_color(camera), rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
         if depth_mm is None:
             return
         small = np.ascontiguousarray(depth_mm[::stride, ::stride])
         self.rec.log(ent.camera_depth(camera), rr.DepthImage(small, meter=1000.0, colormap="turbo"))
+
+    def camera_video(self, camera: str, sample: bytes, keyframe: bool) -> None:
+        path = ent.camera_color(camera)
+        if camera not in self._video_streams:  # the codec once, static, as Rerun asks
+            self.rec.log(path, rr.VideoStream(codec=rr.VideoCodec.H264), static=True)
+            self._video_streams.add(camera)
+        self.rec.log(path, rr.VideoStream.from_fields(sample=sample, is_keyframe=keyframe))
 
     def preview(self, camera: str, jpeg: bytes) -> None:
         self.rec.log(ent.preview(camera), rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))

@@ -84,11 +84,19 @@ class RerunLog:
         if self._due(f"info/{info.camera}", 0.0, once=True):
             self._put(_Item("camera_info", (info, self.rates.depth_stride), None, None))
 
-    def camera_frame(self, camera: str, jpeg: bytes, depth_mm: np.ndarray | None, *, sim_time_s: float, capture_ns: int) -> None:
-        """Colour as the JPEG we already have; depth downsampled (16-bit mm), None when the
-        frame went without depth (the depth runs at its own, lower rate)."""
-        if self._due(f"frame/{camera}", self.rates.image_hz):
+    def camera_frame(self, camera: str, jpeg: bytes | None, depth_mm: np.ndarray | None, *, sim_time_s: float,
+                     capture_ns: int) -> None:
+        """Colour as the JPEG we already have (None: the colour goes as video, ``camera_video``);
+        depth downsampled (16-bit mm), None when the frame went without depth (the depth runs
+        at its own, lower rate)."""
+        if (jpeg is not None or depth_mm is not None) and self._due(f"frame/{camera}", self.rates.image_hz):
             self._put(_Item("camera_frame", (camera, jpeg, depth_mm, self.rates.depth_stride), sim_time_s, capture_ns))
+
+    def camera_video(self, camera: str, sample: bytes, keyframe: bool, *, sim_time_s: float, capture_ns: int) -> None:
+        """One H.264 access unit as sent, never thinned (a picture refers to those before it);
+        the viewer decodes it. One dropped from a full buffer spoils the video until the next keyframe."""
+        if self.enabled:
+            self._put(_Item("camera_video", (camera, sample, keyframe), sim_time_s, capture_ns))
 
     def arm_state(self, msg: ArmState) -> None:
         """Joints as time series, the robot's links posed in 3D, and the executed tool path."""

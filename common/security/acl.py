@@ -21,7 +21,8 @@ IN_SITE_PROTOCOL = "tcp"  # the remote router's only plain-TCP listener is on 12
 
 def command_puts(keys: Keys) -> list[str]:
     """Streams only the operator's site may publish to the robot side."""
-    return [keys.arm_target, keys.base_cmd_vel, keys.operator_heartbeat, f"{keys.root}/camera/*/feedback"]
+    return [keys.arm_target, keys.base_cmd_vel, keys.operator_heartbeat, f"{keys.root}/camera/*/feedback",
+            keys.camera_keyframe_pattern]
 
 
 def command_queries(keys: Keys) -> list[str]:
