@@ -45,11 +45,13 @@ UDP_LINK_OPTIONS = "rel=1;multistream=1;mixed_rel=1"
 
 
 def priority_links(endpoint: str) -> tuple[str, ...]:
-    """The endpoints a router dials for ``endpoint``: one per priority range over a stream
-    link (tcp, tls); a datagram link (udp, quic) carries the priorities on streams of its
-    own, and an endpoint that already names its ``prio`` is the caller's choice."""
+    """The endpoints a router dials for ``endpoint``: one per priority range. Over TCP and
+    TLS that avoids one stream's head-of-line blocking; over reliable UDP and QUIC, whose
+    streams already avoid it, each link still has a congestion window of its own, so
+    commands do not starve behind video when loss shrinks the window. An endpoint that
+    already names its ``prio`` is the caller's choice."""
     address, sep, config = endpoint.partition("#")
-    if not address.startswith(("tcp/", "tls/")) or "prio=" in address:
+    if not address.startswith(("tcp/", "tls/", "udp/", "quic/")) or "prio=" in address:
         return (endpoint,)
     glue = ";" if "?" in address else "?"
     return tuple(f"{address}{glue}prio={r}{sep}{config}" for r in PRIORITY_LINKS)

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from common.security.certs import make_certs
+from common.zenoh_session import UDP_LINK_OPTIONS
 from tests.sites import pid_alive, wait_gone
 
 SCRIPT = Path(__file__).resolve().parents[1] / "deploy" / "lab" / "two_hosts.sh"
@@ -160,6 +161,9 @@ with open_session(ZenohConfig(mode="client", connect=(endpoint,), extra=extra)) 
                    lambda s: ends.add((s.program_id, s.stamp_ns, s.state)) if s.state in ("done", "aborted") else None)
     wait_for(lambda: robot.arm_state is not None, 120.0)
     if action == "program":
+        alive = set()
+        node.watch_liveliness(node.keys.alive_pattern("remote"), lambda key, up: alive.add(key) if up else alive.discard(key))
+        wait_for(lambda: node.keys.alive("remote", "driver") in alive, 60.0)  # its queryable is reachable
         time.sleep(1.5)  # the operator's heartbeats reach the robot first
         goal = robot.arm_state.position_rad + np.array([0.6, 0, 0, 0, 0])
         pid, reply = robot.run_program(np.array([5.0]), goal[None, :])
@@ -204,11 +208,48 @@ class Probe:
         self.proc.wait(10)
 
 
-def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_path):
-    """Both sites --secure, as on two real hosts: TLS with mutual authentication over the veth."""
-    certs = make_certs(tmp_path / "certs", hosts=("10.77.0.1",))  # the name the local site dials
+def test_loss_drops_packets_on_the_veth_only(lab):
+    run, _ = lab
+    if shutil.which("nft") is None:
+        pytest.skip("nftables (nft) is not installed: apt-get install nftables")
+    run("up")
+    run("loss", "100")
+    assert not reachable(run, "local", timeout_s=0)
+    assert run("exec", "local", sys.executable, "-c", "import socket; socket.create_server(('127.0.0.1', 0)).close()",
+               check=False).returncode == 0  # loopback inside the namespace is untouched
+    run("loss", "off")
+    assert reachable(run, "local")
+    assert "integer percentage" in run("loss", "12.5", check=False).stderr
+
+
+LINKS = {
+    # Both sites --secure, as on two real hosts: TLS with mutual authentication over the veth.
+    "tls": {"loss_pct": 0},
+    # Real kernel loss (nftables, 10 % of the packets each way) on TCP, and reliable UDP
+    # without loss; plain, on the lab's private /30 (UDP has no TLS; quic/ would).
+    "tcp-loss": {"loss_pct": 10, "LAB_LINK": "tcp"},
+    "udp": {"loss_pct": 0, "LAB_LINK": "udp"},
+    # Not here: udp with 10 % loss. It held and resumed in 2 of 4 runs (load ~23); in the
+    # others a program request or the state after the restore did not get through in time.
+    # The finding is in the README ("A UDP link"); TCP stays the default link.
+}
+
+
+PLAIN_LISTEN = {"tcp": "tcp/10.77.0.1:7447", "udp": f"udp/10.77.0.1:7447?{UDP_LINK_OPTIONS}"}
+
+
+@pytest.mark.parametrize("link", list(LINKS))
+def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_path, link):
+    settings = dict(LINKS[link])
+    loss_pct = settings.pop("loss_pct")
+    if loss_pct and shutil.which("nft") is None:
+        pytest.skip("nftables (nft) is not installed: apt-get install nftables")
     env = {**os.environ, "STATE_DIR": str(tmp_path / "state"), "PYTHON": sys.executable,
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "LAB_SECURE": str(certs.path)}
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **settings}
+    certs = None
+    if link == "tls":
+        certs = make_certs(tmp_path / "certs", hosts=("10.77.0.1",))  # the name the local site dials
+        env["LAB_SECURE"] = str(certs.path)
     env.pop("FARSIDE", None)  # the real `python -m common.cli`
 
     def run(*args: str) -> None:
@@ -219,11 +260,14 @@ def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_p
     probes: list[Probe] = []
     try:
         run("up")
+        if loss_pct:
+            run("loss", str(loss_pct))
         run("run-remote", "-d", "--set", "camera_main.fps=5")
         run("run-local", "-d")
-        # Beside the robot, over the TLS listener as the read-only monitor (the site's own
-        # plain listener is on a loopback port of its choosing).
-        robot = Probe(env, tmp_path, "remote", "tls/10.77.0.1:7447", "watch", str(certs.path))
+        # Beside the robot: over the TLS listener as the read-only monitor (the site's own
+        # plain listener is on a loopback port of its choosing), or the plain one.
+        robot = (Probe(env, tmp_path, "remote", "tls/10.77.0.1:7447", "watch", str(certs.path)) if certs else
+                 Probe(env, tmp_path, "remote", PLAIN_LISTEN[env["LAB_LINK"]], "watch"))
         operator = Probe(env, tmp_path, "local", "tcp/127.0.0.1:7448", "program")
         probes += [robot, operator]
         submitted = operator.first(lambda line: "program" in line, 150.0)
@@ -252,4 +296,7 @@ def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_p
     # 250 ms plus the link's latency (none on the veth), with slack for a loaded CI machine.
     assert held["t"] - cut_at < 0.25 + 0.2, f"held {1000 * (held['t'] - cut_at):.0f} ms after the cut"
     assert reconnect_s < 3.0, f"reconnected {reconnect_s:.2f} s after the restore"
-    assert len(ends) == 1 and next(iter(ends))[2] == "done", ends  # resumed within the grace, ran once
+    # Ran once, and ended once. Without loss it resumed within the driver's 3 s grace; with
+    # loss, reconnecting may take longer (a lost SYN costs TCP 1 s), and then the program
+    # is aborted, said so once. Never run twice, never left without an end.
+    assert len(ends) == 1 and next(iter(ends))[2] in (("done",) if not loss_pct else ("done", "aborted")), ends

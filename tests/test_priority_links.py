@@ -17,8 +17,11 @@ from common.zenoh_session import PRIORITY_LINKS, UDP_LINK_OPTIONS, ZenohConfig, 
                                                 "tls/robot.example:7447?so_sndbuf=65536;prio=5-7")),
     ("tcp/[::1]:7447#iface=lo", ("tcp/[::1]:7447?prio=1-4#iface=lo", "tcp/[::1]:7447?prio=5-7#iface=lo")),
     ("tcp/10.0.0.2:7447?prio=1-7", ("tcp/10.0.0.2:7447?prio=1-7",)),  # the caller's own choice stands
-    (f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS}", (f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS}",)),  # streams per priority
-    ("quic/10.0.0.2:7447", ("quic/10.0.0.2:7447",)),
+    # Streams per priority already, but one congestion window per link: split too.
+    (f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS}", (f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS};prio=1-4",
+                                               f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS};prio=5-7")),
+    ("quic/10.0.0.2:7447", ("quic/10.0.0.2:7447?prio=1-4", "quic/10.0.0.2:7447?prio=5-7")),
+    ("ws/10.0.0.2:7447", ("ws/10.0.0.2:7447",)),  # other links as given
 ])
 def test_a_stream_endpoint_becomes_one_link_per_priority_range(endpoint: str, expected: tuple[str, ...]) -> None:
     assert priority_links(endpoint) == expected

@@ -25,6 +25,12 @@
 #   restart-router remote|local kill it, then start it again detached with the same ARGS
 #   ping [local|remote]         one ICMP echo from that side to the other (default local)
 #   netem 'delay 50ms loss 1%'  kernel netem on both veth ends, where the kernel has it
+#   loss PCT | loss off         drop PCT % of the packets arriving on each veth end (both ways),
+#                               real kernel loss by nftables (netem is missing on many kernels);
+#                               loopback inside each namespace is untouched
+#
+# LAB_LINK=udp runs the link over Zenoh's reliable UDP (udp/...?rel=1;multistream=1;mixed_rel=1,
+# one stream per priority) instead of TCP; it has no TLS, so it goes with the remote's --insecure.
 #   status                      namespaces, link state, addresses, reachability, processes
 #
 # Killing a router: the Zenoh router lives inside the `farside remote` / `farside local`
@@ -55,7 +61,14 @@ ADDR_REMOTE=${ADDR_REMOTE:-10.77.0.1}
 ADDR_LOCAL=${ADDR_LOCAL:-10.77.0.2}
 PREFIX_LEN=${PREFIX_LEN:-30}               # a private /30: exactly these two hosts
 PORT=${PORT:-7447}                         # the remote router's port
-LAB_CONNECT=${LAB_CONNECT:-tcp/$ADDR_REMOTE:$PORT}   # what the local router connects to (tls/ with LAB_SECURE)
+LAB_LINK=${LAB_LINK:-tcp}                  # tcp | udp: the link between the routers
+UDP_OPTIONS="rel=1;multistream=1;mixed_rel=1"
+case $LAB_LINK in
+  tcp) LAB_LISTEN=${LAB_LISTEN:-tcp/$ADDR_REMOTE:$PORT} ;;
+  udp) LAB_LISTEN=${LAB_LISTEN:-udp/$ADDR_REMOTE:$PORT?$UDP_OPTIONS} ;;
+  *) echo "two_hosts.sh: LAB_LINK must be tcp or udp, not '$LAB_LINK'" >&2; exit 1 ;;
+esac
+LAB_CONNECT=${LAB_CONNECT:-$LAB_LISTEN}   # what the local router connects to (tls/ with LAB_SECURE)
 LAB_SECURE=${LAB_SECURE:-}                 # a `farside certs` directory: both sites run --secure with it
 STATE_DIR=${STATE_DIR:-/run/farside-lab}   # pid files, saved arguments, logs
 REPO_DIR=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
@@ -123,7 +136,7 @@ site_command() {  # sets SITE_CMD: the farside command line of a site, with the 
   elif [[ $site == remote ]]; then link=(--insecure)  # a plain listener beyond loopback is refused without it
   fi
   if [[ $site == remote ]]; then
-    SITE_CMD=("${FARSIDE_CMD[@]}" remote --listen "tcp/$ADDR_REMOTE:$PORT" "${link[@]}" "$@")
+    SITE_CMD=("${FARSIDE_CMD[@]}" remote --listen "$LAB_LISTEN" "${link[@]}" "$@")
   else
     SITE_CMD=("${FARSIDE_CMD[@]}" local --connect "$LAB_CONNECT" "${link[@]}" "$@")
   fi
@@ -245,6 +258,25 @@ status() {
   fi
 }
 
+loss() {
+  [[ $# -eq 1 ]] || die "loss needs a percentage (e.g. 'loss 10') or 'off'"
+  command -v nft >/dev/null 2>&1 || die "nft is not installed (Debian: apt-get install nftables)"
+  for pair in "$NS_REMOTE:$VETH_REMOTE" "$NS_LOCAL:$VETH_LOCAL"; do
+    local ns=${pair%%:*} dev=${pair#*:}
+    ip netns exec "$ns" nft delete table inet farside_lab 2>/dev/null || true
+    [[ $1 == off ]] && continue
+    [[ $1 =~ ^[0-9]+$ && $1 -le 100 ]] || die "loss takes an integer percentage 0..100 or 'off', not '$1'"
+    ip netns exec "$ns" nft add table inet farside_lab
+    ip netns exec "$ns" nft add chain inet farside_lab in "{ type filter hook input priority 0; }"
+    if (( $1 == 100 )); then  # numgen's values are 0..99: everything is a rule without it
+      ip netns exec "$ns" nft add rule inet farside_lab in iifname "$dev" counter drop
+    elif (( $1 > 0 )); then
+      ip netns exec "$ns" nft add rule inet farside_lab in iifname "$dev" numgen random mod 100 "<" "$1" counter drop
+    fi
+  done
+  if [[ $1 == off ]]; then echo "loss: off"; else echo "loss: $1 % of the packets arriving on each veth end"; fi
+}
+
 netem() {
   [[ $# -gt 0 ]] || die "netem needs a netem spec, e.g. 'delay 50ms 10ms loss 1%' (or 'off')"
   for pair in "$NS_REMOTE:$VETH_REMOTE" "$NS_LOCAL:$VETH_LOCAL"; do
@@ -275,6 +307,7 @@ main() {
     restart-router) ns_of "${1:-}" >/dev/null; restart_router "$1" ;;
     ping) ping_cmd "$@" ;;
     netem) netem "$@" ;;
+    loss) loss "$@" ;;
     status) status ;;
     *) die "unknown command '$command' (run without arguments for help)" ;;
   esac
