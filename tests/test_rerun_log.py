@@ -203,7 +203,7 @@ def test_stopping_is_bounded_what_is_left_is_dropped_and_counted(tmp_path):
     assert log.logged + log.dropped == 1000 and log.dropped > 0
 
 
-@pytest.mark.parametrize("flags, why", [(["remote", "--rerun", "bogus"], "mode must be one of"),
+@pytest.mark.parametrize("flags, why", [(["remote", "--listen", "tcp/127.0.0.1:7999", "--rerun", "bogus"], "mode must be one of"),
                                         (["demo", "--rerun", "save"], "needs a PATH"),
                                         (["bench", "--rerun", "connect", "http://x"], "needs a URL"),
                                         (["teach", "show", "--rerun", "save"], "needs a PATH")])
