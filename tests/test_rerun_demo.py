@@ -13,7 +13,7 @@ pytestmark = pytest.mark.integration
 
 # What each site must have logged (entity path -> a component it carries).
 REMOTE = {
-    "/world/camera/main/color": "EncodedImage:blob",  # camera: the JPEG as sent
+    "/world/camera/main/color": "VideoStream:sample",  # camera: the H.264 samples as sent (main is h264)
     "/world/camera/main/depth": "DepthImage:buffer",
     "/stats/arm/position_rad": "Scalars:scalars",  # driver: arm state
     "/world/base/robot/arm/capsule": "Capsules3D:translations",  # driver: the links posed from the joints
