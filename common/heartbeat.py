@@ -2,9 +2,14 @@
 
 Zenoh liveliness sees a killed process at once but a cut link only after the lease
 (about a second here), so the robot side watches an application heartbeat instead: the
-local site's supervisor publishes one every ``period_ms``; when no *fresh* one (sent less
-than ``timeout_ms`` ago, by the sender's clock) has arrived for ``timeout_ms``, the
-operator is gone and the robot holds. Before the first heartbeat the
+local site's supervisor publishes one every ``period_ms``; when no *fresh* one has arrived
+for ``timeout_ms``, the operator is gone and the robot holds. Fresh: its age on arrival is
+at most ``timeout_ms`` above the least age seen over the last ``BASE_HISTORY_S`` (the
+link's own one-way delay, plus any offset between the two hosts' clocks). So a heartbeat
+from a backlog draining after the link died does not count, while on a long link
+(satellite: 300 ms one way) every heartbeat is not "late" by its age alone, as it was
+when the age was compared with the timeout itself: then the robot never saw its operator
+and did not hold on a cut until the liveliness lease ran out. Before the first heartbeat the
 robot obeys whoever commands it (tests, scripts on the robot's host). With ``watch_site``
 the watch also follows the local site's liveliness tokens, to say by name which of the
 operator's services left or came back (a killed site is seen at once, a cut link after
@@ -22,9 +27,11 @@ import zenoh
 from common.keys import Keys, parse_alive_key
 from common.messages import OperatorHeartbeat, encode
 from common.node import Node
+from common.stats import LeastOver
 
 HEARTBEAT_PERIOD_MS = 50.0
 HEARTBEAT_TIMEOUT_MS = 200.0
+BASE_HISTORY_S = 30.0  # the least heartbeat age over this long is the link's base delay
 
 
 def publish_heartbeats(session: zenoh.Session, keys: Keys, stop: threading.Event,
@@ -50,6 +57,7 @@ class OperatorWatch:
         self._last_s: float | None = None
         self._present = False
         self.late = 0  # heartbeats that arrived too old to count
+        self._base_age = LeastOver(BASE_HISTORY_S)  # the least age on arrival: the link's delay
         self.site_services: set[str] = set()  # the operator's services alive now (with watch_site)
         self._lock = threading.Lock()
         node.subscribe(node.keys.operator_heartbeat, OperatorHeartbeat, self._on_heartbeat)
@@ -70,11 +78,13 @@ class OperatorWatch:
     def _on_heartbeat(self, msg: OperatorHeartbeat) -> None:
         # A heartbeat that spent longer than the timeout in queues (a backlog draining after
         # the link died) says nothing about the operator now: it does not count.
-        if (time.time_ns() - msg.stamp_ns) / 1e9 > self.timeout_s:
-            self.late += 1
-            return
+        now_s, age_s = time.monotonic(), (time.time_ns() - msg.stamp_ns) / 1e9
         with self._lock:
-            self._last_s = time.monotonic()
+            base_s = self._base_age.add(now_s, age_s)
+            if age_s - base_s > self.timeout_s:
+                self.late += 1
+                return
+            self._last_s = now_s
         self.update()
 
     def update(self, now_s: float | None = None) -> bool | None:

@@ -54,3 +54,30 @@ class RateMeter:
         if self.count < 2 or self._last_s == self._first_s:
             return 0.0
         return (self.count - 1) / (self._last_s - self._first_s)
+
+
+class LeastOver:
+    """The least value seen within the last ``history_s`` seconds (a monotonic deque: O(1)
+    amortised per sample). The least one-way delay of a path is its base delay, and a
+    sample's delay above it is time it spent queued, whatever the offset between the two
+    hosts' clocks: the stream feedback and the operator heartbeat both measure it so."""
+
+    def __init__(self, history_s: float) -> None:
+        self.history_s = history_s
+        self._samples: deque[tuple[float, float]] = deque()  # (at_s, value), values increasing
+
+    def add(self, at_s: float, value: float) -> float:
+        """Note ``value`` seen at ``at_s``; returns the least within the history."""
+        while self._samples and self._samples[-1][1] >= value:
+            self._samples.pop()
+        self._samples.append((at_s, value))
+        self.forget_before(at_s - self.history_s)
+        return self._samples[0][1]
+
+    def forget_before(self, at_s: float) -> None:
+        while len(self._samples) > 1 and self._samples[0][0] < at_s:
+            self._samples.popleft()
+
+    @property
+    def least(self) -> float | None:
+        return self._samples[0][1] if self._samples else None

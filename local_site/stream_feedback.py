@@ -27,6 +27,7 @@ import numpy as np
 
 from common.messages import CAMERA_STREAMS, ColorFrame, DepthFrame, StreamFeedback
 from common.node import Node
+from common.stats import LeastOver
 
 WINDOW_S = 1.0
 MIN_FRAMES = 4  # a window spans at least this many frames (up to MAX_WINDOW_S), so slow streams still say something
@@ -47,20 +48,16 @@ class _StreamArrivals:
 
     def __init__(self) -> None:
         self.arrivals: deque[Arrival] = deque()
-        self.base: deque[tuple[float, float]] = deque()  # (at_s, latency_ms), increasing latency
+        self.base = LeastOver(BASE_HISTORY_S)  # the least latency: the path's base delay
 
     def add(self, arrival: Arrival) -> None:
         self.arrivals.append(arrival)
-        # A monotonic deque: the front is the least latency within BASE_HISTORY_S.
-        while self.base and self.base[-1][1] >= arrival.latency_ms:
-            self.base.pop()
-        self.base.append((arrival.at_s, arrival.latency_ms))
+        self.base.add(arrival.at_s, arrival.latency_ms)
 
     def forget_before(self, now_s: float) -> None:
         while self.arrivals and self.arrivals[0].at_s < now_s - MAX_WINDOW_S:
             self.arrivals.popleft()
-        while self.base and self.base[0][0] < now_s - BASE_HISTORY_S:
-            self.base.popleft()
+        self.base.forget_before(now_s - BASE_HISTORY_S)
 
 
 class FeedbackMeter:
@@ -89,7 +86,7 @@ class FeedbackMeter:
             arrivals.forget_before(now_s)
             recent = [a for a in arrivals.arrivals if a.at_s >= now_s - self.window_s]
             window = recent if len(recent) >= MIN_FRAMES else list(arrivals.arrivals)[-MIN_FRAMES:]
-            base_ms = arrivals.base[0][1] if arrivals.base else 0.0
+            base_ms = arrivals.base.least or 0.0
         if not window:
             return StreamFeedback(camera=self.camera, stream=stream, window_s=MAX_WINDOW_S, frames=0, frames_lost=0,
                                   bytes_received=0, latency_p50_ms=0.0, queue_delay_ms=0.0)
