@@ -25,8 +25,8 @@ import threading
 import time
 from typing import Any
 
-from common.impairment.profile import DIRECTIONS, ImpairmentProfile
-from common.impairment.proxy import LinkModel
+from common.impairment.profile import ImpairmentProfile
+from common.impairment.proxy import ImpairedLink
 
 log = logging.getLogger("farside.impairment")
 
@@ -44,16 +44,13 @@ def _datagram_socket() -> socket.socket:
     return sock
 
 
-class DatagramProxy:
+class DatagramProxy(ImpairedLink):
     """Relay UDP from ``listen`` to ``upstream``, impairing each direction per ``profile``."""
 
     def __init__(self, *, listen: tuple[str, int], upstream: tuple[str, int], profile: ImpairmentProfile,
                  queue_limit_ms: float = 100.0) -> None:
-        if queue_limit_ms <= 0:
-            raise ValueError(f"queue_limit_ms must be positive, not {queue_limit_ms!r}")
+        super().__init__(profile, queue_limit_ms)
         self.listen, self.upstream = listen, upstream
-        self._profile = profile
-        self._directions = {d: LinkModel(d, profile.direction(d), profile.seed, queue_limit_ms) for d in DIRECTIONS}
         self._socket: socket.socket | None = None
         self._flows: dict[tuple[str, int], tuple[socket.socket, float]] = {}  # client -> (upstream socket, last seen)
         self._selector = selectors.DefaultSelector()
@@ -121,16 +118,6 @@ class DatagramProxy:
                 direction.set_link(direction.link)  # an empty bottleneck after the outage
             self._state = "up"
             log.info("datagram proxy: link restored")
-
-    @property
-    def profile(self) -> ImpairmentProfile:
-        return self._profile
-
-    def set_profile(self, profile: ImpairmentProfile) -> None:
-        reseed = profile.seed != self._profile.seed
-        self._profile = profile
-        for name, direction in self._directions.items():
-            direction.set_link(profile.direction(name), profile.seed if reseed else None)
 
     @property
     def port(self) -> int:

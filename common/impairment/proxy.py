@@ -396,21 +396,40 @@ class _Connection:
             self.proxy._forget(self)
 
 
-class ImpairmentProxy:
+class ImpairedLink:
+    """The two directions of an impaired link and the profile they follow: what the TCP
+    proxy and the UDP relay (``datagram.py``) share."""
+
+    def __init__(self, profile: ImpairmentProfile, queue_limit_ms: float) -> None:
+        if queue_limit_ms <= 0:
+            raise ValueError(f"queue_limit_ms must be positive, not {queue_limit_ms!r}")
+        self._profile = profile
+        self._directions = {d: LinkModel(d, profile.direction(d), profile.seed, queue_limit_ms) for d in DIRECTIONS}
+
+    @property
+    def profile(self) -> ImpairmentProfile:
+        return self._profile
+
+    def set_profile(self, profile: ImpairmentProfile) -> None:
+        """Impair from now on per ``profile``; what is already planned keeps its release time."""
+        reseed = profile.seed != self._profile.seed
+        self._profile = profile
+        for name, direction in self._directions.items():
+            direction.set_link(profile.direction(name), profile.seed if reseed else None)
+
+
+class ImpairmentProxy(ImpairedLink):
     """Forward TCP from ``listen`` to ``upstream``, impairing each direction per ``profile``."""
 
     def __init__(self, *, listen: tuple[str, int], upstream: tuple[str, int], profile: ImpairmentProfile,
                  queue_limit_ms: float = 100.0, window_bytes: int = WINDOW_BYTES, connect_timeout_s: float = 3.0) -> None:
-        if queue_limit_ms <= 0:
-            raise ValueError(f"queue_limit_ms must be positive, not {queue_limit_ms!r}")
+        super().__init__(profile, queue_limit_ms)
         if window_bytes < READ_BYTES:
             raise ValueError(f"window_bytes must be at least {READ_BYTES}, not {window_bytes!r}")
         self.window_bytes = window_bytes
         self.listen = listen
         self.upstream = upstream
         self.connect_timeout_s = connect_timeout_s
-        self._profile = profile
-        self._directions = {d: LinkModel(d, profile.direction(d), profile.seed, queue_limit_ms) for d in DIRECTIONS}
         self._lock = threading.Lock()
         self._connections: set[_Connection] = set()
         self._listener: socket.socket | None = None
@@ -491,18 +510,7 @@ class ImpairmentProxy:
                 return False
         return not closed.is_set()
 
-    # profile and measurements
-    @property
-    def profile(self) -> ImpairmentProfile:
-        return self._profile
-
-    def set_profile(self, profile: ImpairmentProfile) -> None:
-        """Impair from now on per ``profile``; chunks already planned keep their release times."""
-        reseed = profile.seed != self._profile.seed
-        self._profile = profile
-        for name, direction in self._directions.items():
-            direction.set_link(profile.direction(name), profile.seed if reseed else None)
-
+    # measurements
     @property
     def port(self) -> int:
         return self._port
