@@ -308,7 +308,9 @@ def test_a_second_device_is_refused_until_the_first_is_gone(router: str) -> None
             assert bridge.wait(lambda: bridge.causes().get(f"sender_2_{comp}", 0) > 100, 5.0), bridge.causes()
             assert all(angle_deg(a.quat_wxyz, POSE_A) < 1.0 for a in bridge.attitudes), "the second device moved it"
             assert bridge.buttons == [], [b.pressed for b in bridge.buttons]
-            assert bridge.node.stats["device_system_id"] == 1 and bridge.node.stats["other_sender_messages"] > 100
+            # The stats are set beside the counts, a moment later: wait for them rather than race.
+            assert bridge.wait(lambda: bridge.node.stats.get("other_sender_messages", 0) > 100, 2.0), bridge.node.stats
+            assert bridge.node.stats["device_system_id"] == 1
             assert set(bridge.causes()) == {f"sender_2_{comp}"}, bridge.causes()
             device_a.send_signal(signal.SIGTERM)  # the first device goes away; after 1 s of silence...
             device_a.wait(5.0)
