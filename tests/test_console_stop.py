@@ -13,7 +13,6 @@ import asyncio
 import json
 import logging
 import secrets
-import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -30,12 +29,11 @@ from common.processes import free_port
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
 from local_site.teaching import program_io
-from local_site.teaching.service import TeachingConfig, TeachingService
+from local_site.teaching.service import TeachingService
 from local_site.teaching.taught_path import MAX_POINTS, TOOL_DOWN_WXYZ
 from tests.sites import running_sites
 from tests.test_console_security import running_console
-from tests.test_fuzz_local_handlers import Q0, arm_state, camera_above_table, table_frames
-from tests.test_teaching_jobs import zigzag
+from tests.test_teaching_jobs import ready_teaching, zigzag
 
 HUNG_S = 20.0  # how long the stand-in registration service sits on each request
 
@@ -99,14 +97,10 @@ def local(tmp_path: Path) -> Iterator[tuple[Node, TeachingService, list[str]]]:
                        lambda _m: time.sleep(HUNG_S) or Reply(ok=False, reason="hung"), lane=lambda _m: lane)
             for node, answer in ((driver, "arm holding"), (base, "base stopping")):
                 node.serve(keys.stop, StopRequest, lambda m, a=answer: stops.append(a) or Reply(ok=True, reason=a))
-            teaching = TeachingService(teaching_node, TeachingConfig(files_dir=str(tmp_path / "files")))
-            teaching.views["main"].base_from_camera = camera_above_table()
-            teaching.views["main"].recent.extend(table_frames(3))
-            teaching.robot._on_arm_state(arm_state(Q0))
+            teaching = ready_teaching(teaching_node, files_dir=str(tmp_path / "files"))
             yield console_node, teaching, stops
             lane.shutdown(wait=False, cancel_futures=True)
-            for executor in (teaching._quick, teaching._planning):
-                executor.shutdown(wait=False, cancel_futures=True)
+            teaching.close()
 
 
 def test_stop_is_answered_at_once_while_every_console_worker_waits_on_a_hung_service(local) -> None:

@@ -53,6 +53,17 @@ def zigzag(n: int) -> np.ndarray:
     return np.array([[0.32 + 0.1 * (i % 2), -0.12 + 0.24 * i / max(n - 1, 1), 0.2] for i in range(n)])
 
 
+def ready_teaching(node: Node, **settings: object) -> TeachingService:
+    """The teaching service with a registered camera over a table, depth frames and an arm
+    state, as if the sites had been up a while (clicks and plans work at once)."""
+    svc = TeachingService(node, TeachingConfig(**settings))
+    view = svc.views["main"]
+    view.base_from_camera = camera_above_table()
+    view.recent.extend(table_frames(3))
+    svc.robot._on_arm_state(arm_state(Q0))
+    return svc
+
+
 @pytest.fixture
 def served(tmp_path: Path) -> Iterator[Served]:
     files = tmp_path / "files"
@@ -60,16 +71,11 @@ def served(tmp_path: Path) -> Iterator[Served]:
         keys = Keys(f"jobs{time.time_ns() % 10**9}")
         with Node(session, keys=keys, site="local", name="teaching") as node, \
                 Node(session, keys=keys, site="local", name="operator") as client:
-            svc = TeachingService(node, TeachingConfig(files_dir=str(files), plan_budget_s=BUDGET_S))
-            view = svc.views["main"]
-            view.base_from_camera = camera_above_table()
-            view.recent.extend(table_frames(3))
-            svc.robot._on_arm_state(arm_state(Q0))
+            svc = ready_teaching(node, files_dir=str(files), plan_budget_s=BUDGET_S)
             published: list[TaughtPath] = []
             client.subscribe(keys.teach_path, TaughtPath, published.append)
             yield Served(svc, client, files, published)
-            for lane in (svc._quick, svc._planning):
-                lane.shutdown(wait=True, cancel_futures=True)
+            svc.close(wait=True)
 
 
 def test_a_save_and_an_edit_are_answered_while_a_long_plan_runs(served: Served) -> None:
@@ -156,8 +162,7 @@ def test_the_default_files_directory_is_the_users_data_dir_not_the_launch_dir(mo
         svc = TeachingService(node, TeachingConfig())
         assert svc.files_dir == (tmp_path / "data" / "farside" / "teaching").resolve()
         assert svc.files_dir.is_dir()
-        for lane in (svc._quick, svc._planning):
-            lane.shutdown(wait=True)
+        svc.close(wait=True)
 
 
 @pytest.mark.parametrize("encoding", ["utf-8", "utf-16", "utf-16-be", "utf-32"])

@@ -495,9 +495,14 @@ class TeachingService:
         while not stop.wait(1.0):
             self.publish_path()
             self.node.stats.update({"points": float(len(self.path)), "speed_scale": self.speed_scale})
-        for lane in (self._quick, self._planning):  # requests still queued are answered "stopping" by the Node
-            lane.shutdown(wait=False, cancel_futures=True)
+        self.close()
         join()
+
+    def close(self, *, wait: bool = False) -> None:
+        """Take no more requests: a new one is answered "stopping" by the Node; one still
+        queued on a lane is dropped, and its asker hears nothing (a request times out)."""
+        for lane in (self._quick, self._planning):
+            lane.shutdown(wait=wait, cancel_futures=True)
 
 
 def body(node: Node, config: TeachingConfig, stop: threading.Event) -> None:
