@@ -268,13 +268,18 @@ def test_silent_or_killed_device_goes_stale_then_fresh(router: str) -> None:
             bridge.wait_attitude(fresh_near(POSE_B))
 
 
-def test_serial_device_through_a_pty_and_its_return(router: str, tmp_path: Path) -> None:
+def serial_link(tmp_path: Path) -> Path:
+    """Where a simulated serial device's pty will be linked; skips where there are no ptys."""
     try:
         for fd in os.openpty():
             os.close(fd)
     except OSError as exc:
         pytest.skip(f"no pseudo-terminals on this machine: {exc}")
-    link = tmp_path / "imu0"
+    return tmp_path / "imu0"
+
+
+def test_serial_device_through_a_pty_and_its_return(router: str, tmp_path: Path) -> None:
+    link = serial_link(tmp_path)
     config = ImuBridgeConfig(device=str(link), baud=115200)
     with running_bridge(router, config) as bridge:  # started first: the port is missing at first
         with sim_device(f"pty:{link}", [{"t": 0, "rpy_deg": POSE_A, "buttons": ["stop"]}]) as proc:
@@ -344,12 +349,7 @@ def test_nothing_counts_before_a_heartbeat(router: str) -> None:
 def test_a_swapped_serial_device_is_followed_at_once(router: str, tmp_path: Path) -> None:
     """A device unplugged and another (a different system id) plugged into the same serial
     port: the port was lost and reopened, so the new device is followed without waiting."""
-    try:
-        for fd in os.openpty():
-            os.close(fd)
-    except OSError as exc:
-        pytest.skip(f"no pseudo-terminals on this machine: {exc}")
-    link = tmp_path / "imu0"
+    link = serial_link(tmp_path)
     config = ImuBridgeConfig(device=str(link), baud=115200, relock_after_ms=60_000.0)
     with running_bridge(router, config) as bridge:
         with sim_device(f"pty:{link}", [{"t": 0, "rpy_deg": POSE_A}]) as proc:

@@ -8,7 +8,6 @@ removes the subscriber with the last one. Health carries the process's CPU %.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 
 import pytest
 import zenoh
@@ -18,27 +17,13 @@ from common.keys import Keys
 from common.limits import rate_limits
 from common.messages import ColorFrame, ServiceHealth, StreamFeedback, decode, encode
 from common.node import Node, wait_for
-from common.processes import free_port
-from common.zenoh_session import ZenohConfig, open_session
+from tests.test_security_limits import client, publisher_for, router  # noqa: F401 (router: a fixture)
 
 KEYS = Keys()
 
 
-@pytest.fixture()
-def router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(ZenohConfig(mode="router", listen=(endpoint,))):
-        yield endpoint
-
-
-def client(endpoint: str) -> zenoh.Session:
-    return open_session(ZenohConfig(mode="client", connect=(endpoint,)))
-
-
 def matched(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-    assert wait_for(lambda: pub.matching_status.matching, 20.0), f"no subscriber for {key}"
-    return pub
+    return publisher_for(session, key, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def frame(index: int) -> ColorFrame:
