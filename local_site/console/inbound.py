@@ -110,8 +110,8 @@ class Control:
     sent_ms: float
 
 
-Teleop = Drive | Jog | Control
-Inbound = ServiceRequest | ViewChange | FrameAck | Teleop
+TeleopInput = Drive | Jog | Control  # the page's live inputs: handled inline, never queued
+Inbound = ServiceRequest | ViewChange | FrameAck | TeleopInput
 
 
 def parse(text: str | bytes, *, cameras: tuple[str, ...], max_bytes: int) -> Inbound:

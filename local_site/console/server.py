@@ -40,15 +40,14 @@ from local_site.console.inbound import (
     LAYERS,
     BadRequest,
     Control,
-    Drive,
     FrameAck,
-    Jog,
     ServiceRequest,
-    Teleop,
+    TeleopInput,
     ViewChange,
     parse,
 )
 from local_site.console.page import PageSession
+from local_site.console.teleop import Outcome
 from local_site.console.teleop import Teleop as TeleopService
 from local_site.console.view import ConsoleView
 from local_site.robot_client import RobotClient
@@ -172,7 +171,7 @@ class Console:
             page.watch((request.camera, request.layer), self.feeds[(request.camera, request.layer)])
             await page.send_json({"type": "reply", "id": request.request_id, "kind": "view", "ok": True,
                                   "replies": [{"ok": True, "reason": f"watching {request.camera} {request.layer}"}]})
-        elif isinstance(request, (Drive, Jog, Control)):  # streamed while held: never queued, newest wins
+        elif isinstance(request, TeleopInput):  # streamed while held: never queued, newest wins
             await self._on_teleop(page, request)
         elif request.kind == "stop":  # never refused for the page's budget, never queued behind other work
             self.teleop.on_stop()
@@ -189,24 +188,22 @@ class Console:
         else:
             self._start(page, request, self._pool)
 
-    async def _on_teleop(self, page: PageSession, request: Teleop) -> None:
+    async def _on_teleop(self, page: PageSession, request: TeleopInput) -> None:
         kind = type(request).__name__.lower()
-        if not page.teleop_budget.take():
-            outcome_ok, reason, cause = False, page.teleop_budget.reason("this page's drive and jog stream"), "rate"
-            extra: dict = {}
-        else:
+        if page.teleop_budget.take():
             outcome = self.teleop.handle(page.holder, request)
-            outcome_ok, reason, cause, extra = outcome.ok, outcome.reason, outcome.cause, outcome.extra
-        if not outcome_ok:  # every refusal counted; logged once per cause
-            self.node.rejections.add(WS_KEY, reason, cause=f"{kind} {cause}")
+        else:
+            outcome = Outcome(False, page.teleop_budget.reason("this page's drive and jog stream"), "rate")
+        if not outcome.ok:  # every refusal counted; logged once per cause
+            self.node.rejections.add(WS_KEY, outcome.reason, cause=f"{kind} {outcome.cause}")
         if isinstance(request, Control) and request.op == "heartbeat":
-            await page.send_json({"type": "heartbeat", **extra})
+            await page.send_json({"type": "heartbeat", **outcome.extra})
             return
-        said = (kind, outcome_ok, reason)
+        said = (kind, outcome.ok, outcome.reason)
         if isinstance(request, Control) or said != page.teleop_said:  # a stream's answer is said when it changes
             page.teleop_said = said
-            await page.send_json({"type": "reply", "id": request.request_id, "kind": kind, "ok": outcome_ok,
-                                  "replies": [{"ok": outcome_ok, "reason": reason}]})
+            await page.send_json({"type": "reply", "id": request.request_id, "kind": kind, "ok": outcome.ok,
+                                  "replies": [{"ok": outcome.ok, "reason": outcome.reason}]})
 
     def _teleop_settings(self) -> dict[str, float]:
         c = self.config

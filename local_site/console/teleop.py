@@ -26,7 +26,7 @@ from common.messages import ArmState, Odometry
 from common.node import Node
 from common.stats import Window
 from local_site.console.config import ConsoleConfig
-from local_site.console.inbound import Control, Drive, Jog, Teleop
+from local_site.console.inbound import Control, Drive, Jog, TeleopInput
 from local_site.console.jog import LOWER_RAD, UPPER_RAD, ArmJog
 from local_site.console.lease import ControlLease, Holder
 from local_site.robot_client import RobotClient
@@ -68,7 +68,7 @@ class Teleop:
 
     # --- the page's input ----------------------------------------------------------------
 
-    def handle(self, who: Holder, request: Teleop) -> Outcome:
+    def handle(self, who: Holder, request: TeleopInput) -> Outcome:
         if isinstance(request, Control):
             return self._control(who, request)
         if not request.moving:  # a release: the holder's clears a STOP's halt; another page's moves nothing
