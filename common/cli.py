@@ -24,7 +24,8 @@ from common.security.site import (beyond_loopback, host_port, make_secure_dir, r
                                   tls_endpoint)
 from common.rerun import add_rerun_flags, parse_rerun
 from common.rerun.launcher import RerunLauncher, cameras_of, demo_rerun_spec
-from common.supervisor import DEPLOY_DIR, SiteSpec, Supervisor, load_site, with_overrides
+from common.paths import DEPLOY_DIR
+from common.supervisor import SiteSpec, Supervisor, load_site, with_overrides
 from common.zenoh_session import ZenohConfig, open_session
 
 log = logging.getLogger("farside")

@@ -25,7 +25,8 @@ from common.impairment.proxy import ImpairmentProxy
 from common.rerun.launcher import RerunLauncher, cameras_of
 from common.rerun.spec import RerunSpec
 from common.security.certs import CertDir
-from common.supervisor import DEPLOY_DIR, load_site
+from common.paths import DEPLOY_DIR
+from common.supervisor import load_site
 from common.zenoh_session import ZenohConfig, open_session
 
 log = logging.getLogger("farside.demo")

@@ -23,7 +23,6 @@ from common.processes import start_child, stop_processes
 
 log = logging.getLogger("farside.supervisor")
 
-DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy"
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-DEFAULT_PROFILES_FILE = Path(__file__).resolve().parents[2] / "deploy" / "impairment_profiles.toml"
+from common.paths import DEPLOY_DIR
+
+DEFAULT_PROFILES_FILE = DEPLOY_DIR / "impairment_profiles.toml"
 DIRECTIONS = ("to_remote", "to_local")
 JITTER_DISTRIBUTIONS = ("normal", "uniform")
 MAX_LATENCY_MS = 60_000.0
