@@ -23,6 +23,7 @@ from tests.test_console_browser import PAGE_WAIT_MS, Console, Page, logged_in_co
 pytestmark = pytest.mark.integration
 
 BASE_LINEAR_LIMIT_M_S, BASE_ACCEL_LIMIT_M_S2 = 0.8, 0.5  # seed 002; the base's own limits
+LEASE_S, HEARTBEAT_S = 1.0, 0.25  # the console's control lease; static/teleop.js HEARTBEAT_MS
 
 
 @dataclass
@@ -212,19 +213,23 @@ def test_a_second_page_watches_until_control_is_released_or_lapses(teleop: Teleo
     second.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
     first.wait_for_function("document.querySelector('#control-status').dataset.holder.startsWith('operator-2')",
                             timeout=PAGE_WAIT_MS)
-    # The holder goes silent (a hung page: its socket open, nothing sent): control lapses after 1 s.
-    second.evaluate("() => { window.farsideConsole.ws.send = () => {}; }")
-    silent = time.monotonic()
-    first.wait_for_function("document.querySelector('#control-status').dataset.holder === ''", timeout=PAGE_WAIT_MS)
-    lapsed_s = time.monotonic() - silent
-    assert 0.9 < lapsed_s < 5.0, lapsed_s
-    _hold_until_moved(t, first, "a", 0.02)
-    first.keyboard.up("a")
-    first.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
-    print(f"\ncontrol lapsed {lapsed_s:.2f} s after the holder went silent (lease 1 s, checked every 0.1 s, "
-          "state shown at 5 Hz)")
-    second.reload()  # a fresh page of the second operator, for the STOP test
-    second.wait_for_function("window.farsideConsole.teleop.limits", timeout=PAGE_WAIT_MS)
+    # The holder goes silent (a hung page: its socket open, nothing sent): control lapses 1 s
+    # after the last thing it sent, which was up to one heartbeat (250 ms) before this.
+    try:
+        second.evaluate("() => { window.farsideConsole.ws.send = () => {}; }")
+        silent = time.monotonic()
+        first.wait_for_function("document.querySelector('#control-status').dataset.holder === ''",
+                                timeout=PAGE_WAIT_MS)
+        lapsed_s = time.monotonic() - silent
+        assert LEASE_S - HEARTBEAT_S - 0.05 < lapsed_s < 5.0, lapsed_s
+        _hold_until_moved(t, first, "a", 0.02)
+        first.keyboard.up("a")
+        first.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
+        print(f"\ncontrol lapsed {lapsed_s:.2f} s after the holder went silent (lease 1 s, checked every 0.1 s, "
+              "state shown at 5 Hz)")
+    finally:  # a fresh page of the second operator (one that sends again), for the STOP test
+        second.reload()
+        second.wait_for_function("window.farsideConsole.teleop.limits", timeout=PAGE_WAIT_MS)
 
 
 @pytest.mark.parametrize("who", ["watcher", "holder"])
