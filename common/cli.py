@@ -105,7 +105,7 @@ def check_clear_listen(site: str, listen: tuple[str, ...], *, insecure: bool) ->
         raise ValueError(
             f"refusing to listen on {', '.join(open_)}: beyond loopback without TLS, anyone who reaches the port "
             f"could command the robot. Make certificates with `farside certs DIR` and run `farside {site} --secure DIR` "
-            "(README, Security), listen on loopback (tcp/127.0.0.1:PORT), or pass --insecure on a network you trust")
+            "(common/security/README.md), listen on loopback (tcp/127.0.0.1:PORT), or pass --insecure on a network you trust")
     log.warning("%s site: --insecure: listening in the clear beyond loopback on %s; anyone who reaches it can "
                 "command the robot (use --secure DIR)", site, ", ".join(open_))
 

@@ -2,7 +2,7 @@
 
 Colour travels as JPEG (RGB in, RGB out; OpenCV works in BGR internally). Depth travels
 lossless as uint16 millimetres (0 = invalid), in one of ``DEPTH_CODECS``: ``zstd`` (Blosc2:
-byte shuffle then zstd level 1, through imagecodecs; chosen by measurement, see the README)
+byte shuffle then zstd level 1, through imagecodecs; chosen by measurement, see remote_site/README.md)
 or a 16-bit grayscale ``png``. Decoders check the container
 header before handing bytes to OpenCV, so malformed, truncated, oversized or wrong-kind
 images are rejected with ``WireError`` and never reach a decoder that might allocate

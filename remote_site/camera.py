@@ -62,13 +62,13 @@ class CameraConfig:
     width: int = 640
     height: int = 480
     fps: float = 30.0
-    codec: str = "h264"  # colour: one of common.messages.COLOR_CODECS (measured in the README)
+    codec: str = "h264"  # colour: one of common.messages.COLOR_CODECS (measured in remote_site/README.md)
     jpeg_quality: int = 85
     h264_bitrate_kbps: int = 2000  # at the top fps: each picture gets bitrate / fps bits, whatever the rate
     keyframe_interval_s: float = 2.0
     min_keyframe_gap_s: float = 0.25  # keyframe requests (many receivers, or a flood) come no closer than this
     depth_noise: bool = True
-    depth_codec: str = "zstd"  # one of common.messages.DEPTH_CODECS (lossless; measured in the README)
+    depth_codec: str = "zstd"  # one of common.messages.DEPTH_CODECS (lossless; measured in remote_site/README.md)
     world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
     adaptive: bool = True  # fit the frame rates to the link from the local site's feedback
     min_fps: float = 1.0

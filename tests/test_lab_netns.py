@@ -231,7 +231,7 @@ LINKS = {
     "udp": {"loss_pct": 0, "LAB_LINK": "udp"},
     # Not here: udp with 10 % loss. It held and resumed in 2 of 4 runs (load ~23); in the
     # others a program request or the state after the restore did not get through in time.
-    # The finding is in the README ("A UDP link"); TCP stays the default link.
+    # The finding is in common/impairment/README.md ("A UDP link"); TCP stays the default link.
 }
 
 

@@ -36,7 +36,7 @@ class RerunRates:
     """How often each kind of data is logged at most (the streams run faster)."""
 
     # Each logged item costs its process ~0.4-0.6 ms of CPU plus the SDK's encoding: at these
-    # rates the whole run spends a few % of a core on Rerun (measured; see the README).
+    # rates the whole run spends a few % of a core on Rerun (measured; see common/rerun/README.md).
     image_hz: float = 5.0  # colour and depth: the JPEG + 160x120 depth each
     state_hz: float = 10.0  # arm pose (the links, batched per shape type), odometry
     cloud_hz: float = 1.0  # depth point cloud in the base frame

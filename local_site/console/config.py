@@ -67,7 +67,7 @@ class ConsoleConfig:
         if self.host not in LOOPBACK_HOSTS and not self.tls_dir:
             raise ValueError(f"host {self.host!r} serves other machines: the console then needs HTTPS, so the login and "
                              "the robot's commands cannot be read or forged on the way; set tls_dir to a "
-                             "`farside certs` directory (see the README's console section), or keep host = \"127.0.0.1\"")
+                             "`farside certs` directory (see local_site/console/README.md), or keep host = \"127.0.0.1\"")
         for origin in self.origins:
             scheme, sep, rest = origin.partition("://")
             if scheme not in ("http", "https") or not sep or not rest or "/" in rest:
