@@ -10,7 +10,8 @@ Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.p
            asked, at most one per ``min_keyframe_gap_s``; or JPEG); at up to
            ``depth_fps`` of those frames also adds Kinect-like depth noise and encodes depth
            as uint16 millimetres, lossless (``depth_codec``: zstd or png). Colour and depth have their own rates: on a thin link
-           the depth slows first. Rendering and encoding run in two threads (OpenCV releases
+           the depth slows first, then the H.264 bitrate (set live in x264, down to
+           ``min_h264_bitrate_kbps``), and only then the colour's rate. Rendering and encoding run in two threads (OpenCV releases
            the GIL), newest frame only; the colour goes out before its depth is encoded.
 Publishes: camera/<cam>/color (ColorFrame, priority DATA), camera/<cam>/depth (DepthFrame,
            priority DATA_LOW: queued colour overtakes it), stamped with the frame index and
@@ -50,7 +51,7 @@ from common.stats import RateMeter, Window  # noqa: E402
 from common.video_codec import H264Encoder  # noqa: E402
 from remote_site.depth_noise import DepthNoise, DepthNoiseConfig  # noqa: E402
 from remote_site.rendering import RgbdRenderer  # noqa: E402
-from remote_site.stream_rate import ColorDepthRates, StreamRateConfig  # noqa: E402
+from remote_site.stream_rate import BitrateConfig, ColorDepthRates, StreamRateConfig  # noqa: E402
 from remote_site.world import load_scene  # noqa: E402
 
 DEPTH_SCALE_M = 0.001
@@ -65,6 +66,7 @@ class CameraConfig:
     codec: str = "h264"  # colour: one of common.messages.COLOR_CODECS (measured in remote_site/README.md)
     jpeg_quality: int = 85
     h264_bitrate_kbps: int = 2000  # at the top fps: each picture gets bitrate / fps bits, whatever the rate
+    min_h264_bitrate_kbps: int = 300  # the link controller cuts the bitrate no lower before it cuts the colour's rate
     keyframe_interval_s: float = 2.0
     min_keyframe_gap_s: float = 0.25  # keyframe requests (many receivers, or a flood) come no closer than this
     depth_noise: bool = True
@@ -91,6 +93,7 @@ class CameraConfig:
             raise ValueError(f"depth_fps must be >= 0 (0: the colour's rate), got {self.depth_fps}")
         self.stream_rate_config()  # validates the pairs
         self.depth_rate_config()
+        self.bitrate_config()
 
     def stream_rate_config(self) -> StreamRateConfig:
         # A camera set slower than the floor (an overhead map camera at 0.2 fps) is its own floor.
@@ -99,6 +102,12 @@ class CameraConfig:
     def depth_rate_config(self) -> StreamRateConfig:
         top = min(self.depth_fps or self.fps, self.fps)  # depth rides on colour frames: never faster than they come
         return StreamRateConfig(max_fps=top, min_fps=min(self.min_depth_fps, top))
+
+    def bitrate_config(self) -> BitrateConfig | None:
+        """The H.264 bitrate the link controller may set (None: JPEG has none)."""
+        if self.codec != "h264":
+            return None
+        return BitrateConfig(max_kbps=self.h264_bitrate_kbps, min_kbps=min(self.min_h264_bitrate_kbps, self.h264_bitrate_kbps))
 
 
 @dataclass
@@ -127,7 +136,8 @@ class CameraService:
         self.render_ms, self.encode_ms, self.depth_encode_ms = Window(), Window(), Window()
         self.rate, self.depth_rate = RateMeter(), RateMeter()
         self.dropped = 0  # rendered frames replaced before the encoder took them
-        self.rates = ColorDepthRates(config.stream_rate_config(), config.depth_rate_config())
+        self.rates = ColorDepthRates(config.stream_rate_config(), config.depth_rate_config(), config.bitrate_config())
+        self.bitrate_kbps = float(config.h264_bitrate_kbps) if config.codec == "h264" else 0.0  # what x264 was set to
         self._last_sent_s = {"color": -float("inf"), "depth": -float("inf")}
         self._last_depth_capture_ns = -(1 << 62)
         self.keyframe_requests = 0
@@ -148,7 +158,7 @@ class CameraService:
         before, was_congested = (rates.color.fps, rates.depth.fps), rates.congested
         rates.on_feedback(fb, now_s, sending=now_s - self._last_sent_s[fb.stream] < fb.window_s)
         if rates.congested and not was_congested:
-            decreases = rates.color.decreases + rates.depth.decreases
+            decreases = rates.color.decreases + rates.depth.decreases + (rates.bitrate.decreases if rates.bitrate else 0)
             log = self.node.log.debug if decreases > 1 else self.node.log.warning  # once; then health
             log("link congested at %.1f / %.1f fps colour / depth (%s: queueing %.0f ms, %d of %d frames lost, %d arrived): "
                 "now %.1f / %.1f fps", *before, fb.stream, fb.queue_delay_ms, fb.frames_lost, fb.frames + fb.frames_lost,
@@ -249,6 +259,9 @@ class CameraService:
         if self._keyframe_asked and now_s - self._last_keyframe_s >= self.config.min_keyframe_gap_s:
             self._keyframe_asked = False
             encoder.request_keyframe()
+        target = self.rates.bitrate
+        if target is not None and round(target.kbps) != round(self.bitrate_kbps):
+            self.bitrate_kbps = float(encoder.set_bitrate_kbps(target.kbps))
         picture = encoder.encode(frame.rgb)
         if picture.keyframe:
             self.keyframes += 1
@@ -288,6 +301,8 @@ class CameraService:
                 "depth_fps_target": rates.depth.fps, "depth_encode_p50_ms": self.depth_encode_ms.percentiles(50)[0],
                 "color_rate_decreases": float(rates.color.decreases), "depth_rate_decreases": float(rates.depth.decreases),
                 "keyframes": float(self.keyframes), "keyframe_requests": float(self.keyframe_requests),
+                "h264_bitrate_kbps": self.bitrate_kbps,
+                "bitrate_decreases": float(rates.bitrate.decreases if rates.bitrate else 0),
             })  # fmt: skip
         join()
 

@@ -6,7 +6,9 @@ drains instead of growing (video lag that builds up is the failure this exists t
 While the link keeps up, the rate creeps back up towards the configured one, never far
 above what actually arrives. Without any feedback (no local site measuring) the camera
 keeps its configured rate. Colour and depth each have a rate (``ColorDepthRates``); on a
-thin link the depth slows first, so the colour the operator watches keeps its rate.
+thin link the depth slows first, then the H.264 colour's bitrate (``Bitrate``: the same
+pictures in fewer bits), and only then the colour's rate, so the colour the operator
+watches keeps its rate as long as its bitrate can give way.
 """
 
 from __future__ import annotations
@@ -90,17 +92,64 @@ class StreamRate:
             self.increase(arrived_fps, dt)
 
 
+@dataclass(frozen=True)
+class BitrateConfig:
+    max_kbps: float
+    min_kbps: float
+    decrease: float = 0.8  # on congestion: this times the bitrate set (not what arrived: see Bitrate)
+    increase_kbps_per_s: float = 50.0  # while the link keeps up (plus ``increase_share_per_s`` of the bitrate)
+    increase_share_per_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        values = (self.max_kbps, self.min_kbps, self.decrease, self.increase_kbps_per_s, self.increase_share_per_s)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("bitrate settings must be finite")
+        if not 0 < self.min_kbps <= self.max_kbps:
+            raise ValueError(f"need 0 < min_kbps <= max_kbps, got {self.min_kbps}, {self.max_kbps}")
+        if not 0 < self.decrease < 1:
+            raise ValueError("decrease must be in (0, 1)")
+
+
+class Bitrate:
+    """The H.264 colour's average bitrate to encode at now, within its bounds.
+
+    Unlike a frame rate it is cut from what it is set to, and grows back without a ceiling
+    from what arrives: x264 spends what the scene needs up to the bitrate, so a still
+    scene arrives at a fraction of it and says nothing about what the link could carry.
+    """
+
+    def __init__(self, config: BitrateConfig) -> None:
+        self.config = config
+        self.kbps = config.max_kbps
+        self.decreases = 0
+
+    @property
+    def at_floor(self) -> bool:
+        return self.kbps <= self.config.min_kbps
+
+    def decrease(self) -> None:
+        self.kbps = max(self.config.min_kbps, self.config.decrease * self.kbps)
+        self.decreases += 1
+
+    def increase(self, dt_s: float) -> None:
+        cfg = self.config
+        self.kbps = min(cfg.max_kbps, self.kbps + (cfg.increase_kbps_per_s + cfg.increase_share_per_s * self.kbps) * dt_s)
+
+
 class ColorDepthRates:
     """Colour and depth at their own rates on one link, colour first.
 
     Both streams share the link, so congestion seen on either is the link's: the depth
-    (~10x the colour's bytes) gives way first, down to its floor, and only then the colour.
-    While the link keeps up, the colour climbs back to its rate first, then the depth. One
-    decrease per ``hold_s`` for the pair, so the feedback of one can show before the next.
+    (~10x the colour's bytes) gives way first, down to its floor, then the colour's bitrate
+    (H.264: ``bitrate``; None for JPEG), down to its floor, and only then the colour's rate.
+    While the link keeps up they come back in the opposite order: the colour's rate, its
+    bitrate, then the depth. One decrease per ``hold_s`` for all of them, so the feedback
+    of one can show before the next.
     """
 
-    def __init__(self, color: StreamRateConfig, depth: StreamRateConfig) -> None:
+    def __init__(self, color: StreamRateConfig, depth: StreamRateConfig, bitrate: BitrateConfig | None = None) -> None:
         self.color, self.depth = StreamRate(color), StreamRate(depth)
+        self.bitrate = None if bitrate is None else Bitrate(bitrate)
         self._arrived_fps = {"color": color.max_fps, "depth": depth.max_fps}
         self._congested = {"color": False, "depth": False}
         self._last_feedback_s: float | None = None
@@ -120,12 +169,19 @@ class ColorDepthRates:
         self._congested[fb.stream] = own.congested = own.judge(fb, sending=sending)
         if now_s - self._last_decrease_s < max(self.color.config.hold_s, self.depth.config.hold_s):
             return
+        bitrate = self.bitrate
         if self._congested[fb.stream]:
-            gives_way = self.depth if self.depth.fps > self.depth.config.min_fps else self.color
-            gives_way.decrease(self._arrived_fps["depth" if gives_way is self.depth else "color"], now_s)
+            if self.depth.fps > self.depth.config.min_fps:
+                self.depth.decrease(self._arrived_fps["depth"], now_s)
+            elif bitrate is not None and not bitrate.at_floor:
+                bitrate.decrease()
+            else:
+                self.color.decrease(self._arrived_fps["color"], now_s)
             self._last_decrease_s = now_s
         elif not self.congested:
             if self.color.fps < self.color.config.max_fps:
                 self.color.increase(self._arrived_fps["color"], dt)
+            elif bitrate is not None and bitrate.kbps < bitrate.config.max_kbps:
+                bitrate.increase(dt)
             else:
                 self.depth.increase(self._arrived_fps["depth"], dt)

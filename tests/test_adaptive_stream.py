@@ -3,7 +3,9 @@
 The RGB-D stream is ~55 Mbit/s at 30 fps (the noisy depth PNG is most of it). Through a
 10 Mbit/s cap most frames used to be torn by congestion drops, with the latency of a full
 queue. With the local site's feedback the camera sends what fits, and colour and depth
-have their own rates: the depth slows, the colour (~4 Mbit/s) keeps its rate.
+have their own rates: the depth slows, the H.264 colour (~1-2 Mbit/s) keeps its full rate
+(measured idle: ~30 fps colour beside ~3 fps depth through the cap; the order in which
+depth, bitrate and colour rate give way is pinned in test_stream_rate.py).
 """
 
 from __future__ import annotations
@@ -74,5 +76,10 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
     # one the CPU's delay reads as queueing and, with the depth at its floor, the colour is cut
     # too (seen at load average ~35), so its exact rate is not asserted.
     assert camera["fps_target"] > camera["depth_fps_target"], camera
+    # Colour priority, in order: the depth gives way, then the H.264 bitrate, and only with
+    # both at their floors the colour's rate. The colour (~1-2 Mbit/s) fits the 10 Mbit/s
+    # beside the depth at a few fps, so on an idle host its rate is never cut here.
+    if camera["h264_bitrate_kbps"] > 300:  # the colour's rate comes back before its bitrate: above the floor, it is whole
+        assert camera["fps_target"] == 30, camera
     color_fps = np.mean([fb.frames / fb.window_s for fb in color_samples])
     assert color_fps > 1.5 * np.mean(arrived_fps), (color_fps, arrived_fps)

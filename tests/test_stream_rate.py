@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from common.messages import StreamFeedback
-from remote_site.stream_rate import ColorDepthRates, StreamRate, StreamRateConfig
+from remote_site.stream_rate import BitrateConfig, ColorDepthRates, StreamRate, StreamRateConfig
 
 
 def feedback(*, frames: int, lost: int = 0, queue_ms: float = 0.0, window_s: float = 1.0) -> StreamFeedback:
@@ -115,3 +115,43 @@ def test_the_colour_gives_way_only_once_the_depth_is_at_its_floor_and_recovers_f
         if rates.color.fps < 30:
             assert rates.depth.fps == 0.5
     assert rates.color.fps == 30 and rates.depth.fps > 0.5
+
+
+def test_on_a_thin_link_the_h264_bitrate_gives_way_after_the_depth_and_before_the_colour_rate():
+    rates = ColorDepthRates(StreamRateConfig(max_fps=30, hold_s=1.0), StreamRateConfig(max_fps=30, min_fps=0.5, hold_s=1.0),
+                            BitrateConfig(max_kbps=2000, min_kbps=300))
+    t, order = 0.0, []
+    while rates.color.fps == 30:  # congested whatever is cut (the worst case): who gives way, in order
+        t += 1.0
+        before = (rates.depth.fps, rates.bitrate.kbps)
+        rates.on_feedback(stream_feedback("color", frames=30, queue_ms=300), now_s=t)
+        order.append("depth" if rates.depth.fps < before[0] else "bitrate" if rates.bitrate.kbps < before[1] else "colour")
+    assert order == sorted(order, key=["depth", "bitrate", "colour"].index), order  # each only once the one before is at its floor
+    assert rates.depth.fps == 0.5 and rates.bitrate.kbps == 300 and rates.bitrate.decreases >= 5
+    for _ in range(400):  # the link keeps up: the colour's rate, then its bitrate, then the depth
+        t += 0.2
+        rates.on_feedback(stream_feedback("color", frames=int(rates.color.fps), queue_ms=0), now_s=t)
+        if rates.color.fps < 30:
+            assert rates.bitrate.kbps == 300 and rates.depth.fps == 0.5
+        elif rates.bitrate.kbps < 2000:
+            assert rates.depth.fps == 0.5
+    assert rates.color.fps == 30 and rates.bitrate.kbps == 2000 and rates.depth.fps > 0.5
+
+
+def test_a_still_scene_does_not_hold_the_bitrate_down():
+    """x264 spends what the scene needs: few bytes arriving is no ceiling for the bitrate."""
+    rates = ColorDepthRates(StreamRateConfig(max_fps=30), StreamRateConfig(max_fps=30, min_fps=30),
+                            BitrateConfig(max_kbps=2000, min_kbps=300))
+    rates.on_feedback(stream_feedback("color", frames=30, queue_ms=300), now_s=0.0)
+    assert rates.bitrate.kbps == pytest.approx(1600) and rates.color.fps == 30
+    t = 0.0
+    while t < 60:
+        t += 0.2
+        rates.on_feedback(stream_feedback("color", frames=30, queue_ms=0), now_s=t)  # 20 KB pictures, ~5 Mbit/s... or less
+    assert rates.bitrate.kbps == 2000
+
+
+@pytest.mark.parametrize("kwargs", [dict(min_kbps=0), dict(min_kbps=3000), dict(decrease=1.0), dict(max_kbps=float("inf"))])
+def test_bad_bitrate_settings_are_refused(kwargs):
+    with pytest.raises(ValueError):
+        BitrateConfig(**{"max_kbps": 2000, "min_kbps": 300, **kwargs})
