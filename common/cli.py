@@ -13,6 +13,7 @@ from pathlib import Path
 
 from common import operator_cli
 from common.heartbeat import publish_heartbeats
+from common.journal import default_state_dir
 from common.keys import Keys
 from common.processes import free_port
 from common.service_main import setup_logging
@@ -129,8 +130,10 @@ def _serve_site(site: str, args: argparse.Namespace, spec: SiteSpec, listen: tup
         if site == "local":  # the operator's presence, watched by the robot side
             beats = threading.Thread(target=publish_heartbeats, args=(session, Keys(spec.robot), stop), daemon=True)
             beats.start()
+        state_dir = Path(args.state_dir) if getattr(args, "state_dir", None) else default_state_dir(site)
+        log.info("%s site: state directory %s", site, state_dir)
         Supervisor(spec, router_endpoint=services_endpoint, seed=args.seed, log_level=args.log_level,
-                   extra_args=tuple(rerun.child.args())).run(stop)
+                   extra_args=(*rerun.child.args(), "--state-dir", str(state_dir))).run(stop)
         if beats is not None:
             beats.join(timeout=1.0)
     return 0
@@ -147,6 +150,9 @@ def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
     p.add_argument("--insecure", action="store_true",
                    help="allow a plain (not TLS) --listen endpoint beyond loopback: no authentication, no access "
                         "control; only on a network you trust (logged as a warning at every start)")
+    p.add_argument("--state-dir", metavar="DIR",
+                   help="where this site's services journal what the operator did (taught path, registrations, "
+                        "calibration), restored when a service restarts (default: <user data dir>/farside/state/<site>)")
     p.add_argument("--set", action="append", default=[], metavar="SERVICE.KEY=VALUE",
                    help="override one service setting, VALUE in JSON (e.g. camera_main.fps=15)")
 

@@ -641,6 +641,7 @@ class ServiceHealth(Message):
     service: str = text(max_len=64)
     rejected: dict[str, int] = field(default_factory=dict)  # "<key>: <cause>" -> count
     stats: dict[str, float] = field(default_factory=dict)
+    notes: dict[str, str] = field(default_factory=dict)  # what a number cannot say, e.g. "journal": why not on disk
 
 
 # --- mobile manipulation (issue 4) -------------------------------------------------

@@ -229,6 +229,7 @@ class Node:
         self.log = logging.getLogger(f"farside.{site}.{name}")
         self.rejections = Rejections(self.log)
         self.stats: dict[str, float] = {}
+        self.notes: dict[str, str] = {}  # reasons in words beside the stats (e.g. the journal's state)
         self.rerun = rerun if rerun is not None else RerunLog.off()  # this process's Rerun logging
         self._rate_limits = rate_limits(keys)
         self._declared: list[object] = []
@@ -420,7 +421,8 @@ class Node:
             self.stats["cpu_percent"] = 100.0 * (cpu_now_s - cpu_s) / max(wall_now_s - wall_s, 1e-3)
             cpu_s, wall_s = cpu_now_s, wall_now_s
             stats = {k: float(v) for k, v in {**self.stats, **self.rerun.stats()}.items() if math.isfinite(v)}  # nothing measured yet: left out
-            self._health.put(ServiceHealth(site=self.site, service=self.name, rejected=dict(self.rejections.counts), stats=stats))
+            self._health.put(ServiceHealth(site=self.site, service=self.name, rejected=dict(self.rejections.counts), stats=stats,
+                                           notes=dict(self.notes)))
 
     def close(self) -> None:
         self._stop.set()

@@ -1,7 +1,8 @@
 """The shared entry point of every farside service process.
 
 ``farside remote`` / ``farside local`` start each service as
-``python -m <module> --connect <site router> --robot R --site S --name N --settings JSON``;
+``python -m <module> --connect <site router> --robot R --site S --name N --settings JSON
+--state-dir DIR``;
 this module parses those flags once, builds the service's typed config, opens the Zenoh
 session and the Node, turns SIGTERM/SIGINT into a stop event, and closes all on the way out.
 """
@@ -16,6 +17,7 @@ import threading
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+from common.journal import default_state_dir
 from common.keys import Keys
 from common.node import Node
 from common.rerun import add_rerun_flags, parse_rerun
@@ -46,6 +48,8 @@ def service_args(argv: list[str] | None, *, default_name: str, default_site: str
     parser.add_argument("--settings", default="{}", help="JSON table of this service's settings")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--log-level", default="info")
+    parser.add_argument("--state-dir", default="",
+                        help="the site's state directory (journals); default: under the user's data directory")
     add_rerun_flags(parser)
     return parser.parse_args(argv)
 
@@ -62,8 +66,11 @@ def run_service(
     args = service_args(argv, default_name=default_name, default_site=default_site)
     setup_logging(args.log_level)
     settings = json.loads(args.settings)
-    if "seed" in {f for f in getattr(config_type, "__dataclass_fields__", {})}:
+    fields = set(getattr(config_type, "__dataclass_fields__", {}))
+    if "seed" in fields:
         settings.setdefault("seed", args.seed)
+    if "state_dir" in fields:  # a service that journals: into the site's state directory
+        settings.setdefault("state_dir", args.state_dir or str(default_state_dir(args.site)))
     config = from_settings(config_type, settings)
     stop = stop_on_signals(args.name)
     zconf = ZenohConfig(mode="client", connect=tuple(args.connect))

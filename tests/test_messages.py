@@ -578,7 +578,9 @@ def test_wrong_types_for_list_fields_are_type_errors(target: tuple[type, str]) -
 @pytest.mark.parametrize("target", DICT_FIELDS, ids=_pid)
 def test_wrong_types_for_dict_fields_are_type_errors(target: tuple[type, str]) -> None:
     cls, name = target
-    for value in ([["a", 1]], "a", None, {"a": "1"}, {"a": None}, {b"a": 1}, {f"k{i}": 1 for i in range(4097)}):
+    _, value_type = typing.get_args(typing.get_type_hints(cls)[name])
+    good, wrong = ("1", 1) if value_type is str else (1, "1")
+    for value in ([["a", 1]], "a", None, {"a": wrong}, {"a": None}, {b"a": good}, {f"k{i}": good for i in range(4097)}):
         assert _body_cause(cls, **{name: value}) == "type", repr(value)[:40]
 
 

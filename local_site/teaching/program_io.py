@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from xml.parsers import expat
 
 import numpy as np
 
+from common.journal import write_atomic
 from local_site.teaching.taught_path import MAX_POINTS
 
 SCHEMA = "farside.taught_path"
@@ -255,10 +255,7 @@ def _read(file: Path) -> bytes:
 
 
 def _write(file: Path, text: str) -> None:
-    temporary = Path(file).with_name(f".{Path(file).name}.{os.getpid()}.tmp")
     try:
-        temporary.write_text(text, encoding="utf-8")
-        os.replace(temporary, file)  # a reader never sees half a file
+        write_atomic(Path(file), text.encode("utf-8"))  # a reader never sees half a file
     except OSError as exc:
-        temporary.unlink(missing_ok=True)
         raise ProgramFileError(f"cannot write {file}: {exc}") from exc
