@@ -49,7 +49,7 @@ from common.node import Node  # noqa: E402
 from common.service_main import run_service, start_workers  # noqa: E402
 from common.stats import RateMeter, Window  # noqa: E402
 from common.video_codec import H264Encoder  # noqa: E402
-from remote_site.depth_noise import DepthNoise, DepthNoiseConfig  # noqa: E402
+from remote_site.depth_sensors import SENSOR_NAMES, DepthSensor, make_depth_sensor  # noqa: E402
 from remote_site.rendering import RgbdRenderer  # noqa: E402
 from remote_site.stream_rate import BitrateConfig, ColorDepthRates, StreamRateConfig  # noqa: E402
 from remote_site.world import load_scene  # noqa: E402
@@ -69,7 +69,8 @@ class CameraConfig:
     min_h264_bitrate_kbps: int = 300  # the link controller cuts the bitrate no lower before it cuts the colour's rate
     keyframe_interval_s: float = 2.0
     min_keyframe_gap_s: float = 0.25  # keyframe requests (many receivers, or a flood) come no closer than this
-    depth_noise: bool = True
+    depth_noise: bool = True  # False: the depth as rendered, whatever ``sensor`` says
+    sensor: str = "simple"  # the depth sensor's model: one of remote_site.depth_sensors.SENSOR_NAMES
     depth_codec: str = "zstd"  # one of common.messages.DEPTH_CODECS (lossless; measured in remote_site/README.md)
     world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
     adaptive: bool = True  # fit the frame rates to the link from the local site's feedback
@@ -91,6 +92,8 @@ class CameraConfig:
             raise ValueError(f"depth_codec must be one of {DEPTH_CODECS}, got {self.depth_codec!r}")
         if self.depth_fps < 0:
             raise ValueError(f"depth_fps must be >= 0 (0: the colour's rate), got {self.depth_fps}")
+        if self.sensor not in SENSOR_NAMES:
+            raise ValueError(f"sensor must be one of {SENSOR_NAMES}, got {self.sensor!r}")
         self.stream_rate_config()  # validates the pairs
         self.depth_rate_config()
         self.bitrate_config()
@@ -127,7 +130,7 @@ class CameraService:
         self.color_out = node.publisher(keys.camera_color(cam), priority=zenoh.Priority.DATA)
         self.depth_out = node.publisher(keys.camera_depth(cam), priority=zenoh.Priority.DATA_LOW)
         self.info_out = node.publisher(keys.camera_info(cam))
-        self.noise = DepthNoise(DepthNoiseConfig(enabled=config.depth_noise), seed=config.seed)
+        self.sensor: DepthSensor | None = None  # made by the render thread, which knows the focal length
         self.model = load_scene(world=config.world)
         self.data = mujoco.MjData(self.model)
         self.info: CameraInfo | None = None
@@ -178,6 +181,7 @@ class CameraService:
         cfg = self.config
         with RgbdRenderer(self.model, camera_name=cfg.camera, width=cfg.width, height=cfg.height) as renderer:
             k = renderer.intrinsics
+            self.sensor = make_depth_sensor(cfg.sensor if cfg.depth_noise else "ideal", focal_px=k.fx, seed=cfg.seed)
             self.info = CameraInfo(camera=cfg.camera, width=k.width, height=k.height, fx=k.fx, fy=k.fy,
                                    cx=k.cx, cy=k.cy, depth_scale_m=DEPTH_SCALE_M)
             index, sim_time_s = 0, None
@@ -276,7 +280,7 @@ class CameraService:
         return True
 
     def _encode_depth(self, frame: RawFrame) -> tuple[np.ndarray, bytes]:
-        depth_mm = depth_m_to_mm(self.noise.apply(frame.depth_m))
+        depth_mm = depth_m_to_mm(self.sensor.apply(frame.depth_m, frame.rgb))
         return depth_mm, encode_depth(depth_mm, self.config.depth_codec)
 
     def _sent(self, stream: str, rate: RateMeter, t0: float, took_ms: Window) -> None:

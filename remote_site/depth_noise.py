@@ -17,6 +17,27 @@ _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 _POOL_SIZE = 1 << 21  # gaussian samples drawn once per DepthNoise (8 MB); > 1280x720 pixels
 
 
+class GaussianPool:
+    """Standard-normal float32 values, fast: fresh draws cost ~3 ms per 640x480 frame, most
+    of a noise model's budget; instead take a window at a random offset, with a random
+    sign, from a pool drawn once. Each value is still exactly N(0, 1) and the field changes
+    every call; only the pool is reused."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self._pool: np.ndarray | None = None
+
+    def __call__(self, n: int) -> np.ndarray:
+        """n values (a new array)."""
+        if n > _POOL_SIZE:
+            return self._rng.standard_normal(n, dtype=np.float32)
+        if self._pool is None:
+            self._pool = self._rng.standard_normal(_POOL_SIZE, dtype=np.float32)
+        start = int(self._rng.integers(0, _POOL_SIZE - n + 1))
+        sign = np.float32(1.0 if self._rng.random() < 0.5 else -1.0)
+        return self._pool[start : start + n] * sign
+
+
 @dataclass(frozen=True)
 class DepthNoiseConfig:
     enabled: bool = True
@@ -48,26 +69,11 @@ class DepthNoise:
     def __init__(self, config: DepthNoiseConfig, seed: int) -> None:
         self._config = config
         self._rng = np.random.default_rng(seed)
-        self._pool: np.ndarray | None = None
+        self._gaussian = GaussianPool(self._rng)
 
     @property
     def config(self) -> DepthNoiseConfig:
         return self._config
-
-    def _gaussian(self, n: int) -> np.ndarray:
-        """n standard-normal float32 values (a new array).
-
-        Fresh draws cost ~3 ms per 640x480 frame, most of the budget; instead take a window
-        at a random offset, with a random sign, from a pool drawn once. Each value is still
-        exactly N(0, 1) and the field changes every frame; only the pool is reused.
-        """
-        if n > _POOL_SIZE:
-            return self._rng.standard_normal(n, dtype=np.float32)
-        if self._pool is None:
-            self._pool = self._rng.standard_normal(_POOL_SIZE, dtype=np.float32)
-        start = int(self._rng.integers(0, _POOL_SIZE - n + 1))
-        sign = np.float32(1.0 if self._rng.random() < 0.5 else -1.0)
-        return self._pool[start : start + n] * sign
 
     def apply(self, depth_m: np.ndarray) -> np.ndarray:
         """Return a new float32 noisy copy of an (H, W) depth image; 0 marks invalid pixels."""
