@@ -211,8 +211,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("bench", help="both sites over each link profile: latency, fps, round trip, exactly-once, safe stop",
                    add_help=False)
     demo.add_argument("--depth-noise", choices=("on", "off"), default="on", help="the cameras' depth noise model")
+    demo.add_argument("--sensor", action="append", default=[], metavar="CAMERA=MODEL",
+                      help="a camera's depth-sensor model, e.g. main=kinect_v1 (remote_site/depth_sensors.py); "
+                           "repeatable")
+    demo.add_argument("--factory-calibration", action="store_true",
+                      help="the cameras publish intrinsics off by a factory calibration's error, not the render's truth")
     operator_cli.add_parsers(sub, default_connect=local_endpoint(DEFAULT_LOCAL_LISTEN))
     return parser
+
+
+def sensor_overrides(sensors: list[str], *, factory_calibration: bool) -> tuple[str, ...]:
+    """``--sensor CAMERA=MODEL`` and ``--factory-calibration`` as remote-site overrides."""
+    out = []
+    for item in sensors:
+        camera, sep, model = item.partition("=")
+        if not sep or not camera or not model:
+            raise SystemExit(f"farside demo: error: --sensor wants CAMERA=MODEL, got {item!r}")
+        out.append(f"camera_{camera}.sensor={model}")
+    if factory_calibration:
+        out += [f"camera_{camera}.factory_calibration=true" for camera in ("main", "overhead")]
+    return tuple(out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -245,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     from common.demo import pick_place_overrides, run_demo  # only the demo needs it
 
     overrides = ("camera_main.depth_noise=false",) if args.depth_noise == "off" else ()
+    overrides += sensor_overrides(args.sensor, factory_calibration=args.factory_calibration)
     settings = None
     if args.scenario == "pick-place":
         overrides += pick_place_overrides(clutter=args.clutter, objects=args.objects, seed=args.seed)

@@ -50,6 +50,7 @@ from common.service_main import run_service, start_workers  # noqa: E402
 from common.stats import RateMeter, Window  # noqa: E402
 from common.video_codec import H264Encoder  # noqa: E402
 from remote_site.depth_sensors import SENSOR_NAMES, DepthSensor, make_depth_sensor  # noqa: E402
+from remote_site.factory_calibration import factory_intrinsics  # noqa: E402
 from remote_site.rendering import RgbdRenderer  # noqa: E402
 from remote_site.stream_rate import BitrateConfig, ColorDepthRates, StreamRateConfig  # noqa: E402
 from remote_site.world import load_scene  # noqa: E402
@@ -71,6 +72,7 @@ class CameraConfig:
     min_keyframe_gap_s: float = 0.25  # keyframe requests (many receivers, or a flood) come no closer than this
     depth_noise: bool = True  # False: the depth as rendered, whatever ``sensor`` says
     sensor: str = "simple"  # the depth sensor's model: one of remote_site.depth_sensors.SENSOR_NAMES
+    factory_calibration: bool = False  # publish intrinsics off by a factory calibration's error (seeded), not the truth
     depth_codec: str = "zstd"  # one of common.messages.DEPTH_CODECS (lossless; measured in remote_site/README.md)
     world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
     adaptive: bool = True  # fit the frame rates to the link from the local site's feedback
@@ -184,6 +186,8 @@ class CameraService:
             self.sensor = make_depth_sensor(cfg.sensor if cfg.depth_noise else "ideal", focal_px=k.fx, seed=cfg.seed)
             self.info = CameraInfo(camera=cfg.camera, width=k.width, height=k.height, fx=k.fx, fy=k.fy,
                                    cx=k.cx, cy=k.cy, depth_scale_m=DEPTH_SCALE_M)
+            if cfg.factory_calibration:
+                self.info = factory_intrinsics(self.info, seed=cfg.seed)
             index, sim_time_s = 0, None
             next_s = time.monotonic()
             while not stop.is_set():

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.messages import CameraInfo
 from remote_site.depth_sensors import (AZURE_KINECT_NFOV, KINECT_V1, REALSENSE_D435, SENSOR_NAMES, TimeOfFlightSensor,
                                        TriangulationSensor, TriangulationSpec, make_depth_sensor)
+from remote_site.factory_calibration import FOCAL_ERROR_FRACTION, PRINCIPAL_POINT_ERROR_PX, factory_intrinsics
 
 FOCAL_PX = 580.0  # a render with the Kinect's own focal length: sensor and render pixels agree
 H, W = 240, 320
@@ -135,3 +137,13 @@ def test_every_named_sensor_is_made_and_ideal_changes_nothing() -> None:
         make_depth_sensor("kinect_v9", focal_px=FOCAL_PX, seed=0)
     with pytest.raises(ValueError, match="finite"):
         TriangulationSpec(**{**KINECT_V1.__dict__, "baseline_m": float("nan")})
+
+
+def test_a_factory_calibration_reports_intrinsics_off_by_its_error_the_same_for_a_seed() -> None:
+    truth = CameraInfo(camera="main", width=640, height=480, fx=554.0, fy=554.0, cx=319.5, cy=239.5, depth_scale_m=0.001)
+    reported = [factory_intrinsics(truth, seed=s) for s in range(50)]
+    assert all(abs(r.fx / truth.fx - 1) <= FOCAL_ERROR_FRACTION and abs(r.cy - truth.cy) <= PRINCIPAL_POINT_ERROR_PX
+               for r in reported)
+    assert max(abs(r.fx / truth.fx - 1) for r in reported) > FOCAL_ERROR_FRACTION / 2  # it is off, not nearly exact
+    assert factory_intrinsics(truth, seed=7) == factory_intrinsics(truth, seed=7)
+    assert factory_intrinsics(truth, seed=7) != factory_intrinsics(truth, seed=8)
