@@ -141,10 +141,17 @@ def decode_depth(data: bytes, codec: str, expected_hw: tuple[int, int]) -> np.nd
 
 
 def depth_m_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Metres -> uint16 millimetres: rounded, clipped to 0..65535, NaN/inf/negative -> 0."""
-    mm = np.asarray(depth_m, dtype=np.float64) * 1000.0
-    mm[~np.isfinite(mm)] = 0.0
-    return np.rint(np.clip(mm, 0.0, 65535.0)).astype(np.uint16)
+    """Metres -> uint16 millimetres: rounded, clipped to 0..65535, NaN/inf/negative -> 0.
+
+    float32 depth (the camera's) is scaled in float32, in place on one buffer: 0.75 ms
+    against 2.5 ms a 640x480 frame, and the same millimetres but at exact half-millimetre
+    ties (none in depth already quantised to 1 mm, as the sensor models' is)."""
+    depth_m = np.asarray(depth_m)
+    dtype = np.float32 if depth_m.dtype == np.float32 else np.float64
+    mm = np.multiply(depth_m, dtype(1000.0), dtype=dtype)
+    np.nan_to_num(mm, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    np.clip(mm, 0.0, 65535.0, out=mm)
+    return np.rint(mm, out=mm).astype(np.uint16)
 
 
 def depth_mm_to_m(depth_mm: np.ndarray) -> np.ndarray:

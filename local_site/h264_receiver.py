@@ -8,8 +8,10 @@ receiver's own (Zenoh's callback thread only queues it), and handed on as FFmpeg
 queue was full; a corrupt or hostile payload; a picture waiting for its keyframe) is
 counted as a rejection on the colour key with its cause and never handed on; whenever the
 decoder waits for a keyframe, the camera is asked for one (at most every
-``KEYFRAME_REQUEST_PERIOD_S``). At the start the decoder waits for a keyframe too, so a
-receiver that joins a running stream asks at its first picture.
+``KEYFRAME_REQUEST_PERIOD_S``). At the start (and on ``rejoin``, after its owner stopped
+listening for a while) the decoder waits for a keyframe too: a receiver that joins a
+running stream asks at its first picture, and skips the pictures before the keyframe
+quietly (``skipped_joining``: nothing was lost, it was not listening).
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ class H264Receiver:
         self._cond = threading.Condition()
         self._closed = False
         self._last_request_s = -float("inf")
-        self.decoded = self.refused = self.dropped = self.keyframe_requests = 0
+        self.decoded = self.refused = self.dropped = self.keyframe_requests = self.skipped_joining = 0
+        self._joining = True
         self._thread = threading.Thread(target=self._run, name=f"h264-{camera}", daemon=True)
         self._thread.start()
 
@@ -63,6 +66,11 @@ class H264Receiver:
                 if self._closed:
                     return
                 msg, arrival_ns = self._queue.popleft()
+                joining = self._joining = self._joining and not msg.keyframe
+            if joining:
+                self.skipped_joining += 1
+                self._ask_keyframe("joining the stream")
+                continue
             try:
                 picture = self._decoder.decode(msg.data, seq=msg.seq)
             except WireError as exc:
@@ -73,6 +81,13 @@ class H264Receiver:
                 continue
             self.decoded += 1
             self._on_picture(msg, picture, arrival_ns)
+
+    def rejoin(self) -> None:
+        """The owner listens again after a pause: start over from the next keyframe."""
+        with self._cond:
+            self._queue.clear()
+            self._decoder = H264Decoder()
+            self._joining = True
 
     def _ask_keyframe(self, reason: str) -> None:
         now_s = time.monotonic()

@@ -12,6 +12,14 @@ by this stream's one ``H264Receiver`` (a picture it refuses is never shown, and 
 is asked for a keyframe), and turned into RGB only when taken. A colour image decoded for
 ``next_color`` is reused by ``next`` rather than decoded twice. Make one RgbdStream per
 camera per process: each is a decoder.
+
+A stream nobody takes from costs nothing: once ``idle_after_s`` pass without a ``next``
+or ``next_color``, it stops listening to the colour and depth keys (the router then
+forwards none of their bytes to this process) and forgets its frames; the next take
+listens again and gets frames from the next H.264 keyframe on (the receiver asks for one).
+Services that look at images only now and then (registration runs, teaching clicks) pay
+for the stream only while they look; a stats-only consumer (``stream_feedback``) never
+decodes at all.
 """
 
 from __future__ import annotations
@@ -19,7 +27,8 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -30,10 +39,11 @@ from common.camera_model import PinholeIntrinsics
 from common.errors import WireError
 from common.image_codec import decode_color_jpeg, decode_depth, depth_mm_to_m
 from common.messages import CameraInfo, ColorFrame, DepthFrame
-from common.node import Node
+from common.node import Node, Subscription
 from common.video_codec import to_rgb
 from local_site.h264_receiver import H264Receiver
 
+IDLE_AFTER_S = 5.0  # no take for this long: stop listening until the next one
 RECENT_COLOR_FRAMES = 32  # colour messages (with their H.264 pictures: ~0.46 MB each at 640x480) kept for a later depth (~1 s at 30 fps)
 DECODED_COLOR_FRAMES = 4  # decoded colour images kept for reuse
 
@@ -67,9 +77,10 @@ class ColorImage:
 
 
 class RgbdStream:
-    def __init__(self, node: Node, camera: str) -> None:
+    def __init__(self, node: Node, camera: str, *, idle_after_s: float | None = IDLE_AFTER_S) -> None:
+        """``idle_after_s``: stop listening after this long without a take (None: never)."""
         keys = node.keys
-        self.node, self.camera = node, camera
+        self.node, self.camera, self.idle_after_s = node, camera, idle_after_s
         self._cond = threading.Condition()
         # Recent colour by frame index: the message and, for H.264, its decoded picture.
         self._colors: OrderedDict[int, _Color] = OrderedDict()
@@ -81,14 +92,59 @@ class RgbdStream:
         self.unpaired = 0  # depth frames whose colour never came (or came too long before)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"jpeg-{camera}")
         self.h264: H264Receiver | None = None  # made at the first H.264 frame
-        node.subscribe(keys.camera_color(camera), ColorFrame, self._on_color)
-        node.subscribe(keys.camera_depth(camera), DepthFrame, self._on_depth)
+        self.pauses = 0  # times it stopped listening for want of takes
+        self._listen_lock = threading.Lock()
+        self._listening: list[Subscription] = []
+        self._last_take_s = time.monotonic()
+        self._takers = 0  # in next / next_color now: a long wait is not idleness
         node.subscribe(keys.camera_info(camera), CameraInfo, self._on_info)
+        with self._taking():
+            pass
+
+    @contextmanager
+    def _taking(self) -> Iterator[None]:
+        """Around every take: listen (again, after a pause) and count as not idle meanwhile."""
+        with self._listen_lock:
+            self._takers += 1
+            if not self._listening:
+                if self.h264 is not None:
+                    self.h264.rejoin()
+                keys = self.node.keys
+                self._listening = [self.node.subscribe(keys.camera_color(self.camera), ColorFrame, self._on_color),
+                                   self.node.subscribe(keys.camera_depth(self.camera), DepthFrame, self._on_depth)]
+        try:
+            yield
+        finally:
+            with self._listen_lock:
+                self._takers -= 1
+                self._last_take_s = time.monotonic()
+
+    def _pause_if_idle(self) -> None:
+        """On the worker thread (undeclaring from Zenoh's own callback could wait on itself)."""
+        with self._listen_lock:
+            if not self._listening or self._takers or time.monotonic() - self._last_take_s < self.idle_after_s:
+                return
+            listening, self._listening = self._listening, []
+            self.pauses += 1
+        for sub in listening:
+            sub.undeclare()
+        with self._cond:  # nothing old is handed out when someone takes again
+            self._colors.clear()
+            self._rgb.clear()
+            self._newest_color, self._depth = None, None
+
+    def _check_idle(self) -> None:
+        if self.idle_after_s is not None and time.monotonic() - self._last_take_s >= self.idle_after_s:
+            try:
+                self._pool.submit(self._pause_if_idle)
+            except RuntimeError:
+                pass  # closed: the stream is going away anyway
 
     def _on_info(self, msg: CameraInfo) -> None:
         self.intrinsics = PinholeIntrinsics(msg.width, msg.height, msg.fx, msg.fy, msg.cx, msg.cy)
 
     def _on_color(self, msg: ColorFrame) -> None:
+        self._check_idle()
         if msg.codec != "h264":
             self._keep_color(_Color(msg, None))
             return
@@ -146,6 +202,10 @@ class RgbdStream:
 
     def next_color(self, timeout_s: float = 1.0) -> ColorImage | None:
         """The newest colour frame not yet returned here, decoded; None if none came in time."""
+        with self._taking():
+            return self._next_color(timeout_s)
+
+    def _next_color(self, timeout_s: float) -> ColorImage | None:
         with self._cond:
             if not self._wait(lambda: self._newest_color is not None, timeout_s):
                 return None
@@ -180,6 +240,10 @@ class RgbdStream:
 
     def next(self, timeout_s: float = 1.0) -> RgbdFrame | None:
         """The newest complete (colour + depth) frame not yet returned, or None if none came in time."""
+        with self._taking():
+            return self._next(timeout_s)
+
+    def _next(self, timeout_s: float) -> RgbdFrame | None:
         pair = self._take_pair(timeout_s)
         if pair is None:
             return None

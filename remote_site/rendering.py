@@ -109,9 +109,12 @@ class RgbdRenderer:
 
         rgb = np.flipud(self._rgb).copy()  # OpenGL rows are bottom-up
         d = np.flipud(self._depth)
-        # Undo the reversed-Z perspective mapping: z = n f / (d (f - n) + n).
+        # Undo the reversed-Z perspective mapping: z = n f / (d (f - n) + n), on one new
+        # array (the same float32 operations as written out, without their temporaries).
         n, f = self._znear_m, self._zfar_m
-        depth_m = np.float32(n * f) / (d * np.float32(f - n) + np.float32(n))
+        depth_m = np.multiply(d, np.float32(f - n))
+        depth_m += np.float32(n)
+        np.divide(np.float32(n * f), depth_m, out=depth_m)
         depth_m[d <= 0] = 0.0  # cleared to zfar: nothing was hit
         return rgb, depth_m
 

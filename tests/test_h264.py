@@ -155,7 +155,7 @@ def test_a_receiver_asks_for_a_keyframe_when_it_joins_and_after_a_lost_picture(n
     camera, receiver = nodes
     requests: list[KeyframeRequest] = []
     camera.subscribe(KEYS.camera_keyframe("main"), KeyframeRequest, requests.append)
-    stream = RgbdStream(receiver, "main")
+    stream = RgbdStream(receiver, "main", idle_after_s=None)  # frames are sent a while before the first take
     info = camera.publisher(KEYS.camera_info("main"))
     color = camera.session.declare_publisher(KEYS.camera_color("main"))
     assert wait_for(lambda: color.matching_status.matching, 20.0)
@@ -202,5 +202,59 @@ def test_a_receiver_asks_for_a_keyframe_when_it_joins_and_after_a_lost_picture(n
         frame = stream.next_color(timeout_s=5.0)
         assert frame is not None and frame.rgb.shape == (H, W, 3)
         assert receiver.rejections.counts.get(f"{KEYS.camera_color('main')}: keyframe", 0) >= 1
+    finally:
+        stream.close()
+
+
+def test_a_stream_nobody_takes_from_stops_listening_and_rejoins_at_a_keyframe_quietly(nodes: tuple[Node, Node]) -> None:
+    """An idle service costs nothing: no decode, no bytes forwarded to it. Taking again
+    listens again, asks for a keyframe and skips the pictures before it without calling
+    them rejections (none was lost: it was not listening)."""
+    camera, receiver = nodes
+    requests: list[KeyframeRequest] = []
+    camera.subscribe(KEYS.camera_keyframe("main"), KeyframeRequest, requests.append)
+    stream = RgbdStream(receiver, "main", idle_after_s=0.5)
+    info = camera.publisher(KEYS.camera_info("main"))
+    color = camera.session.declare_publisher(KEYS.camera_color("main"))
+    enc = H264Encoder(W, H, fps=30, bitrate_kbps=800, keyframe_interval_s=3600)
+    seq = 0
+
+    def send() -> None:
+        nonlocal seq
+        if requests:
+            enc.request_keyframe()
+            requests.clear()
+        p, seq = enc.encode(picture(seq % 20)), seq + 1
+        color.put(encode(ColorFrame(camera="main", frame_index=seq, sim_time_s=seq / 30, capture_ns=seq, codec="h264",
+                                    data=p.data, keyframe=p.keyframe, seq=seq)))
+
+    def take_while_sending() -> bool:
+        for _ in range(300):
+            send()
+            if stream.next_color(timeout_s=0.02) is not None:
+                return True
+        return False
+
+    try:
+        assert wait_for(lambda: color.matching_status.matching, 20.0)
+        info.put(CameraInfo(camera="main", width=W, height=H, fx=100.0, fy=100.0, cx=63.5, cy=47.5, depth_scale_m=0.001))
+        assert wait_for(lambda: stream.intrinsics is not None, 10.0)
+        assert take_while_sending()
+        decoded = stream.h264.decoded
+        for _ in range(200):  # nobody takes: the stream stops listening, the camera's publisher sees no one
+            send()
+            if stream.pauses and not color.matching_status.matching:
+                break
+            wait_for(lambda: False, 0.02)
+        assert stream.pauses == 1 and not color.matching_status.matching
+        paused_at = stream.h264.decoded
+        assert paused_at - decoded < 200
+        for _ in range(20):
+            send()
+        assert stream.h264.decoded == paused_at  # nothing reaches it, nothing is decoded
+        asked = stream.h264.keyframe_requests
+        assert take_while_sending(), "no picture after taking again"
+        assert stream.h264.keyframe_requests > asked  # it joined mid-stream and asked
+        assert receiver.rejections.counts.get(f"{KEYS.camera_color('main')}: keyframe", 0) == 0
     finally:
         stream.close()
