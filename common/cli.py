@@ -19,15 +19,15 @@ from common.processes import free_port
 from common.service_main import setup_logging
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile, parse_profile
-from common.impairment.proxy import ImpairmentProxy, parse_hostport
+from common.impairment.proxy import parse_hostport
 from common.security.certs import CertDir
-from common.security.site import (beyond_loopback, host_port, make_secure_dir, require_loopback, router_settings,
-                                  tls_endpoint)
+from common.security.site import beyond_loopback, make_secure_dir, require_loopback, router_settings
 from common.rerun import add_rerun_flags, parse_rerun
 from common.rerun.launcher import RerunLauncher, cameras_of, demo_rerun_spec
 from common.paths import DEPLOY_DIR
 from common.supervisor import SiteSpec, Supervisor, load_site, with_overrides
-from common.zenoh_session import ZenohConfig, open_session
+from common.impairment.for_link import link_proxy, through
+from common.zenoh_session import LINKS, ZenohConfig, link_endpoint, open_session, readdress, split_endpoint
 
 log = logging.getLogger("farside")
 
@@ -69,25 +69,34 @@ def run_site(site: str, args: argparse.Namespace) -> int:
     if certs is None:
         check_clear_listen(site, listen, insecure=args.insecure)
     extra: dict[str, object] = {}
-    if certs is not None:  # TLS on the link between the sites; services stay on loopback TCP
-        listen = tuple(map(tls_endpoint, listen)) if site == "remote" else require_loopback(listen)
-        connect = tuple(map(tls_endpoint, connect))
+    # The link between the sites, over --link (else each endpoint's own scheme); TLS (tls/ or
+    # quic/) with --secure. The remote listens on it, the local site dials it.
+    link, secure = getattr(args, "link", None), certs is not None
+    if site == "remote":
+        listen = tuple(link_endpoint(e, link, secure=secure) for e in listen)
+    else:
+        listen = require_loopback(listen) if secure else listen
+        connect = tuple(link_endpoint(e, link, secure=secure) for e in connect)
+    if certs is not None:  # services stay on loopback TCP
         extra = router_settings(site, certs, Keys(spec.robot))  # a missing identity file fails here, before anything starts
     with contextlib.ExitStack() as stack:
         services_endpoint = local_endpoint(listen[0])
         if profile is not None and site == "local":
-            proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=parse_hostport(host_port(connect[0])), profile=profile))
-            connect = (tls_endpoint(proxy.endpoint) if certs else proxy.endpoint,)
+            proxy = stack.enter_context(link_proxy(connect[0], listen=("127.0.0.1", 0), profile=profile))
+            connect = (through(proxy, connect[0]),)
             log.info("local site: link to %s impaired by %s", args.connect[0] if args.connect else spec.connect[0], profile.describe())
         elif profile is not None:
-            private = f"{'tls' if certs else 'tcp'}/127.0.0.1:{free_port()}"
-            proxy = stack.enter_context(ImpairmentProxy(listen=parse_hostport(host_port(listen[0])), upstream=parse_hostport(host_port(private)), profile=profile))
+            _, host, port, _ = split_endpoint(listen[0])
+            private = readdress(listen[0], "127.0.0.1", free_port())
+            proxy = stack.enter_context(link_proxy(private, listen=parse_hostport(f"{host}:{port}"), profile=profile))
             listen, services_endpoint = (private,), private
-            log.info("remote site: link impaired by %s in front of %s", profile.describe(), proxy.endpoint)
+            log.info("remote site: link impaired by %s in front of %s", profile.describe(), listen[0])
+        if site == "remote" and not services_endpoint.startswith("tcp/"):
+            # TLS or UDP between the sites: the site's own services get a loopback plain-TCP
+            # listener (the one the ACL trusts in secure mode).
+            services_endpoint = f"tcp/127.0.0.1:{free_port()}"
+            listen = (*listen, services_endpoint)
         if certs is not None:
-            if site == "remote":  # the site's own services: a loopback plain-TCP listener the ACL trusts
-                services_endpoint = f"tcp/127.0.0.1:{free_port()}"
-                listen = (*listen, services_endpoint)
             log.info("%s site: secure, TLS with certificates from %s", site, certs.path)
         return _serve_site(site, args, spec, listen, connect, services_endpoint, extra)
 
@@ -147,6 +156,7 @@ def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
     _impair_flag(p)
     _rerun_flags(p)
     _secure_flag(p)
+    _link_flag(p)
     p.add_argument("--insecure", action="store_true",
                    help="allow a plain (not TLS) --listen endpoint beyond loopback: no authentication, no access "
                         "control; only on a network you trust (logged as a warning at every start)")
@@ -168,6 +178,13 @@ def _impair_flag(p: argparse.ArgumentParser) -> None:
                    help="impair the link between the sites: a name from deploy/impairment_profiles.toml "
                         "(lan, wifi, lte, satellite, lossy, congested, ...) or e.g. latency=120ms,jitter=30ms,loss=5%%,rate=20mbit; "
                         "per direction: to_remote:latency=50ms;to_local:rate=5mbit")
+
+
+def _link_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--link", choices=LINKS,
+                   help="the link between the sites: tcp (tls/ with --secure), udp (Zenoh's reliable UDP, a stream "
+                        "per priority; quic/ with --secure) or quic (UDP with TLS, needs --secure); default: the "
+                        "endpoint's own scheme")
 
 
 def _secure_flag(p: argparse.ArgumentParser) -> None:
@@ -200,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     _impair_flag(demo)
     _rerun_flags(demo, default_help="spawn where a display and viewer exist, else save to $TMPDIR/farside-demo-<time>.rrd")
     _secure_flag(demo)
+    _link_flag(demo)
     certs = sub.add_parser("certs", help="make a certificate authority, site and monitor certificates and Zenoh TLS configs")
     certs.add_argument("dir", help="directory to write them to")
     certs.add_argument("--host", action="append", default=[],
@@ -270,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         settings = {"clutter": args.clutter, "objects": args.objects}
     return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level,
                     scenario=args.scenario, remote_overrides=overrides, scenario_settings=settings,
-                    impairment=impairment, secure=secure, rerun=rerun)
+                    impairment=impairment, secure=secure, link=args.link, rerun=rerun)
 
 
 if __name__ == "__main__":

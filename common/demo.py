@@ -1,8 +1,9 @@
 """``farside demo``: both sites on this machine, the same way as on two hosts, plus a check.
 
 The remote and the local site each run as their own ``farside remote`` / ``farside local``
-process tree with their own Zenoh router; the local router connects to the remote one over
-loopback TCP. The scripted check then drives the robot from the local site and reports.
+process tree with their own Zenoh router (``common.linked_sites``); the local router connects
+to the remote one over loopback on the ``--link`` (TCP or reliable UDP; TLS or QUIC with
+``--secure``). The scripted check then drives the robot from the local site and reports.
 """
 
 from __future__ import annotations
@@ -18,10 +19,10 @@ from typing import Any
 
 from common.health_watch import HealthWatch, stream_figures
 from common.keys import Keys
-from common.processes import farside_command, free_port, start_child, stop_processes
+from common.linked_sites import linked_sites
+from common.processes import start_child
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile
-from common.impairment.proxy import ImpairmentProxy
 from common.rerun.launcher import RerunLauncher, cameras_of
 from common.rerun.spec import RerunSpec
 from common.security.certs import CertDir
@@ -65,63 +66,53 @@ def run_demo(*, rerun: RerunSpec | None = None, **kwargs: Any) -> int:
 def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info",
              scenario: str = "check", scenario_settings: dict | None = None,
              remote_overrides: tuple[str, ...] = (), impairment: ImpairmentProfile | None = None,
-             secure: CertDir | None = None) -> int:
+             secure: CertDir | None = None, link: str | None = None) -> int:
     stop = stop_on_signals()
-    remote_ep = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"  # the link between the sites
-    local_ep = f"tcp/127.0.0.1:{free_port()}"
     start_s = time.monotonic()
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    sets = [arg for o in remote_overrides for arg in ("--set", o)]
-    secure_args = ("--secure", str(secure.path)) if secure else ()
-    remote = start_child(farside_command("remote", "--listen", remote_ep, "--seed", str(seed), *sets, *secure_args,
-                                              *rerun.site_args(), log_level=log_level), env=env)
-    proxy = None
-    link_ep = remote_ep
+    sets = tuple(arg for o in remote_overrides for arg in ("--set", o))
     if impairment is not None:  # between the two routers, as on a real link
-        port = int(remote_ep.rsplit(":", 1)[1])
-        proxy = ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", port), profile=impairment).start()
-        link_ep = proxy.endpoint
         log.info("demo: link impaired by %s", impairment.describe())
-    local = start_child(farside_command("local", "--connect", link_ep, "--listen", local_ep, "--seed", str(seed), *secure_args,
-                                             *rerun.site_args(), log_level=log_level), env=env)
-    log.info("demo: remote site router on %s, local site router on %s", remote_ep, local_ep)
     with tempfile.TemporaryDirectory() as tmp:
         check_report = Path(tmp) / "check.json"
         settings = {"report_path": str(check_report), **(scenario_settings or {})}
-        check = start_child([
-            sys.executable, "-m", SCENARIOS[scenario], "--connect", local_ep, "--site", "local",
-            "--name", f"scenario_{scenario.replace('-', '_')}", "--seed", str(seed), "--log-level", log_level,
-            "--settings", json.dumps(settings), *rerun.child.args(),
-        ], env=env)  # fmt: skip
-        watch_session = health = None
-        try:
-            # CPU per service for the report, from every service's health (a listener, not a service).
-            watch_session = open_session(ZenohConfig(mode="client", connect=(local_ep,)))
-            health = HealthWatch(watch_session, Keys())
-            while check.poll() is None and not stop.wait(0.2):
-                if proxy is not None:
-                    rerun.link_stats(proxy.stats())
-            if duration_s is None:
-                log.info("demo: check finished; both sites keep running until Ctrl-C")
-                stop.wait()
-            else:
-                stop.wait(max(0.0, duration_s - (time.monotonic() - start_s)))
-        finally:
-            cpu_percent = health.cpu_percent() if health is not None else {}
-            monitor = health.latest.get("local/monitor") if health is not None else None
-            streams = {cam: stream_figures(monitor.stats, cam) for cam in cameras_of(
-                [s.settings for s in load_site(DEPLOY_DIR / "remote_site.toml").services])
-                if f"camera/{cam}/frames" in monitor.stats} if monitor else {}
-            if health is not None:
-                health.close()
-            if watch_session is not None:
-                watch_session.close()
-            # All at once: the operator writes its report from what it holds, and neither
-            # site needs the other to stop. Each honours SIGTERM in well under a second.
-            stop_processes({"check": check, "local site": local, "remote site": remote}, timeout_s=STOP_TIMEOUT_S)
-            if proxy is not None:
-                link_stats = proxy.stats()
-                proxy.stop()
+        with linked_sites(impairment=impairment, seed=seed, log_level=log_level, link=link, secure=secure,
+                          stop_timeout_s=STOP_TIMEOUT_S, remote_args=(*sets, *rerun.site_args()),
+                          local_args=tuple(rerun.site_args())) as sites:
+            proxy, local_ep = sites.proxy, sites.local_endpoint
+            log.info("demo: remote site router on %s, local site router on %s", sites.remote_endpoint, local_ep)
+            check = start_child([
+                sys.executable, "-m", SCENARIOS[scenario], "--connect", local_ep, "--site", "local",
+                "--name", f"scenario_{scenario.replace('-', '_')}", "--seed", str(seed), "--log-level", log_level,
+                "--settings", json.dumps(settings), *rerun.child.args(),
+            ], env=env)  # fmt: skip
+            # All at once on leaving: the operator writes its report from what it holds, and
+            # neither site needs the other to stop. Each honours SIGTERM in well under a second.
+            sites.companions["check"] = check
+            watch_session = health = None
+            try:
+                # CPU per service for the report, from every service's health (a listener, not a service).
+                watch_session = open_session(ZenohConfig(mode="client", connect=(local_ep,)))
+                health = HealthWatch(watch_session, Keys())
+                while check.poll() is None and not stop.wait(0.2):
+                    if proxy is not None:
+                        rerun.link_stats(proxy.stats())
+                if duration_s is None:
+                    log.info("demo: check finished; both sites keep running until Ctrl-C")
+                    stop.wait()
+                else:
+                    stop.wait(max(0.0, duration_s - (time.monotonic() - start_s)))
+            finally:
+                cpu_percent = health.cpu_percent() if health is not None else {}
+                monitor = health.latest.get("local/monitor") if health is not None else None
+                streams = {cam: stream_figures(monitor.stats, cam) for cam in cameras_of(
+                    [s.settings for s in load_site(DEPLOY_DIR / "remote_site.toml").services])
+                    if f"camera/{cam}/frames" in monitor.stats} if monitor else {}
+                if health is not None:
+                    health.close()
+                if watch_session is not None:
+                    watch_session.close()
+        link_stats = proxy.stats() if proxy is not None else None  # the proxy is stopped; its counts stay
         report = json.loads(check_report.read_text()) if check_report.exists() else {"success": False, "error": "the check wrote no report"}
     # Stopped before the scenario finished: its own report says so, or there is none.
     report.setdefault("interrupted", stop.is_set())
@@ -132,6 +123,7 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
     report["scenario"] = scenario
     report["remote_overrides"] = list(remote_overrides)
     report["secure"] = secure is not None
+    report["link"] = sites.remote_endpoint.partition("/")[0]  # tcp, tls, udp or quic
     report["rerun"] = {"mode": rerun.spec.mode, "target": rerun.spec.target or rerun.url,
                         "recording_id": rerun.spec.recording_id}
     if proxy is not None:

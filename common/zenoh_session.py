@@ -57,6 +57,62 @@ def priority_links(endpoint: str) -> tuple[str, ...]:
     return tuple(f"{address}{glue}prio={r}{sep}{config}" for r in PRIORITY_LINKS)
 
 
+# The link between the sites, by transport: ``tcp`` (``tls/`` with --secure) or reliable UDP
+# (``udp/``; ``quic/`` with --secure, QUIC with the site certificates). ``quic`` names the
+# secure UDP link directly, so it needs the certificates.
+LINKS = ("tcp", "udp", "quic")
+_SCHEMES = {"tcp": "tcp", "tls": "tcp", "udp": "udp", "quic": "udp"}  # scheme -> transport
+_SECURE_SCHEMES = {"tcp": "tls", "udp": "quic"}
+
+
+def split_endpoint(endpoint: str) -> tuple[str, str, int, str]:
+    """``scheme/HOST:PORT?options#config`` -> (scheme, host, port, the rest from ``?`` or ``#`` on);
+    a malformed endpoint is a ValueError."""
+    scheme, slash, rest = endpoint.partition("/")
+    cut = min((i for i in (rest.find("?"), rest.find("#")) if i >= 0), default=len(rest))
+    address, tail = rest[:cut], rest[cut:]
+    host, colon, port = address.rpartition(":")
+    if not slash or not colon or not host or not port.isdigit():
+        raise ValueError(f"expected an endpoint like tcp/HOST:PORT, not {endpoint!r}")
+    return scheme, host, int(port), tail
+
+
+def link_of(endpoint: str) -> str:
+    """The transport of a link endpoint: ``tcp`` (tcp/, tls/) or ``udp`` (udp/, quic/)."""
+    scheme = endpoint.partition("/")[0]
+    if scheme not in _SCHEMES:
+        raise ValueError(f"the link between the sites is tcp/, tls/, udp/ or quic/, not {endpoint!r}")
+    return _SCHEMES[scheme]
+
+
+def link_endpoint(endpoint: str, link: str | None = None, *, secure: bool = False) -> str:
+    """``endpoint`` as the link between the sites: over ``link`` (None: its own scheme's
+    transport), TLS (``tls/``, ``quic/``) when ``secure``; a UDP link always reliable, with a
+    stream per priority (:data:`UDP_LINK_OPTIONS`). A ValueError says why it cannot be."""
+    if link is not None and link not in LINKS:
+        raise ValueError(f"--link must be one of {LINKS}, not {link!r}")
+    if link == "quic" and not secure:
+        raise ValueError("--link quic is UDP with TLS and needs the site certificates (--secure DIR); "
+                         "--link udp is the same link without TLS")
+    scheme, host, port, tail = split_endpoint(endpoint)
+    transport = "udp" if link == "quic" else link or link_of(endpoint)
+    # Not secure and no --link: the scheme stands (tls/ or quic/ with a Zenoh file's own TLS).
+    new_scheme = _SECURE_SCHEMES[transport] if secure else scheme if link is None else transport
+    options, hash_, config = tail.partition("#")
+    udp_options = UDP_LINK_OPTIONS.split(";")
+    names = {o.split("=")[0] for o in udp_options}
+    opts = [o for o in options.lstrip("?").split(";") if o and o.split("=")[0] not in names]
+    if transport == "udp":
+        opts = [*udp_options, *opts]
+    return f"{new_scheme}/{host}:{port}" + (f"?{';'.join(opts)}" if opts else "") + hash_ + config
+
+
+def readdress(endpoint: str, host: str, port: int) -> str:
+    """``endpoint`` with another host and port, its scheme and options kept (e.g. through a proxy)."""
+    scheme, _, _, tail = split_endpoint(endpoint)
+    return f"{scheme}/{host}:{port}{tail}"
+
+
 @dataclass(frozen=True)
 class ZenohConfig:
     """How one process joins the Zenoh network."""

@@ -15,10 +15,11 @@ from collections.abc import Iterator
 
 from common import processes
 from common.keys import Keys, parse_alive_key
+from common.linked_sites import site_link_args
 from common.processes import farside_command, free_port
 from common.messages import ServiceHealth
 from common.node import Node, wait_for
-from common.zenoh_session import ZenohConfig, open_session
+from common.zenoh_session import ZenohConfig, link_endpoint, open_session
 
 REMOTE_SERVICES = ("driver", "base", "camera_main")
 LOCAL_SERVICES = ("monitor",)
@@ -45,12 +46,16 @@ class Sites:
         return dict(h.rejected) if h else {}
 
 
-def start_sites(*, local: bool = True, local_args: tuple[str, ...] = ()) -> tuple[str, str, dict[str, subprocess.Popen]]:
-    remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+def start_sites(*, local: bool = True, local_args: tuple[str, ...] = (),
+                link: str | None = None) -> tuple[str, str, dict[str, subprocess.Popen]]:
+    """The sites over ``link`` (tcp, udp; None: tcp), taking it as ``common.linked_sites`` passes it."""
+    remote_ep, local_ep = link_endpoint(f"tcp/127.0.0.1:{free_port()}", link), f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    procs = {"remote": subprocess.Popen(farside("remote", "--listen", remote_ep), env=env)}
+    link_args = site_link_args(link=link, secure=None)
+    procs = {"remote": subprocess.Popen(farside("remote", "--listen", remote_ep, *link_args), env=env)}
     if local:
-        procs["local"] = subprocess.Popen(farside("local", "--connect", remote_ep, "--listen", local_ep, *local_args), env=env)
+        procs["local"] = subprocess.Popen(farside("local", "--connect", remote_ep, "--listen", local_ep, *link_args,
+                                                  *local_args), env=env)
     return remote_ep, local_ep, procs
 
 
@@ -63,9 +68,9 @@ def stop_process(p: subprocess.Popen, timeout_s: float = 15.0) -> int:
 
 @contextmanager
 def running_sites(*, local: bool = True, test_name: str = "test_client",
-                  local_args: tuple[str, ...] = ()) -> Iterator[Sites]:
+                  local_args: tuple[str, ...] = (), link: str | None = None) -> Iterator[Sites]:
     """Both sites (or only the remote one) and a client; ``local_args`` go to ``farside local``."""
-    remote_ep, local_ep, procs = start_sites(local=local, local_args=local_args)
+    remote_ep, local_ep, procs = start_sites(local=local, local_args=local_args, link=link)
     connect = local_ep if local else remote_ep
     try:
         with open_session(ZenohConfig(mode="client", connect=(connect,))) as session, \

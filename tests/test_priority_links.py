@@ -8,7 +8,8 @@ from common.impairment import parse_profile
 from common.impairment.proxy import ImpairmentProxy
 from common.node import wait_for
 from common.processes import free_port
-from common.zenoh_session import PRIORITY_LINKS, UDP_LINK_OPTIONS, ZenohConfig, open_session, priority_links
+from common.zenoh_session import (PRIORITY_LINKS, UDP_LINK_OPTIONS, ZenohConfig, link_endpoint, open_session, priority_links,
+                                  readdress)
 
 
 @pytest.mark.parametrize(("endpoint", "expected"), [
@@ -41,3 +42,34 @@ def test_two_routers_hold_one_connection_per_priority_range_through_the_link() -
             open_session(ZenohConfig(mode="router", connect=(proxy.endpoint,))):
         assert proxy.wait_connections(len(PRIORITY_LINKS), timeout_s=10.0)
         assert not wait_for(lambda: proxy.active_connections != len(PRIORITY_LINKS), 1.0)  # and they stay
+
+
+@pytest.mark.parametrize(("endpoint", "link", "secure", "expected"), [
+    ("tcp/10.0.0.2:7447", None, False, "tcp/10.0.0.2:7447"),
+    ("tcp/10.0.0.2:7447", None, True, "tls/10.0.0.2:7447"),
+    ("tcp/10.0.0.2:7447", "udp", False, f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS}"),
+    ("tcp/10.0.0.2:7447", "udp", True, f"quic/10.0.0.2:7447?{UDP_LINK_OPTIONS}"),
+    ("tcp/10.0.0.2:7447", "quic", True, f"quic/10.0.0.2:7447?{UDP_LINK_OPTIONS}"),
+    ("udp/10.0.0.2:7447", None, False, f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS}"),  # a bare udp/ is made reliable
+    (f"udp/[::1]:7447?{UDP_LINK_OPTIONS};prio=1-7#iface=lo", "tcp", False, "tcp/[::1]:7447?prio=1-7#iface=lo"),
+    ("tls/robot:7447", None, False, "tls/robot:7447"),  # TLS from the user's own Zenoh file: as given
+])
+def test_the_link_between_the_sites_from_the_flag_or_the_scheme(endpoint, link, secure, expected) -> None:
+    assert link_endpoint(endpoint, link, secure=secure) == expected
+    assert link_endpoint(expected, link, secure=secure) == expected  # once is enough
+
+
+@pytest.mark.parametrize(("endpoint", "link", "secure", "why"), [
+    ("tcp/10.0.0.2:7447", "quic", False, "needs the site certificates"),
+    ("tcp/10.0.0.2:7447", "sctp", False, "--link must be one of"),
+    ("ws/10.0.0.2:7447", None, False, "tcp/, tls/, udp/ or quic/"),
+    ("tcp/10.0.0.2", None, False, "expected an endpoint like"),
+])
+def test_a_link_that_cannot_be_says_why(endpoint, link, secure, why) -> None:
+    with pytest.raises(ValueError, match=why):
+        link_endpoint(endpoint, link, secure=secure)
+
+
+def test_readdress_keeps_scheme_and_options() -> None:
+    assert readdress(f"quic/10.0.0.2:7447?{UDP_LINK_OPTIONS}#iface=eth0", "127.0.0.1", 9) == \
+        f"quic/127.0.0.1:9?{UDP_LINK_OPTIONS}#iface=eth0"

@@ -105,8 +105,10 @@ class DatagramProxy(ImpairedLink):
 
     # --- link faults and profile -------------------------------------------------------
 
-    def cut(self) -> None:
-        """Drop every datagram both ways (those already in flight too) until ``restore``."""
+    def cut(self, *, blackhole: bool = True) -> None:
+        """Drop every datagram both ways (those already in flight too) until ``restore``.
+        Always a blackhole, as a pulled cable (``blackhole`` matches the TCP proxy's ``cut``):
+        UDP has no connection to refuse."""
         self._state = "cut"
         with self._wake:
             self._due.clear()
@@ -136,6 +138,11 @@ class DatagramProxy(ImpairedLink):
         return {"profile": self._profile.name, "state": self._state, "flows": len(self._flows),
                 "dropped_while_cut": self.dropped_while_cut,
                 **{name: d.stats(now) for name, d in self._directions.items()}}
+
+    def reset_stats(self) -> None:
+        for direction in self._directions.values():
+            direction.reset_stats()
+        self.dropped_while_cut = 0
 
     def delay_samples_ms(self, direction: str, *, planned: bool = False) -> list[float]:
         """Each relayed datagram's delay: as realised, or as the model planned it."""
