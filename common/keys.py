@@ -29,6 +29,8 @@
     farside/<robot>/planning/task                    any → local      TaskRequest (query)
     farside/<robot>/planning/route                   local            PlannedRoute
     farside/<robot>/planning/status                  local            TaskStatus
+    farside/<robot>/control/lease                    local → remote   ControlRequest (query: claim, renew, release)
+    farside/<robot>/control/state                    remote → local   ControlState (who holds control)
     farside/<robot>/health/<site>/<service>          both             ServiceHealth
     farside/<robot>/alive/<site>/<service>           both             liveliness tokens
 """
@@ -195,6 +197,14 @@ class Keys:
     @property
     def planning_status(self) -> str:
         return f"{self.root}/planning/status"
+
+    @property
+    def control_lease(self) -> str:
+        return f"{self.root}/control/lease"
+
+    @property
+    def control_state(self) -> str:
+        return f"{self.root}/control/state"
 
     def health(self, site: str, service: str) -> str:
         return f"{self.root}/health/{_site(site)}/{_checked('service', service)}"

@@ -43,6 +43,7 @@ def rate_limits(keys: Keys) -> dict[str, RateLimit]:
         keys.arm_gripper: RateLimit(rate_hz=20.0, burst=40),
         keys.stop: RateLimit(rate_hz=50.0, burst=100),
         keys.base_route: RateLimit(rate_hz=20.0, burst=40),
+        keys.control_lease: RateLimit(rate_hz=20.0, burst=40),  # renewed a few times a second
         keys.camera_feedback_pattern: RateLimit(rate_hz=50.0, burst=50),  # sent at 5 Hz per camera
         # each receiving process asks at most twice a second per camera; the camera honours a few a second
         keys.camera_keyframe_pattern: RateLimit(rate_hz=20.0, burst=20),

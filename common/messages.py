@@ -173,6 +173,7 @@ def _require(cls: type, ok: bool, name: str, problem: str) -> None:
 
 
 MAX_TTL_MS = 60_000.0
+HOLDER_MAX_CHARS = 128  # a control lease holder's name (common/control_lease.py)
 
 
 def expired_reason(msg: Message, now_ns: int | None = None) -> str | None:
@@ -234,9 +235,10 @@ class JointTarget(Message):
     """A streaming joint target (newest wins); the driver holds if they stop coming."""
 
     SCHEMA: ClassVar[str] = "farside.JointTarget"
-    VERSION: ClassVar[int] = 2  # v2: ttl_ms
+    VERSION: ClassVar[int] = 3  # v2: ttl_ms; v3: holder
     position_rad: np.ndarray = array((ARM_DOF,))
     ttl_ms: float = 0.0  # discarded if older than this on arrival (0 = no limit)
+    holder: str = text("", max_len=HOLDER_MAX_CHARS)  # the control lease it is sent under ("" = none)
 
     def check(self) -> None:
         _check_ttl(self)
@@ -247,12 +249,13 @@ class JointTrajectory(Message):
     """A whole arm program: waypoints reached at times from the program's start."""
 
     SCHEMA: ClassVar[str] = "farside.JointTrajectory"
-    VERSION: ClassVar[int] = 2  # v2: ttl_ms
+    VERSION: ClassVar[int] = 3  # v2: ttl_ms; v3: holder
     MAX_BYTES: ClassVar[int] = 1024 * 1024
     program_id: str = text(max_len=128)
     time_from_start_s: np.ndarray = array((None,), max_elems=10_000)
     position_rad: np.ndarray = array((None, ARM_DOF), max_elems=50_000)
     ttl_ms: float = 0.0
+    holder: str = text("", max_len=HOLDER_MAX_CHARS)
 
     def check(self) -> None:
         _check_ttl(self)
@@ -281,9 +284,10 @@ GRIPPER_COMMANDS = ("open", "close")
 @dataclass(kw_only=True)
 class GripperCommand(Message):
     SCHEMA: ClassVar[str] = "farside.GripperCommand"
-    VERSION: ClassVar[int] = 2  # v2: ttl_ms
+    VERSION: ClassVar[int] = 3  # v2: ttl_ms; v3: holder
     command: str = text()
     ttl_ms: float = 0.0
+    holder: str = text("", max_len=HOLDER_MAX_CHARS)
 
     def check(self) -> None:
         _check_ttl(self)
@@ -308,11 +312,12 @@ class Twist(Message):
     """Base velocity command in the base frame (x forward, y left, z up)."""
 
     SCHEMA: ClassVar[str] = "farside.Twist"
-    VERSION: ClassVar[int] = 2  # v2: ttl_ms
+    VERSION: ClassVar[int] = 3  # v2: ttl_ms; v3: holder
     vx_m_s: float
     vy_m_s: float
     wz_rad_s: float
     ttl_ms: float = 0.0
+    holder: str = text("", max_len=HOLDER_MAX_CHARS)
 
     def check(self) -> None:
         _check_ttl(self)
@@ -814,3 +819,35 @@ class TaskStatus(Message):
     path_length_m: float = 0.0
     reason: str = text("", max_len=1024)
     pose_corrections: int = 0  # routes re-sent because the camera moved the odometry correction
+
+
+# --- the control lease (issue 13) ----------------------------------------------------
+
+CONTROL_OPS = ("claim", "renew", "release")
+
+
+@dataclass(kw_only=True)
+class ControlRequest(Message):
+    """Claim, renew or release the robot's control lease (control/lease, served by the
+    driver). While a holder has it, the robot obeys motion commands only from that holder."""
+
+    SCHEMA: ClassVar[str] = "farside.ControlRequest"
+    op: str = text(max_len=16)
+    holder: str = text(max_len=HOLDER_MAX_CHARS)
+    ttl_ms: float = 0.0
+
+    def check(self) -> None:
+        _check_ttl(self)
+        _require(type(self), self.op in CONTROL_OPS, "op", f"{self.op!r} is not one of {CONTROL_OPS}")
+        _require(type(self), len(self.holder) > 0, "holder", "must not be empty")
+
+
+@dataclass(kw_only=True)
+class ControlState(Message):
+    """Who holds the robot's control lease (control/state), on each change and a few times a second."""
+
+    SCHEMA: ClassVar[str] = "farside.ControlState"
+    holder: str = text("", max_len=HOLDER_MAX_CHARS)  # "" = free
+    held_s: float = 0.0
+    timeout_ms: float = 0.0
+    refused: int = 0  # motion commands refused because another client held control, since start

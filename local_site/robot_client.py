@@ -1,7 +1,9 @@
 """The local site's handle on the remote robot: every command goes out as a Zenoh message.
 
-Scripts, the scenario operators and (later) the console use this one class, so there is
-exactly one way to drive the arm and the base from the local site.
+Scripts, the scenario operators and the console use this one class, so there is exactly
+one way to drive the arm and the base from the local site. Every motion command goes out
+under ``control.holder``: the robot's control lease this client holds (control_client.py),
+or "" (obeyed only while nobody holds control).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from common.messages import (
     Twist,
 )
 from common.node import NO_ANSWER, Node, new_request_id, wait_for
+from local_site.control_client import RemoteControl
 
 
 # Times to live: a streaming command is useless once the robot's deadman would have fired;
@@ -50,6 +53,11 @@ class RobotClient:
         node.subscribe(keys.arm_program_status, ProgramStatus, self._on_status)
         self._target_out = node.publisher(keys.arm_target, priority=zenoh.Priority.REAL_TIME, express=True)
         self._cmd_vel_out = node.publisher(keys.base_cmd_vel, priority=zenoh.Priority.REAL_TIME, express=True)
+        self.control = RemoteControl(node)
+
+    def close(self) -> None:
+        """Release control if this client holds it (before the node closes)."""
+        self.control.close()
 
     def _on_arm_state(self, msg: ArmState) -> None:
         with self._lock:
@@ -79,7 +87,7 @@ class RobotClient:
 
         def send() -> Reply:
             msg = JointTrajectory(program_id=pid, time_from_start_s=times, position_rad=positions,
-                                  ttl_ms=REQUEST_TTL_MS)  # a fresh stamp each time
+                                  ttl_ms=REQUEST_TTL_MS, holder=self.control.holder)  # a fresh stamp each time
             sent_ns = time.time_ns()
             reply = self.node.request(self.node.keys.arm_program, msg, timeout_s=timeout_s)
             self.node.rerun.scalars("command", {"program_rtt_ms": (time.time_ns() - sent_ns) / 1e6}, stamp_ns=sent_ns)
@@ -97,19 +105,22 @@ class RobotClient:
         return self.program_status.get(program_id)
 
     def stream_target(self, position_rad: np.ndarray) -> None:
-        self._target_out.put(JointTarget(position_rad=np.asarray(position_rad, float), ttl_ms=TARGET_TTL_MS))
+        self._target_out.put(JointTarget(position_rad=np.asarray(position_rad, float), ttl_ms=TARGET_TTL_MS,
+                                         holder=self.control.holder))
 
     def gripper(self, command: str, timeout_s: float = 2.0, attempts: int = 3) -> Reply:
         """Open or close the gripper. Unanswered requests are sent again: open and close are
         idempotent, so a retry over a lossy link (or a busy host) is safe."""
         return _until_answered(lambda: self.node.request(
-            self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS), timeout_s=timeout_s),
+            self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS,
+                                                          holder=self.control.holder), timeout_s=timeout_s),
             attempts, self._stop)
 
     # --- base ------------------------------------------------------------------------
 
     def cmd_vel(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float) -> None:
-        self._cmd_vel_out.put(Twist(vx_m_s=vx_m_s, vy_m_s=vy_m_s, wz_rad_s=wz_rad_s, ttl_ms=CMD_VEL_TTL_MS))
+        self._cmd_vel_out.put(Twist(vx_m_s=vx_m_s, vy_m_s=vy_m_s, wz_rad_s=wz_rad_s, ttl_ms=CMD_VEL_TTL_MS,
+                                    holder=self.control.holder))
 
     # --- both ------------------------------------------------------------------------
 

@@ -1,11 +1,13 @@
 """youBot base service.
 
 Listens:   base/cmd_vel (Twist, streaming), base/wheel/state (WheelState from the simulator),
-           stop (StopRequest, query).
-Does:      keeps the applied twist inside the speed and acceleration limits; a cmd_vel older
-           than the timeout, or a stop, brings the base to rest (decelerating within the
-           limit); turns the twist into mecanum wheel speeds; integrates odometry from the
-           wheel encoders.
+           stop (StopRequest, query), control/state (ControlState, from the driver).
+Does:      obeys cmd_vel only from the control holder while one holds it (others refused
+           with who holds it, counted); clamps a cmd_vel beyond the speed limits to them
+           (counted; NaN/inf refused) and keeps the applied twist inside the acceleration
+           limits; a cmd_vel older than the timeout, or a stop, brings the base to rest
+           (decelerating within the limit); turns the twist into mecanum wheel speeds;
+           integrates odometry from the wheel encoders.
 Publishes: base/wheel/cmd (WheelCommand) and base/odom (Odometry), at ``rate_hz``.
 """
 
@@ -20,7 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from common.messages import BaseRoute, Odometry, Reply, RouteStatus, StopRequest, Twist, WheelCommand, WheelState
+from common.control_lease import command_refusal
+from common.messages import (BaseRoute, ControlState, Odometry, Reply, RouteStatus, StopRequest, Twist, WheelCommand,
+                             WheelState)
 from common.heartbeat import OperatorWatch
 from common.node import Node
 from common.service_main import run_service
@@ -44,6 +48,9 @@ class BaseConfig:
     # The wheel commands and the measured twist in base/odom are not affected.
     odometry_scale_error: float = 0.0
     odometry_yaw_bias_rad_s: float = 0.0
+    # The driver's control/state older than this says nothing: the lease is taken as free
+    # (the driver holds the lease and also drives the wheels: without it nothing moves).
+    control_state_stale_ms: float = 1000.0
 
     def __post_init__(self) -> None:
         if self.rate_hz <= 0 or self.cmd_vel_timeout_ms <= 0:
@@ -77,6 +84,10 @@ class BaseService:
         self._last_wheel_sim_s: float | None = None
         self._sim_time_s = 0.0
         self._stale_logged = True
+        self._wanted_from = ""  # the holder the cmd_vel in force came under
+        self._control_holder, self._control_at_s = "", -math.inf
+        self.clamped = self.control_refused = 0
+        self._clamp_logged = False
         keys = node.keys
         self.operator = OperatorWatch(node, timeout_ms=config.operator_timeout_ms)
         self.routes = RouteKeeper(config.route, config.limits)
@@ -86,6 +97,7 @@ class BaseService:
         self.route_status_out = node.publisher(keys.base_route_status, priority=zenoh.Priority.DATA_HIGH)
         node.subscribe(keys.base_cmd_vel, Twist, self.on_cmd_vel)
         node.subscribe(keys.base_wheel_state, WheelState, self.on_wheel_state)
+        node.subscribe(keys.control_state, ControlState, self.on_control_state)
         node.serve(keys.stop, StopRequest, self.on_stop)
         self.wheel_out = node.publisher(keys.base_wheel_cmd, express=True)
         self.odom_out = node.publisher(keys.base_odom, priority=zenoh.Priority.DATA_HIGH)  # state: the control link
@@ -93,15 +105,43 @@ class BaseService:
     # --- inputs ----------------------------------------------------------------------
 
     def on_cmd_vel(self, msg: Twist) -> None:
-        twist = np.array([msg.vx_m_s, msg.vy_m_s, msg.wz_rad_s])
-        reason = self.config.limits.violation(twist)
-        if reason:
-            self.node.rejections.add(self.node.keys.base_cmd_vel, reason, cause="limit")
+        key, twist = self.node.keys.base_cmd_vel, np.array([msg.vx_m_s, msg.vy_m_s, msg.wz_rad_s])
+        if not np.all(np.isfinite(twist)):  # fail closed (the decoder refuses these already)
+            self.node.rejections.add(key, f"twist {list(twist)} is not finite", cause="nan")
             return
+        now = time.monotonic()
         with self._lock:
-            self._wanted, self._wanted_at_s = twist, time.monotonic()
+            refused = command_refusal(self._holder(now), msg.holder)
+            if refused:
+                self.control_refused += 1
+        if refused:
+            self.node.rejections.add(key, refused, cause="control")
+            return
+        twist, clamped = self.config.limits.clamp(twist)
+        if clamped:  # a real base drives at its limit and says so (odometry's commanded twist)
+            self.clamped += 1
+            if not self._clamp_logged:
+                self.node.log.warning("cmd_vel clamped to the limits: %s (further ones counted, not logged)", clamped)
+                self._clamp_logged = True
+        with self._lock:
+            self._wanted, self._wanted_at_s, self._wanted_from = twist, now, msg.holder
             if self.routes.cancel("manual cmd_vel took over"):
                 self.node.log.warning("cmd_vel while following route %s: route cancelled", self.routes.route_id)
+
+    def on_control_state(self, msg: ControlState) -> None:
+        with self._lock:
+            self._control_holder, self._control_at_s = msg.holder, time.monotonic()
+            taken = msg.holder and msg.holder != self._wanted_from and np.any(self._wanted)
+            if taken:  # the cmd_vel in force is not the holder's: it stops driving now, not at its timeout
+                self._wanted, self._wanted_at_s = np.zeros(3), -math.inf
+        if taken:
+            self.node.log.warning("control held by %s: the cmd_vel of %s no longer drives", msg.holder,
+                                  self._wanted_from or "a client without control")
+
+    def _holder(self, now: float) -> str:
+        """Who holds control ("" = free, or unknown: no fresh control/state); call under the lock."""
+        fresh = now - self._control_at_s <= self.config.control_state_stale_ms / 1000.0
+        return self._control_holder if fresh else ""
 
     def on_route(self, msg: BaseRoute) -> Reply:
         with self._lock:
@@ -153,6 +193,9 @@ class BaseService:
             self._stale_logged = stale
             self._applied = step_towards(self._applied, wanted, dt_s, self.config.limits)
             applied, odom, measured, sim_time_s = self._applied.copy(), self._odom.copy(), self._measured, self._sim_time_s
+            if self._ticks % self._status_every == 0:
+                self.node.stats.update({"cmd_vel_clamped": float(self.clamped),
+                                        "control_refused": float(self.control_refused)})
         self.wheel_out.put(WheelCommand(wheel_rad_s=self.config.geometry.wheel_speeds(*applied)))
         odometry = Odometry(sim_time_s=sim_time_s, x_m=odom[0], y_m=odom[1], yaw_rad=odom[2],
                             vx_m_s=measured[0], vy_m_s=measured[1], wz_rad_s=measured[2], commanded=applied)

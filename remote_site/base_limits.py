@@ -35,15 +35,22 @@ class BaseLimits:
             return f"angular speed {abs(twist[2]):.3f} rad/s exceeds the limit of {self.max_angular_rad_s} rad/s"
         return None
 
+    def clamp(self, twist: np.ndarray) -> tuple[np.ndarray, str | None]:
+        """``twist`` inside the speed limits (the linear part scaled as a vector, so its
+        direction is kept) and, if it had to be clamped, why; a finite twist is expected."""
+        reason = self.violation(twist)
+        out = np.array(twist, dtype=float)
+        linear = np.hypot(out[0], out[1])
+        if linear > self.max_linear_m_s:
+            out[:2] *= self.max_linear_m_s / linear
+        out[2] = np.clip(out[2], -self.max_angular_rad_s, self.max_angular_rad_s)
+        return out, reason
+
 
 def step_towards(current: np.ndarray, wanted: np.ndarray, dt_s: float, limits: BaseLimits) -> np.ndarray:
     """The next applied twist: ``wanted`` clipped to the speed limits, reached no faster than
     the acceleration limits allow (linear part as a vector, so direction is kept)."""
-    wanted = np.array(wanted, dtype=float)
-    linear = np.hypot(wanted[0], wanted[1])
-    if linear > limits.max_linear_m_s:
-        wanted[:2] *= limits.max_linear_m_s / linear
-    wanted[2] = np.clip(wanted[2], -limits.max_angular_rad_s, limits.max_angular_rad_s)
+    wanted, _ = limits.clamp(wanted)
     out = np.array(current, dtype=float)
     delta = wanted[:2] - out[:2]
     max_step = limits.max_linear_accel_m_s2 * dt_s

@@ -2,11 +2,15 @@
 
 Listens:   arm/target (JointTarget, streaming, newest wins), base/wheel/cmd (WheelCommand),
            arm/program (JointTrajectory, query), arm/gripper (GripperCommand, query),
-           stop (StopRequest, query).
-Does:      steps the physics in real time at ``physics_rate_hz``; the arm follows a
+           stop (StopRequest, query), control/lease (ControlRequest, query).
+Does:      holds the robot's control lease (common/control_lease.py): while a client holds
+           it, arm targets, programs and gripper requests from anyone else are refused with
+           who holds it (STOP never is); silent for ``control_timeout_ms`` it lapses.
+           Steps the physics in real time at ``physics_rate_hz``; the arm follows a
            reference kept inside joint position and velocity limits (remote_site.arm_control);
            stale streaming targets make the arm hold; a silent base service stops the wheels.
 Publishes: arm/state at ``state_rate_hz``, arm/program/status, base/wheel/state,
+           control/state (on each change and at ``control_state_hz``; the base obeys it too),
            sim/world (for the simulated cameras), sim/truth (for scoring only).
 """
 
@@ -24,6 +28,8 @@ import zenoh
 
 from common.messages import (
     ArmState,
+    ControlRequest,
+    ControlState,
     GripperCommand,
     JointTarget,
     JointTrajectory,
@@ -35,11 +41,12 @@ from common.messages import (
     WheelCommand,
     WheelState,
 )
+from common.control_lease import ControlLease, Named, command_refusal
 from common.heartbeat import OperatorWatch
 from common.node import Node
 from common.robot_model import ARM_LIMITS_RAD, ARM_VELOCITY_LIMIT_RAD_S, GRIPPER_OPEN_M
 from common.service_main import run_service
-from remote_site.arm_control import PROGRAM, ArmController, ArmLimits
+from remote_site.arm_control import PROGRAM, STREAMING, ArmController, ArmLimits
 from remote_site.base_limits import BaseLimits, step_towards
 from remote_site.mecanum import MecanumGeometry
 from remote_site.sim import YoubotSim
@@ -60,14 +67,18 @@ class DriverConfig:
     operator_grace_ms: float = 3000.0  # a paused program resumes if the operator is back within this, else aborts
     max_catchup_steps: int = 25  # beyond this we are too slow: drop time rather than sprint
     world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
+    control_timeout_ms: float = 2000.0  # the control lease lapses after this long without a claim or renew
+    control_state_hz: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("state_rate_hz", "world_rate_hz", "truth_rate_hz"):
             rate = getattr(self, name)
             if not 0 < rate <= self.physics_rate_hz:
                 raise ValueError(f"{name} must be in (0, physics_rate_hz]")
-        if self.deadman_ms <= 0 or self.wheel_timeout_ms <= 0:
+        if self.deadman_ms <= 0 or self.wheel_timeout_ms <= 0 or self.control_timeout_ms <= 0:
             raise ValueError("timeouts must be positive")
+        if not 0 < self.control_state_hz <= self.physics_rate_hz:
+            raise ValueError("control_state_hz must be in (0, physics_rate_hz]")
 
 
 class Driver:
@@ -82,6 +93,8 @@ class Driver:
         self._wheel_twist, self._wheel_at_s, self._base_applied = np.zeros(3), -math.inf, np.zeros(3)
         self._lock = threading.Lock()
         self._answered: collections.OrderedDict[str, Reply] = collections.OrderedDict()  # program id -> reply
+        self.control: ControlLease[Named] = ControlLease(timeout_s=config.control_timeout_ms / 1000.0)
+        self.control_refused = 0
         keys = node.keys
         self.operator = OperatorWatch(node, timeout_ms=config.operator_timeout_ms, on_change=self.on_operator,
                                       watch_site=True)
@@ -90,6 +103,8 @@ class Driver:
         node.serve(keys.arm_program, JointTrajectory, self.on_program)
         node.serve(keys.arm_gripper, GripperCommand, self.on_gripper)
         node.serve(keys.stop, StopRequest, self.on_stop)
+        node.serve(keys.control_lease, ControlRequest, self.on_control)
+        self.control_out = node.publisher(keys.control_state, priority=zenoh.Priority.REAL_TIME, express=True)
         self.state_out = node.publisher(keys.arm_state, priority=zenoh.Priority.DATA_HIGH)
         # DROP, not BLOCK: a dead link must never stall the physics loop (it did, for the
         # ~1 s lease, with the arm's status stuck). A lost end of program is made good by
@@ -107,8 +122,57 @@ class Driver:
 
     # --- commands (Zenoh threads) ------------------------------------------------------
 
+    def on_control(self, msg: ControlRequest) -> Reply:
+        who = Named(msg.holder)
+        with self._lock:
+            before = self.control.current()
+            if msg.op == "release":
+                ok = self.control.release(who)
+                reason = f"{who} released control" if ok else f"{who!r} does not hold control"
+            elif msg.op == "renew":
+                ok = self.control.touch(who)
+                reason = f"{who} holds control" if ok else f"{who!r} does not hold control: claim it"
+            else:
+                refused = self.control.claim(who)
+                ok, reason = refused is None, refused or f"{who} has control"
+            after = self.control.current()
+            state = self._control_state()
+            holding_arm = before is not None and after != before and self.arm.mode == STREAMING
+            if holding_arm:  # the old holder's stream must not run on under the new one
+                self.arm.hold(f"control passed from {before}")
+        if after != before:
+            self.node.log.info("control: %s", f"held by {after}" if after else f"released by {before}")
+        self.control_out.put(state)  # before the reply: the base knows before the holder's first command
+        return Reply(ok=ok, reason=reason, request_id=msg.holder)
+
+    def _control_state(self) -> ControlState:
+        holder = self.control.current()
+        return ControlState(holder=holder or "", held_s=self.control.held_s() if holder else 0.0,
+                            timeout_ms=self.config.control_timeout_ms, refused=self.control_refused)
+
+    def _not_holder(self, key: str, holder: str) -> str | None:
+        """Why a motion command from ``holder`` is refused (another holds control), counted; call under the lock."""
+        reason = command_refusal(self.control.current() or "", holder)
+        if reason:
+            self.control_refused += 1
+            self.node.rejections.add(key, reason, cause="control")
+        return reason
+
+    def _expire_control(self) -> None:
+        """A silent holder loses control; its arm stream holds (a program runs on: it has its own watch)."""
+        with self._lock:
+            lapsed = self.control.expire()
+            if lapsed is not None and self.arm.mode == STREAMING:
+                self.arm.hold(f"control of {lapsed} lapsed")
+            state = self._control_state()
+        if lapsed is not None:
+            self.node.log.warning("control: %s silent for %.1f s: control lapsed", lapsed, self.control.timeout_s)
+        self.control_out.put(state)
+
     def on_target(self, msg: JointTarget) -> None:
         with self._lock:
+            if self._not_holder(self.node.keys.arm_target, msg.holder):
+                return
             reason = self.arm.stream(msg.position_rad, time.monotonic())
         if reason:
             self.node.rejections.add(self.node.keys.arm_target, reason, cause="refused")
@@ -118,6 +182,10 @@ class Driver:
             earlier = self._answered.get(msg.program_id)
             if earlier is not None:  # a retry of a request we already answered: never run twice
                 return earlier
+            refused = command_refusal(self.control.current() or "", msg.holder)
+            if refused:  # not remembered: the same program may run once its sender holds control
+                self.control_refused += 1
+                return Reply(ok=False, request_id=msg.program_id, reason=refused)
             replaced = self.arm.program
             reason = self.arm.start_program(msg.program_id, msg.time_from_start_s, msg.position_rad, time.monotonic())
             reply = Reply(ok=reason is None, request_id=msg.program_id,
@@ -135,6 +203,10 @@ class Driver:
 
     def on_gripper(self, msg: GripperCommand) -> Reply:
         with self._lock:
+            refused = command_refusal(self.control.current() or "", msg.holder)
+            if refused:
+                self.control_refused += 1
+                return Reply(ok=False, reason=refused)
             self.gripper_target_m = GRIPPER_WIDTH_M[msg.command]
         return Reply(ok=True, reason=f"gripper {msg.command}")
 
@@ -226,7 +298,8 @@ class Driver:
         cfg = self.config
         dt_s = 1.0 / cfg.physics_rate_hz
         every = {name: max(1, round(cfg.physics_rate_hz / rate))
-                 for name, rate in (("state", cfg.state_rate_hz), ("world", cfg.world_rate_hz), ("truth", cfg.truth_rate_hz))}
+                 for name, rate in (("state", cfg.state_rate_hz), ("world", cfg.world_rate_hz), ("truth", cfg.truth_rate_hz),
+                                    ("control", cfg.control_state_hz))}
         start_s = time.monotonic()
         steps = dropped = 0
         window = (start_s, self.sim.time_s)
@@ -246,13 +319,17 @@ class Driver:
                                                 realtime_factor=self.node.stats.get("realtime_factor", 1.0)))
                 if steps % every["truth"] == 0:
                     self.publish_truth()
+                if steps % every["control"] == 0:
+                    self._expire_control()
             if now_s - window[0] >= 1.0:
                 if self._last_end is not None:
                     self.status_out.put(self._last_end)
                 rtf = (self.sim.time_s - window[1]) / (now_s - window[0])
                 total = self.sim.time_s / max(now_s - start_s, 1e-9)
                 self.node.stats.update({"realtime_factor": total, "realtime_factor_1s": rtf, "sim_time_s": self.sim.time_s,
-                                        "operator_services": float(len(self.operator.site_services))})
+                                        "operator_services": float(len(self.operator.site_services)),
+                                        "control_refused": float(self.control_refused),
+                                        "control_held": float(self.control.current() is not None)})
                 window = (now_s, self.sim.time_s)
             stop.wait(max(0.0, start_s + (steps + dropped + 1) * dt_s - time.monotonic()))
 

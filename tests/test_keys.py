@@ -46,6 +46,8 @@ def _all_keys(keys: Keys) -> dict[str, str]:
             "planning_task",
             "planning_route",
             "planning_status",
+            "control_lease",
+            "control_state",
         )
     }
     for cam in ("main", "wrist", "run", "info"):  # also camera names equal to other key words

@@ -227,6 +227,14 @@ def _task_status() -> m.TaskStatus:
                         path_length_m=2.5, reason="")
 
 
+def _control_request() -> m.ControlRequest:
+    return m.ControlRequest(op="claim", holder="cli:alice", ttl_ms=2000.0)
+
+
+def _control_state() -> m.ControlState:
+    return m.ControlState(holder="console:operator-1:page1", held_s=3.5, timeout_ms=2000.0, refused=2)
+
+
 FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.Reply: _reply,
     m.ArmState: _arm_state,
@@ -262,6 +270,8 @@ FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.TaskRequest: _task_request,
     m.PlannedRoute: _planned_route,
     m.TaskStatus: _task_status,
+    m.ControlRequest: _control_request,
+    m.ControlState: _control_state,
 }
 CLASSES = list(FACTORIES)
 ids = [c.__name__ for c in CLASSES]
@@ -288,7 +298,7 @@ BOOL_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dtyp
 ENUM_STR_FIELDS = {(m.GripperCommand, "command"), (m.PathEdit, "op"), (m.TeachCommand, "command"),
                    (m.BaseRoute, "op"), (m.TaskRequest, "op"), (m.TaskRequest, "algorithm"), (m.TaskRequest, "edit_op"),
                    (m.StreamFeedback, "stream"), (m.DepthFrame, "codec"),
-                   (m.ColorFrame, "codec")}
+                   (m.ColorFrame, "codec"), (m.ControlRequest, "op")}
 LIST_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is list)
 DICT_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is dict)
 
@@ -387,8 +397,8 @@ def test_envelope_layout() -> None:
     msg = _twist()
     msg.stamp_ns, msg.seq = 10, 3
     env = _envelope(msg)
-    assert env == {"schema": "farside.Twist", "v": 2, "t": 10, "n": 3,
-                   "b": {"vx_m_s": 0.3, "vy_m_s": -0.1, "wz_rad_s": 0.2, "ttl_ms": 0.0}}
+    assert env == {"schema": "farside.Twist", "v": 3, "t": 10, "n": 3,
+                   "b": {"vx_m_s": 0.3, "vy_m_s": -0.1, "wz_rad_s": 0.2, "ttl_ms": 0.0, "holder": ""}}
 
 
 def test_integer_arrays_are_accepted_as_float_arrays() -> None:
@@ -414,14 +424,14 @@ def test_decoding_as_the_wrong_class_is_a_schema_error(cls: type[m.Message]) -> 
             assert _cause(lambda: m.decode(data, other)) == "schema", other.__name__
 
 
-@pytest.mark.parametrize("version", [0, 1, 3, -1, 2**63, "2", None, [2], 2.5], ids=repr)
+@pytest.mark.parametrize("version", [0, 2, 4, -1, 2**63, "3", None, [3], 3.5], ids=repr)
 def test_wrong_version_is_a_version_error(version: object) -> None:
-    env = _envelope(_twist())  # Twist is at version 2
+    env = _envelope(_twist())  # Twist is at version 3
     env["v"] = version
     assert _cause(lambda: m.decode(pack(env), m.Twist)) == "version"
 
 
-@pytest.mark.parametrize("version", [True, 2.0], ids=repr)
+@pytest.mark.parametrize("version", [True, 3.0], ids=repr)
 def test_version_of_the_wrong_type_is_a_version_error(version: object) -> None:
     env = _envelope(_twist())
     env["v"] = version
@@ -889,7 +899,8 @@ def test_junk_envelope_values_raise_wire_error(key: str, junk: object) -> None:
 
 def test_raw_msgpack_with_duplicate_keys_is_still_validated() -> None:
     # A hand-written map with "b" twice: msgpack keeps the last one, which must still be validated.
-    parts = list(_envelope(_twist()).items()) + [("b", {"vx_m_s": "fast", "vy_m_s": 0.0, "wz_rad_s": 0.0, "ttl_ms": 0.0})]
+    parts = list(_envelope(_twist()).items()) + [("b", {"vx_m_s": "fast", "vy_m_s": 0.0, "wz_rad_s": 0.0, "ttl_ms": 0.0,
+                                                                    "holder": ""})]
     raw = bytes([0x80 | len(parts)]) + b"".join(pack(k) + pack(v) for k, v in parts)
     assert unpack(raw)["b"]["vx_m_s"] == "fast"
     assert _cause(lambda: m.decode(raw, m.Twist)) == "type"

@@ -27,7 +27,7 @@ def command_puts(keys: Keys) -> list[str]:
 
 def command_queries(keys: Keys) -> list[str]:
     """Requests only the operator's site may send to the driver and the base."""
-    return [keys.arm_program, keys.arm_gripper, keys.stop, keys.base_route]
+    return [keys.arm_program, keys.arm_gripper, keys.stop, keys.base_route, keys.control_lease]
 
 
 def monitor_reads(keys: Keys) -> list[str]:

@@ -176,7 +176,7 @@ class Console:
         elif request.kind == "stop":  # never refused for the page's budget, never queued behind other work
             self.teleop.on_stop()
             self._start(page, request, self._stop_pool)
-        elif request.kind == "gripper" and (reason := self.teleop.lease.claim(page.holder)):
+        elif request.kind == "gripper" and (reason := self.teleop.claim(page.holder)):
             await self._refuse(page, BadRequest(reason, cause="control", request_id=request.request_id))
         elif not page.budget.take():
             await self._refuse(page, BadRequest(page.budget.reason("this page"), cause="rate",
@@ -285,7 +285,7 @@ class Console:
                 await asyncio.sleep(0.2)
             for task in tasks:
                 task.cancel()
-            self.teleop.stop_motion("the console is stopping")
+            self.teleop.let_go("the console is stopping")
         finally:
             await runner.cleanup()
             for feed in self.feeds.values():

@@ -8,8 +8,12 @@ a drive input arriving sooner waits in one slot for the next slot time, a newer 
 replaces it. A release (all zero) goes out at once. The remote side stays the last line:
 the base stops a cmd_vel older than 250 ms, the driver holds when targets stop for 200 ms.
 
-Who may move: the control lease (lease.py). STOP, from any page, halts the stream until
-the holder releases its keys (a held key must not drive again right behind a STOP).
+Who may move: the control lease (lease.py), and the robot's own: the console claims the
+robot's lease on behalf of the page holding its own (``Holder.robot_holder``, renewed by
+RobotClient.control until the page releases, closes or goes silent), and sends nothing
+until the robot granted it; the robot refuses anyone else's motion. STOP, from any page,
+halts the stream until the holder releases its keys (a held key must not drive again right
+behind a STOP).
 """
 
 from __future__ import annotations
@@ -80,12 +84,25 @@ class Teleop:
                 else:
                     self._end_jog()
             return Outcome(True, "released")
-        reason = self.lease.claim(who)
+        reason = self.claim(who)
         if reason:
             return Outcome(False, reason, "control")
         if self.halted:
             return Outcome(False, HALTED, "halted")
         return self._drive(request) if isinstance(request, Drive) else self._jog(request)
+
+    def claim(self, who: Holder) -> str | None:
+        """The page ``who`` takes or keeps control, here and at the robot; why it may not move yet, or None."""
+        reason = self.lease.claim(who)
+        if reason:
+            return reason
+        control = self.robot.control
+        control.want(who.robot_holder)  # at once: nothing is sent until the thread's claim is answered
+        if not control.granted:
+            holder = control.robot_holder
+            return (f"the robot has not granted control yet: {control.reason}" if not holder or holder == who.robot_holder
+                    else f"the robot is controlled by {holder!r}: {control.reason}")
+        return None
 
     def _control(self, who: Holder, request: Control) -> Outcome:
         if request.op == "heartbeat":
@@ -93,10 +110,18 @@ class Teleop:
         if request.op == "release":
             if not self.lease.release(who):
                 return Outcome(False, "this page does not hold control", "control")
-            self.stop_motion(f"{who.label} released control")
+            self.let_go(f"{who.label} released control")
             return Outcome(True, "control released")
         reason = self.lease.claim(who)
-        return Outcome(False, reason, "control") if reason else Outcome(True, f"{who.label} has control")
+        if reason:
+            return Outcome(False, reason, "control")
+        self.robot.control.want(who.robot_holder)
+        return Outcome(True, f"{who.label} has control")
+
+    def let_go(self, why: str) -> None:
+        """No page holds control any more: the motion stops, then the robot's lease is released."""
+        self.stop_motion(why)
+        self.robot.control.drop()
 
     def _drive(self, d: Drive) -> Outcome:
         c = self.config
@@ -184,18 +209,20 @@ class Teleop:
 
     def page_closed(self, who: Holder) -> None:
         if self.lease.release(who):
-            self.stop_motion(f"the page of {who.label} closed")
+            self.let_go(f"the page of {who.label} closed")
 
     def tick(self) -> None:
         """Called a few times a second: a silent holder loses control and its motion stops."""
         lapsed = self.lease.expire()
         if lapsed is not None:
             self.node.log.warning("teleop: %s silent for %.1f s: control lapsed", lapsed.label, self.lease.timeout_s)
-            self.stop_motion(f"control of {lapsed.label} lapsed")
+            self.let_go(f"control of {lapsed.label} lapsed")
 
     def status(self, who: Holder) -> dict[str, object]:
         rtt50, rtt99 = self.command_rtt_ms.percentiles(50, 99)
-        return {**self.lease.status(who), "halted": self.halted,
+        control = self.robot.control
+        return {**self.lease.status(who), "halted": self.halted, "robot_holder": control.robot_holder or None,
+                "robot_granted": control.granted and self.lease.holder == who,
                 "command_rtt_p50_ms": _rounded(rtt50), "command_rtt_p99_ms": _rounded(rtt99),
                 "command_rtt_n": self.command_rtt_ms.count}
 

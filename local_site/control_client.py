@@ -1,0 +1,114 @@
+"""The local side of the robot's control lease: claim it, keep it, release it.
+
+The driver holds the lease (remote_site/driver.py); while a client holds it the robot obeys
+motion commands only from that client. ``RobotClient`` sends every command under
+``RemoteControl.holder`` ("" = no claim: obeyed only while nobody holds control), so a
+script, the CLI or the console (on behalf of the page that drives) holds control the same
+way: ``want(name)`` claims and then renews from a thread of its own, several times per
+lease timeout, until ``drop()`` releases it. Nothing here blocks the caller except
+``claim()``, which waits for the driver's answer.
+"""
+
+from __future__ import annotations
+
+import threading
+
+from common.messages import ControlRequest, ControlState, Reply
+from common.node import Node
+
+REQUEST_TTL_MS = 2000.0
+RENEWALS_PER_TIMEOUT = 4  # the lease survives three lost renewals
+
+
+class RemoteControl:
+    def __init__(self, node: Node, *, timeout_s: float = 1.0) -> None:
+        self.node, self.timeout_s = node, timeout_s
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._closed = threading.Event()
+        self.holder = ""  # the name commands are sent under ("" = none)
+        self.granted = False  # the driver's last answer for ``holder`` was yes
+        self.reason = ""  # that answer's reason
+        self.state: ControlState | None = None  # the driver's newest control/state
+        self._release: str = ""  # a holder to release at the next turn of the thread
+        node.subscribe(node.keys.control_state, ControlState, self._on_state)
+        self._thread = threading.Thread(target=self._keep, name=f"{node.name}-control", daemon=True)
+        self._thread.start()
+
+    def _on_state(self, msg: ControlState) -> None:
+        self.state = msg
+        if msg.holder != self.holder and self.granted:
+            self.granted = False  # lapsed or taken over: the next renewal says why
+
+    @property
+    def robot_holder(self) -> str:
+        """Who the robot says holds control ("" = free or not heard from)."""
+        return self.state.holder if self.state is not None else ""
+
+    def claim(self, holder: str) -> Reply:
+        """Claim control as ``holder`` now, waiting for the answer; renewed until ``drop()``."""
+        with self._lock:
+            if self.holder and self.holder != holder:
+                self._release = self.holder
+            self.holder = holder
+        reply = self._request("claim", holder)
+        self._wake.set()
+        return reply
+
+    def want(self, holder: str) -> None:
+        """Claim control as ``holder`` from the thread (returns at once; see ``granted``)."""
+        with self._lock:
+            if holder == self.holder:
+                return
+            if self.holder:
+                self._release = self.holder
+            self.holder, self.granted, self.reason = holder, False, "claiming control"
+        self._wake.set()
+
+    def drop(self) -> None:
+        """Release control (from the thread; returns at once)."""
+        with self._lock:
+            if not self.holder:
+                return
+            self._release, self.holder, self.granted = self.holder, "", False
+        self._wake.set()
+
+    def close(self) -> None:
+        self.drop()
+        self._closed.set()
+        self._wake.set()
+        self._thread.join(timeout=2.0)
+
+    def _request(self, op: str, holder: str) -> Reply:
+        reply = self.node.request(self.node.keys.control_lease, ControlRequest(op=op, holder=holder,
+                                                                               ttl_ms=REQUEST_TTL_MS),
+                                  timeout_s=self.timeout_s)
+        with self._lock:
+            if holder == self.holder and op != "release":
+                self.granted, self.reason = reply.ok, reply.reason
+        return reply
+
+    def _keep(self) -> None:
+        """Release what was dropped, claim or renew what is wanted; a claim doubles as the renewal."""
+        while not self._closed.is_set():
+            with self._lock:
+                release, self._release, holder = self._release, "", self.holder
+            try:
+                if release:
+                    self._request("release", release)
+                if holder:
+                    self._request("claim", holder)
+            except Exception as exc:  # the session closing under us: the lease lapses by itself
+                self.node.log.debug("control request failed: %s", exc)
+            self._wake.wait(self._period_s() if holder else None)
+            self._wake.clear()
+        with self._lock:
+            release, self._release = self._release, ""
+        if release:
+            self._request("release", release)
+
+    def _period_s(self) -> float:
+        state = self.state
+        timeout_s = state.timeout_ms / 1000.0 if state is not None and state.timeout_ms > 0 else 2.0
+        return timeout_s / RENEWALS_PER_TIMEOUT
+
