@@ -27,6 +27,7 @@ from common.rerun.launcher import RerunLauncher, cameras_of, demo_rerun_spec
 from common.paths import DEPLOY_DIR
 from common.supervisor import SiteSpec, Supervisor, load_site, with_overrides
 from common.impairment.for_link import link_proxy, through
+from common.config_export import export_config
 from common.zenoh_session import LINKS, ZenohConfig, link_endpoint, open_session, readdress, split_endpoint
 
 log = logging.getLogger("farside")
@@ -218,6 +219,11 @@ def build_parser() -> argparse.ArgumentParser:
     _rerun_flags(demo, default_help="spawn where a display and viewer exist, else save to $TMPDIR/farside-demo-<time>.rrd")
     _secure_flag(demo)
     _link_flag(demo)
+    config = sub.add_parser("config", help="write out the shipped site files, Zenoh configs and systemd units to edit")
+    config_sub = config.add_subparsers(dest="config_command", required=True)
+    export = config_sub.add_parser("export", help="copy them into DIR (then run a site with --config DIR/remote_site.toml)")
+    export.add_argument("dir", help="directory to write them to")
+    export.add_argument("--force", action="store_true", help="replace files already in DIR")
     certs = sub.add_parser("certs", help="make a certificate authority, site and monitor certificates and Zenoh TLS configs")
     certs.add_argument("dir", help="directory to write them to")
     certs.add_argument("--host", action="append", default=[],
@@ -263,6 +269,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command in ("remote", "local"):
             return run_site(args.command, args)
+        if args.command == "config":
+            for path in export_config(Path(args.dir), force=args.force):
+                print(path)
+            return 0
         if args.command == "certs":
             for path in make_secure_dir(Path(args.dir), keys=Keys(args.robot), hosts=tuple(args.host),
                                         console_hosts=tuple(args.console_host), force=args.force):
@@ -273,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("register", "teach"):
             rerun = parse_rerun(args.rerun, args.rerun_id)
         secure = CertDir(Path(args.secure)) if getattr(args, "secure", None) else None
-    except ValueError as exc:  # a bad site file, flag or profile: say what, no traceback
+    except (ValueError, FileExistsError) as exc:  # a bad site file, flag or profile: say what, no traceback
         print(f"farside {args.command}: error: {exc}", file=sys.stderr)
         return 2
     if args.command in ("register", "teach"):

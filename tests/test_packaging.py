@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from common.paths import DEPLOY_DIR
+from common.supervisor import load_site
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,3 +34,19 @@ def test_the_wheel_ships_the_robot_the_worlds_and_the_console_page(wheel: zipfil
     names = set(wheel.namelist())
     for needed in ("common/robot", "remote_site/world", "local_site/console/static"):
         assert any(n.startswith(needed + "/") for n in names), needed
+
+
+def test_config_export_writes_the_shipped_files_out_and_refuses_to_replace_them(tmp_path: Path) -> None:
+    dest = tmp_path / "etc-farside"
+    out = subprocess.run([sys.executable, "-m", "common.cli", "config", "export", str(dest)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    for name in ("remote_site.toml", "local_site.toml", "zenoh/remote_router.json5", "systemd/farside-remote.service",
+                 "impairment_profiles.toml"):
+        assert (dest / name).read_bytes() == (DEPLOY_DIR / name).read_bytes(), name
+    assert load_site(dest / "remote_site.toml").services  # an exported site file is a site file
+    (dest / "remote_site.toml").write_text("# the user's edit\n")
+    again = subprocess.run([sys.executable, "-m", "common.cli", "config", "export", str(dest)],
+                           capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
+    assert (dest / "remote_site.toml").read_text() == "# the user's edit\n"  # nothing replaced
