@@ -34,7 +34,8 @@ import os
 import threading
 import time
 import zlib
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -166,16 +167,24 @@ class Journal:
 
     # --- at start ----------------------------------------------------------------------
 
-    def restore(self, record: str, *, version: int) -> Restored | None:
+    def restore(self, record: str, *, version: int, parse: Callable[[Any], Any] | None = None) -> Restored | None:
         """The record as last written, or None (none yet, journal off, or unreadable: then
-        it is renamed aside and the reason is in ``restore_faults``)."""
+        it is renamed aside and the reason is in ``restore_faults``). ``parse`` turns the
+        body into the caller's value (``Restored.body``); if it raises ValueError, TypeError,
+        KeyError or IndexError, the record is unreadable like a damaged one."""
         if self.directory is None:
             return None
         file = self._file(record)
         try:
             if file.stat().st_size > MAX_RECORD_BYTES:
                 raise CorruptRecord(f"{file.stat().st_size} bytes, over the {MAX_RECORD_BYTES} a record may hold")
-            return decode_record(file.read_bytes(), record, version)
+            restored = decode_record(file.read_bytes(), record, version)
+            if parse is None:
+                return restored
+            try:
+                return replace(restored, body=parse(restored.body))
+            except (ValueError, TypeError, KeyError, IndexError) as exc:
+                raise CorruptRecord(f"not a valid {record} record: {exc}"[:300]) from None
         except FileNotFoundError:
             return None
         except OSError as exc:  # unreadable where it is: leave it, say so, start from memory
@@ -267,3 +276,9 @@ class Journal:
                           "journal/writes": float(self.writes), "journal/failed_writes": float(self.failed_writes),
                           "journal/restore_faults": float(len(self.restore_faults))})
         notes["journal"] = self.status()[:250]
+
+
+def service_journal(state_dir: str, name: str, *, logger: logging.Logger | None = None) -> Journal:
+    """Service ``name``'s journal in a site's state directory; ``state_dir`` "" keeps nothing
+    (a service built by a test of its logic). Services get ``state_dir`` from ``--state-dir``."""
+    return Journal(Path(state_dir) / name if state_dir else None, logger=logger)

@@ -15,6 +15,10 @@ Does:      a click (camera, u, v) → a point in the base frame (depth window, f
            (IK, timing, limits, collisions) and sends it with an idempotent id.
 Publishes: teach/path (TaughtPath) on every change and each second; teach/preview/<cam>
            (ColorFrame): the AR preview: virtual robot, taught points, planned path.
+Keeps:     the path and the IMU calibration in its journal (``state_dir``/<name>/), written
+           before an edit is acknowledged and restored at start (``durable``); a journal
+           that cannot be written is said in the edit's reply and the health, and the
+           service goes on from memory.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from common.image_codec import encode_color_jpeg
+from common.journal import service_journal
 from common.messages import (
     ColorFrame,
     ImuAttitude,
@@ -47,7 +52,7 @@ from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
 from local_site.rgbd_stream import RgbdFrame, RgbdStream
 from local_site.robot_client import RobotClient
-from local_site.teaching import program_io
+from local_site.teaching import durable, program_io
 from local_site.teaching.ar_preview import RobotOverlay, draw_path
 from local_site.teaching.attitude import calibrate_yaw_offset, tool_from_device_reading
 from local_site.teaching.collision import CollisionChecker, workcell_obstacles
@@ -80,6 +85,7 @@ class TeachingConfig:
     workcell: tuple[WorkcellBox, ...] = ()
     files_dir: str = ""  # save/load names are relative to this; "" = the user's farside data dir, teaching/
     plan_budget_s: float = 5.0  # a path that cannot be planned in this long is refused with the reason
+    state_dir: str = ""  # the site's state directory (--state-dir); "" = nothing journaled
 
     def __post_init__(self) -> None:
         if self.frames_per_click < 1 or self.pump_rate_hz <= 0 or self.preview_rate_hz <= 0:
@@ -137,6 +143,8 @@ class TeachingService:
         self._planning = ThreadPoolExecutor(max_workers=2, thread_name_prefix="teach-plan")
         self._plan_slot = threading.Lock()  # held by the one plan running
         self._plan_running = ("", 0.0)  # (command, monotonic start) of that plan, for the refusal
+        self.journal = service_journal(config.state_dir, node.name, logger=node.log)
+        self._restore()
         for cam in config.cameras:
             node.subscribe(keys.registration(cam), RegistrationResult, self.on_registration)
         node.subscribe(keys.imu_attitude, ImuAttitude, self.on_imu)
@@ -168,6 +176,8 @@ class TeachingService:
                         threading.Thread(target=self._stop_robot, name="device-stop", daemon=True).start()
                 elif button == "start":
                     self._paused.clear()
+                if button in ("faster", "slower"):
+                    self._keep_path()  # the speed is part of the path as saved
             self.node.log.info("button %s: speed x%.2f%s", button, self.speed_scale, " (paused)" if self._paused.is_set() else "")
         self.publish_path()
 
@@ -186,10 +196,11 @@ class TeachingService:
                     raise PathEditError("attitude teaching is running; wait for it to finish")
                 new, what = self._apply(msg)
                 self._accept(new)
+                unkept = self._keep_path()
         except (PathEditError, ClickError) as exc:
             return Reply(ok=False, reason=str(exc))
         self.publish_path()
-        return Reply(ok=True, reason=what)
+        return Reply(ok=True, reason=what + unkept)
 
     def _apply(self, msg: PathEdit) -> tuple[TaughtPath, str]:
         if msg.op in ("add", "insert", "move"):
@@ -242,6 +253,35 @@ class TeachingService:
             raise PathEditError(f"the path would publish as {size} bytes, over its limit of {TaughtPathMsg.MAX_BYTES}")
         self.path, self.planned = new, None
 
+    # --- durable state -------------------------------------------------------------------
+
+    def _keep_path(self) -> str:
+        """Journal the path as it stands (call under the lock, before acknowledging the
+        change): "" once it is on disk, else what the operator's reply should add."""
+        if self.journal.write(durable.PATH_RECORD, durable.path_record(self.path, self.speed_scale),
+                              version=durable.PATH_VERSION) or not self.journal.enabled:
+            return ""
+        return f"; NOT kept on disk, a restart would lose it: {self.journal.fault(durable.PATH_RECORD)}"
+
+    def _restore(self) -> None:
+        """The path and calibration the journal holds, through the checks every path gets."""
+        def checked(body: object) -> tuple[TaughtPath, float]:
+            path, speed_scale = durable.path_from_record(body)
+            self._accept(path)  # PathEditError is a ValueError: the journal keeps such a record aside
+            return path, speed_scale
+
+        with self._lock:
+            restored = self.journal.restore(durable.PATH_RECORD, version=durable.PATH_VERSION, parse=checked)
+            if restored is not None:
+                self.speed_scale = restored.body[1]
+                self.node.log.info("restored the taught path: %d points, revision %d, journaled %.0f s ago",
+                                   len(self.path), self.path.revision, restored.age_s())
+        calibration = self.journal.restore(durable.IMU_RECORD, version=durable.IMU_VERSION,
+                                           parse=durable.imu_from_record)
+        if calibration is not None:
+            self.yaw_offset = calibration.body
+            self.node.log.info("restored the IMU calibration, journaled %.0f s ago", calibration.age_s())
+
     # --- commands ------------------------------------------------------------------------
 
     def _lane(self, msg: TeachCommand) -> Executor:
@@ -270,9 +310,16 @@ class TeachingService:
         imu = self.imu
         if imu is None or imu.stale:
             return Reply(ok=False, reason="no fresh attitude from the handheld device")
-        self.yaw_offset = calibrate_yaw_offset(imu.quat_wxyz, WELD_REFERENCE_WXYZ)
-        yaw_deg = float(np.degrees(2 * np.arctan2(self.yaw_offset[3], self.yaw_offset[0])))
-        return Reply(ok=True, reason=f"device calibrated: yaw offset {yaw_deg:.1f} deg")
+        offset = calibrate_yaw_offset(imu.quat_wxyz, WELD_REFERENCE_WXYZ)
+        with self._lock:
+            self.yaw_offset = offset
+            kept = self.journal.write(durable.IMU_RECORD, durable.imu_record(offset), version=durable.IMU_VERSION)
+        unkept = "" if kept or not self.journal.enabled else \
+            f"; NOT kept on disk, a restart would lose it: {self.journal.fault(durable.IMU_RECORD)}"
+        return Reply(ok=True, reason=f"device calibrated: yaw offset {self._yaw_deg():.1f} deg{unkept}")
+
+    def _yaw_deg(self) -> float:
+        return float(np.degrees(2 * np.arctan2(self.yaw_offset[3], self.yaw_offset[0])))
 
     def cmd_teach_attitude(self, _msg: TeachCommand) -> Reply:
         with self._lock:
@@ -352,8 +399,9 @@ class TeachingService:
             points = [TaughtPoint(position_m=p, quat_wxyz=q) for p, q in zip(saved.positions_m, saved.quats_wxyz)]
             self._accept(TaughtPath(tuple(points), self.path.revision + 1))
             self.speed_scale = saved.speed_scale
+            unkept = self._keep_path()
         self.publish_path()
-        return Reply(ok=True, reason=f"loaded {len(points)} points from {file}")
+        return Reply(ok=True, reason=f"loaded {len(points)} points from {file}{unkept}")
 
     # --- attitude teaching and planning --------------------------------------------------
 
@@ -394,6 +442,7 @@ class TeachingService:
                 self.status = f"attitude teaching: {next_point}/{len(positions)} points, speed x{self.speed_scale:.2f}"
             with self._lock:
                 self.path, self.planned = self.path.with_attitudes(np.array(quats), np.array(residuals)), None
+                self._keep_path()  # a fault is in the health; no one waits on a reply here
             self.status = f"attitude taught for {len(quats)} points; max residual {max(residuals):.1f} deg"
         except Exception:  # the thread must end cleanly, and say why
             self.node.log.exception("attitude teaching failed")
@@ -494,7 +543,11 @@ class TeachingService:
         join = start_workers(stop, self.pump)
         while not stop.wait(1.0):
             self.publish_path()
-            self.node.stats.update({"points": float(len(self.path)), "speed_scale": self.speed_scale})
+            self.node.stats.update({"points": float(len(self.path)), "speed_scale": self.speed_scale,
+                                    "revision": float(self.path.revision), "imu_calibrated": float(self.yaw_offset is not None)})
+            if self.yaw_offset is not None:
+                self.node.stats["imu_yaw_offset_deg"] = self._yaw_deg()
+            self.journal.report(self.node.stats, self.node.notes)
         self.close()
         join()
 
