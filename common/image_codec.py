@@ -98,6 +98,9 @@ def decode_depth_png(data: bytes, expected_hw: tuple[int, int] | None = None) ->
 
 
 _BLOSC2_HEADER = struct.Struct("<BBBBiii")  # version, versionlz, flags, typesize, nbytes, blocksize, cbytes
+_BLOSC2_EXTENDED = 0x05  # both shuffle bits in ``flags``: a 32-byte extended header follows
+_BLOSC2_SPECIALS = {0: "none", 1: "zeros"}  # byte 31, bits 4-6: what a chunk may stand for (an all-zero depth is "zeros";
+# "uninit" would hand out whatever memory the receiver had there, and the camera never sends "nan" or "value")
 
 
 def encode_depth(depth_mm: np.ndarray, codec: str) -> bytes:
@@ -131,6 +134,11 @@ def decode_depth(data: bytes, codec: str, expected_hw: tuple[int, int]) -> np.nd
     if typesize != 2 or nbytes != height * width * 2 or cbytes != len(data):
         raise WireError(f"zstd depth header says {nbytes} bytes of {typesize}-byte items in {cbytes} bytes; "
                         f"expected {height * width * 2} of 2 in {len(data)}", cause="zstd")
+    if _flags & _BLOSC2_EXTENDED == _BLOSC2_EXTENDED:
+        special = (data[31] >> 4) & 0x7 if len(data) >= 32 else None
+        if special not in _BLOSC2_SPECIALS:
+            raise WireError(f"zstd depth is a Blosc2 special chunk of kind {special} (or its header is cut): "
+                            f"only {sorted(_BLOSC2_SPECIALS.values())} are depth", cause="zstd")
     try:
         raw = imagecodecs.blosc2_decode(data, numthreads=1)
     except imagecodecs.Blosc2Error as exc:

@@ -79,6 +79,12 @@ class H264Receiver:
                 if self._decoder.needs_keyframe:
                     self._ask_keyframe(str(exc))
                 continue
+            except Exception as exc:  # a decoder bug the fuzzing missed: this thread must outlive it
+                self.refused += 1
+                self.node.rejections.add(self.key, f"H.264 decoder failed: {type(exc).__name__}: {exc}", "decoder")
+                self._decoder = H264Decoder()
+                self._joining = True
+                continue
             self.decoded += 1
             self._on_picture(msg, picture, arrival_ns)
 

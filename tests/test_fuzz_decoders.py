@@ -6,8 +6,9 @@ CI) and the long run drives it with a seeded RNG:
 
     python -m tests.test_fuzz_decoders --per-type 10000 [--seed N]
 
-prints per type how many payloads were refused and by which cause; any exception other
-than ``WireError`` (a crash in a service) fails the run.
+prints per type how many payloads were refused and by which cause, then the same for the
+image payloads behind them (zstd and PNG depth, JPEG, an H.264 stream: cut, flipped,
+hostile headers); any exception other than ``WireError`` (a crash in a service) fails the run.
 """
 
 from __future__ import annotations
@@ -287,6 +288,111 @@ def test_truncated_corrupt_or_hostile_h264_is_refused_or_decodes_to_the_right_si
         assert (picture.height, picture.width) == _H264_HW
 
 
+# --- hostile Blosc2/zstd depth: headers that pass the size check and reach the library ----
+
+_ZSTD = _IMAGES["zstd"]
+_ZSTD_ZEROS = encode_depth(np.zeros(_HW, np.uint16), "zstd")  # a 32-byte Blosc2 "zeros" special chunk
+
+
+def _hostile_zstd(base: bytes, header: bytes, at: int, flips: list[tuple[int, int]]) -> bytes:
+    """``base`` with bytes of its 32-byte header replaced from ``at`` by ``header`` and its
+    body flipped, keeping the sizes our check compares (typesize, nbytes, cbytes) true, so
+    the damage reaches Blosc2 itself."""
+    data = bytearray(base)
+    for i, value in enumerate(header):
+        if at + i < min(32, len(data)) and not 3 <= at + i < 8 and not 12 <= at + i < 16:
+            data[at + i] = value
+    for pos, xor in flips:
+        if len(data) > 32:
+            data[32 + pos % (len(data) - 32)] ^= xor
+    return bytes(data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(zeros=st.booleans(), header=st.binary(min_size=1, max_size=32), at=st.integers(0, 31),
+       flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=4))
+def test_hostile_zstd_depth_headers_are_refused_or_decode_to_the_right_size(
+        zeros: bool, header: bytes, at: int, flips: list[tuple[int, int]]) -> None:
+    data = _hostile_zstd(_ZSTD_ZEROS if zeros else _ZSTD, header, at, flips)
+    try:
+        image = decode_depth(data, "zstd", _HW)
+    except WireError as exc:
+        assert exc.cause == "zstd" and str(exc)
+        return
+    assert image.shape == _HW and image.dtype == np.uint16
+
+
+@pytest.mark.parametrize("special", [2, 3, 4, 5, 6, 7])
+def test_a_blosc2_special_chunk_other_than_zeros_is_refused(special: int) -> None:
+    """"uninit" (4) decodes, in Blosc2, to whatever memory the receiver had: never depth."""
+    data = bytearray(_ZSTD_ZEROS)
+    data[31] = (data[31] & 0x8F) | (special << 4)
+    with pytest.raises(WireError, match="special chunk|does not decode") as exc:
+        decode_depth(bytes(data), "zstd", _HW)
+    assert exc.value.cause == "zstd"
+    assert not decode_depth(_ZSTD_ZEROS, "zstd", _HW).any()  # the camera's all-zero depth still decodes
+
+
+@pytest.mark.parametrize("claim", ["nbytes", "typesize", "cbytes"])
+def test_a_zstd_header_that_lies_about_its_sizes_is_refused_before_decompression(claim: str) -> None:
+    """A small payload claiming a huge image (a decompression bomb) never reaches Blosc2."""
+    data = bytearray(_ZSTD)
+    at, value = {"nbytes": (4, 2**31 - 1), "typesize": (3, 1), "cbytes": (12, len(_ZSTD) + 1)}[claim]
+    if claim == "typesize":
+        data[3] = value
+    else:
+        data[at:at + 4] = value.to_bytes(4, "little")
+    with pytest.raises(WireError, match="header says") as exc:
+        decode_depth(bytes(data), "zstd", _HW)
+    assert exc.value.cause == "zstd"
+
+
+# --- hostile H.264: well-formed pieces in the wrong place --------------------------------
+
+def _h264_other_size() -> bytes:
+    h, w = _H264_HW[0] + 16, _H264_HW[1] + 16
+    return H264Encoder(w, h, fps=30, bitrate_kbps=500).encode(np.zeros((h, w, 3), np.uint8)).data
+
+
+def _parameter_sets_only(keyframe: bytes) -> bytes:
+    """The SPS and PPS NAL units of a keyframe, without its slice (a picture of nothing)."""
+    starts = [i for i in range(len(keyframe) - 3) if keyframe[i:i + 3] == b"\x00\x00\x01"]
+    slice_at = next(i for i in starts if keyframe[i + 3] & 0x1F == 5)
+    return keyframe[:slice_at]
+
+
+_HOSTILE_H264 = {  # the messages (seq, payload) a hostile or broken sender could produce
+    "two_access_units": [(1, _H264[0] + _H264[1])],
+    "p_frame_first": [(1, _H264[1]), (2, _H264[2])],
+    "parameter_sets_only": [(1, _parameter_sets_only(_H264[0]))],
+    "other_size_keyframe_mid_stream": [(1, _H264[0]), (2, _h264_other_size())],
+    "replayed_seq": [(1, _H264[0]), (2, _H264[1]), (2, _H264[1]), (3, _H264[2])],
+    "seq_from_the_past": [(5, _H264[0]), (6, _H264[1]), (1, _H264[2])],
+    "start_codes_only": [(1, b"\x00\x00\x00\x01" * 1000)],
+    "forbidden_nal_bit": [(1, bytes(b ^ 0x80 if i == 4 else b for i, b in enumerate(_H264[0])))],
+    "huge_sei": [(1, b"\x00\x00\x00\x01\x06\x05" + b"\xff" * 4000 + b"\x00" + _H264[0])],
+}
+
+
+@pytest.mark.parametrize("case", sorted(_HOSTILE_H264))
+def test_hostile_h264_is_refused_with_a_cause_and_the_decoder_recovers_at_the_next_keyframe(case: str) -> None:
+    decoder = H264Decoder(_H264_HW)
+    refused = []
+    for seq, payload in _HOSTILE_H264[case]:
+        try:
+            picture = decoder.decode(payload, seq=seq)
+        except WireError as exc:
+            assert exc.cause in ("h264", "keyframe", "corrupt", "shape"), exc.cause
+            refused.append(exc.cause)
+            continue
+        assert (picture.height, picture.width) == _H264_HW
+    if case not in ("huge_sei",):  # an SEI in front of a whole keyframe is a valid access unit
+        assert refused, f"{case}: nothing refused"
+    last = _HOSTILE_H264[case][-1][0]
+    picture = decoder.decode(_H264[0], seq=last + 1)  # a keyframe: the stream is whole again
+    assert (picture.height, picture.width) == _H264_HW
+
+
 def long_run(per_type: int, seed: int) -> dict[str, Any]:
     """Fuzz every decoder ``per_type`` times; the counts by cause, and any crash."""
     rng = random.Random(seed)
@@ -302,9 +408,61 @@ def long_run(per_type: int, seed: int) -> dict[str, Any]:
                 report["crashes"] += 1
                 report.setdefault("first_crashes", []).append(f"{cls.SCHEMA}: {type(exc).__name__}: {exc}"[:300])
         report["types"][cls.SCHEMA] = {"refused": sum(causes.values()), "by_cause": dict(causes)}
+    report["images"] = _images_long_run(per_type, rng, report)
     report["total"] = sum(t["refused"] for t in report["types"].values())
     report["duration_s"] = round(time.monotonic() - start, 1)
     return report
+
+
+def _damaged(data: bytes, rng: random.Random) -> bytes:
+    """Cut, flipped, or replaced by arbitrary bytes behind a start code."""
+    choice = rng.randrange(3)
+    if choice == 0:
+        return data[: rng.randrange(len(data) + 1)]
+    if choice == 1:
+        out = bytearray(data)
+        for _ in range(rng.randint(1, 8)):
+            out[rng.randrange(len(out))] ^= rng.randint(1, 255)
+        return bytes(out)
+    return b"\x00\x00\x00\x01" + rng.randbytes(rng.randint(0, 512))
+
+
+def _images_long_run(per_type: int, rng: random.Random, report: dict[str, Any]) -> dict[str, Any]:
+    """Each image codec ``per_type`` times: refused (by cause) or decoded to the right size."""
+    out: dict[str, Any] = {}
+
+    def one(codec: str) -> str:
+        if codec == "zstd hostile header":
+            data = _hostile_zstd(rng.choice([_ZSTD, _ZSTD_ZEROS]), rng.randbytes(rng.randint(1, 32)), rng.randrange(32),
+                                 [(rng.randrange(10_000), rng.randint(1, 255)) for _ in range(rng.randint(0, 4))])
+            image = decode_depth(data, "zstd", _HW)
+            return "decoded" if image.shape == _HW else "WRONG SIZE"
+        if codec == "h264":
+            decoder, which = H264Decoder(_H264_HW), rng.randrange(len(_H264))
+            causes = []
+            for seq, original in enumerate(_H264, start=1):
+                try:
+                    picture = decoder.decode(_damaged(original, rng) if seq - 1 == which else original, seq=seq)
+                    causes.append("decoded" if (picture.height, picture.width) == _H264_HW else "WRONG SIZE")
+                except WireError as exc:
+                    causes.append(exc.cause)
+            return "WRONG SIZE" if "WRONG SIZE" in causes else next((c for c in causes if c != "decoded"), "decoded")
+        image = _decode_image(codec, _damaged(_IMAGES[codec], rng))
+        return "decoded" if image.shape[:2] == _HW else "WRONG SIZE"
+
+    for codec in (*sorted(_IMAGES), "zstd hostile header", "h264"):
+        causes: Counter[str] = Counter()
+        for _ in range(per_type):
+            try:
+                causes[one(codec)] += 1
+            except WireError as exc:
+                causes[exc.cause] += 1
+            except Exception as exc:  # a crash: a failure of the run
+                report["crashes"] += 1
+                report.setdefault("first_crashes", []).append(f"{codec}: {type(exc).__name__}: {exc}"[:300])
+        report["crashes"] += causes.pop("WRONG SIZE", 0)
+        out[codec] = dict(causes)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
