@@ -210,10 +210,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--report", help="write the JSON report here")
-    demo.add_argument("--scenario", default="check", choices=("check", "weld-path", "pick-place"),
+    demo.add_argument("--scenario", default="check", choices=("check", "weld-path", "pick-place", "drive"),
                       help="what the simulated operator does (default: the foundation check)")
     demo.add_argument("--clutter", choices=("easy", "medium", "hard"), default="easy",
-                      help="pick-place: obstacles between the start and the objects")
+                      help="pick-place, drive: obstacles between the start and the objects (the goal)")
     demo.add_argument("--objects", type=int, default=3, choices=range(1, 5), help="pick-place: objects to pick and place")
     _impair_flag(demo)
     _rerun_flags(demo, default_help="spawn where a display and viewer exist, else save to $TMPDIR/farside-demo-<time>.rrd")
@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.command in ("register", "teach"):
         return operator_cli.run(args, rerun)
-    from common.demo import pick_place_overrides, run_demo  # only the demo needs it
+    from common.demo import drive_overrides, pick_place_overrides, run_demo  # only the demo needs it
 
     overrides = ("camera_main.depth_noise=false",) if args.depth_noise == "off" else ()
     overrides += sensor_overrides(args.sensor, factory_calibration=args.factory_calibration)
@@ -296,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.scenario == "pick-place":
         overrides += pick_place_overrides(clutter=args.clutter, objects=args.objects, seed=args.seed)
         settings = {"clutter": args.clutter, "objects": args.objects}
+    if args.scenario == "drive":
+        overrides += drive_overrides(clutter=args.clutter, seed=args.seed)
+        settings = {"clutter": args.clutter}
     return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level,
                     scenario=args.scenario, remote_overrides=overrides, scenario_settings=settings,
                     impairment=impairment, secure=secure, link=args.link, rerun=rerun)

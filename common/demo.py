@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import secrets
 import sys
 import tempfile
 import time
@@ -20,7 +21,7 @@ from typing import Any
 from common.health_watch import HealthWatch, stream_figures
 from common.keys import Keys
 from common.linked_sites import linked_sites
-from common.processes import start_child
+from common.processes import free_port, start_child
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile
 from common.rerun.launcher import RerunLauncher, cameras_of
@@ -42,6 +43,7 @@ SCENARIOS = {
     "check": "local_site.scenarios.check",
     "weld-path": "local_site.scenarios.weld_path",
     "pick-place": "local_site.scenarios.pick_place",
+    "drive": "local_site.scenarios.drive",
 }
 
 
@@ -52,6 +54,24 @@ def pick_place_overrides(*, clutter: str, objects: int, seed: int) -> tuple[str,
     world = json.dumps(f"pick-place:{clutter}:{objects}:{seed}")
     return (f"driver.world={world}", f"camera_main.world={world}", f"camera_overhead.world={world}",
             "camera_overhead.fps=2.0", "camera_main.fps=5.0")
+
+
+def drive_overrides(*, clutter: str, seed: int) -> tuple[str, ...]:
+    """Remote settings for ``--scenario drive``: the pick-place course (one bottle: the box
+    marks the goal); the person steers by odometry, so the cameras stream slowly."""
+    world = json.dumps(f"pick-place:{clutter}:1:{seed}")
+    return (f"driver.world={world}", f"camera_main.world={world}", f"camera_overhead.world={world}",
+            "camera_overhead.fps=2.0", "camera_main.fps=5.0")
+
+
+def console_login(tmp: Path) -> tuple[tuple[str, ...], dict[str, str]]:
+    """A console on a free port with a login token in an owner-only file, for a scenario that
+    uses the console as a person would: the local site's --set flags and the scenario's settings."""
+    token_file = tmp / "console.token"
+    token_file.write_text(secrets.token_urlsafe(32))
+    token_file.chmod(0o600)
+    return (("--set", f"console.port={free_port()}", "--set", f"console.token_file={token_file}"),
+            {"console_token_file": str(token_file)})
 
 
 def run_demo(*, rerun: RerunSpec | None = None, **kwargs: Any) -> int:
@@ -76,9 +96,13 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
     with tempfile.TemporaryDirectory() as tmp:
         check_report = Path(tmp) / "check.json"
         settings = {"report_path": str(check_report), **(scenario_settings or {})}
+        local_sets: tuple[str, ...] = ()
+        if scenario == "drive":  # the person drives through the console's page
+            local_sets, login = console_login(Path(tmp))
+            settings.update(login)
         with linked_sites(impairment=impairment, seed=seed, log_level=log_level, link=link, secure=secure,
                           stop_timeout_s=STOP_TIMEOUT_S, remote_args=(*sets, *rerun.site_args()),
-                          local_args=tuple(rerun.site_args())) as sites:
+                          local_args=(*local_sets, *rerun.site_args())) as sites:
             proxy, local_ep = sites.proxy, sites.local_endpoint
             log.info("demo: remote site router on %s, local site router on %s", sites.remote_endpoint, local_ep)
             check = start_child([

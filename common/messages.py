@@ -328,6 +328,7 @@ class Odometry(Message):
     """Base pose in the odometry frame (where it started) and its velocity in the base frame."""
 
     SCHEMA: ClassVar[str] = "farside.Odometry"
+    VERSION: ClassVar[int] = 2  # v2: cmd_vel_stamp_ns
     sim_time_s: float
     x_m: float
     y_m: float
@@ -336,6 +337,7 @@ class Odometry(Message):
     vy_m_s: float
     wz_rad_s: float
     commanded: np.ndarray = array((3,))  # the limited twist being applied
+    cmd_vel_stamp_ns: int = 0  # the stamp of the cmd_vel in force (0: none yet): when a command took effect
 
 
 @dataclass(kw_only=True)

@@ -85,6 +85,7 @@ class BaseService:
         self._sim_time_s = 0.0
         self._stale_logged = True
         self._wanted_from = ""  # the holder the cmd_vel in force came under
+        self._wanted_stamp_ns = 0  # and its stamp, in odometry: when each command took effect
         self._control_holder, self._control_at_s = "", -math.inf
         self.clamped = self.control_refused = 0
         self._clamp_logged = False
@@ -125,6 +126,7 @@ class BaseService:
                 self._clamp_logged = True
         with self._lock:
             self._wanted, self._wanted_at_s, self._wanted_from = twist, now, msg.holder
+            self._wanted_stamp_ns = msg.stamp_ns
             if self.routes.cancel("manual cmd_vel took over"):
                 self.node.log.warning("cmd_vel while following route %s: route cancelled", self.routes.route_id)
 
@@ -193,12 +195,14 @@ class BaseService:
             self._stale_logged = stale
             self._applied = step_towards(self._applied, wanted, dt_s, self.config.limits)
             applied, odom, measured, sim_time_s = self._applied.copy(), self._odom.copy(), self._measured, self._sim_time_s
+            cmd_vel_stamp_ns = self._wanted_stamp_ns
             if self._ticks % self._status_every == 0:
                 self.node.stats.update({"cmd_vel_clamped": float(self.clamped),
                                         "control_refused": float(self.control_refused)})
         self.wheel_out.put(WheelCommand(wheel_rad_s=self.config.geometry.wheel_speeds(*applied)))
         odometry = Odometry(sim_time_s=sim_time_s, x_m=odom[0], y_m=odom[1], yaw_rad=odom[2],
-                            vx_m_s=measured[0], vy_m_s=measured[1], wz_rad_s=measured[2], commanded=applied)
+                            vx_m_s=measured[0], vy_m_s=measured[1], wz_rad_s=measured[2], commanded=applied,
+                            cmd_vel_stamp_ns=cmd_vel_stamp_ns)
         self.odom_out.put(odometry)
         if route_status is not None:
             self.route_status_out.put(RouteStatus(**route_status))
