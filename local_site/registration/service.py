@@ -20,6 +20,15 @@ arrives later on registration/camera/<cam>: a result belongs to the run if its
 stamp) and its ``reason`` starts with "run <id>:". ok=False results say why (marker not
 seen, poor fit, arm stopped, base moved, ...); their base_from_camera is the identity.
 
+Durable state: every ok result is journaled per camera (``state_dir``/<name>/camera_<cam>)
+and restored at start, published at once as ok=False "restored ... journaled N s ago, not
+yet re-checked", so nothing uses it yet. Whenever the arm is still (and no run is going)
+the service looks, without moving the arm, for the marker at the arm's pose: where the
+restored pose puts it against where forward kinematics does. Within ``inlier_threshold_mm``
+the restored result is republished ok=True, marked with its age; further off, ok=False
+with the distance (the camera or the base moved: run the registration again). A new run of
+a camera replaces its restored result either way.
+
 Never reads sim/truth.
 """
 
@@ -32,7 +41,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import ArmState, RegistrationRequest, RegistrationResult, Reply
+from common.errors import WireError
+from common.journal import Restored, service_journal
+from common.messages import ArmState, RegistrationRequest, RegistrationResult, Reply, decode, encode
 from common.node import Node, new_request_id
 from common.robot_model import ARM_LIMITS_RAD, ARM_VELOCITY_LIMIT_RAD_S, ArmKinematics
 from common.service_main import run_service, start_workers
@@ -69,6 +80,8 @@ class RegistrationConfig:
     settle_timeout_s: float = 5.0
     frame_timeout_s: float = 3.0
     republish_period_s: float = 2.0
+    recheck_period_s: float = 1.0  # how often a restored result not yet re-checked is looked at again
+    state_dir: str = ""  # the site's state directory (--state-dir); "" = nothing journaled
     marker: MarkerConfig = field(default_factory=MarkerConfig)
     clearance: TableClearance = field(default_factory=TableClearance)
 
@@ -105,6 +118,10 @@ class RegistrationService:
         self._running: str | None = None
         self._wake = threading.Event()
         self.runs = 0
+        self.journal = service_journal(config.state_dir, node.name, logger=node.log)
+        self.unchecked: dict[str, Restored] = {}  # camera -> its restored result (body), not yet re-checked
+        self._next_recheck_s = 0.0
+        self._restore()
         node.serve(node.keys.registration_run, RegistrationRequest, self.on_request)
         node.log.info("ready: %d stops for cameras %s", len(self.stops_rad), list(config.cameras))
 
@@ -154,6 +171,9 @@ class RegistrationService:
     def run_loop(self, stop: threading.Event) -> None:
         while not stop.is_set():
             if not self._wake.wait(0.2):
+                if self.unchecked and time.monotonic() >= self._next_recheck_s:
+                    self._next_recheck_s = time.monotonic() + self.config.recheck_period_s
+                    self.recheck(stop)
                 continue
             self._wake.clear()
             with self._lock:
@@ -190,10 +210,12 @@ class RegistrationService:
         except (RunFailed, StopFailed) as exc:
             log.warning("run %s failed: %s", run_id, exc)
             for cam in cameras:
+                self.unchecked.pop(cam, None)  # this run replaces what was restored
                 self._publish(cam, self._failed(cam, f"run {run_id}: {exc}"))
             return
         for cam in cameras:
-            self._publish(cam, self._solve(run_id, cam, captures))
+            self.unchecked.pop(cam, None)
+            self._publish(cam, self._solve(run_id, cam, captures), keep=True)
         log.info("run %s done in %.1f s", run_id, time.monotonic() - t0)
 
     def _approach_and_retreat(self, start_q: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -277,7 +299,11 @@ class RegistrationService:
         latest = self.arm_history.latest()
         return latest.sim_time_s if latest else 0.0
 
-    def _publish(self, camera: str, result: RegistrationResult) -> None:
+    def _publish(self, camera: str, result: RegistrationResult, *, keep: bool = False) -> None:
+        """Publish (and with ``keep``, journal an ok result first, so what is published survives)."""
+        if keep and result.ok and not self.journal.write(_record(camera), {"result": encode(result)}, version=1) \
+                and self.journal.enabled:
+            result.reason = f"{result.reason}; NOT kept on disk: {self.journal.fault(_record(camera))}"[:1024]
         (self.node.log.info if result.ok else self.node.log.warning)("%s: %s", camera, result.reason)
         with self._lock:
             self.last_results[camera] = result
@@ -286,6 +312,50 @@ class RegistrationService:
         self.node.rerun.registration(result, world_from_base=None if pose is None else planar_pose(*pose))
         self.node.stats.update({"runs": float(self.runs), f"{camera}/ok": float(result.ok),
                                 f"{camera}/rms_mm": result.rms_mm})
+        self.journal.report(self.node.stats, self.node.notes)
+
+    # --- durable state -------------------------------------------------------------------
+
+    def _restore(self) -> None:
+        for camera in self.config.cameras:
+            restored = self.journal.restore(_record(camera), version=1, parse=_result_from_record)
+            if restored is None or restored.body.camera != camera:
+                continue
+            self.unchecked[camera] = restored
+            self._publish(camera, self._failed(camera, f"restored {restored.body.reason} (journaled "
+                                                       f"{restored.age_s():.0f} s ago); not yet re-checked against "
+                                                       "the arm, so not used"))
+        self.journal.report(self.node.stats, self.node.notes)
+
+    def recheck(self, stop: threading.Event) -> None:
+        """Look for the marker at the arm's pose, without moving it, and compare where each
+        restored pose puts it with where forward kinematics does."""
+        state = self.arm_history.latest()
+        cfg = self.config
+        if state is None or state.mode == "program" or np.max(np.abs(state.velocity_rad_s)) >= cfg.settle_velocity_rad_s:
+            return  # the arm is busy or moving: look again later
+        cameras = list(self.unchecked)
+        try:
+            capture = capture_stop(-1, state.position_rad, sources={c: self.streams[c] for c in cameras}, kin=self.kin,
+                                   arm_history=self.arm_history, config=cfg, stop=stop)
+        except StopFailed:
+            return
+        for camera in cameras:
+            restored = self.unchecked[camera].body
+            if camera not in capture.in_camera_m:
+                continue  # the marker is not in view from here; the result stays unused
+            predicted = restored.base_from_camera[:3, :3] @ capture.in_camera_m[camera] + restored.base_from_camera[:3, 3]
+            off_mm = 1000 * float(np.linalg.norm(predicted - capture.in_base_m[camera]))
+            age = f"restored {restored.reason} (journaled {self.unchecked[camera].age_s():.0f} s ago)"
+            del self.unchecked[camera]
+            if off_mm <= cfg.inlier_threshold_mm:
+                restored.stamp_ns = 0  # a new result: stamped when published
+                restored.reason = f"{age}; re-checked against the arm: the marker is {off_mm:.1f} mm from where it puts it"[:1024]
+                self._publish(camera, restored)
+            else:
+                self._publish(camera, self._failed(camera, f"{age} failed its re-check: the marker is {off_mm:.1f} mm "
+                                                           f"from where it puts it (over {cfg.inlier_threshold_mm:g} mm); "
+                                                           "the camera or the base moved: run the registration again"))
 
     def republish_loop(self, stop: threading.Event) -> None:
         while not stop.wait(self.config.republish_period_s):
@@ -300,6 +370,21 @@ class RegistrationService:
         join()
         for stream in self.streams.values():
             stream.close()
+
+
+def _record(camera: str) -> str:
+    return f"camera_{camera}"
+
+
+def _result_from_record(body: object) -> RegistrationResult:
+    """The journaled result, checked as the wire checks it; an ok one only."""
+    try:
+        result = decode(body["result"], RegistrationResult)  # type: ignore[index]
+    except WireError as exc:
+        raise ValueError(str(exc)) from None
+    if not result.ok:
+        raise ValueError("a journaled registration must be an ok one")
+    return result
 
 
 def body(node: Node, config: RegistrationConfig, stop: threading.Event) -> None:
