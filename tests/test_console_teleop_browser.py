@@ -261,3 +261,45 @@ def test_the_page_shows_the_video_delay_and_the_command_round_trip(teleop: Teleo
     delay = page.locator("#delay").inner_text()
     print(f"\n{delay}")
     assert "video delay" in delay and "command round trip" in delay and "– / –" not in delay.split("command")[1], delay
+
+
+FAKE_PAD = """() => {
+  window.__pad = { id: "test pad (standard)", index: 0, connected: true, mapping: "standard", axes: [0, 0, 0, 0],
+                   buttons: Array.from({ length: 17 }, () => ({ pressed: false, value: 0 })) };
+  Object.defineProperty(navigator, "getGamepads", { value: () => [window.__pad], configurable: true });
+}"""
+
+
+def _pad(page: Page, js: str) -> None:
+    page.evaluate(f"() => {{ const p = window.__pad; {js}; }}")
+
+
+def test_a_gamepad_drives_only_while_its_deadman_is_held(teleop: Teleop) -> None:
+    """navigator.getGamepads faked with a standard-mapping pad: the sticks do nothing without
+    the deadman (LB), drive with it, and letting it go stops at once; B opens the gripper."""
+    t, page = teleop, teleop.console.page
+    page.evaluate(FAKE_PAD)
+    try:
+        page.click("#take-control")
+        page.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
+        page.wait_for_function("document.querySelector('#gamepad-status').textContent.includes('test pad')",
+                               timeout=PAGE_WAIT_MS)
+        before, t0 = t.pose(), time.monotonic()
+        _pad(page, "p.axes[1] = 1")  # left stick pulled back: reverse (the table is in front)
+        time.sleep(0.6)
+        assert t.cmd_vel.moving_after(t0) == 0 and np.allclose(t.pose(), before, atol=1e-3)  # no deadman: nothing
+        _pad(page, "p.buttons[4].pressed = true; p.buttons[4].value = 1")
+        assert wait_for(lambda: t.pose()[0] < before[0] - 0.03, 15.0, period_s=0.01), \
+            (before, t.pose(), page.locator("#teleop-answer").inner_text())
+        assert abs(t.pose()[1] - before[1]) < 0.02  # straight back, no strafe
+        let_go = time.monotonic()
+        _pad(page, "p.buttons[4].pressed = false; p.buttons[4].value = 0")
+        _assert_stopped(t, let_go)
+        assert t.cmd_vel.moving_after(let_go + 0.2) == 0  # the stick is still pulled back
+        _pad(page, "p.axes[1] = 0; p.buttons[0].pressed = true")  # A: close
+        assert wait_for(lambda: t.robot.arm_state.gripper_target_m == 0.0, 10.0)
+        _pad(page, "p.buttons[0].pressed = false; p.buttons[1].pressed = true")  # B: open
+        assert wait_for(lambda: t.robot.arm_state.gripper_target_m > 0.0, 10.0)
+        _pad(page, "p.buttons[1].pressed = false")
+    finally:
+        _pad(page, "p.connected = false")
