@@ -61,8 +61,9 @@ def run_site(site: str, args: argparse.Namespace) -> int:
     spec = with_overrides(load_site(Path(args.config) if args.config else DEPLOY_DIR / f"{site}_site.toml"), args.set)
     listen = tuple(args.listen) if args.listen else spec.listen
     connect = tuple(args.connect) if getattr(args, "connect", None) else spec.connect
-    if site == "local" and not connect:
-        raise ValueError("farside local needs --connect ENDPOINT (the remote site's router)")
+    if site == "local" and not connect and not beyond_loopback(listen):
+        raise ValueError("farside local needs --connect ENDPOINT (the remote site's router, or a relay's), "
+                         "or a --listen endpoint beyond loopback for a robot that dials out")
     if not listen:
         raise ValueError(f"farside {site} needs a --listen endpoint for its services")
     profile = impairment_for(args)
@@ -71,32 +72,38 @@ def run_site(site: str, args: argparse.Namespace) -> int:
         check_clear_listen(site, listen, insecure=args.insecure)
     extra: dict[str, object] = {}
     # The link between the sites, over --link (else each endpoint's own scheme); TLS (tls/ or
-    # quic/) with --secure. The remote listens on it, the local site dials it.
+    # quic/) with --secure. Whichever site dials (the local one; the robot when it dials out;
+    # both to a relay), its --connect endpoints are the link; the remote's listeners are, and
+    # the local site's beyond loopback (a robot dials in there).
     link, secure = getattr(args, "link", None), certs is not None
     if site == "remote":
         listen = tuple(link_endpoint(e, link, secure=secure) for e in listen)
     else:
         listen = require_loopback(listen) if secure else listen
-        connect = tuple(link_endpoint(e, link, secure=secure) for e in connect)
+        listen = tuple(link_endpoint(e, link) if beyond_loopback((e,)) else e for e in listen)
+    connect = tuple(link_endpoint(e, link, secure=secure) for e in connect)
     if certs is not None:  # services stay on loopback TCP
         extra = router_settings(site, certs, Keys(spec.robot))  # a missing identity file fails here, before anything starts
     with contextlib.ExitStack() as stack:
         services_endpoint = local_endpoint(listen[0])
-        if profile is not None and site == "local":
+        if profile is not None and connect:  # on the way out, to the router this site dials
             proxy = stack.enter_context(link_proxy(connect[0], listen=("127.0.0.1", 0), profile=profile))
+            log.info("%s site: link to %s impaired by %s", site, connect[0], profile.describe())
             connect = (through(proxy, connect[0]),)
-            log.info("local site: link to %s impaired by %s", args.connect[0] if args.connect else spec.connect[0], profile.describe())
         elif profile is not None:
             _, host, port, _ = split_endpoint(listen[0])
             private = readdress(listen[0], "127.0.0.1", free_port())
             proxy = stack.enter_context(link_proxy(private, listen=parse_hostport(f"{host}:{port}"), profile=profile))
             listen, services_endpoint = (private,), private
             log.info("remote site: link impaired by %s in front of %s", profile.describe(), listen[0])
-        if site == "remote" and not services_endpoint.startswith("tcp/"):
-            # TLS or UDP between the sites: the site's own services get a loopback plain-TCP
-            # listener (the one the ACL trusts in secure mode).
-            services_endpoint = f"tcp/127.0.0.1:{free_port()}"
-            listen = (*listen, services_endpoint)
+        if not services_endpoint.startswith("tcp/") or beyond_loopback((services_endpoint,)):
+            # The first listener is the link (TLS, UDP, or beyond loopback where a robot dials
+            # in): the site's own services reach the router on a loopback plain-TCP listener
+            # (the one the remote's ACL trusts in secure mode): the first such one given, or a new one.
+            services_endpoint = next((e for e in listen if e.startswith("tcp/") and not beyond_loopback((e,))), "")
+            if not services_endpoint:
+                services_endpoint = f"tcp/127.0.0.1:{free_port()}"
+                listen = (*listen, services_endpoint)
         if certs is not None:
             log.info("%s site: secure, TLS with certificates from %s", site, certs.path)
         return _serve_site(site, args, spec, listen, connect, services_endpoint, extra)
@@ -201,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     remote = sub.add_parser("remote", help="run the remote site (robot, simulator, cameras)")
     _site_flags(remote, listen_help=f"router endpoint to listen on (default from the site file, {DEFAULT_REMOTE_LISTEN})")
+    remote.add_argument("--connect", action="append",
+                        help="dial out instead of (or beside) listening: the operator's router (farside local --listen) "
+                             "or a relay's (farside relay), e.g. tcp/203.0.113.5:7447")
 
     local = sub.add_parser("local", help="run the local site (operator side)")
     local.add_argument("--connect", action="append", help="the remote site's router endpoint, e.g. tcp/10.0.0.2:7447")
@@ -224,6 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
     export = config_sub.add_parser("export", help="copy them into DIR (then run a site with --config DIR/remote_site.toml)")
     export.add_argument("dir", help="directory to write them to")
     export.add_argument("--force", action="store_true", help="replace files already in DIR")
+    relay = sub.add_parser("relay", help="a plain router both sites dial, for when neither can reach the other")
+    relay.add_argument("--listen", action="append", required=True, help="where both sites dial in, e.g. tcp/0.0.0.0:7447")
+    relay.add_argument("--zenoh-config", help="a Zenoh JSON5 file for the relay's router")
+    relay.add_argument("--link", choices=("tcp", "udp"), help="the links the sites dial (default: the endpoint's scheme)")
+    relay.add_argument("--insecure", action="store_true",
+                       help="allow a --listen endpoint beyond loopback (the relay is plain: no TLS, no access control)")
     certs = sub.add_parser("certs", help="make a certificate authority, site and monitor certificates and Zenoh TLS configs")
     certs.add_argument("dir", help="directory to write them to")
     certs.add_argument("--host", action="append", default=[],
@@ -269,6 +285,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command in ("remote", "local"):
             return run_site(args.command, args)
+        if args.command == "relay":
+            from common.relay import RelayConfig, run_relay
+
+            check_clear_listen("relay", tuple(args.listen), insecure=args.insecure)
+            config = RelayConfig(listen=tuple(args.listen), link=args.link,
+                                 zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None)
+            return run_relay(config, stop_on_signals())
         if args.command == "config":
             for path in export_config(Path(args.dir), force=args.force):
                 print(path)

@@ -143,7 +143,7 @@ import json, sys, threading, time
 import numpy as np
 from pathlib import Path
 from common.keys import Keys
-from common.messages import ProgramStatus
+from common.messages import ColorFrame, ProgramStatus
 from common.node import Node, wait_for
 from common.security.certs import CertDir
 from common.security.zenoh_tls import client_settings
@@ -156,7 +156,8 @@ extra = client_settings(CertDir(Path(sys.argv[4])), "monitor") if len(sys.argv) 
 with open_session(ZenohConfig(mode="client", connect=(endpoint,), extra=extra)) as session, \
         Node(session, keys=Keys(), site=site, name=f"lab_probe_{site}") as node:
     robot = RobotClient(node)
-    ends = set()
+    ends, frames = set(), [0]
+    node.subscribe(node.keys.camera_color("main"), ColorFrame, lambda f: frames.__setitem__(0, frames[0] + 1))
     node.subscribe(node.keys.arm_program_status, ProgramStatus,
                    lambda s: ends.add((s.program_id, s.stamp_ns, s.state)) if s.state in ("done", "aborted") else None)
     wait_for(lambda: robot.arm_state is not None, 120.0)
@@ -170,7 +171,7 @@ with open_session(ZenohConfig(mode="client", connect=(endpoint,), extra=extra)) 
         print(json.dumps({"program": pid, "ok": reply.ok, "reason": reply.reason}), flush=True)
     while True:
         print(json.dumps({"t": time.time(), "count": robot.arm_state_count, "mode": robot.arm_state.mode,
-                          "ends": sorted(ends)}), flush=True)
+                          "frames": frames[0], "ends": sorted(ends)}), flush=True)
         time.sleep(0.02)
 '''
 
@@ -300,3 +301,54 @@ def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_p
     # loss, reconnecting may take longer (a lost SYN costs TCP 1 s), and then the program
     # is aborted, said so once. Never run twice, never left without an end.
     assert len(ends) == 1 and next(iter(ends))[2] in (("done",) if not loss_pct else ("done", "aborted")), ends
+
+
+# Who dials whom (LAB_TOPOLOGY): the remote's namespace refuses every inbound connection in
+# both, so the robot must dial out; with the relay, the direct veth is down too, so every
+# byte goes through the relay's router in its own namespace.
+TOPOLOGIES = {"dial-out": {"relay": False}, "relay": {"relay": True}}
+
+
+@pytest.mark.parametrize("topology", list(TOPOLOGIES))
+def test_topologies_stream_and_command_end_to_end(tmp_path, topology):
+    if shutil.which("nft") is None:
+        pytest.skip("nftables (nft) is not installed: apt-get install nftables")
+    env = {**os.environ, "STATE_DIR": str(tmp_path / "state"), "PYTHON": sys.executable, "LAB_TOPOLOGY": topology,
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    env.pop("FARSIDE", None)
+    env.pop("LAB_LINK", None)
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        done = subprocess.run([str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=30)
+        assert done.returncode == 0, f"{args}: {done.stdout}{done.stderr}"
+        return done
+
+    run("down")
+    probes: list[Probe] = []
+    try:
+        run("up")
+        run("outbound-only", "on")
+        # Nothing reaches the robot's namespace unasked: a connection attempt is dropped, not refused.
+        dial_in = run("exec", "local", sys.executable, "-c", "import socket\ntry:\n socket.create_connection(('10.77.0.1', 7447), 1.0)\n"
+                      "except TimeoutError:\n print('dropped')\nexcept OSError as e:\n print(e)")
+        assert dial_in.stdout.strip() == "dropped", dial_in.stdout
+        if TOPOLOGIES[topology]["relay"]:
+            run("cut")  # no direct path between the sites
+            run("run-relay", "-d")
+        run("run-remote", "-d", "--set", "camera_main.fps=5")
+        run("run-local", "-d")
+        robot = Probe(env, tmp_path, "remote", "tcp/127.0.0.1:7447", "watch")
+        operator = Probe(env, tmp_path, "local", "tcp/127.0.0.1:7448", "program")
+        probes += [robot, operator]
+        submitted = operator.first(lambda line: "program" in line, 150.0)
+        assert submitted and submitted["ok"], submitted
+        pid = submitted["program"]
+        done = robot.first(lambda line: any(e[0] == pid for e in line.get("ends", [])), 30.0)
+        streamed = operator.first(lambda line: line.get("frames", 0) >= 3, 30.0)
+    finally:
+        for p in probes:
+            p.stop()
+        run("down")
+    assert done, "the program never ended"
+    assert {tuple(e)[2] for e in done["ends"] if e[0] == pid} == {"done"}
+    assert streamed, "no colour frames reached the operator"

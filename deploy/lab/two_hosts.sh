@@ -29,9 +29,23 @@
 #                               real kernel loss by nftables (netem is missing on many kernels);
 #                               loopback inside each namespace is untouched
 #
+#   outbound-only on|off        the remote's namespace refuses every inbound connection (nftables:
+#                               only packets of connections it opened come in), as a robot behind
+#                               carrier NAT or a firewall; use it with LAB_TOPOLOGY=dial-out or relay
+#   run-relay [-d] [ARGS...]    farside relay in farside-relay, listening on both of its links
+#   status                      namespaces, link state, addresses, reachability, processes
+#
 # LAB_LINK=udp runs the link over Zenoh's reliable UDP (udp/...?rel=1;multistream=1;mixed_rel=1,
 # one stream per priority) instead of TCP; it has no TLS, so it goes with the remote's --insecure.
-#   status                      namespaces, link state, addresses, reachability, processes
+#
+# LAB_TOPOLOGY says who dials whom (deploy/README.md, "Topologies"):
+#   dial-in   (default) the local site dials the remote's router on 10.77.0.1
+#   dial-out  the robot dials out: the local router listens on 10.77.0.2 (and on loopback for its
+#             services), the remote's router listens on loopback only and connects to it
+#   relay     both dial `farside relay` in a third namespace, farside-relay, joined to each site by
+#             a veth of its own (remote 10.77.1.2 <-> 10.77.1.1 relay 10.77.2.1 <-> 10.77.2.2 local;
+#             it forwards no IP packets, so the sites reach each other only through the relay's router;
+#             `cut` the direct veth to be sure)
 #
 # Killing a router: the Zenoh router lives inside the `farside remote` / `farside local`
 # supervisor process, and every service of that site is its child with PR_SET_PDEATHSIG, so
@@ -69,6 +83,19 @@ case $LAB_LINK in
   *) echo "two_hosts.sh: LAB_LINK must be tcp or udp, not '$LAB_LINK'" >&2; exit 1 ;;
 esac
 LAB_CONNECT=${LAB_CONNECT:-$LAB_LISTEN}   # what the local router connects to (tls/ with LAB_SECURE)
+LAB_TOPOLOGY=${LAB_TOPOLOGY:-dial-in}      # dial-in | dial-out | relay: who dials whom
+case $LAB_TOPOLOGY in dial-in|dial-out|relay) ;; *) echo "two_hosts.sh: LAB_TOPOLOGY must be dial-in, dial-out or relay, not '$LAB_TOPOLOGY'" >&2; exit 1 ;; esac
+NS_RELAY=${NS_RELAY:-farside-relay}
+VETH_RELAY_R=${VETH_RELAY_R:-fs-relay-r}   # in the relay, towards the remote
+VETH_R_RELAY=${VETH_R_RELAY:-fs-r-relay}   # in the remote, towards the relay
+VETH_RELAY_L=${VETH_RELAY_L:-fs-relay-l}   # in the relay, towards the local site
+VETH_L_RELAY=${VETH_L_RELAY:-fs-l-relay}   # in the local site, towards the relay
+ADDR_RELAY_R=${ADDR_RELAY_R:-10.77.1.1}    # the relay's address on the remote's side (remote: 10.77.1.2)
+ADDR_RELAY_L=${ADDR_RELAY_L:-10.77.2.1}    # the relay's address on the local side (local: 10.77.2.2)
+LOCAL_SERVICES=tcp/127.0.0.1:7448          # the local site's own services (its site file's default)
+link_at() {  # the link endpoint at HOST:PORT over LAB_LINK
+  if [[ $LAB_LINK == udp ]]; then echo "udp/$1:$PORT?$UDP_OPTIONS"; else echo "tcp/$1:$PORT"; fi
+}
 LAB_SECURE=${LAB_SECURE:-}                 # a `farside certs` directory: both sites run --secure with it
 STATE_DIR=${STATE_DIR:-/run/farside-lab}   # pid files, saved arguments, logs
 REPO_DIR=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
@@ -82,6 +109,7 @@ ns_of() {
   case ${1:-} in
     remote) echo "$NS_REMOTE" ;;
     local) echo "$NS_LOCAL" ;;
+    relay) echo "$NS_RELAY" ;;
     *) die "expected 'remote' or 'local', not '${1:-}'" ;;
   esac
 }
@@ -99,8 +127,22 @@ up() {
   done
   ip -n "$NS_REMOTE" link set "$VETH_REMOTE" up
   ip -n "$NS_LOCAL" link set "$VETH_LOCAL" up
+  # The relay's namespace, a veth to each site; it forwards nothing at the IP level.
+  ip netns add "$NS_RELAY"
+  ip -n "$NS_RELAY" link set lo up
+  ip netns exec "$NS_RELAY" sysctl -qw net.ipv4.ip_forward=0
+  local pair relay_dev site_ns site_dev relay_addr
+  for pair in "$VETH_RELAY_R:$NS_REMOTE:$VETH_R_RELAY:$ADDR_RELAY_R" "$VETH_RELAY_L:$NS_LOCAL:$VETH_L_RELAY:$ADDR_RELAY_L"; do
+    IFS=: read -r relay_dev site_ns site_dev relay_addr <<< "$pair"
+    ip link add "$relay_dev" netns "$NS_RELAY" type veth peer name "$site_dev" netns "$site_ns"
+    ip -n "$NS_RELAY" addr add "$relay_addr/$PREFIX_LEN" dev "$relay_dev"
+    ip -n "$site_ns" addr add "${relay_addr%.1}.2/$PREFIX_LEN" dev "$site_dev"
+    ip -n "$NS_RELAY" link set "$relay_dev" up
+    ip -n "$site_ns" link set "$site_dev" up
+  done
   mkdir -p "$STATE_DIR"
-  echo "up: $NS_REMOTE $ADDR_REMOTE/$PREFIX_LEN <-> $NS_LOCAL $ADDR_LOCAL/$PREFIX_LEN"
+  echo "up: $NS_REMOTE $ADDR_REMOTE/$PREFIX_LEN <-> $NS_LOCAL $ADDR_LOCAL/$PREFIX_LEN;" \
+       "relay $NS_RELAY $ADDR_RELAY_R, $ADDR_RELAY_L"
 }
 
 stop_namespace() {  # TERM everything in a namespace, KILL what is left after 5 s
@@ -117,12 +159,12 @@ stop_namespace() {  # TERM everything in a namespace, KILL what is left after 5 
 }
 
 down() {
-  for ns in "$NS_REMOTE" "$NS_LOCAL"; do
+  for ns in "$NS_REMOTE" "$NS_LOCAL" "$NS_RELAY"; do
     stop_namespace "$ns"
     if ns_exists "$ns"; then ip netns del "$ns"; fi
   done
   # A half-made pair from an interrupted `up` may still sit in the root namespace.
-  for dev in "$VETH_REMOTE" "$VETH_LOCAL"; do
+  for dev in "$VETH_REMOTE" "$VETH_LOCAL" "$VETH_RELAY_R" "$VETH_R_RELAY" "$VETH_RELAY_L" "$VETH_L_RELAY"; do
     if ip link show "$dev" >/dev/null 2>&1; then ip link del "$dev"; fi
   done
   rm -rf "$STATE_DIR"
@@ -135,11 +177,20 @@ site_command() {  # sets SITE_CMD: the farside command line of a site, with the 
   if [[ -n $LAB_SECURE ]]; then link=(--secure "$LAB_SECURE")
   elif [[ $site == remote ]]; then link=(--insecure)  # a plain listener beyond loopback is refused without it
   fi
-  if [[ $site == remote ]]; then
-    SITE_CMD=("${FARSIDE_CMD[@]}" remote --listen "$LAB_LISTEN" "${link[@]}" "$@")
-  else
-    SITE_CMD=("${FARSIDE_CMD[@]}" local --connect "$LAB_CONNECT" "${link[@]}" "$@")
-  fi
+  local topology=()
+  case $LAB_TOPOLOGY/$site in
+    dial-in/remote) topology=(--listen "$LAB_LISTEN") ;;
+    dial-in/local) topology=(--connect "$LAB_CONNECT") ;;
+    dial-out/remote) topology=(--listen "tcp/127.0.0.1:$PORT" --connect "$(link_at "$ADDR_LOCAL")") ;;
+    dial-out/local) topology=(--listen "$(link_at "$ADDR_LOCAL")" --listen "$LOCAL_SERVICES")
+                    [[ -n $LAB_SECURE ]] || link=(--insecure) ;;  # the local router listens beyond loopback
+    relay/remote) topology=(--listen "tcp/127.0.0.1:$PORT" --connect "$(link_at "$ADDR_RELAY_R")") ;;
+    relay/local) topology=(--connect "$(link_at "$ADDR_RELAY_L")") ;;
+    */relay) SITE_CMD=("${FARSIDE_CMD[@]}" relay --listen "$(link_at "$ADDR_RELAY_R")" --listen "$(link_at "$ADDR_RELAY_L")"
+                       --insecure "$@")
+             return ;;
+  esac
+  SITE_CMD=("${FARSIDE_CMD[@]}" "$site" "${topology[@]}" "${link[@]}" "$@")
 }
 
 run_site() {
@@ -258,6 +309,22 @@ status() {
   fi
 }
 
+outbound_only() {  # on|off: the remote's namespace takes in only packets of connections it opened
+  [[ ${1:-} == on || ${1:-} == off ]] || die "outbound-only takes 'on' or 'off'"
+  command -v nft >/dev/null 2>&1 || die "nft is not installed (Debian: apt-get install nftables)"
+  ip netns exec "$NS_REMOTE" nft delete table inet farside_lab_out 2>/dev/null || true
+  if [[ $1 == on ]]; then
+    ip netns exec "$NS_REMOTE" nft add table inet farside_lab_out
+    ip netns exec "$NS_REMOTE" nft add chain inet farside_lab_out in "{ type filter hook input priority -10; policy accept; }"
+    ip netns exec "$NS_REMOTE" nft add rule inet farside_lab_out in iifname lo accept
+    ip netns exec "$NS_REMOTE" nft add rule inet farside_lab_out in ct state established,related accept
+    ip netns exec "$NS_REMOTE" nft add rule inet farside_lab_out in counter drop  # anything it did not ask for
+    echo "outbound-only: $NS_REMOTE refuses inbound connections"
+  else
+    echo "outbound-only: off"
+  fi
+}
+
 loss() {
   [[ $# -eq 1 ]] || die "loss needs a percentage (e.g. 'loss 10') or 'off'"
   command -v nft >/dev/null 2>&1 || die "nft is not installed (Debian: apt-get install nftables)"
@@ -300,6 +367,8 @@ main() {
     down) down ;;
     run-remote) run_site remote "$@" ;;
     run-local) run_site local "$@" ;;
+    run-relay) run_site relay "$@" ;;
+    outbound-only) outbound_only "$@" ;;
     exec) local ns; ns=$(ns_of "${1:-}"); shift; cd "$REPO_DIR"; exec ip netns exec "$ns" "$@" ;;
     cut) set_link down; echo "link cut" ;;
     restore) set_link up; echo "link restored" ;;
