@@ -1,7 +1,8 @@
 """``farside bench``: both sites, one run per link profile, the numbers that matter.
 
-Per profile: the remote site, an impairment proxy on the router-to-router link, the local
-site, and two measuring clients, one on each router. It measures frame latency (capture →
+Per profile and link (``--link tcp --link udp``: side by side): the remote site, the
+impairment proxy of that link on the router-to-router link, the local site, and two
+measuring clients, one on each router. It measures frame latency (capture →
 decoded at the local site, from the monitor), delivered fps and frames skipped, the camera
 bandwidth on the link, per stream (colour; depth with its colour) fps, Mbit/s and latency,
 every service's CPU %, program round trip, exactly-once programs, the time to a safe hold
@@ -27,7 +28,7 @@ import numpy as np
 
 from common.health_watch import HealthWatch, stream_figures
 from common.impairment.profile import parse_profile
-from common.impairment.proxy import ImpairmentProxy
+from common.impairment.for_link import LinkProxy
 from common.keys import Keys
 from common.linked_sites import linked_sites
 from common.messages import ProgramStatus, ServiceHealth
@@ -44,13 +45,15 @@ from local_site.scenarios.sweep import table as sweep_table
 log = logging.getLogger("farside.bench")
 
 
-def bench_profile(spec: str, *, duration_s: float, seed: int, rerun: RerunLauncher | None = None) -> dict[str, Any]:
+def bench_profile(spec: str, *, duration_s: float, seed: int, link: str = "tcp",
+                  rerun: RerunLauncher | None = None) -> dict[str, Any]:
     rerun = rerun or RerunLauncher(RerunSpec(), cameras=(), name="bench")
     tag = spec.replace(";", "_").replace(",", "_").replace("=", "_").replace(":", "_").replace("%", "pct")  # an entity path part
+    tag = f"{tag}_{link}"
     profile = parse_profile(spec)
     with ExitStack() as stack:
         sites = stack.enter_context(linked_sites(
-            impairment=type(profile)(profile.name, profile.to_remote, profile.to_local, seed), seed=seed,
+            impairment=type(profile)(profile.name, profile.to_remote, profile.to_local, seed), seed=seed, link=link,
             remote_args=tuple(rerun.site_args()), local_args=tuple(rerun.site_args())))
         proxy = sites.proxy
         ls = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))))
@@ -65,11 +68,18 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, rerun: RerunLaunch
         # The driver repeats a program's last end each second (its original stamp kept):
         # completions are distinct (id, stamp) pairs, so a second run would still show.
         ends: set[tuple[str, int]] = set()
+        aborted: dict[str, str] = {}  # program -> why (an end too: never left without one)
         done = lambda: Counter(pid for pid, _ in ends)  # noqa: E731
-        observer.subscribe(observer.keys.arm_program_status, ProgramStatus,
-                           lambda s: ends.add((s.program_id, s.stamp_ns)) if s.state == "done" else None)
+
+        def on_status(s: ProgramStatus) -> None:
+            if s.state == "done":
+                ends.add((s.program_id, s.stamp_ns))
+            elif s.state == "aborted":
+                aborted[s.program_id] = s.reason
+
+        observer.subscribe(observer.keys.arm_program_status, ProgramStatus, on_status)
         if not wait_for(lambda: here.arm_state is not None and there.arm_state is not None and "monitor" in health, 90.0):
-            return {"profile": spec, "error": "the sites did not come up"}
+            return {"profile": spec, "link": link, "error": "the sites did not come up"}
         time.sleep(2.0)
         proxy.reset_stats()
         t0 = time.monotonic()
@@ -83,62 +93,96 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, rerun: RerunLaunch
             rerun.link_stats(proxy.stats(), group=f"link/impairment/{tag}")
             if reply.ok:
                 ids.append(pid)
+                # Its end before the next: a program submitted while one runs replaces it (aborted,
+                # "replaced by"), which would count the bench's own pace against the link.
+                wait_for(lambda: done()[pid] >= 1 or pid in aborted, 5.0)
             time.sleep(0.25)
-        link = proxy.stats()
+        link_stats = proxy.stats()
         stats = health["monitor"].stats
         wait_for(lambda: all(done()[i] >= 1 for i in ids), 10.0)
         completions = done()
         result: dict[str, Any] = {
             "profile": spec,
+            "link": link,
             "frames_latency_ms": {k: round(stats.get(f"camera/main/latency_{k}_ms", float("nan")), 1) for k in ("p50", "p95", "p99")},
             "fps": round(stats.get("camera/main/fps", 0.0), 1),
             "frames_skipped": int(stats.get("camera/main/frames_skipped", 0)),
-            "camera_mbit_s": round(link["to_local"]["throughput_mbit"], 2),
+            "camera_mbit_s": round(link_stats["to_local"]["throughput_mbit"], 2),
             "command_rtt_ms": {k: v for k, v in rtt.summary().items() if k != "n"},
             "programs": {"submitted": len(ids), "executed": sum(1 for i in ids if completions[i] >= 1),
-                         "executed_twice": sum(1 for i in ids if completions[i] > 1)},
+                         "executed_twice": sum(1 for i in ids if completions[i] > 1),
+                         "aborted": {i: aborted[i] for i in ids if i in aborted and completions[i] == 0}},
         }
         result["streams"] = stream_figures(stats, "main")
         result["cpu_percent"] = watch.cpu_percent()  # before the cut: the streams' steady cost
-        result["safe_stop_ms"], result["reconnect_s"] = _cut_and_restore(proxy, here, there)
-        result["realised"] = {d: {"delay_ms": link[d]["delay_ms"], "loss_rate": round(link[d]["loss"]["rate"], 4),
-                                  "throughput_mbit": link[d]["throughput_mbit"]} for d in ("to_remote", "to_local")}
+        result.update(_cut_and_restore(proxy, here, there))
+        result["realised"] = {d: {"delay_ms": link_stats[d]["delay_ms"], "loss_rate": round(link_stats[d]["loss"]["rate"], 4),
+                                  "throughput_mbit": link_stats[d]["throughput_mbit"]} for d in ("to_remote", "to_local")}
         return result
 
 
-def _cut_and_restore(proxy: ImpairmentProxy, here: RobotClient, there: RobotClient) -> tuple[float, float]:
-    """Pull the cable during a program: time to the robot holding; then time for state to flow again."""
-    goal = there.arm_state.position_rad + np.array([0.3, 0, 0, 0, 0])
-    _pid, reply = here.run_program(np.array([3.0]), goal[None, :])
-    if not reply.ok or not wait_for(lambda: there.arm_state.mode == "program", 10.0):
-        log.warning("safe-stop measurement skipped: the program did not start (%s; mode %s)", reply.reason, there.arm_state.mode)
-        return float("nan"), float("nan")
+# The safe-stop program gets this long to start; a program lost to the link (or replaced) is
+# submitted again, up to this many times, so the figure is measured or the report says why.
+START_WINDOW_S = 10.0
+START_ATTEMPTS = 5
+
+
+def _cut_and_restore(proxy: LinkProxy, here: RobotClient, there: RobotClient) -> dict[str, Any]:
+    """Pull the cable during a program: time to the robot holding; then time for state to flow
+    again. ``safe_stop_attempts``: programs submitted until one ran; ``safe_stop_error``: why
+    there is no figure, if there is none."""
+    reasons = []
+    for attempt in range(1, START_ATTEMPTS + 1):
+        goal = there.arm_state.position_rad + np.array([0.3 if attempt % 2 else -0.3, 0, 0, 0, 0])
+        _pid, reply = here.run_program(np.array([3.0]), goal[None, :])
+        if wait_for(lambda: there.arm_state.mode == "program", START_WINDOW_S if reply.ok else 0.5):
+            break  # this program, or an earlier one that started late: either is running now
+        reasons.append(f"attempt {attempt}: " + (f"refused: {reply.reason}" if not reply.ok else
+                                                 f"accepted, not started within {START_WINDOW_S:.0f} s (mode {there.arm_state.mode})"))
+        log.warning("safe-stop program did not start (%s); retrying", reasons[-1])
+    else:
+        return {"safe_stop_ms": float("nan"), "reconnect_s": float("nan"), "safe_stop_attempts": START_ATTEMPTS,
+                "safe_stop_error": "; ".join(reasons)}
+    figures: dict[str, Any] = {"safe_stop_attempts": attempt}
     proxy.cut(blackhole=True)
     cut = time.monotonic()
     held = wait_for(lambda: there.arm_state.mode != "program", 5.0, period_s=0.002)
-    safe_stop_ms = (time.monotonic() - cut) * 1000 if held else float("nan")
+    figures["safe_stop_ms"] = round((time.monotonic() - cut) * 1000, 1) if held else float("nan")
     if not held:
-        log.warning("the arm did not hold within 5 s of the cut (mode %s)", there.arm_state.mode)
+        figures["safe_stop_error"] = f"the arm did not hold within 5 s of the cut (mode {there.arm_state.mode})"
+        log.warning(figures["safe_stop_error"])
     proxy.restore()
     back, seen = time.monotonic(), here.arm_state_count
     flowing = wait_for(lambda: here.arm_state_count > seen + 5, 15.0)
-    return round(safe_stop_ms, 1), round(time.monotonic() - back, 2) if flowing else float("nan")
+    figures["reconnect_s"] = round(time.monotonic() - back, 2) if flowing else float("nan")
+    if not flowing:
+        figures["reconnect_error"] = "arm state did not flow again within 15 s of the restore"
+    return figures
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    head = (f"{'profile':<34} {'frames p50/p95/p99 ms':>22} {'fps':>5} {'skip':>5} {'Mbit/s':>7} {'rtt p50/p99':>12} {'once':>7} "
+    head = (f"{'profile':<34} {'link':<4} {'frames p50/p95/p99 ms':>22} {'fps':>5} {'skip':>5} {'Mbit/s':>7} {'rtt p50/p99':>12} {'once':>7} "
             f"{'stop ms':>8} {'reconn s':>8} {'colour fps/Mbit/p50':>20} {'depth fps/Mbit/p50':>19}")
     rows = [head, "-" * len(head)]
     for r in results:
+        link = r.get("link", "tcp")
         if "error" in r:
-            rows.append(f"{r['profile']:<34} {r['error']}")
+            rows.append(f"{r['profile']:<34} {link:<4} {r['error']}")
             continue
         f, c, p = r["frames_latency_ms"], r["command_rtt_ms"], r["programs"]
-        rows.append(f"{r['profile'][:34]:<34} {f['p50']:>6}/{f['p95']}/{f['p99']:<7} {r['fps']:>5} {r['frames_skipped']:>5} "
+        rows.append(f"{r['profile'][:34]:<34} {link:<4} {f['p50']:>6}/{f['p95']}/{f['p99']:<7} {r['fps']:>5} {r['frames_skipped']:>5} "
                     f"{r['camera_mbit_s']:>7} {c['p50']:>5}/{c['p99']:<6} {p['executed']}/{p['submitted']:<4} "
-                    f"{r['safe_stop_ms']:>8} {r['reconnect_s']:>8} {_stream_cell(r['streams']['color']):>20} "
+                    f"{_stop_cell(r):>8} {r['reconnect_s']:>8} {_stream_cell(r['streams']['color']):>20} "
                     f"{_stream_cell(r['streams']['depth']):>19}")
-    return "\n".join(rows)
+    notes = [f"{r['profile']} over {r.get('link', 'tcp')}: no safe-stop figure: {r['safe_stop_error']}"
+             for r in results if "safe_stop_error" in r]
+    return "\n".join(rows + notes)
+
+
+def _stop_cell(r: dict[str, Any]) -> str:
+    """The safe stop, with the attempts its program needed when more than one (e.g. 180.2/3)."""
+    tries = r.get("safe_stop_attempts", 1)
+    return f"{r['safe_stop_ms']}" + (f"/{tries}" if tries > 1 else "")
 
 
 def _stream_cell(s: dict[str, float]) -> str:
@@ -157,6 +201,8 @@ def bench_scenario(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="farside bench", description=__doc__.splitlines()[0])
     parser.add_argument("--impair", action="append", help="a profile to run (repeatable; default: lan, wifi, lte, lossy)")
+    parser.add_argument("--link", action="append", choices=("tcp", "udp"),
+                        help="the link between the sites (repeatable: each profile runs on each, side by side; default tcp)")
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of measurement per profile")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", help="write the JSON here")
@@ -178,13 +224,14 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     with RerunLauncher(rerun_spec, cameras=("main",), name="bench") as rerun:
-        results = [bench_profile(spec, duration_s=args.duration, seed=args.seed, rerun=rerun) for spec in profiles]
+        results = [bench_profile(spec, duration_s=args.duration, seed=args.seed, link=link, rerun=rerun)
+                   for spec in profiles for link in (args.link or ["tcp"])]
     print(table(results))
     if args.report:
         with open(args.report, "w") as f:
             json.dump(results, f, indent=2)
     ok = all("error" not in r and r["programs"]["executed"] == r["programs"]["submitted"]
-             and r["programs"]["executed_twice"] == 0 for r in results)
+             and r["programs"]["executed_twice"] == 0 and "safe_stop_error" not in r for r in results)
     return 0 if ok else 1
 
 
