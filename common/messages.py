@@ -498,6 +498,7 @@ class SimTruth(Message):
     """Ground truth for scoring and the scenarios' simulated operator; no service reads it."""
 
     SCHEMA: ClassVar[str] = "farside.SimTruth"
+    VERSION: ClassVar[int] = 2  # v2: camera_fovy_deg
     MAX_BYTES: ClassVar[int] = 256 * 1024
     sim_time_s: float
     base_pose: np.ndarray = array((3,))  # world x, y, yaw
@@ -506,6 +507,8 @@ class SimTruth(Message):
     body_quats_wxyz: np.ndarray = array((None, 4))
     camera_names: list[str] = field(default_factory=list)
     world_from_cameras: np.ndarray = array((None, 4, 4))  # OpenCV camera convention
+    # The render's true vertical field of view per camera (the published intrinsics may be a factory calibration's).
+    camera_fovy_deg: np.ndarray = field(default_factory=lambda: np.zeros(0), metadata=array((None,)).metadata)
     box_names: list[str] = field(default_factory=list)  # static boxes: workpiece, table, obstacles
     world_from_boxes: np.ndarray = array((None, 4, 4))
     box_half_sizes_m: np.ndarray = array((None, 3))

@@ -290,7 +290,8 @@ class Driver:
         self.truth_out.put(SimTruth(
             sim_time_s=self.sim.time_s, base_pose=self.sim.base_pose, body_names=list(self.sim.free_bodies),
             body_positions_m=positions, body_quats_wxyz=quats, camera_names=list(self.sim.camera_names),
-            world_from_cameras=self.sim.world_from_cameras(), box_names=list(self.sim.static_box_names),
+            world_from_cameras=self.sim.world_from_cameras(), camera_fovy_deg=self.sim.model.cam_fovy.astype(float),
+            box_names=list(self.sim.static_box_names),
             world_from_boxes=box_poses, box_half_sizes_m=box_sizes, robot_obstacle_contacts=self.sim.robot_obstacle_contacts(),
         ))  # fmt: skip
 

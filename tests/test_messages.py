@@ -125,6 +125,7 @@ def _sim_truth() -> m.SimTruth:
         body_quats_wxyz=np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]),
         camera_names=["main"],
         world_from_cameras=np.eye(4)[None, :, :].copy(),
+        camera_fovy_deg=np.array([45.0]),
         box_names=["table", "workpiece"],
         world_from_boxes=np.stack([np.eye(4), np.eye(4)]),
         box_half_sizes_m=np.array([[0.4, 0.3, 0.02], [0.02, 0.02, 0.02]]),

@@ -6,6 +6,7 @@ import threading
 
 import numpy as np
 
+from common.camera_model import PinholeIntrinsics, intrinsics_from_fovy
 from common.messages import SimTruth
 from common.node import Node, wait_for
 from common.transforms import invert, planar_pose
@@ -36,6 +37,11 @@ class TruthView:
         truth = self.wait()
         world_from_camera = truth.world_from_cameras[truth.camera_names.index(camera)]
         return invert(self.world_from_base()) @ world_from_camera
+
+    def intrinsics(self, camera: str, width: int, height: int) -> PinholeIntrinsics:
+        """The camera's true intrinsics (the render's), whatever its CameraInfo reports."""
+        truth = self.wait()
+        return intrinsics_from_fovy(width, height, float(truth.camera_fovy_deg[truth.camera_names.index(camera)]))
 
     def box_in_base(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(base_from_box 4x4, half sizes) of a static box of the world."""

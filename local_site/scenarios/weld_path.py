@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from common.camera_model import PinholeIntrinsics, project
+from common.camera_model import project
 from common.messages import (
     ArmState,
     CameraInfo,
@@ -199,7 +199,7 @@ class WeldPath:
         """Pixels along two top edges of the workpiece, a few pixels inside its top face,
         and the true surface point under each (the ray through the true camera)."""
         cfg, info = self.config, self.infos[self.config.camera]
-        intr = PinholeIntrinsics(info.width, info.height, info.fx, info.fy, info.cx, info.cy)
+        intr = self.truth.intrinsics(cfg.camera, info.width, info.height)  # not what the camera reports: the truth
         base_from_camera = self.truth.base_from_camera(cfg.camera)
         base_from_box, half = self.truth.box_in_base(cfg.workpiece)
         corners = box_top_corners(base_from_box, half)
