@@ -722,12 +722,14 @@ class ObjectList(Message):
     positions_in_base_m: np.ndarray = _empty_array((None, 3), max_elems=3 * 256)
     hits: list[int] = field(default_factory=list)  # frames the track was seen in
     yaws_rad: np.ndarray = _empty_array((None,), max_elems=256)  # about z, mod pi/2 (square outlines), 0 where unknown
+    position_std_m: np.ndarray = _empty_array((None,), max_elems=256)  # spread of each track's detections (x, y), m
 
     def check(self) -> None:
         n = len(self.ids)
         for name in ("labels", "hits"):
             _require(type(self), len(getattr(self, name)) == n, name, f"needs {n} entries")
         _require(type(self), len(self.yaws_rad) in (0, n), "yaws_rad", f"needs 0 or {n} entries")
+        _require(type(self), len(self.position_std_m) in (0, n), "position_std_m", f"needs 0 or {n} entries")
         for name in ("positions_in_world_m", "positions_in_base_m"):
             _require(type(self), len(getattr(self, name)) == n, name, f"needs {n} rows")
 

@@ -8,7 +8,8 @@ import math
 import numpy as np
 
 from common.messages import BasePose
-from local_site.scenarios.pick_place import FOOTPRINT_M, _prism, camera_pose_errors, clearance_along
+from local_site.planning.item_clearance import floor_prism
+from local_site.scenarios.pick_place import FOOTPRINT_M, camera_pose_errors, clearance_along
 from local_site.scenarios.sweep import summarise
 
 
@@ -28,7 +29,7 @@ def test_each_fit_is_scored_against_the_truth_at_its_own_time_and_stale_ones_are
 
 
 def test_clearance_is_the_least_footprint_to_obstacle_distance_along_the_path() -> None:
-    wall = _prism(1.0, 0.0, 0.0, 0.1, 1.0)  # its near face at x = 0.9
+    wall = floor_prism(1.0, 0.0, 0.0, 0.1, 1.0)  # its near face at x = 0.9
     poses = np.array([[0.0, 0.0, 0.0], [0.4, 0.0, 0.0], [0.5, 0.0, math.pi / 2]])
     # facing the wall the footprint reaches x = 0.4 + 0.29; turned sideways, 0.5 + 0.19
     assert math.isclose(clearance_along(poses, [wall]), 0.9 - (0.4 + FOOTPRINT_M[0] / 2), abs_tol=1e-6)

@@ -26,8 +26,8 @@ from local_site.planning.occupancy import OccupancyGrid, footprint_free  # noqa:
 from local_site.planning.route import RouteEdit, RouteError, footprint_collision  # noqa: E402
 from local_site.planning.service import rose_with_gripper  # noqa: E402
 from local_site.planning.stand_point import StandPointError  # noqa: E402
-from local_site.planning.task_plan import (TaskPlanConfig, blocked_ahead, clutter_grid, items_grid, items_of,  # noqa: E402
-                                           plan_task, replan_from, route_to)
+from local_site.planning.task_plan import (TaskPlanConfig, blocked_ahead, clutter_grid, items_grid, items_hit,  # noqa: E402
+                                           items_of, plan_task, replan_from, route_to)
 from local_site.teaching.ik import ArmIk  # noqa: E402
 from remote_site import scenario_world as sw  # noqa: E402
 from remote_site.depth_noise import DepthNoise, DepthNoiseConfig  # noqa: E402
@@ -153,8 +153,7 @@ def test_a_new_obstacle_on_the_route_is_seen_as_blocking(easy_scene: dict, ik: A
     items = items_of(scene["tops"], scene["box"], ARM, scene["box_yaw"])
     new = replan_from(full, np.zeros(3), stand.xy_m, stand.heading_rad, items, "astar", PLAN)
     assert blocked_ahead(blocked, new, 0, np.zeros(3), stand.heading_rad, PLAN) is None
-    assert footprint_collision(items_grid(full, items), new.waypoints_xy, new.headings_rad, start_yaw_rad=0.0,
-                               goal_yaw_rad=stand.heading_rad) is None
+    assert items_hit(items, new, 0.0, stand.heading_rad, PLAN.item_margin_m) is None  # exact outlines, by coal
 
 
 def test_place_points_stay_inside_the_box_and_within_reach(ik: ArmIk) -> None:

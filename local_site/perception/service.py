@@ -110,7 +110,8 @@ class PerceptionService:
         self.node.stats.update({"detections": float(len(detections)), "tracks": float(len(tracks))})
         self.out.put(ObjectList(camera=self.config.camera, frame_sim_time_s=frame.sim_time_s, ids=[t.id for t in tracks],
                                 labels=[t.label for t in tracks], positions_in_world_m=world, positions_in_base_m=base,
-                                hits=[t.hits for t in tracks], yaws_rad=np.array([t.yaw_rad for t in tracks], float)))
+                                hits=[t.hits for t in tracks], yaws_rad=np.array([t.yaw_rad for t in tracks], float),
+                                position_std_m=np.array([t.std_m for t in tracks], float)))
         if self._have_odom:  # without odometry there is no prediction to search near
             self.base_pose(frame, cal)
 

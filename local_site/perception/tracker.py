@@ -2,10 +2,14 @@
 
 Per label, detections are matched to the existing tracks by least total distance within
 ``gate_m`` (Hungarian assignment, scipy-free: OpenCV has none, so a small exact search
-over the few objects of one colour, greedy beyond ``exact_limit``). A matched track moves
-towards the detection (``smoothing``); an unmatched detection starts a new track with the
-next id; a track missed ``max_misses`` frames in a row is dropped. Frozen tracks (the
-object is being carried) keep their position and are neither matched nor dropped.
+over the few objects of one colour, greedy beyond ``exact_limit``). A matched track is the
+mean of its detections since the object last moved (fused over the frames, issue 19: a
+running mean, each detection weighing at least ``smoothing``), with the spread of those
+detections (``std_m``, the measured uncertainty planning grows the object by); a detection
+farther than ``jump_m`` from the track (the object was lifted, pushed) restarts the mean
+there. An unmatched detection starts a new track with the next id; a track missed
+``max_misses`` frames in a row is dropped. Frozen tracks (the object is being carried)
+keep their position and are neither matched nor dropped.
 """
 
 from __future__ import annotations
@@ -28,12 +32,31 @@ class Track:
     misses: int = 0
     frozen: bool = False
     yaw_rad: float = 0.0
+    fused: int = 1  # detections in the mean since the object last moved
+    var_xy_m2: float = 0.0  # their spread about the mean, x and y summed
+
+    @property
+    def std_m(self) -> float:
+        return float(np.sqrt(self.var_xy_m2 / 2.0))
+
+    def fold(self, detection: np.ndarray, *, min_weight: float, jump_m: float) -> None:
+        """Fold one detection into the running mean and spread (Welford), or restart there."""
+        d = np.asarray(detection, float)
+        if np.linalg.norm(d - self.position_in_world_m) > jump_m:
+            self.position_in_world_m, self.fused, self.var_xy_m2 = d.copy(), 1, 0.0
+            return
+        self.fused += 1
+        w = max(min_weight, 1.0 / self.fused)
+        delta = d - self.position_in_world_m
+        self.position_in_world_m = self.position_in_world_m + w * delta
+        self.var_xy_m2 = (1 - w) * (self.var_xy_m2 + w * float(delta[:2] @ delta[:2]))
 
 
 @dataclass
 class Tracker:
     gate_m: float = 0.08
-    smoothing: float = 0.5  # weight of the new detection
+    smoothing: float = 0.05  # least weight of a new detection (the mean spans ~20 frames at most)
+    jump_m: float = 0.012  # a detection this far from its track: the object moved, the mean restarts
     max_misses: int = 30
     exact_limit: int = 6
     tracks: dict[int, Track] = field(default_factory=dict)
@@ -50,7 +73,7 @@ class Tracker:
             pairs = self._assign(tracks, dets)
             for ti, di in pairs:
                 t, d = tracks[ti], dets[di]
-                t.position_in_world_m = (1 - self.smoothing) * t.position_in_world_m + self.smoothing * d.position_in_world_m
+                t.fold(d.position_in_world_m, min_weight=self.smoothing, jump_m=self.jump_m)
                 t.hits, t.misses, t.yaw_rad = t.hits + 1, 0, d.yaw_rad
                 matched.add(t.id)
             used = {di for _, di in pairs}

@@ -431,15 +431,12 @@ def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
     return out
 
 
-def footprint_collision(grid: OccupancyGrid, waypoints_xy: np.ndarray,
-                        headings_rad: np.ndarray | None = None, *,
-                        footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M, margin_m: float = 0.0,
-                        start_yaw_rad: float | None = None,
-                        goal_yaw_rad: float | None = None) -> tuple[float, float, float] | None:
-    """The first (x, y, yaw) where the rectangle, holding ``headings_rad`` on each segment
-    (default: driving lengthwise, turning the short way) and turning in place between them
-    (from ``start_yaw_rad``, and onto ``goal_yaw_rad`` the short way, if given), touches an
-    occupied or unknown cell; None if it never does."""
+def route_poses(waypoints_xy: np.ndarray, headings_rad: np.ndarray | None = None, *,
+                start_yaw_rad: float | None = None, goal_yaw_rad: float | None = None,
+                step_m: float | None = None) -> list[tuple[float, float, float]]:
+    """The (x, y, yaw) poses the base passes following the route: in-place turns sampled
+    every few degrees, translations by their ends (the sweep between two poses is their
+    hull) or, with ``step_m``, every ``step_m`` along them (for checks pose by pose)."""
     pts = np.asarray(waypoints_xy, float).reshape(-1, 2)
     if headings_rad is None:
         dirs = [_heading(a, b) for a, b in zip(pts[:-1], pts[1:])]
@@ -450,10 +447,25 @@ def footprint_collision(grid: OccupancyGrid, waypoints_xy: np.ndarray,
     before = [start_yaw_rad if start_yaw_rad is not None else yaws[0], *yaws[:-1]]
     poses: list[tuple[float, float, float]] = []
     for a, b, y0, y in zip(pts[:-1], pts[1:], before, yaws):
-        poses += [(a[0], a[1], t) for t in _arc(y0, y)] + [(b[0], b[1], y)]
+        poses += [(a[0], a[1], t) for t in _arc(y0, y)]
+        n = 1 if step_m is None else max(1, math.ceil(float(np.linalg.norm(b - a)) / step_m))
+        poses += [(a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), y) for f in np.arange(1, n + 1) / n]
     if goal_yaw_rad is not None:
         end = yaws[-1] + math.remainder(goal_yaw_rad - yaws[-1], math.tau)
         poses += [(pts[-1][0], pts[-1][1], t) for t in _arc(yaws[-1], end)]
+    return poses
+
+
+def footprint_collision(grid: OccupancyGrid, waypoints_xy: np.ndarray,
+                        headings_rad: np.ndarray | None = None, *,
+                        footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M, margin_m: float = 0.0,
+                        start_yaw_rad: float | None = None,
+                        goal_yaw_rad: float | None = None) -> tuple[float, float, float] | None:
+    """The first (x, y, yaw) where the rectangle, holding ``headings_rad`` on each segment
+    (default: driving lengthwise, turning the short way) and turning in place between them
+    (from ``start_yaw_rad``, and onto ``goal_yaw_rad`` the short way, if given), touches an
+    occupied or unknown cell; None if it never does."""
+    poses = route_poses(waypoints_xy, headings_rad, start_yaw_rad=start_yaw_rad, goal_yaw_rad=goal_yaw_rad)
     free = sweep_free(grid, np.array(poses), length_m=footprint_m[0], width_m=footprint_m[1], margin_m=margin_m)
     if free.all():
         return None

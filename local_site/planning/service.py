@@ -3,10 +3,12 @@
 Listens:   camera/<camera>/* (overhead RGB-D, newest only), base/odom, base/route/status,
            perception/objects, perception/base_pose, arm state (through RobotClient),
            planning/task (TaskRequest, query).
-Does:      keeps a floor occupancy grid from the overhead camera (floor_map.py, calibrated
-           from the surveyed floor markers); on "plan": the stand point for the selected
-           objects and the box (stand_point.py, every pick and place target checked by IK
-           from it) and a route there (route.py, A* or Dijkstra, footprint headings); on
+Does:      keeps a floor occupancy grid from the overhead camera, fused over its frames
+           (floor_map.py, calibrated from the surveyed floor markers); requests run on lanes
+           off Zenoh's thread, one plan or edit at a time; on "plan": the stand point for the
+           selected objects and the box (stand_point.py, ranked by clearance and reach, every
+           pick and place target checked by IK from it; the task split over two stand points
+           when no one serves all) and a route there (route.py, A* or Dijkstra, footprint headings); on
            "edit": re-plans through the operator's via points (nothing changes if that
            fails); on "confirm": sends the route to the remote base and refreshes it while
            it drives, re-plans when the fresh grid blocks what is left of it, then picks
@@ -24,6 +26,7 @@ import math
 import sys
 import threading
 import time
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,13 +39,13 @@ from common.transforms import invert, invert_planar, planar_pose, transform_poin
 from local_site.perception.calibration import OverheadCalibration
 from local_site.perception.service import MARKER_HSV, MARKERS_XY_M, PerceptionConfig, Ranges, calibrate_from_stream
 from local_site.planning.arm_task import ArmTask, ArmTaskConfig
-from local_site.planning.floor_map import FloorMapConfig, floor_grid
+from local_site.planning.floor_map import FloorFusion, FloorMapConfig, raw_floor_grid, robot_mask
 from local_site.planning.occupancy import OccupancyGrid
 from local_site.planning.pose_correction import PoseCorrection, PoseCorrectionConfig, route_in_odom
 from local_site.planning.route import Route, RouteEdit, RouteEditError, RouteError, min_clearance_m
 from local_site.planning.stand_point import StandPoint, StandPointError
-from local_site.planning.task_plan import (Item, TaskPlanConfig, blocked_ahead, clutter_grid, items_of, keep_off_items, plan_task,
-                                           replan_from, route_to)
+from local_site.planning.task_plan import (Item, Leg, TaskPlanConfig, blocked_ahead, clutter_grid, items_of, keep_off_items,
+                                           plan_legs, replan_from, route_to)
 from local_site.rgbd_stream import RgbdStream
 from local_site.robot_client import RobotClient
 from local_site.teaching.ik import ArmIk
@@ -54,6 +57,8 @@ class PlanningConfig:
     markers_xy_m: tuple[tuple[float, float], ...] = MARKERS_XY_M
     marker_hsv: Ranges = MARKER_HSV
     floor: FloorMapConfig = FloorMapConfig()
+    map_fusion_weight: float = 0.35  # a frame's weight in the fused floor map (FloorFusion)
+    max_position_std_m: float = 0.01  # the largest perceived-position spread an item is grown by (x uncertainty_k)
     box_label: str = "box"
     plan: TaskPlanConfig = TaskPlanConfig()
     route_refresh_s: float = 0.4  # the base stops if refreshes stop (its route_timeout_ms)
@@ -81,8 +86,10 @@ class Plan:
     box_world: np.ndarray = field(default_factory=lambda: np.zeros(3))
     via: list[tuple[float, float]] = field(default_factory=list)
     revision: int = 0
+    legs: list[Leg] = field(default_factory=list)  # more than one: the task is split over stand points
 
 
+PLAN_OPS = ("plan", "edit")  # the long requests: on the planning lane
 STANDING_DZ_M = 0.008  # a top this close to its height on the floor is standing (the median of its face's depths)
 
 
@@ -101,6 +108,12 @@ def rose_with_gripper(objects: ObjectList, track_id: int, planned_top: np.ndarra
     return False if objects.hits[k] > hits_before and standing else None
 
 
+def leg_items(items: list[Item], leg: Leg) -> list[Item]:
+    """The items of one leg: its objects and the box (the last item); the other objects
+    stay on the map as obstacles."""
+    return [items[i] for i in leg.objects] + [items[-1]]
+
+
 class PlanningService:
     def __init__(self, node: Node, config: PlanningConfig) -> None:
         self.node, self.config = node, config
@@ -113,6 +126,7 @@ class PlanningService:
         self._lock = threading.Lock()
         self.grid: OccupancyGrid | None = None
         self.grid_count = 0
+        self.fusion = FloorFusion(config.map_fusion_weight)  # only the map worker touches it
         self.objects: ObjectList | None = None
         self.route_status: RouteStatus | None = None
         self.plan: Plan | None = None
@@ -125,7 +139,15 @@ class PlanningService:
         node.subscribe(keys.perception_base_pose, BasePose, self._on_base_pose)
         node.subscribe(keys.perception_objects, ObjectList, lambda m: setattr(self, "objects", m))
         node.subscribe(keys.base_route_status, RouteStatus, lambda m: setattr(self, "route_status", m))
-        node.serve(keys.planning_task, TaskRequest, self.on_task)
+        # Requests run off Zenoh's thread (a plan takes seconds): plans and edits on their lane,
+        # confirm and cancel on a quick one. The planner has its own kinematics and IK
+        # (Pinocchio data is not shared across threads; the task's arm uses self.ik).
+        self.plan_ik = ArmIk(ArmKinematics())
+        self._planning = ThreadPoolExecutor(max_workers=2, thread_name_prefix="plan")
+        self._quick = ThreadPoolExecutor(max_workers=2, thread_name_prefix="plan-quick")
+        self._plan_slot = threading.Lock()  # held by the one plan, edit or confirm running
+        self._planning_now = ("", 0.0)  # (op, monotonic start) of it, for the refusal
+        node.serve(keys.planning_task, TaskRequest, self.on_task, lane=self._lane)
         self.route_out = node.publisher(keys.planning_route)
         self.status_out = node.publisher(keys.planning_status)
 
@@ -154,7 +176,8 @@ class PlanningService:
             if frame is not None:
                 at = self.correction.odom_at(frame.sim_time_s)  # where the base was when the frame was taken
                 base = self.pose() if at is None else self.correction.world_pose(at)
-                grid = floor_grid(frame.rgb, frame.depth_m, frame.intrinsics, cal, base[:2], cfg.floor)
+                raw = raw_floor_grid(frame.rgb, frame.depth_m, frame.intrinsics, cal, cfg.floor)
+                grid = self.fusion.update(raw, robot_mask(raw, base[:2], cfg.floor.robot_radius_m), cfg.floor)
                 with self._lock:
                     self.grid, self.grid_count = grid, self.grid_count + 1
                 self.node.stats["occupied_cells"] = float(grid.cells.sum())
@@ -169,11 +192,35 @@ class PlanningService:
             return None
         return objects.positions_in_world_m[objects.ids.index(track_id)].copy()
 
+    def position_std(self, objects: ObjectList, track_ids: list[int]) -> np.ndarray:
+        """Each track's measured position spread, capped (a track just restarted by a jump has
+        none yet; one that wobbles is not grown without bound): perception's uncertainty."""
+        if len(objects.position_std_m) != len(objects.ids):
+            return np.zeros(len(track_ids))
+        std = np.array([objects.position_std_m[objects.ids.index(i)] for i in track_ids], float)
+        return np.clip(np.nan_to_num(std, nan=0.0), 0.0, self.config.max_position_std_m)
+
     # --- requests ----------------------------------------------------------------------
 
+    def _lane(self, msg: TaskRequest) -> Executor:
+        return self._planning if msg.op in PLAN_OPS else self._quick
+
     def on_task(self, msg: TaskRequest) -> Reply:
+        """On a lane, off Zenoh's thread. Plans and edits (the long ones) hold the plan slot,
+        one at a time; a second, and a confirm meanwhile, are refused "still planning", so a
+        task never starts on a plan being replaced. Cancel never waits behind a plan."""
         handler = {"plan": self._plan, "edit": self._edit, "confirm": self._confirm, "cancel": self._cancel}[msg.op]
-        return handler(msg)  # a refusal is counted and logged by the node
+        if msg.op == "cancel":
+            return handler(msg)
+        if not self._plan_slot.acquire(blocking=False):
+            op, started = self._planning_now
+            return Reply(ok=False, reason=f"still planning (a {op} started {time.monotonic() - started:.1f} s ago); "
+                                          "wait for its answer, then try again")
+        try:
+            self._planning_now = (msg.op, time.monotonic())
+            return handler(msg)  # a refusal is counted and logged by the node
+        finally:
+            self._plan_slot.release()
 
     def _busy(self) -> bool:
         return self._task is not None and self._task.is_alive()
@@ -202,13 +249,20 @@ class PlanningService:
         start = self.pose()
         k = objects.ids.index(box_id)
         box_yaw = float(objects.yaws_rad[k]) if len(objects.yaws_rad) == len(objects.ids) else 0.0
-        items = items_of(tops, box, self.config.arm, box_yaw)
+        spread = self.position_std(objects, [*msg.object_ids, box_id])
+        items = items_of(tops, box, self.config.arm, box_yaw, spread, self.config.plan.uncertainty_k)
         try:
-            stand, route = plan_task(grid, tops, box, start, algorithm=msg.algorithm, config=self.config.plan,
-                                     arm=self.config.arm, ik=self.ik, box_yaw_rad=box_yaw)
+            legs = plan_legs(grid, tops, box, start, algorithm=msg.algorithm, config=self.config.plan,
+                             arm=self.config.arm, ik=self.plan_ik, box_yaw_rad=box_yaw, uncertainty_m=spread)
         except (StandPointError, RouteError) as exc:
             return Reply(ok=False, reason=f"infeasible selection ({exc.cause}): {exc.reason}")
-        plan = Plan(new_request_id(), list(msg.object_ids), box_id, msg.algorithm, stand, route, items, tops, box)
+        stand, route = legs[0].stand, legs[0].route
+        items = leg_items(items, legs[0])
+        plan = Plan(new_request_id(), list(msg.object_ids), box_id, msg.algorithm, stand, route, items, tops, box,
+                    legs=legs)
+        split = "" if len(legs) == 1 else "; no stand point serves all objects: split into " + ", then ".join(
+            f"objects {[msg.object_ids[i] for i in leg.objects]} from ({leg.stand.xy_m[0]:.2f}, {leg.stand.xy_m[1]:.2f})"
+            for leg in legs)
         with self._lock:
             self.plan = plan
         self._set_status(TaskStatus(plan_id=plan.plan_id, state="planned", objects_total=len(plan.object_ids),
@@ -216,7 +270,7 @@ class PlanningService:
         self.publish_route()
         return Reply(ok=True, request_id=plan.plan_id,
                      reason=f"stand at ({stand.xy_m[0]:.2f}, {stand.xy_m[1]:.2f}) facing {math.degrees(stand.heading_rad):.0f} deg; "
-                            f"route {route.length_m:.2f} m, {len(route.waypoints_xy)} waypoints ({msg.algorithm})")
+                            f"route {route.length_m:.2f} m, {len(route.waypoints_xy)} waypoints ({msg.algorithm}){split}")
 
     def _edit(self, msg: TaskRequest) -> Reply:
         if self._busy():
@@ -268,12 +322,30 @@ class PlanningService:
                             path_length_m=plan.route.length_m)
         self._set_status(status)
         try:
-            why = self._drive(plan, stop, status)
-            if why:
-                self.node.request(self.node.keys.base_route, BaseRoute(route_id=self._route_id, op="cancel"), timeout_s=2.0)
-                self._finish(status, "cancelled" if stop.is_set() else "failed", why)
-                return
-            self._pick_all(plan, stop, status)
+            legs = plan.legs or [Leg(tuple(range(len(plan.object_ids))), plan.stand, plan.route)]
+            failures: list[str] = []
+            for n, leg in enumerate(legs):
+                if n > 0:  # the next stand point, from here, on the map as it is now
+                    why = self._next_leg(plan, leg, n)
+                    if why:
+                        self._finish(status, "failed", "; ".join([*failures, why]))
+                        return
+                why = self._drive(plan, stop, status)
+                if why:
+                    self.node.request(self.node.keys.base_route, BaseRoute(route_id=self._route_id, op="cancel"), timeout_s=2.0)
+                    self._finish(status, "cancelled" if stop.is_set() else "failed", "; ".join([*failures, why]))
+                    return
+                later = [i for other in legs[n + 1:] for i in other.objects]
+                failures += self._pick_all(plan, stop, status, list(leg.objects), later)
+                if stop.is_set():
+                    break
+            if stop.is_set():
+                self._finish(status, "cancelled", "; ".join(failures) or "cancelled by the operator")
+            elif failures:
+                self._finish(status, "failed", "; ".join(failures))
+            else:
+                self._finish(status, "done", f"placed {status.objects_placed} objects"
+                             + ("" if len(legs) == 1 else f" from {len(legs)} stand points"))
         except Exception as exc:  # a bug must not leave the base driving or the status stuck
             self.node.log.exception("task failed")
             self._finish(status, "failed", f"internal error: {exc}")
@@ -383,20 +455,42 @@ class PlanningService:
             self.node.log.warning("re-plan failed (%s); keeping the route", exc.reason)
             return None
 
-    def _pick_all(self, plan: Plan, stop: threading.Event, status: TaskStatus) -> None:
+    def _next_leg(self, plan: Plan, leg: Leg, n: int) -> str:
+        """Plan the route to leg ``n``'s stand point from where the base is; "" or why not."""
+        with self._lock:
+            grid = self.grid
+        items = leg_items(items_of(plan.tops_world, plan.box_world, self.config.arm,
+                                   plan.items[-1][2] if plan.items else 0.0), leg)
+        try:
+            route = replan_from(grid, self.pose(), leg.stand.xy_m, leg.stand.heading_rad, items, plan.algorithm,
+                                self.config.plan)
+        except RouteError as exc:
+            return f"no route to stand point {n + 1}: {exc.reason}"
+        with self._lock:
+            plan.stand, plan.route, plan.items, plan.revision = leg.stand, route, items, plan.revision + 1
+        self.publish_route()
+        self.node.log.info("leg %d: to (%.2f, %.2f) for objects %s", n + 1, leg.stand.xy_m[0], leg.stand.xy_m[1],
+                           [plan.object_ids[i] for i in leg.objects])
+        return ""
+
+    def _pick_all(self, plan: Plan, stop: threading.Event, status: TaskStatus, indices: list[int],
+                  later: list[int]) -> list[str]:
+        """Pick and place the objects ``indices`` (into the selection) from where the base
+        stands (``later``: those left for other stand points); why each one failed."""
         if not wait_for(lambda: self.robot.odom is not None and abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01, 5.0):
             self.node.log.warning("the base is not at rest; picking anyway")
         status.state = "picking"
         self._set_status(status)
         failures = []
         box_world = plan.box_world  # the box does not move; its track may (the blue wrist marker passes over it)
-        for index, track_id in enumerate(plan.object_ids):
+        for at, index in enumerate(indices):
+            track_id = plan.object_ids[index]
             if stop.is_set():
                 break
             base_from_world = invert(planar_pose(*self.pose()))
             top = self.current_top(plan, index)
             others = [transform_points(base_from_world, self.current_top(plan, k)[None])[0]
-                      for k in range(index + 1, len(plan.object_ids))]
+                      for k in [*indices[at + 1:], *later]]
 
             def seen(k: int = index) -> np.ndarray | None:
                 return transform_points(invert(planar_pose(*self.pose())), self.current_top(plan, k)[None])[0]
@@ -417,12 +511,7 @@ class PlanningService:
                 failures.append(f"object {track_id}: {outcome.reason}")
                 self.node.log.warning("object %d not placed: %s", track_id, outcome.reason)
             self._set_status(status)
-        if stop.is_set():
-            self._finish(status, "cancelled", "; ".join(failures) or "cancelled by the operator")
-        elif failures:
-            self._finish(status, "failed", "; ".join(failures))
-        else:
-            self._finish(status, "done", f"placed {status.objects_placed} objects")
+        return failures
 
     def lifted(self, plan: Plan, index: int) -> bool | None:
         """After the ascent: did the object rise with the gripper, as the overhead camera sees
@@ -498,6 +587,12 @@ class PlanningService:
         join = start_workers(stop, self.map_worker, self.publish_worker)
         join()
         self._task_stop.set()
+        self.close()
+
+    def close(self) -> None:
+        """Take no more requests; one still queued on a lane is dropped (its asker times out)."""
+        for lane in (self._planning, self._quick):
+            lane.shutdown(wait=False, cancel_futures=True)
 
 
 def body(node: Node, config: PlanningConfig, stop: threading.Event) -> None:

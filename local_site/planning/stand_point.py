@@ -60,6 +60,8 @@ class StandPointConfig:
     route_robot_radius_m: float | None = YOUBOT_ROUTE_RADIUS_M  # None: skip the reachability check
     radial_step_m: float = 0.02
     angular_step_rad: float = math.radians(2.0)
+    around_each: bool = False  # circles around each object too, not only their centroid
+    heading_offsets_rad: tuple[float, ...] = (0.0,)  # headings tried, relative to facing the centroid
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_distance_m < self.max_distance_m:
@@ -74,6 +76,7 @@ class StandPoint:
     heading_rad: float  # base +x (the arm side) facing the objects' centroid
     distances_m: np.ndarray  # (K,) base centre to each object
     candidates: int  # candidates meeting the distance constraints
+    reach_margin_m: float = math.inf  # the arm's reach less the distance to its farthest object
 
 
 def _headings(points: np.ndarray, centroid: np.ndarray, objects: np.ndarray) -> np.ndarray:
@@ -83,36 +86,58 @@ def _headings(points: np.ndarray, centroid: np.ndarray, objects: np.ndarray) -> 
     return np.arctan2(d[:, 1], d[:, 0])
 
 
+Rank = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]  # (points, headings, reach margins) -> cost
+
+
+def candidates(objects: np.ndarray, start: np.ndarray, config: StandPointConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 2), headings (N,)): the start, then p* = c + r (cos t, sin t) on circles
+    around every centre c (the objects' centroid and, with ``config.around_each``, each
+    object: a stand point beside one of them is found on its own circles at small r), at
+    r in [0, D] and every angle step; each point faces the centroid, turned by every
+    ``config.heading_offsets_rad`` (the arm reaches to the side as well as ahead)."""
+    centroid = objects.mean(axis=0)
+    centres = np.vstack((centroid, objects)) if config.around_each else centroid[None]
+    radii = np.arange(0.0, config.max_distance_m + 1e-9, config.radial_step_m)
+    angles = np.arange(0.0, math.tau, config.angular_step_rad)
+    rr, tt = np.meshgrid(radii, angles)
+    ring = np.stack((rr * np.cos(tt), rr * np.sin(tt)), axis=-1).reshape(-1, 2)
+    points = np.vstack([start[None], *(c + ring for c in centres)])
+    facing = _headings(points, centroid, objects)
+    offsets = np.asarray(config.heading_offsets_rad, float)
+    heading = (facing[:, None] + offsets[None, :]).ravel()
+    return np.repeat(points, len(offsets), axis=0), heading
+
+
 def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid: OccupancyGrid,
                      config: StandPointConfig = StandPointConfig(), *,
                      accept: Callable[[StandPoint], bool] | None = None, max_accept_tries: int = 8,
-                     refused_spacing_m: float = 0.1) -> StandPoint:
-    """The collision-free, reachable stand point nearest the start for all objects, or
-    StandPointError with the reason.
+                     refused_spacing_m: float = 0.1, rank: Rank | None = None) -> StandPoint:
+    """The collision-free, reachable stand point for all objects that ranks best (default:
+    nearest the start, eq. 20), or StandPointError with the reason.
 
+    ``rank`` gives each candidate a cost (lower first) from its point, heading and reach
+    margin (the arm's reach less its farthest object; inf without the reach check).
     ``accept`` is a further, costlier test (e.g. "the route planner finds a route with a
-    heading plan to it"); candidates are offered nearest first, each at least
+    heading plan to it"); candidates are offered best first, each at least
     ``refused_spacing_m`` from the ones refused before, at most ``max_accept_tries`` times."""
     objects = np.asarray(objects_xy_m, float).reshape(-1, 2)
     start = np.asarray(start_xy_m, float).reshape(2)
     if len(objects) == 0 or not np.all(np.isfinite(objects)) or not np.all(np.isfinite(start)):
         raise ValueError("need at least one finite object position and a finite start")
     s_m, d_m = config.min_distance_m, config.max_distance_m
-    centroid = objects.mean(axis=0)
-    radii = np.arange(0.0, d_m + 1e-9, config.radial_step_m)
-    angles = np.arange(0.0, math.tau, config.angular_step_rad)
-    rr, tt = np.meshgrid(radii, angles)
-    cand = np.vstack((start, centroid + np.stack((rr * np.cos(tt), rr * np.sin(tt)), axis=-1).reshape(-1, 2)))
+    cand, heading = candidates(objects, start, config)
     dist = np.linalg.norm(cand[:, None, :] - objects[None, :, :], axis=2)
     ok = np.all((dist >= s_m) & (dist <= d_m), axis=1)
-    heading = _headings(cand, centroid, objects)
+    margin = np.full(len(cand), math.inf)
     if config.arm_reach_m is not None:
         mount = cand + config.arm_mount_forward_m * np.stack((np.cos(heading), np.sin(heading)), axis=1)
-        ok &= np.all(np.linalg.norm(mount[:, None, :] - objects[None, :, :], axis=2) <= config.arm_reach_m, axis=1)
+        margin = config.arm_reach_m - np.linalg.norm(mount[:, None, :] - objects[None, :, :], axis=2).max(axis=1)
+        ok &= margin >= 0.0
     if not ok.any():
         raise _infeasible(objects, s_m, d_m, config)
     idx = np.flatnonzero(ok)
-    idx = idx[np.argsort(np.linalg.norm(cand[idx] - start, axis=1), kind="stable")]
+    cost = np.linalg.norm(cand[idx] - start, axis=1) if rank is None else rank(cand[idx], heading[idx], margin[idx])
+    idx = idx[np.argsort(cost, kind="stable")]
     reachable = _reachable_cells(grid, start, config.route_robot_radius_m)
     if reachable is None:
         in_reach = np.ones(len(idx), bool)
@@ -130,7 +155,7 @@ def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid
     for i in idx[in_reach]:
         if any(np.linalg.norm(cand[i] - r) < refused_spacing_m for r in refused) or not free(i):
             continue
-        point = StandPoint(cand[i].copy(), float(heading[i]), dist[i].copy(), len(idx))
+        point = StandPoint(cand[i].copy(), float(heading[i]), dist[i].copy(), len(idx), float(margin[i]))
         if accept is None or accept(point):
             return point
         refused.append(cand[i])
@@ -139,7 +164,7 @@ def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid
     if refused:
         raise StandPointError(f"{len(refused)} collision-free, reachable stand points were refused by the caller's "
                               f"check, the nearest at ({refused[0][0]:.2f}, {refused[0][1]:.2f})", cause="refused")
-    if any(free(i) for i in idx[~in_reach]):
+    if any(free(i) for i in idx[~in_reach][:2000]):
         raise StandPointError(f"collision-free stand points exist but none is reachable from the start "
                               f"({start[0]:.2f}, {start[1]:.2f}) with {config.route_robot_radius_m:.2f} m robot radius",
                               cause="unreachable")

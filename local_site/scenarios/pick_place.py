@@ -19,20 +19,19 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import coal
 import numpy as np
 
 from common.messages import (ArmState, BasePose, ObjectList, Odometry, PlannedRoute, Reply, SimTruth, TaskRequest,
                              TaskStatus)
 from common.node import NO_ANSWER, Node
 from common.transforms import invert, planar_of, planar_pose, transform_points, wrap_angle
+from local_site.planning.item_clearance import Prism, floor_distance_m, floor_prism
 from local_site.scenarios.runner import Pace, run_scenario
 
 REMOTE = ("driver", "base", "camera_overhead")
 LOCAL = ("perception", "planning")
 FOOTPRINT_M = (0.58, 0.38)
 BOX_INNER_HALF_M = 0.042  # what the world generator builds (the operator knows the box)
-_TALL_M = 10.0  # footprint and obstacles as tall prisms: their distance is the distance on the floor
 
 
 @dataclass(frozen=True)
@@ -49,31 +48,21 @@ class PickPlaceConfig:
     plan_attempts: int = 3  # a selection refused as infeasible is planned again on newer maps, this many times in all
 
 
-def _prism(x: float, y: float, yaw: float, half_x: float, half_y: float) -> tuple[coal.Box, coal.Transform3s]:
-    return coal.Box(2 * half_x, 2 * half_y, _TALL_M), coal.Transform3s(planar_pose(x, y, yaw)[:3, :3], np.array([x, y, 0.0]))
-
-
-def floor_distance_m(a: tuple[coal.Box, coal.Transform3s], b: tuple[coal.Box, coal.Transform3s]) -> float:
-    """Least distance between two prisms (negative when they overlap), by coal."""
-    request, result = coal.DistanceRequest(), coal.DistanceResult()
-    return float(coal.distance(a[0], a[1], b[0], b[1], request, result))
-
-
-def obstacle_prisms(truth: SimTruth, keep: Callable[[str], bool]) -> list[tuple[coal.Box, coal.Transform3s]]:
+def obstacle_prisms(truth: SimTruth, keep: Callable[[str], bool]) -> list[Prism]:
     """The static boxes whose name ``keep`` accepts, as floor prisms."""
     out = []
     for name, world_from_box, half in zip(truth.box_names, truth.world_from_boxes, truth.box_half_sizes_m):
         if keep(name):
             x, y, yaw = planar_of(world_from_box)
-            out.append(_prism(x, y, yaw, half[0], half[1]))
+            out.append(floor_prism(x, y, yaw, half[0], half[1]))
     return out
 
 
-def clearance_along(poses: np.ndarray, obstacles: list[tuple[coal.Box, coal.Transform3s]]) -> float:
+def clearance_along(poses: np.ndarray, obstacles: list[Prism]) -> float:
     """Least footprint-to-obstacle distance over the base poses (x, y, yaw); inf without obstacles."""
     best = math.inf
     for x, y, yaw in poses:
-        foot = _prism(x, y, yaw, FOOTPRINT_M[0] / 2, FOOTPRINT_M[1] / 2)
+        foot = floor_prism(x, y, yaw, FOOTPRINT_M[0] / 2, FOOTPRINT_M[1] / 2)
         for obstacle in obstacles:
             best = min(best, floor_distance_m(foot, obstacle))
     return best
@@ -100,6 +89,39 @@ def camera_pose_errors(fits: list[BasePose], truth: np.ndarray, max_gap_s: float
             "camera_pose_error_m": round(float(np.median(pos)), 4), "camera_pose_error_max_m": round(float(max(pos)), 4),
             "camera_pose_yaw_error_deg": round(float(np.median(yaw)), 3),
             "camera_pose_yaw_error_max_deg": round(float(max(yaw)), 3)}
+
+
+def stand_point_feasible_truth(truth: SimTruth, algorithm: str = "astar") -> tuple[bool, str]:
+    """Whether the selection (every object, the box) is feasible in the true world: the
+    planner's own search (task_plan.py) on a map made from the true obstacles and the true
+    object and box positions, no perception. A refusal of a truth-feasible selection is a
+    planner (or perception) failure, not the world's. (feasible, the plan or the reason)"""
+    from local_site.planning.arm_task import ArmTaskConfig  # the planner, only for this score
+    from local_site.planning.floor_map import FloorMapConfig
+    from local_site.planning.occupancy import OccupancyGrid
+    from local_site.planning.route import RouteError
+    from local_site.planning.stand_point import StandPointError
+    from local_site.planning.task_plan import TaskPlanConfig, plan_task
+    from local_site.teaching.ik import ArmIk
+
+    floor = FloorMapConfig()
+    boxes = []
+    for name, world_from_box, half in zip(truth.box_names, truth.world_from_boxes, truth.box_half_sizes_m):
+        if name.startswith("obstacle_") and not name.startswith("obstacle_box"):
+            x, y, yaw = planar_of(world_from_box)
+            boxes.append((name, (x, y), (half[0], half[1]), yaw))
+    grid = OccupancyGrid.from_boxes(boxes, floor.extent_m, floor.resolution_m).inflate(floor.grow_m)
+    k = truth.box_names.index("obstacle_box_floor")
+    bx, by, byaw = planar_of(truth.world_from_boxes[k])
+    tops = np.array([[p[0], p[1], 2 * p[2]] for name, p in zip(truth.body_names, truth.body_positions_m)
+                     if name.startswith("object_")])
+    try:
+        stand, _ = plan_task(grid, tops, np.array([bx, by, 0.035]), np.asarray(truth.base_pose, float),
+                             algorithm=algorithm, config=TaskPlanConfig(), arm=ArmTaskConfig(), ik=ArmIk(),
+                             box_yaw_rad=byaw)
+    except (StandPointError, RouteError) as exc:
+        return False, f"{exc.cause}: {exc.reason}"
+    return True, f"stand at ({stand.xy_m[0]:.2f}, {stand.xy_m[1]:.2f}, {stand.heading_rad:.2f} rad)"
 
 
 def objects_in_box(truth: SimTruth) -> dict[str, tuple[bool, list[float]]]:
@@ -160,7 +182,8 @@ class PickPlace:
             self.samples.append(msg)
 
     def request(self, **fields: Any):
-        reply = self.node.request(self.node.keys.planning_task, TaskRequest(**fields), timeout_s=30.0)
+        # A plan searches many stand points: on a loaded host it may take tens of seconds.
+        reply = self.node.request(self.node.keys.planning_task, TaskRequest(**fields), timeout_s=60.0)
         self.pace.check()
         return reply
 
@@ -213,7 +236,8 @@ class PickPlace:
         infeasible: list[str] = []
         for _ in range(60):  # the floor map may not be ready in the first seconds
             reply = self.request(op="plan", object_ids=picks, box_id=box, algorithm=cfg.algorithm)
-            retry = ("no floor map yet", "no objects perceived yet", NO_ANSWER)  # still starting up
+            # still starting up, or a plan whose answer was lost is still running
+            retry = ("no floor map yet", "no objects perceived yet", NO_ANSWER, "still planning")
             # Refused on this map: the map is remade from every overhead frame, and depth
             # noise can close a tight spot for a frame; a person would press "plan" again.
             if not reply.ok and reply.reason.startswith("infeasible") and len(infeasible) < cfg.plan_attempts - 1:
@@ -225,6 +249,8 @@ class PickPlace:
             self.pace.sleep(1.0)
         self.steps["plan"] = reply.reason
         self.steps["plan_refused_before"] = infeasible
+        self.plan_refusals = len(infeasible) + (0 if reply.ok else int(reply.reason.startswith("infeasible")))
+        self.feasible_truth = stand_point_feasible_truth(self.truth, cfg.algorithm)
         if not reply.ok:
             return self.fail("plan", reply.reason)
         plan_id = reply.request_id
@@ -310,6 +336,9 @@ class PickPlace:
             out["odometry_error_m"] = round(float(np.hypot(o.x_m - final.base_pose[0], o.y_m - final.base_pose[1])), 4)
             out["odometry_yaw_error_deg"] = round(math.degrees(abs(math.remainder(o.yaw_rad - final.base_pose[2], math.tau))), 3)
         out.update(camera_pose_errors(list(self.camera_fits), np.array(self.truth_poses).reshape(-1, 4)))
+        if hasattr(self, "feasible_truth"):
+            out["plan_refusals"] = self.plan_refusals
+            out["stand_point_feasible_truth"], out["stand_point_truth"] = self.feasible_truth
         if hasattr(self, "end_sim_s"):
             out["task_time_s"] = round(self.end_sim_s - self.start_sim_s, 2)
         if status is not None:
