@@ -278,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     args, rest = parser.parse_known_args(argv)
     if args.command == "bench":  # the benchmark is a local-site program with flags of its own
         # In place of this process (same pid): a signal to `farside bench` reaches it, and no parent is left to die.
-        os.execv(sys.executable, [sys.executable, "-m", "local_site.bench", *rest])
+        module = "local_site.soak" if any(a == "--soak" or a.startswith("--soak=") for a in rest) else "local_site.bench"
+        os.execv(sys.executable, [sys.executable, "-m", module, *rest])
     if rest:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     setup_logging(args.log_level)
