@@ -44,6 +44,7 @@ from common.service_main import setup_logging
 from common.supervisor import load_site
 from common.paths import DEPLOY_DIR
 from common.zenoh_session import ZenohConfig, open_session
+from local_site.soak import services_of
 
 log = logging.getLogger("farside.chaos")
 
@@ -68,25 +69,6 @@ class Fault:
         return cls(kind=kind, target=target, at_s=round(rng.uniform(3.0, window_s), 1), hold_s=round(rng.uniform(1.0, 5.0), 1))
 
 
-def service_pid(site_pid: int, service: str) -> int | None:
-    """The pid of ``service`` among a site launcher's children (its supervisor's), from /proc."""
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
-            if ppid != site_pid:
-                continue
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                args = f.read().split(b"\0")
-        except (OSError, ValueError, IndexError):
-            continue  # gone meanwhile
-        if b"--name" in args and args[args.index(b"--name") + 1] == service.encode():
-            return int(entry)
-    return None
-
-
 def inject(fault: Fault, sites: LinkedSites) -> str:
     """Apply ``fault`` now and undo it after its hold (sigstop, cut); what was done, in words."""
     if fault.kind == "cut":
@@ -95,8 +77,8 @@ def inject(fault: Fault, sites: LinkedSites) -> str:
         time.sleep(fault.hold_s)
         sites.proxy.restore()
         return f"link cut for {fault.hold_s} s"
-    site, service = fault.target.split("/")
-    pid = service_pid((sites.local if site == "local" else sites.remote).pid, service)
+    site = fault.target.split("/")[0]
+    pid = services_of({site: (sites.local if site == "local" else sites.remote).pid}).get(fault.target)
     if pid is None:
         return f"{fault.target} was not running (restarting?): nothing done"
     if fault.kind == "sigkill":

@@ -13,7 +13,8 @@ from types import SimpleNamespace
 import pytest
 
 from common.node import wait_for
-from local_site.chaos import FAULTS, TARGETS, Fault, inject, service_pid
+from local_site.chaos import FAULTS, TARGETS, Fault, inject
+from local_site.soak import services_of
 
 
 def test_a_seed_draws_the_same_fault_and_seeds_cover_every_kind() -> None:
@@ -42,7 +43,7 @@ def service() -> subprocess.Popen:
 
 def test_sigstop_freezes_the_named_service_for_its_hold_then_it_runs_on(service: subprocess.Popen) -> None:
     sites = SimpleNamespace(local=SimpleNamespace(pid=os.getpid()), remote=None, proxy=None)
-    assert wait_for(lambda: service_pid(os.getpid(), "victim") == service.pid, 5.0)
+    assert wait_for(lambda: services_of({"local": os.getpid()}).get("local/victim") == service.pid, 5.0)
     t0 = time.monotonic()
     said = inject(Fault(kind="sigstop", target="local/victim", at_s=0.0, hold_s=1.0), sites)
     assert time.monotonic() - t0 >= 1.0 and "SIGSTOPped" in said
@@ -51,7 +52,7 @@ def test_sigstop_freezes_the_named_service_for_its_hold_then_it_runs_on(service:
 
 def test_sigkill_kills_the_named_service(service: subprocess.Popen) -> None:
     sites = SimpleNamespace(local=SimpleNamespace(pid=os.getpid()), remote=None, proxy=None)
-    assert wait_for(lambda: service_pid(os.getpid(), "victim") == service.pid, 5.0)
+    assert wait_for(lambda: services_of({"local": os.getpid()}).get("local/victim") == service.pid, 5.0)
     assert "SIGKILLed" in inject(Fault(kind="sigkill", target="local/victim", at_s=0.0, hold_s=1.0), sites)
     assert service.wait(5.0) == -signal.SIGKILL
     assert "not running" in inject(Fault(kind="sigkill", target="local/absent", at_s=0.0, hold_s=1.0), sites)

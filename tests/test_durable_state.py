@@ -28,7 +28,6 @@ from local_site.teaching.durable import PATH_RECORD, path_record
 from local_site.teaching.service import TeachingService
 from local_site.teaching.taught_path import TOOL_DOWN_WXYZ, TaughtPoint
 from local_site.teaching.taught_path import TaughtPath as PathValue
-from tests.sites import children_of
 from tests.test_teaching_jobs import ready_teaching, zigzag
 
 CLICKS = [(240.0, 200.0), (320.0, 240.0), (400.0, 280.0), (300.0, 300.0), (360.0, 180.0)]
