@@ -225,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--clutter", choices=("easy", "medium", "hard"), default="easy",
                       help="pick-place, drive: obstacles between the start and the objects (the goal)")
     demo.add_argument("--objects", type=int, default=3, choices=range(1, 5), help="pick-place: objects to pick and place")
+    demo.add_argument("--disturb", action="append", choices=("slip",), default=[],
+                      help="pick-place: disturbances, seeded (repeatable): slip = odometry drift (a few %% scale "
+                           "error and a yaw bias while moving), which the camera-corrected odometry must absorb")
     _impair_flag(demo)
     _rerun_flags(demo, default_help="spawn where a display and viewer exist, else save to $TMPDIR/farside-demo-<time>.rrd")
     _secure_flag(demo)
@@ -318,8 +321,9 @@ def main(argv: list[str] | None = None) -> int:
     overrides += sensor_overrides(args.sensor, factory_calibration=args.factory_calibration)
     settings = None
     if args.scenario == "pick-place":
-        overrides += pick_place_overrides(clutter=args.clutter, objects=args.objects, seed=args.seed)
-        settings = {"clutter": args.clutter, "objects": args.objects}
+        overrides += pick_place_overrides(clutter=args.clutter, objects=args.objects, seed=args.seed,
+                                          disturb=tuple(args.disturb))
+        settings = {"clutter": args.clutter, "objects": args.objects, "disturb": list(args.disturb)}
     if args.scenario == "drive":
         overrides += drive_overrides(clutter=args.clutter, seed=args.seed)
         settings = {"clutter": args.clutter}

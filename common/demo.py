@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import random
 import secrets
 import sys
 import tempfile
@@ -47,13 +48,21 @@ SCENARIOS = {
 }
 
 
-def pick_place_overrides(*, clutter: str, objects: int, seed: int) -> tuple[str, ...]:
+def pick_place_overrides(*, clutter: str, objects: int, seed: int, disturb: tuple[str, ...] = ()) -> tuple[str, ...]:
     """Remote settings for ``--scenario pick-place``: every service that loads the scene
     builds the same seeded world; the overhead camera streams faster, the side camera
-    (which sees nothing of this task) slower, to leave the CPU to the task."""
+    (which sees nothing of this task) slower, to leave the CPU to the task. ``disturb``
+    "slip": the base's odometry drifts, seeded: a 2-4 % scale error and a 0.005-0.015 rad/s
+    yaw bias while moving, either sign (constant through the run)."""
     world = json.dumps(f"pick-place:{clutter}:{objects}:{seed}")
-    return (f"driver.world={world}", f"camera_main.world={world}", f"camera_overhead.world={world}",
-            "camera_overhead.fps=2.0", "camera_main.fps=5.0")
+    out = (f"driver.world={world}", f"camera_main.world={world}", f"camera_overhead.world={world}",
+           "camera_overhead.fps=2.0", "camera_main.fps=5.0")
+    if "slip" in disturb:
+        rng = random.Random(f"slip:{seed}")
+        scale = rng.uniform(0.02, 0.04) * rng.choice((-1, 1))
+        bias = rng.uniform(0.005, 0.015) * rng.choice((-1, 1))
+        out += (f"base.odometry_scale_error={scale:.4f}", f"base.odometry_yaw_bias_rad_s={bias:.4f}")
+    return out
 
 
 def drive_overrides(*, clutter: str, seed: int) -> tuple[str, ...]:

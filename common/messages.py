@@ -826,6 +826,7 @@ class TaskStatus(Message):
     path_length_m: float = 0.0
     reason: str = text("", max_len=1024)
     pose_corrections: int = 0  # routes re-sent because the camera moved the odometry correction
+    objects_verified: int = 0  # placed objects the overhead camera sees in the box once the arm is clear
 
 
 # --- the control lease (issue 13) ----------------------------------------------------

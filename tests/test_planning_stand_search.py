@@ -155,3 +155,21 @@ def test_a_selection_no_stand_point_serves_is_split_over_two(ik: ArmIk) -> None:
         mine = [transform_points(base_from_world, tops[i][None])[0] for i in leg.objects]
         assert unreachable(ik, task_targets(mine, transform_points(base_from_world, box[None])[0], ARM)) is None
     np.testing.assert_allclose(legs[1].route.waypoints_xy[0], legs[0].stand.xy_m)  # the second from the first
+
+
+def test_the_camera_confirms_only_what_stands_inside_the_box() -> None:
+    from common.messages import ObjectList
+    from local_site.planning.service import seen_in_box
+
+    box, yaw, inner = np.array([2.0, 0.5, 0.035]), math.radians(30), 0.052
+    c, s = math.cos(yaw), math.sin(yaw)
+    inside = box[:2] + np.array([c * 0.03 - s * 0.03, s * 0.03 + c * 0.03])  # a slot, in the box's frame
+    corner_outside = box[:2] + np.array([c * 0.07, s * 0.07])  # beyond the wall along the box's x
+    objects = ObjectList(camera="overhead", ids=[1, 2, 3, 4], labels=["red", "yellow", "green", "box"],
+                         positions_in_world_m=np.array([[*inside, 0.068], [*corner_outside, 0.068], [1.2, 0.0, 0.03],
+                                                        box]),
+                         positions_in_base_m=np.zeros((4, 3)), hits=[5, 5, 5, 5])
+    assert seen_in_box(objects, ["red", "yellow", "green", "magenta"], box, yaw, inner) == [True, False, False, False]
+    high = ObjectList(camera="overhead", ids=[1], labels=["red"], positions_in_world_m=np.array([[*inside, 0.15]]),
+                      positions_in_base_m=np.zeros((1, 3)), hits=[5])
+    assert seen_in_box(high, ["red"], box, yaw, inner) == [False]  # still in the gripper above the box

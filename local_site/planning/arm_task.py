@@ -53,6 +53,8 @@ class ArmTaskConfig:
     settle_timeout_s: float = 6.0
     hold_first_s: float = 0.3
     request_timeout_s: float = 3.0
+    clear_view_side_m: float = 0.24  # where the tool waits while the camera checks the box: beside the base
+    clear_view_height_m: float = 0.15
 
     def __post_init__(self) -> None:
         if min(self.approach_height_m, self.place_height_m, self.cartesian_speed_m_s, self.lead_in_speed_m_s) <= 0:
@@ -188,6 +190,23 @@ class ArmTask:
                 object_xyz_m=None if seen is None else grasp_point(seen, cfg)))
         history = [(a.value, b.value, why) for a, b, why in fsm.history]
         return PickOutcome(fsm.state is PickState.DONE, fsm.reason or "placed", fsm.grasp_retries, history)
+
+    def clear_view(self, box_in_base: np.ndarray, others_in_base: Sequence[np.ndarray]) -> str | None:
+        """Move the tool beside the base, off the overhead camera's line to the box (it holds
+        above the box after a release, hiding what is in it); the reason if it could not."""
+        cfg = self.config
+        planner = TrajectoryPlanner(kinematics=self.kinematics, ik=self.ik, config=self._planner_config,
+                                    collisions=CollisionChecker(self.kinematics, task_obstacles(box_in_base, others_in_base, cfg)))
+        why = None
+        for side in (1.0, -1.0):
+            target = np.array([ARM_MOUNT_IN_BASE_M[0], side * cfg.clear_view_side_m, cfg.clear_view_height_m])
+            if reachable_attitude(self.ik, target) is None:
+                why = f"({target[0]:.2f}, {target[1]:.2f}, {target[2]:.2f}) has no IK solution"
+                continue
+            why = self._move(PickState.ASCEND_PLACE, target, planner)
+            if why is None:
+                return None
+        return why
 
     # --- one FSM command ---------------------------------------------------------------
 

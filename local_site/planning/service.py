@@ -58,6 +58,8 @@ class PlanningConfig:
     marker_hsv: Ranges = MARKER_HSV
     floor: FloorMapConfig = FloorMapConfig()
     map_fusion_weight: float = 0.35  # a frame's weight in the fused floor map (FloorFusion)
+    verify_frames: int = 3  # overhead frames looked at to confirm what is in the box
+    verify_timeout_s: float = 3.0  # for each (the camera runs at 2 fps)
     max_position_std_m: float = 0.01  # the largest perceived-position spread an item is grown by (x uncertainty_k)
     box_label: str = "box"
     plan: TaskPlanConfig = TaskPlanConfig()
@@ -87,8 +89,11 @@ class Plan:
     via: list[tuple[float, float]] = field(default_factory=list)
     revision: int = 0
     legs: list[Leg] = field(default_factory=list)  # more than one: the task is split over stand points
+    labels: list[str] = field(default_factory=list)  # of the objects, as perceived when planned
+    box_yaw: float = 0.0
 
 
+VERIFY_MAX_TOP_M = 0.09  # a bottle standing in the box shows its top at ~0.07 m (floor 8 mm, 6 cm tall)
 PLAN_OPS = ("plan", "edit")  # the long requests: on the planning lane
 STANDING_DZ_M = 0.008  # a top this close to its height on the floor is standing (the median of its face's depths)
 
@@ -112,6 +117,25 @@ def leg_items(items: list[Item], leg: Leg) -> list[Item]:
     """The items of one leg: its objects and the box (the last item); the other objects
     stay on the map as obstacles."""
     return [items[i] for i in leg.objects] + [items[-1]]
+
+
+def seen_in_box(objects: ObjectList, labels: list[str], box_xy: np.ndarray, box_yaw: float, inner_half_m: float,
+                tolerance_m: float = 0.01) -> list[bool]:
+    """Per label: does the overhead camera hold a track of it inside the box's inner outline
+    (its centre within the inner walls, widened by ``tolerance_m``, and below the rim: not
+    lying on a wall)? A knocked-over bottle by its pick spot or one that missed the box is not."""
+    c, s = math.cos(box_yaw), math.sin(box_yaw)
+    out = []
+    for label in labels:
+        found = False
+        for lab, p in zip(objects.labels, objects.positions_in_world_m):
+            if lab != label:
+                continue
+            d = np.asarray(p[:2], float) - np.asarray(box_xy, float)[:2]
+            local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+            found |= bool(np.all(np.abs(local) <= inner_half_m + tolerance_m) and p[2] < VERIFY_MAX_TOP_M)
+        out.append(found)
+    return out
 
 
 class PlanningService:
@@ -259,7 +283,7 @@ class PlanningService:
         stand, route = legs[0].stand, legs[0].route
         items = leg_items(items, legs[0])
         plan = Plan(new_request_id(), list(msg.object_ids), box_id, msg.algorithm, stand, route, items, tops, box,
-                    legs=legs)
+                    legs=legs, labels=[objects.labels[objects.ids.index(i)] for i in msg.object_ids], box_yaw=box_yaw)
         split = "" if len(legs) == 1 else "; no stand point serves all objects: split into " + ", then ".join(
             f"objects {[msg.object_ids[i] for i in leg.objects]} from ({leg.stand.xy_m[0]:.2f}, {leg.stand.xy_m[1]:.2f})"
             for leg in legs)
@@ -339,13 +363,17 @@ class PlanningService:
                 failures += self._pick_all(plan, stop, status, list(leg.objects), later)
                 if stop.is_set():
                     break
+            # What the camera sees is reported beside the planner's count, not instead of it:
+            # a bottle the wall hides from the camera is still in the box.
+            notes = self._verify(plan, status) if not stop.is_set() and status.objects_placed else []
             if stop.is_set():
                 self._finish(status, "cancelled", "; ".join(failures) or "cancelled by the operator")
             elif failures:
-                self._finish(status, "failed", "; ".join(failures))
+                self._finish(status, "failed", "; ".join(failures + notes))
             else:
                 self._finish(status, "done", f"placed {status.objects_placed} objects"
-                             + ("" if len(legs) == 1 else f" from {len(legs)} stand points"))
+                             + ("" if len(legs) == 1 else f" from {len(legs)} stand points")
+                             + f"; the camera sees {status.objects_verified} in the box" + "".join(f"; {n}" for n in notes))
         except Exception as exc:  # a bug must not leave the base driving or the status stuck
             self.node.log.exception("task failed")
             self._finish(status, "failed", f"internal error: {exc}")
@@ -513,6 +541,35 @@ class PlanningService:
             self._set_status(status)
         return failures
 
+    def _verify(self, plan: Plan, status: TaskStatus) -> list[str]:
+        """Once the arm is clear of the box: which objects the overhead camera sees in it
+        (status.objects_verified); why each placed one is not confirmed."""
+        base_from_world = invert(planar_pose(*self.pose()))
+        why = self.arm.clear_view(transform_points(base_from_world, plan.box_world[None])[0], [])
+        if why:
+            self.node.log.warning("the arm could not clear the camera's view of the box: %s", why)
+        arm = self.robot.arm_state
+        since_s = arm.sim_time_s if arm is not None else -math.inf
+        inner = self.config.arm.box_half_m - self.config.arm.box_wall_m
+        seen = [False] * len(plan.labels)
+        for _ in range(self.config.verify_frames):  # a frame taken after the arm moved clear; one more if any is missing
+            if not wait_for(lambda: self.objects is not None and self.objects.frame_sim_time_s > since_s,
+                            self.config.verify_timeout_s, period_s=0.05):
+                break
+            now = self.objects
+            seen = [a or b for a, b in zip(seen, seen_in_box(now, plan.labels, plan.box_world, plan.box_yaw, inner))]
+            since_s = now.frame_sim_time_s
+            if all(seen):
+                break
+        status.objects_verified = sum(seen)
+        self._set_status(status)
+        self.node.log.info("the overhead camera sees %d of %d objects in the box: %s", status.objects_verified,
+                           len(seen), dict(zip(plan.labels, seen)))
+        if status.objects_verified >= status.objects_placed:
+            return []
+        return [f"object {i} ({label}): placed, but the camera does not see it in the box"
+                for i, label, ok in zip(plan.object_ids, plan.labels, seen) if not ok]
+
     def lifted(self, plan: Plan, index: int) -> bool | None:
         """After the ascent: did the object rise with the gripper, as the overhead camera sees
         it? True if its track is seen well above where it stood, False only if two frames
@@ -558,7 +615,7 @@ class PlanningService:
     def _set_status(self, status: TaskStatus) -> None:
         self.status = TaskStatus(**{k: getattr(status, k) for k in ("plan_id", "state", "objects_total", "objects_placed",
                                                                     "grasp_retries", "replans", "path_length_m", "reason",
-                                                                    "pose_corrections")})
+                                                                    "pose_corrections", "objects_verified")})
         self.status_out.put(self.status)
 
     def publish_route(self) -> None:

@@ -46,6 +46,7 @@ class PickPlaceConfig:
     task_timeout_s: float = 600.0
     edit_route: bool = True  # exercise the route edits (insert a via point, delete it) before confirming
     plan_attempts: int = 3  # a selection refused as infeasible is planned again on newer maps, this many times in all
+    disturb: tuple[str, ...] = ()  # what the demo disturbs the world with (slip: the remote base's odometry drifts)
 
 
 def obstacle_prisms(truth: SimTruth, keep: Callable[[str], bool]) -> list[Prism]:
@@ -316,7 +317,7 @@ class PickPlace:
         cfg = self.config
         status = self.status
         out: dict[str, Any] = {"success": False, "clutter": cfg.clutter, "objects_total": cfg.objects,
-                               "algorithm": cfg.algorithm, "steps": self.steps}
+                               "algorithm": cfg.algorithm, "disturb": list(cfg.disturb), "steps": self.steps}
         final = self.truth
         if final is not None:
             placed = objects_in_box(final)
@@ -343,7 +344,7 @@ class PickPlace:
             out["task_time_s"] = round(self.end_sim_s - self.start_sim_s, 2)
         if status is not None:
             out.update(replans=status.replans, pose_corrections=status.pose_corrections, grasp_retries=status.grasp_retries, task_state=status.state,
-                       objects_placed_reported=status.objects_placed)
+                       objects_placed_reported=status.objects_placed, verified_placed=status.objects_verified)
         out["success"] = bool(success and out.get("objects_placed", 0) == cfg.objects and out.get("collisions", 1) == 0)
         return out
 
