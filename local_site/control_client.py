@@ -12,9 +12,10 @@ lease timeout, until ``drop()`` releases it. Nothing here blocks the caller exce
 from __future__ import annotations
 
 import threading
+import time
 
 from common.messages import ControlRequest, ControlState, Reply
-from common.node import Node
+from common.node import NO_ANSWER, Node
 
 REQUEST_TTL_MS = 2000.0
 RENEWALS_PER_TIMEOUT = 4  # the lease survives three lost renewals
@@ -31,6 +32,7 @@ class RemoteControl:
         self.reason = ""  # that answer's reason
         self.state: ControlState | None = None  # the driver's newest control/state
         self._release: str = ""  # a holder to release at the next turn of the thread
+        self._granted_s = -float("inf")  # when the driver last said yes
         node.subscribe(node.keys.control_state, ControlState, self._on_state)
         self._thread = threading.Thread(target=self._keep, name=f"{node.name}-control", daemon=True)
         self._thread.start()
@@ -83,9 +85,16 @@ class RemoteControl:
         reply = self.node.request(self.node.keys.control_lease, ControlRequest(op=op, holder=holder,
                                                                                ttl_ms=REQUEST_TTL_MS),
                                   timeout_s=self.timeout_s)
+        now = time.monotonic()
         with self._lock:
             if holder == self.holder and op != "release":
-                self.granted, self.reason = reply.ok, reply.reason
+                if reply.ok:
+                    self._granted_s = now
+                if reply.ok or not reply.reason.startswith(NO_ANSWER):
+                    self.granted, self.reason = reply.ok, reply.reason
+                else:  # a lost renewal: still held until the driver's lease could have lapsed
+                    self.granted = self.granted and now - self._granted_s < self._lease_s()
+                    self.reason = reply.reason
         return reply
 
     def _keep(self) -> None:
@@ -107,8 +116,10 @@ class RemoteControl:
         if release:
             self._request("release", release)
 
-    def _period_s(self) -> float:
+    def _lease_s(self) -> float:
         state = self.state
-        timeout_s = state.timeout_ms / 1000.0 if state is not None and state.timeout_ms > 0 else 2.0
-        return timeout_s / RENEWALS_PER_TIMEOUT
+        return state.timeout_ms / 1000.0 if state is not None and state.timeout_ms > 0 else 2.0
+
+    def _period_s(self) -> float:
+        return self._lease_s() / RENEWALS_PER_TIMEOUT
 

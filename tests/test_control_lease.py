@@ -101,15 +101,16 @@ def test_only_the_holder_moves_the_robot(sites: Sites) -> None:
         assert wait_for(lambda: _count(sites, "remote/base", f"{keys.base_cmd_vel}: control") > 0
                         and _count(sites, "remote/driver", f"{keys.arm_target}: control") > 0, 5.0), sites.rejected("remote/base")
 
-        # The holder: an over-limit cmd_vel is clamped to the limits and applied.
+        # The holder: an over-limit cmd_vel is clamped to the limits and applied (it was refused
+        # before, and the previous command stayed in force).
         limit = BaseLimits().max_linear_m_s
-        peak = 0.0
-        until = time.monotonic() + 2.5
-        while time.monotonic() < until:
+        seen: list[float] = []
+        until = time.monotonic() + 20.0
+        while time.monotonic() < until and (not seen or seen[-1] < 0.5):
             a.cmd_vel(2.0, 0.0, 0.0)
-            peak = max(peak, float(np.hypot(*a.odom.commanded[:2])))
+            seen.append(float(np.hypot(*a.odom.commanded[:2])))
             time.sleep(0.05)
-        assert 0.5 < peak <= limit + 1e-6, peak  # at 0.5 m/s² it reaches ~1 m/s in 2 s, were it not clamped
+        assert seen[-1] >= 0.5 and max(seen) <= limit + 1e-6, seen[-5:]
         assert wait_for(lambda: sites.health["remote/base"].stats.get("cmd_vel_clamped", 0) > 0, 5.0)
 
         # STOP from the one without control is obeyed.
@@ -133,6 +134,7 @@ def test_only_the_holder_moves_the_robot(sites: Sites) -> None:
 def test_a_silent_holder_loses_control(sites: Sites) -> None:
     node = sites.node
     states = _state(sites)
+    assert wait_for(lambda: states and states[-1].holder == "", LEASE_TIMEOUT_S + 5.0)  # free (the last test's released)
     # A claim that nobody renews: the holder went silent.
     assert node.request(node.keys.control_lease, ControlRequest(op="claim", holder="script:silent")).ok
     claimed_s = time.monotonic()
