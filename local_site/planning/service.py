@@ -71,6 +71,8 @@ class PlanningConfig:
     # way to each detection, and the fingers hide part of the top face: it may read low)
     lift_check_timeout_s: float = 1.5  # wait for an overhead frame taken after the ascent (the camera runs at 2 fps)
     base_silent_s: float = 10.0  # route refreshes unanswered this long: the task fails
+    max_resumes: int = 5  # routes the robot ended for this site's silence, resumed from where the base stands
+    resume_wait_s: float = 1.0
     pose: PoseCorrectionConfig = PoseCorrectionConfig()  # odometry corrected by the camera's base fits
     arm: ArmTaskConfig = ArmTaskConfig()
 
@@ -94,7 +96,8 @@ class Plan:
 
 
 VERIFY_MAX_TOP_M = 0.09  # a bottle standing in the box shows its top at ~0.07 m (floor 8 mm, 6 cm tall)
-PLAN_OPS = ("plan", "edit")  # the long requests: on the planning lane
+PLAN_OPS = ("plan", "edit")
+OPERATOR_GONE = "operator gone"  # how the robot says it ended a route for this site's silence  # the long requests: on the planning lane
 STANDING_DZ_M = 0.008  # a top this close to its height on the floor is standing (the median of its face's depths)
 
 
@@ -404,21 +407,50 @@ class PlanningService:
                            sent_with[1], math.degrees(sent_with[2]))
         deadline, answered = time.monotonic() + cfg.drive_timeout_s, time.monotonic()
         last_check, checked_grid = time.monotonic(), self.grid_count
+        resumes = 0
         while not stop.wait(cfg.route_refresh_s):
             rs = self.route_status
+            ended = ""
             if rs is not None and rs.route_id == route_id:
                 if rs.state == "done":
                     self.node.log.info("at the stand point; camera fits of the base: %s", self.correction.counts)
                     return ""
                 if rs.state == "cancelled":
-                    return f"the base cancelled the route: {rs.reason}"
+                    ended = f"the base cancelled the route: {rs.reason}"
             if time.monotonic() > deadline:
                 return f"not at the stand point after {cfg.drive_timeout_s:.0f} s"
-            reply = self._send_route(route_id, route, goal_yaw, sent_with)  # the refresh that keeps the base going
-            if reply.ok:
+            if not ended:
+                reply = self._send_route(route_id, route, goal_yaw, sent_with)  # the refresh that keeps the base going
+                if reply.ok:
+                    answered = time.monotonic()
+                elif not reply.reason.startswith(NO_ANSWER):
+                    ended = f"the base refused the route: {reply.reason}"
+            if ended:
+                # A starved host: the robot lost this site's heartbeat for seconds and ended the
+                # route. Pause and resume (a new route from where the base stands), not fail.
+                if OPERATOR_GONE not in ended or resumes >= cfg.max_resumes:
+                    return ended
+                resumes += 1
+                self.node.log.warning("%s: resuming from here (%d of %d)", ended, resumes, cfg.max_resumes)
+                if stop.wait(cfg.resume_wait_s):
+                    break
+                try:
+                    with self._lock:
+                        full = self.grid
+                    route = replan_from(full, self.pose(), plan.stand.xy_m, goal_yaw, plan.items, plan.algorithm, cfg.plan)
+                except RouteError as exc:
+                    return f"{ended}; no route from where the base stands: {exc.reason}"
+                k += 1
+                route_id = self._route_id = f"{plan.plan_id}-{k}"
+                with self._lock:
+                    plan.route, plan.revision = route, plan.revision + 1
+                self.publish_route()
+                sent_with = self.correction.world_from_odom
+                reply = self._send_route(route_id, route, goal_yaw, sent_with)
                 answered = time.monotonic()
-            elif not reply.reason.startswith(NO_ANSWER):
-                return f"the base refused the route: {reply.reason}"
+                if not reply.ok and not reply.reason.startswith(NO_ANSWER) and OPERATOR_GONE not in reply.reason:
+                    return f"the base refused the resumed route: {reply.reason}"
+                continue
             elif time.monotonic() - answered > cfg.base_silent_s:  # one lost refresh is not the end: the base rests meanwhile
                 return f"the base has not answered for {cfg.base_silent_s:.0f} s"
             if time.monotonic() - last_check >= cfg.replan_check_s and self.grid_count != checked_grid:

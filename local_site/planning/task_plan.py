@@ -60,7 +60,7 @@ class TaskPlanConfig:
     rank_item_clearance_cap_m: float = 0.04  # ... to the items (the arm must still reach them) ...
     rank_reach_cap_m: float = 0.04  # ... and reach to spare
     rank_start_weight: float = 0.01  # per metre from the start: a tie-break
-    docking_m: float = 0.3  # the straight last stretch into the stand point, when the direct route turns over the items
+    docking_m: tuple[float, ...] = (0.3, 0.18)  # the straight last stretch into the stand point, tried in turn (then none)
 
     def __post_init__(self) -> None:
         if not 0 < self.min_distance_m < self.max_distance_m:
@@ -224,11 +224,12 @@ def replan_from(full_grid: OccupancyGrid, pose: np.ndarray, goal_xy: np.ndarray,
                 algorithm: str, config: TaskPlanConfig) -> Route:
     """A route from ``pose`` to the stand point: on the clutter with the full margin, kept
     off the items (yaws planned again with them if need be), driving straight in over the
-    last ``docking_m`` (else direct); RouteError (the last reason) if none."""
+    last ``docking_m`` (the first that works, else direct); RouteError (the last reason) if none."""
     clutter = clutter_grid(full_grid, items, config)
-    back = np.asarray(goal_xy, float)[:2] - config.docking_m * np.array([math.cos(goal_yaw), math.sin(goal_yaw)])
+    ahead = np.array([math.cos(goal_yaw), math.sin(goal_yaw)])
+    backs = [np.asarray(goal_xy, float)[:2] - d * ahead for d in config.docking_m]
     error = RouteError("no route", cause="no_path")
-    for via in ([(float(back[0]), float(back[1]))], []):
+    for via in [*([(float(b[0]), float(b[1]))] for b in backs), []]:
         try:
             route = route_to(clutter, pose, goal_xy, goal_yaw, via, algorithm, config)
             return keep_off_items(route, full_grid, items, pose, goal_yaw, config)
