@@ -173,3 +173,38 @@ def test_the_camera_confirms_only_what_stands_inside_the_box() -> None:
     high = ObjectList(camera="overhead", ids=[1], labels=["red"], positions_in_world_m=np.array([[*inside, 0.15]]),
                       positions_in_base_m=np.zeros((1, 3)), hits=[5])
     assert seen_in_box(high, ["red"], box, yaw, inner) == [False]  # still in the gripper above the box
+
+
+def test_one_plan_at_a_time_a_second_and_a_confirm_are_refused_and_cancel_never_waits() -> None:
+    """The planning service's request lanes (issue 19, step 2): the slot logic of on_task,
+    with the handlers replaced by ones that block until released."""
+    import threading
+
+    from common.messages import Reply, TaskRequest
+    from local_site.planning.service import PlanningService
+
+    service = PlanningService.__new__(PlanningService)  # the request logic only: no node, no camera
+    service._plan_slot, service._planning_now = threading.Lock(), ("", 0.0)
+    release, started = threading.Event(), threading.Event()
+
+    def slow_plan(msg: TaskRequest) -> Reply:
+        started.set()
+        release.wait(10.0)
+        return Reply(ok=True, reason="planned")
+
+    service._plan = slow_plan
+    service._confirm = lambda msg: Reply(ok=True, reason="confirmed")
+    service._cancel = lambda msg: Reply(ok=True, reason="cancelled")
+    answers: list[Reply] = []
+    first = threading.Thread(target=lambda: answers.append(service.on_task(TaskRequest(op="plan", object_ids=[1], box_id=2))))
+    first.start()
+    assert started.wait(5.0)
+    second = service.on_task(TaskRequest(op="plan", object_ids=[1], box_id=2))
+    assert not second.ok and "still planning" in second.reason and "plan started" in second.reason
+    confirm = service.on_task(TaskRequest(op="confirm", plan_id="p"))
+    assert not confirm.ok and "still planning" in confirm.reason
+    assert service.on_task(TaskRequest(op="cancel")).ok and first.is_alive()  # answered while the plan still runs
+    release.set()
+    first.join(5.0)
+    assert answers and answers[0].ok
+    assert service.on_task(TaskRequest(op="confirm", plan_id="p")).ok  # the slot is free again
