@@ -9,9 +9,9 @@ impairment proxy on the link, which is what is cut) and the scenario's simulated
 
 Outcome per run, from the operator's report and the robot's program statuses:
 ``completed`` (success), ``stopped`` (no success, a reason given: the failed stage and why),
-``hung`` (the operator had not finished by ``timeout_s``); and, whatever the outcome, the
-teaching programs the driver started and finished: ``programs_done`` above 1 is a program
-executed twice (never seen, and checked).
+``hung`` (the operator had not finished by ``timeout_s``); and, whatever the outcome, each
+teaching program's states as the driver reported them: two programs done, or one running
+again after it ended, is a program executed twice.
 
     python -m local_site.chaos --scenario weld-path --seeds 0 1 2 [--report chaos.json]
 """
@@ -94,16 +94,14 @@ def run_one(seed: int, *, scenario: str = "weld-path", window_s: float = 60.0, t
             log_level: str = "warning") -> dict[str, Any]:
     fault = Fault.draw(seed, scenario, window_s)
     log.info("chaos seed %d: %s", seed, fault)
-    started: dict[str, float] = {}
-    done: dict[str, int] = {}
+    states: dict[str, list[str]] = {}  # program id -> its states in order, repeats folded
     lock = threading.Lock()
 
     def on_status(msg: ProgramStatus) -> None:
-        with lock:
-            if msg.state == "running":
-                started.setdefault(msg.program_id, time.monotonic())
-            elif msg.state == "done":
-                done[msg.program_id] = done.get(msg.program_id, 0) + 1
+        with lock:  # a status may be said more than once (the driver repeats the last one)
+            seen = states.setdefault(msg.program_id, [])
+            if not seen or seen[-1] != msg.state:
+                seen.append(msg.state)
 
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp, \
@@ -130,15 +128,19 @@ def run_one(seed: int, *, scenario: str = "weld-path", window_s: float = 60.0, t
         hung = operator.poll() is None
         report = json.loads(report_file.read_text()) if report_file.exists() else {}
     with lock:
-        teach_done = {pid: n for pid, n in done.items() if pid.startswith("teach-")}
-        teach_started = [pid for pid in started if pid.startswith("teach-")]
+        teach = {pid: list(s) for pid, s in states.items() if pid.startswith("teach-")}
+    # Running again after it ended (paused -> running is a resume, not a second run).
+    again = [pid for pid, s in teach.items()
+             if any(a in ("done", "aborted") and "running" in s[i + 1:] for i, a in enumerate(s))]
+    done_ids = [pid for pid, s in teach.items() if "done" in s]
     steps = report.get("steps", {})
     outcome = "hung" if hung else "completed" if report.get("success") else "stopped"
     return {"seed": seed, "fault": asdict(fault), "injected": done_fault or "the run ended before the fault's moment",
             "outcome": outcome, "reason": "" if outcome == "completed" else
             f"{steps.get('failed_stage', report.get('interrupted_stage', '?'))}: {steps.get('reason', report.get('error', ''))}"[:300],
-            "teach_programs_started": len(teach_started), "teach_programs_done": sum(teach_done.values()),
-            "program_executed_twice": sum(teach_done.values()) > 1, "duration_s": round(time.monotonic() - t0, 1)}
+            "teach_programs": teach, "teach_programs_done": len(done_ids),
+            "program_executed_twice": len(done_ids) > 1 or bool(again),
+            "duration_s": round(time.monotonic() - t0, 1)}
 
 
 def main(argv: list[str] | None = None) -> int:
