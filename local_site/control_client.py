@@ -22,7 +22,7 @@ RENEWALS_PER_TIMEOUT = 4  # the lease survives three lost renewals
 
 
 class RemoteControl:
-    def __init__(self, node: Node, *, timeout_s: float = 1.0) -> None:
+    def __init__(self, node: Node, *, timeout_s: float = 1.5) -> None:  # above a satellite round trip
         self.node, self.timeout_s = node, timeout_s
         self._lock = threading.Lock()
         self._wake = threading.Event()

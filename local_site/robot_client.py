@@ -30,10 +30,14 @@ from common.node import NO_ANSWER, Node, new_request_id, wait_for
 from local_site.control_client import RemoteControl
 
 
-# Times to live: a streaming command is useless once the robot's deadman would have fired;
-# a request is worth acting on for a little longer than one retry takes.
-TARGET_TTL_MS = 200.0
-CMD_VEL_TTL_MS = 250.0
+# Times to live: a streaming command must outlive the longest link's one-way delay (a
+# satellite's 300 ms, jitter and queues: at 200/250 ms every cmd_vel and arm target arrived
+# expired and the robot could not be driven over it); what happens to a late one is the
+# robot's own watch: its deadman and stale timeouts run from arrival, and a backlog drained
+# after a dead link arrives while the operator heartbeat says the operator is gone.
+# A request is worth acting on for a little longer than one retry takes.
+TARGET_TTL_MS = 1000.0
+CMD_VEL_TTL_MS = 1000.0
 REQUEST_TTL_MS = 2000.0
 
 

@@ -38,6 +38,8 @@ from local_site.planning.occupancy import OccupancyGrid
 from local_site.planning.route import RouteError, plan_route
 from local_site.scenarios.runner import Pace, run_scenario
 
+ACCEL_M_S2, ANGULAR_ACCEL_RAD_S2 = 0.5, 1.0  # the base's envelope (remote_site/base_limits.py), as its manual states
+
 REMOTE = ("driver", "base")
 LOCAL = ("console",)
 FOOTPRINT_HALF_M = (0.29, 0.19)  # the youBot base, 0.58 x 0.38 m
@@ -64,6 +66,7 @@ class DriveConfig:
     slow_scale: float = 0.2  # near the goal and where it is tight
     lookahead_m: float = 0.2
     heading_tolerance_rad: float = 0.05  # beyond this the person turns back (Q/E)
+    predict: bool = True  # steer by the predicted pose (the commands sent, played forward), not the late odometry
 
     def __post_init__(self) -> None:
         if not 0 < self.slow_scale <= self.speed_scale <= 1:
@@ -126,6 +129,33 @@ def goal_of(truth: SimTruth) -> np.ndarray:
     return np.array([x - GOAL_BEFORE_BOX_M * math.cos(yaw), y - GOAL_BEFORE_BOX_M * math.sin(yaw)])
 
 
+def predict_pose(pose: np.ndarray, applied: np.ndarray, sent: list[tuple[float, np.ndarray]], from_s: float,
+                 to_s: float, delay_s: float, dt_s: float = 0.01) -> np.ndarray:
+    """Where the base will be at ``to_s``: from ``pose`` (world x, y, yaw) and the twist it
+    applied at ``from_s`` (its odometry's time), playing forward the commands ``sent`` (send
+    time, base-frame twist; oldest first), each taking effect ``delay_s`` after it was sent,
+    reached within the base's acceleration limits (the predictive display of time-delayed
+    teleoperation: steer by where the commands already sent will put the robot)."""
+    x, y, yaw = (float(v) for v in pose)
+    v = np.array(applied, float)
+    t = from_s
+    k = 0
+    wanted = np.array(applied, float)
+    while t < to_s:
+        while k < len(sent) and sent[k][0] + delay_s <= t:
+            wanted = sent[k][1]
+            k += 1
+        dv = wanted[:2] - v[:2]
+        n = float(np.hypot(*dv))
+        step = ACCEL_M_S2 * dt_s
+        v[:2] += dv if n <= step else dv * (step / n)
+        v[2] += float(np.clip(wanted[2] - v[2], -ANGULAR_ACCEL_RAD_S2 * dt_s, ANGULAR_ACCEL_RAD_S2 * dt_s))
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        x, y, yaw = x + (c * v[0] - s_ * v[1]) * dt_s, y + (s_ * v[0] + c * v[1]) * dt_s, yaw + v[2] * dt_s
+        t += dt_s
+    return np.array([x, y, yaw])
+
+
 def carrot(path: np.ndarray, xy: np.ndarray, lookahead_m: float) -> tuple[np.ndarray, float]:
     """The point ``lookahead_m`` further along the polyline than the point nearest ``xy``,
     and the path's length left from there."""
@@ -161,6 +191,7 @@ class Drive:
         self.samples: list[SimTruth] = []
         self.latency_ms: list[float] = []
         self._events: list[int] = []  # input events (time.time_ns) still waiting for their command to apply
+        self._sent: list[tuple[float, np.ndarray]] = []  # (time.time() s, twist) of each drive message, for the prediction
         self._lock = threading.Lock()
         self._recording = threading.Event()
         self.node.watch_liveliness(keys.alive_pattern("*"), self._on_alive)
@@ -217,14 +248,26 @@ class Drive:
         self.pace.stage = "driving"
         return asyncio.run(self._drive())
 
-    def pose(self) -> np.ndarray:
+    def seen_pose(self) -> tuple[np.ndarray, Odometry]:
         """Where the person sees the base (world x, y, yaw): odometry, as late as the link makes it."""
         o = self.odom
         d = np.array([o.x_m, o.y_m]) - self.odom_at_start[:2]
         turn = self.start_pose[2] - self.odom_at_start[2]
         c, s = math.cos(turn), math.sin(turn)
         return np.array([self.start_pose[0] + c * d[0] - s * d[1], self.start_pose[1] + s * d[0] + c * d[1],
-                         o.yaw_rad + turn])
+                         o.yaw_rad + turn]), o
+
+    def pose(self) -> np.ndarray:
+        """The pose the person steers by: the seen one or, with ``predict``, where the commands
+        already sent will have put the base once a command sent now takes effect."""
+        seen, o = self.seen_pose()
+        if not self.config.predict:
+            return seen
+        now_s = time.time()
+        with self._lock:
+            delay_s = float(np.median(self.latency_ms[-20:])) / 1000 if self.latency_ms else max(0.0, now_s - o.stamp_ns / 1e9)
+            sent = list(self._sent)
+        return predict_pose(seen, o.commanded, sent, o.stamp_ns / 1e9, now_s + delay_s, delay_s)
 
     async def _drive(self) -> dict[str, Any]:
         cfg = self.config
@@ -237,11 +280,12 @@ class Drive:
                     return self.fail("login", f"the console answered {login.status} to the login URL")
             async with http.ws_connect(url + "ws", origin=url.rstrip("/")) as ws:
                 page = _Page(ws)
-                reader = asyncio.create_task(page.read())
+                tasks = [asyncio.create_task(page.read()), asyncio.create_task(page.heartbeats())]
                 try:
                     return await self._with_page(page)
                 finally:
-                    reader.cancel()
+                    for task in tasks:
+                        task.cancel()
 
     async def _with_page(self, page: _Page) -> dict[str, Any]:
         cfg = self.config
@@ -255,7 +299,7 @@ class Drive:
         self.start_s = time.monotonic()
         held: set[str] = set()
         scale = cfg.speed_scale
-        last_stream = last_heartbeat = 0.0
+        last_stream = 0.0
         reached = False
         while time.monotonic() - self.start_s < cfg.drive_timeout_s:
             self.pace.check()
@@ -276,27 +320,29 @@ class Drive:
                 held, scale = want, want_scale
                 with self._lock:
                     self._events.append(time.time_ns())
-                await page.send(drive_command(held, scale, page.limits))
+                await self._send_drive(page, held, scale)
                 last_stream = now
             elif held and now - last_stream >= STREAM_S:  # held: the page repeats it every 50 ms
-                await page.send(drive_command(held, scale, page.limits))
+                await self._send_drive(page, held, scale)
                 last_stream = now
-            if now - last_heartbeat >= HEARTBEAT_S:
-                await page.send({"type": "control", "op": "heartbeat", "sent_ms": now * 1000})
-                last_heartbeat = now
             await asyncio.sleep(0.01)
         if held:
-            await page.send(drive_command(set(), scale, page.limits))
+            await self._send_drive(page, set(), scale)
         self.drive_time_s = time.monotonic() - self.start_s
-        for _ in range(6):  # the base comes to rest (its final pose is scored); the page stays in control
-            await page.send({"type": "control", "op": "heartbeat", "sent_ms": time.monotonic() * 1000})
-            await asyncio.sleep(HEARTBEAT_S)
+        await asyncio.sleep(1.5)  # the base comes to rest (its final pose is scored); the page stays in control
         self._recording.clear()
         await page.send({"type": "control", "op": "release"})
         self.steps["refusals"] = [a for a in page.answers if not a.get("ok")][:5]
         if not reached:
             return self.fail("driving", f"not at the goal after {cfg.drive_timeout_s:.0f} s")
         return self.report(success=True)
+
+    async def _send_drive(self, page: _Page, held: set[str], scale: float) -> None:
+        command = drive_command(held, scale, page.limits)
+        with self._lock:
+            self._sent.append((time.time(), np.array([command["vx"], command["vy"], command["wz"]])))
+            del self._sent[:-400]  # 20 s at 20 Hz: far longer than any link's delay
+        await page.send(command)
 
     def _tight(self, pose: np.ndarray) -> bool:
         """Slow where the course is narrow: within 0.12 m of the grown obstacles."""
@@ -315,7 +361,7 @@ class Drive:
 
     def report(self, *, success: bool) -> dict[str, Any]:
         cfg = self.config
-        out: dict[str, Any] = {"success": False, "clutter": cfg.clutter, "steps": self.steps}
+        out: dict[str, Any] = {"success": False, "clutter": cfg.clutter, "predict": cfg.predict, "steps": self.steps}
         samples = list(self.samples)
         if samples:
             poses = np.array([s.base_pose for s in samples])
@@ -350,6 +396,12 @@ class _Page:
     async def send(self, request: dict[str, Any]) -> None:
         self._ids += 1
         await self.ws.send_str(json.dumps({**request, "id": str(self._ids)}))
+
+    async def heartbeats(self) -> None:
+        """The page's heartbeat while it is visible (static/teleop.js): it keeps the lease."""
+        while True:
+            await self.send({"type": "control", "op": "heartbeat", "sent_ms": time.monotonic() * 1000})
+            await asyncio.sleep(HEARTBEAT_S)
 
     async def read(self) -> None:
         async for msg in self.ws:
