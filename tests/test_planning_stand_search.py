@@ -208,3 +208,14 @@ def test_one_plan_at_a_time_a_second_and_a_confirm_are_refused_and_cancel_never_
     first.join(5.0)
     assert answers and answers[0].ok
     assert service.on_task(TaskRequest(op="confirm", plan_id="p")).ok  # the slot is free again
+
+
+def test_a_refusal_names_the_object_no_stand_point_serves(ik: ArmIk) -> None:
+    grid = OccupancyGrid.empty(EXTENT, 0.03)
+    cells = grid.cells.copy()
+    rc = grid.cell_of(np.array([[1.0, 1.0]]))[0]
+    cells[rc[0] - 12:rc[0] + 13, rc[1] - 12:rc[1] + 13] = True  # a 0.75 m block around the second bottle
+    grid = grid.with_cells(cells)
+    tops = np.array([[2.0, -0.25, 0.06], [1.0, 1.0, 0.06]])
+    with pytest.raises((StandPointError, RouteError), match="selected object 2 cannot be served on its own"):
+        plan_legs(grid, tops, np.array([2.0, 0.0, 0.035]), np.zeros(3), algorithm="astar", config=PLAN, arm=ARM, ik=ik)

@@ -278,11 +278,16 @@ class PlanningService:
         box_yaw = float(objects.yaws_rad[k]) if len(objects.yaws_rad) == len(objects.ids) else 0.0
         spread = self.position_std(objects, [*msg.object_ids, box_id])
         items = items_of(tops, box, self.config.arm, box_yaw, spread, self.config.plan.uncertainty_k)
+        began = time.monotonic()
         try:
             legs = plan_legs(grid, tops, box, start, algorithm=msg.algorithm, config=self.config.plan,
                              arm=self.config.arm, ik=self.plan_ik, box_yaw_rad=box_yaw, uncertainty_m=spread)
         except (StandPointError, RouteError) as exc:
+            self.node.log.info("plan refused after %.1f s: %s", time.monotonic() - began, exc.reason)
             return Reply(ok=False, reason=f"infeasible selection ({exc.cause}): {exc.reason}")
+        self.node.stats["last_plan_s"] = time.monotonic() - began
+        self.node.log.info("planned in %.1f s: %d stand point(s), items grown by %s m", time.monotonic() - began,
+                           len(legs), np.round(self.config.plan.uncertainty_k * spread, 4).tolist())
         stand, route = legs[0].stand, legs[0].route
         items = leg_items(items, legs[0])
         plan = Plan(new_request_id(), list(msg.object_ids), box_id, msg.algorithm, stand, route, items, tops, box,

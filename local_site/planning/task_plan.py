@@ -314,6 +314,12 @@ def plan_legs(full_grid: OccupancyGrid, tops: np.ndarray, box: np.ndarray, start
             raise
         legs = split(everything, np.asarray(start, float))
         if legs is None:
+            alone = []  # which objects no stand point serves even on their own, and why
+            for i in everything:
+                try:
+                    one((i,), np.asarray(start, float), config.split_accept_tries)
+                except (StandPointError, RouteError) as exc:
+                    alone.append(f"selected object {i + 1} cannot be served on its own: {exc.reason}")
             raise type(whole)(f"{whole.reason}; no split of the {len(tops)} objects over several stand points serves "
-                              "them either", cause=whole.cause) from None
+                              f"them either{''.join('; ' + a for a in alone)}", cause=whole.cause) from None
         return legs
