@@ -40,8 +40,15 @@ MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 PRIORITY_LINKS = ("1-4", "5-7")
 MAX_LINKS = 4  # links one peer may open to a router: the priority links, and room for a reconnect
 # Reliable UDP (QUIC without TLS; ``quic/`` with it): one stream per priority on one link, so
-# no head-of-line blocking between priorities, and best-effort samples travel as datagrams.
-UDP_LINK_OPTIONS = "rel=1;multistream=1;mixed_rel=1"
+# no head-of-line blocking between priorities. Not ``mixed_rel=1`` (best-effort samples as QUIC
+# datagrams): farside's publishers are best effort (Zenoh's default), so every frame went as
+# datagrams, a fragment lost lost the frame, and under loss the link itself dropped. Two
+# routers through the datagram relay at 10 % loss, 20 ms, 200 KB frames at 30 Hz, five 12-15 s
+# runs each: with it 0 frames, 2 runs with the session lost and re-made, pings p50 111-161 ms;
+# without it no session lost, pings p50 86-118 ms (load 45-80). Stale frames are still dropped
+# in Zenoh's queue (DROP congestion control), as on TCP.
+UDP_LINK_OPTIONS = "rel=1;multistream=1"
+_UDP_OPTION_NAMES = ("rel", "multistream", "mixed_rel")  # ours to set on a udp/ or quic/ link
 
 
 def priority_links(endpoint: str) -> tuple[str, ...]:
@@ -100,8 +107,7 @@ def link_endpoint(endpoint: str, link: str | None = None, *, secure: bool = Fals
     new_scheme = _SECURE_SCHEMES[transport] if secure else scheme if link is None else transport
     options, hash_, config = tail.partition("#")
     udp_options = UDP_LINK_OPTIONS.split(";")
-    names = {o.split("=")[0] for o in udp_options}
-    opts = [o for o in options.lstrip("?").split(";") if o and o.split("=")[0] not in names]
+    opts = [o for o in options.lstrip("?").split(";") if o and o.split("=")[0] not in _UDP_OPTION_NAMES]
     if transport == "udp":
         opts = [*udp_options, *opts]
     return f"{new_scheme}/{host}:{port}" + (f"?{';'.join(opts)}" if opts else "") + hash_ + config

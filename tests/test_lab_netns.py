@@ -230,9 +230,12 @@ LINKS = {
     # without loss; plain, on the lab's private /30 (UDP has no TLS; quic/ would).
     "tcp-loss": {"loss_pct": 10, "LAB_LINK": "tcp"},
     "udp": {"loss_pct": 0, "LAB_LINK": "udp"},
-    # Not here: udp with 10 % loss. It held and resumed in 2 of 4 runs (load ~23); in the
-    # others a program request or the state after the restore did not get through in time.
-    # The finding is in common/impairment/README.md ("A UDP link"); TCP stays the default link.
+    # Not here: udp with 10 % loss, still unstable (common/impairment/README.md, "A UDP link").
+    # With best-effort samples as QUIC datagrams (mixed_rel=1, the old link options) it passed
+    # 2 of 4 runs, later 1 of 3 (a program request found no route, or the hold never showed);
+    # on streams only (today's options) 0 of 5: twice it held and ran the program once but
+    # state flowed again only 6.2 and 6.9 s after the restore (bound 3 s), once the request
+    # found no route (load 45-80 in all).
 }
 
 

@@ -53,6 +53,7 @@ def test_two_routers_hold_one_connection_per_priority_range_through_the_link() -
     ("udp/10.0.0.2:7447", None, False, f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS}"),  # a bare udp/ is made reliable
     (f"udp/[::1]:7447?{UDP_LINK_OPTIONS};prio=1-7#iface=lo", "tcp", False, "tcp/[::1]:7447?prio=1-7#iface=lo"),
     ("tls/robot:7447", None, False, "tls/robot:7447"),  # TLS from the user's own Zenoh file: as given
+    ("udp/robot:7447?mixed_rel=1", None, False, f"udp/robot:7447?{UDP_LINK_OPTIONS}"),  # never datagrams (zenoh_session)
 ])
 def test_the_link_between_the_sites_from_the_flag_or_the_scheme(endpoint, link, secure, expected) -> None:
     assert link_endpoint(endpoint, link, secure=secure) == expected

@@ -35,7 +35,7 @@
 #   run-relay [-d] [ARGS...]    farside relay in farside-relay, listening on both of its links
 #   status                      namespaces, link state, addresses, reachability, processes
 #
-# LAB_LINK=udp runs the link over Zenoh's reliable UDP (udp/...?rel=1;multistream=1;mixed_rel=1,
+# LAB_LINK=udp runs the link over Zenoh's reliable UDP (udp/...?rel=1;multistream=1,
 # one stream per priority) instead of TCP; it has no TLS, so it goes with the remote's --insecure.
 #
 # LAB_TOPOLOGY says who dials whom (deploy/README.md, "Topologies"):
@@ -76,7 +76,7 @@ ADDR_LOCAL=${ADDR_LOCAL:-10.77.0.2}
 PREFIX_LEN=${PREFIX_LEN:-30}               # a private /30: exactly these two hosts
 PORT=${PORT:-7447}                         # the remote router's port
 LAB_LINK=${LAB_LINK:-tcp}                  # tcp | udp: the link between the routers
-UDP_OPTIONS="rel=1;multistream=1;mixed_rel=1"
+UDP_OPTIONS="rel=1;multistream=1"  # as common/zenoh_session.py UDP_LINK_OPTIONS
 case $LAB_LINK in
   tcp) LAB_LISTEN=${LAB_LISTEN:-tcp/$ADDR_REMOTE:$PORT} ;;
   udp) LAB_LISTEN=${LAB_LISTEN:-udp/$ADDR_REMOTE:$PORT?$UDP_OPTIONS} ;;
