@@ -31,6 +31,7 @@ from local_site.scenarios.runner import Pace, run_scenario
 REMOTE = ("driver", "base", "camera_overhead")
 LOCAL = ("perception", "planning")
 FOOTPRINT_M = (0.58, 0.38)
+STILL_PLANNING = "still planning"  # the planner's refusal while it works on an earlier request
 BOX_INNER_HALF_M = 0.042  # what the world generator builds (the operator knows the box)
 
 
@@ -193,12 +194,13 @@ class PickPlace:
         moment) unless the published route shows it was applied: a person would look at the
         route and click again, never apply one edit twice."""
         reply = self.request(op="edit", plan_id=plan_id, **fields)
-        for _ in range(3):
-            if not reply.reason.startswith(NO_ANSWER):
+        for _ in range(5):
+            # No answer, or the planner is still on an earlier request (this edit's lost one, maybe)
+            if not (reply.reason.startswith(NO_ANSWER) or STILL_PLANNING in reply.reason):
                 break
             self.node.log.warning("route edit %s: %s; asking again", fields.get("edit_op"), reply.reason)
             if self.pace.wait_for(lambda: self.route is not None and self.route.plan_id == plan_id
-                        and len(self.route.via_xy_m) == vias_after, 3.0):
+                        and len(self.route.via_xy_m) == vias_after, 10.0):
                 return Reply(ok=True, reason=f"applied (the route shows {vias_after} via points); its reply was lost")
             reply = self.request(op="edit", plan_id=plan_id, **fields)
         return reply
@@ -238,7 +240,7 @@ class PickPlace:
         for _ in range(60):  # the floor map may not be ready in the first seconds
             reply = self.request(op="plan", object_ids=picks, box_id=box, algorithm=cfg.algorithm)
             # still starting up, or a plan whose answer was lost is still running
-            retry = ("no floor map yet", "no objects perceived yet", NO_ANSWER, "still planning")
+            retry = ("no floor map yet", "no objects perceived yet", NO_ANSWER, STILL_PLANNING)
             # Refused on this map: the map is remade from every overhead frame, and depth
             # noise can close a tight spot for a frame; a person would press "plan" again.
             if not reply.ok and reply.reason.startswith("infeasible") and len(infeasible) < cfg.plan_attempts - 1:
@@ -268,6 +270,11 @@ class PickPlace:
         self.start_sim_s = self.arm.sim_time_s
         self._recording.set()
         reply = self.request(op="confirm", plan_id=plan_id)
+        for _ in range(10):  # the planner still on an edit whose answer was lost: wait for it, then confirm
+            if reply.ok or STILL_PLANNING not in reply.reason:
+                break
+            self.pace.sleep(2.0)
+            reply = self.request(op="confirm", plan_id=plan_id)
         if not reply.ok:
             return self.fail("confirm", reply.reason)
         ended = self.pace.wait_for(lambda: self.status is not None and self.status.plan_id == plan_id
@@ -305,6 +312,11 @@ class PickPlace:
             # Refused with a reason (the map changed since: the route without the via point
             # no longer passes): the route through the via point stands, and is confirmed.
         bad = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=5)  # no such via point: must be refused
+        for _ in range(10):  # refused for being busy is not the refusal this checks
+            if STILL_PLANNING not in bad.reason:
+                break
+            self.pace.sleep(2.0)
+            bad = self.request(op="edit", plan_id=plan_id, edit_op="delete", index=5)
         self.steps["edit_bad_refused"] = not bad.ok
         return "" if not bad.ok else "a delete of a missing via point was accepted"
 
