@@ -142,9 +142,13 @@ class ColorDepthRates:
     Both streams share the link, so congestion seen on either is the link's: the depth
     (~10x the colour's bytes) gives way first, down to its floor, then the colour's bitrate
     (H.264: ``bitrate``; None for JPEG), down to its floor, and only then the colour's rate.
-    While the link keeps up they come back in the opposite order: the colour's rate, its
-    bitrate, then the depth. One decrease per ``hold_s`` for all of them, so the feedback
-    of one can show before the next.
+    The colour gives way only to congestion its own feedback shows: a depth at its floor
+    that still reads as congested (its frames queue behind the colour, at a lower priority,
+    and a 0.5 fps stream's latency is its own serialisation) has nothing left to give, and
+    cutting the colour for it ratcheted the colour down to ~1 fps on LTE. While the colour
+    keeps up it climbs back, its rate first and then its bitrate, whatever the depth says;
+    the depth climbs only once nothing is congested and the colour is whole. One decrease
+    per ``hold_s`` for all of them, so the feedback of one can show before the next.
     """
 
     def __init__(self, color: StreamRateConfig, depth: StreamRateConfig, bitrate: BitrateConfig | None = None) -> None:
@@ -152,19 +156,26 @@ class ColorDepthRates:
         self.bitrate = None if bitrate is None else Bitrate(bitrate)
         self._arrived_fps = {"color": color.max_fps, "depth": depth.max_fps}
         self._congested = {"color": False, "depth": False}
-        self._last_feedback_s: float | None = None
+        self._last_feedback_s: dict[str, float] = {}  # per stream: each grows at its own feedback's pace
         self._last_decrease_s = -math.inf
 
     @property
     def congested(self) -> bool:
         return any(self._congested.values())
 
+    @property
+    def color_whole(self) -> bool:
+        """The colour at its top rate and bitrate."""
+        bitrate = self.bitrate
+        return self.color.fps >= self.color.config.max_fps and (bitrate is None or bitrate.kbps >= bitrate.config.max_kbps)
+
     def on_feedback(self, fb: StreamFeedback, now_s: float, *, sending: bool = True) -> None:
         """``fb.stream`` says which stream it measured; ``sending``: that stream was published
         over the feedback's window."""
         own = self.color if fb.stream == "color" else self.depth
-        dt = 0.0 if self._last_feedback_s is None else min(now_s - self._last_feedback_s, 1.0)
-        self._last_feedback_s = now_s
+        last_s = self._last_feedback_s.get(fb.stream)
+        dt = 0.0 if last_s is None else min(now_s - last_s, 1.0)
+        self._last_feedback_s[fb.stream] = now_s
         self._arrived_fps[fb.stream] = fb.frames / fb.window_s
         self._congested[fb.stream] = own.congested = own.judge(fb, sending=sending)
         if now_s - self._last_decrease_s < max(self.color.config.hold_s, self.depth.config.hold_s):
@@ -173,15 +184,17 @@ class ColorDepthRates:
         if self._congested[fb.stream]:
             if self.depth.fps > self.depth.config.min_fps:
                 self.depth.decrease(self._arrived_fps["depth"], now_s)
+            elif fb.stream == "depth":
+                return  # the depth is at its floor: only the colour's own feedback cuts the colour
             elif bitrate is not None and not bitrate.at_floor:
                 bitrate.decrease()
             else:
                 self.color.decrease(self._arrived_fps["color"], now_s)
             self._last_decrease_s = now_s
-        elif not self.congested:
+        elif fb.stream == "color":
             if self.color.fps < self.color.config.max_fps:
                 self.color.increase(self._arrived_fps["color"], dt)
             elif bitrate is not None and bitrate.kbps < bitrate.config.max_kbps:
                 bitrate.increase(dt)
-            else:
-                self.depth.increase(self._arrived_fps["depth"], dt)
+        elif not self.congested and self.color_whole:
+            self.depth.increase(self._arrived_fps["depth"], dt)

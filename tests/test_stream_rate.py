@@ -131,6 +131,7 @@ def test_on_a_thin_link_the_h264_bitrate_gives_way_after_the_depth_and_before_th
     for _ in range(400):  # the link keeps up: the colour's rate, then its bitrate, then the depth
         t += 0.2
         rates.on_feedback(stream_feedback("color", frames=int(rates.color.fps), queue_ms=0), now_s=t)
+        rates.on_feedback(stream_feedback("depth", frames=int(rates.depth.fps) + 1, queue_ms=0), now_s=t)
         if rates.color.fps < 30:
             assert rates.bitrate.kbps == 300 and rates.depth.fps == 0.5
         elif rates.bitrate.kbps < 2000:
@@ -155,3 +156,25 @@ def test_a_still_scene_does_not_hold_the_bitrate_down():
 def test_bad_bitrate_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         BitrateConfig(**{"max_kbps": 2000, "min_kbps": 300, **kwargs})
+
+
+def test_a_depth_at_its_floor_that_still_queues_does_not_cut_the_colour_which_recovers_beside_it():
+    """On LTE the 0.5 fps depth (1 Mbit a frame, behind the colour at a lower priority, TCP
+    retransmits on 0.5 % loss) read as congested at every window: cutting the colour for it
+    ratcheted the colour down to ~1 fps, and nothing came back while the depth stayed congested."""
+    rates = ColorDepthRates(StreamRateConfig(max_fps=30), StreamRateConfig(max_fps=30, min_fps=0.5),
+                            BitrateConfig(max_kbps=2000, min_kbps=300))
+    t = 0.0
+    while rates.depth.fps > 0.5:
+        t += 1.0
+        rates.on_feedback(stream_feedback("depth", frames=1, queue_ms=300), now_s=t)
+    rates.on_feedback(stream_feedback("color", frames=20, queue_ms=300), now_s=t + 1.0)  # the colour queued once too
+    assert rates.bitrate.kbps == pytest.approx(1600) and rates.color.fps == 30
+    t += 1.0
+    for _ in range(300):  # the depth queues on, the colour keeps up
+        t += 0.2
+        rates.on_feedback(stream_feedback("depth", frames=1, queue_ms=300), now_s=t)
+        rates.on_feedback(stream_feedback("color", frames=30, queue_ms=5), now_s=t)
+    assert rates.color.fps == 30 and rates.color.decreases == 0
+    assert rates.bitrate.kbps == 2000  # back whole beside the congested depth
+    assert rates.depth.fps == 0.5  # which grows only once nothing is congested
