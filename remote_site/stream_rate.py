@@ -55,11 +55,12 @@ class StreamRate:
 
     def judge(self, fb: StreamFeedback, *, sending: bool) -> bool:
         """Whether this feedback shows congestion: queueing, losses, or nothing arriving while sent."""
-        cfg = self.config
+        return fb.queue_delay_ms > self.config.target_queue_ms or self.starved(fb, sending=sending)
+
+    def starved(self, fb: StreamFeedback, *, sending: bool) -> bool:
+        """Frames lost (beyond ``max_loss``) or none arriving while sent: worse than a queue."""
         total = fb.frames + fb.frames_lost
-        return (fb.queue_delay_ms > cfg.target_queue_ms
-                or (total > 0 and fb.frames_lost / total > cfg.max_loss)
-                or (fb.frames == 0 and sending))
+        return (total > 0 and fb.frames_lost / total > self.config.max_loss) or (fb.frames == 0 and sending)
 
     def decrease(self, arrived_fps: float, now_s: float) -> None:
         self.fps = max(self.config.min_fps, self.config.decrease * min(self.fps, arrived_fps))
@@ -142,10 +143,10 @@ class ColorDepthRates:
     Both streams share the link, so congestion seen on either is the link's: the depth
     (~10x the colour's bytes) gives way first, down to its floor, then the colour's bitrate
     (H.264: ``bitrate``; None for JPEG), down to its floor, and only then the colour's rate.
-    The colour gives way only to congestion its own feedback shows: a depth at its floor
-    that still reads as congested (its frames queue behind the colour, at a lower priority,
-    and a 0.5 fps stream's latency is its own serialisation) has nothing left to give, and
-    cutting the colour for it ratcheted the colour down to ~1 fps on LTE. While the colour
+    A depth at its floor whose frames only queue (behind the colour, at a lower priority; a
+    0.5 fps stream's latency is its own serialisation) cuts nothing: cutting the colour for
+    it ratcheted the colour down to ~1 fps on LTE. A depth at its floor that is lost or does
+    not arrive at all still makes the colour give way, so the colour cannot starve it. While the colour
     keeps up it climbs back, its rate first and then its bitrate, whatever the depth says;
     the depth climbs only once nothing is congested and the colour is whole. One decrease
     per ``hold_s`` for all of them, so the feedback of one can show before the next.
@@ -184,8 +185,8 @@ class ColorDepthRates:
         if self._congested[fb.stream]:
             if self.depth.fps > self.depth.config.min_fps:
                 self.depth.decrease(self._arrived_fps["depth"], now_s)
-            elif fb.stream == "depth":
-                return  # the depth is at its floor: only the colour's own feedback cuts the colour
+            elif fb.stream == "depth" and not self.depth.starved(fb, sending=sending):
+                return  # at its floor and only queued: that is the depth's own wait; the colour is not cut for it
             elif bitrate is not None and not bitrate.at_floor:
                 bitrate.decrease()
             else:

@@ -178,3 +178,21 @@ def test_a_depth_at_its_floor_that_still_queues_does_not_cut_the_colour_which_re
     assert rates.color.fps == 30 and rates.color.decreases == 0
     assert rates.bitrate.kbps == 2000  # back whole beside the congested depth
     assert rates.depth.fps == 0.5  # which grows only once nothing is congested
+
+
+def test_a_depth_at_its_floor_that_is_lost_still_makes_the_colour_give_way():
+    """The colour must not starve the depth: lost or missing depth frames are not a queue."""
+    rates = ColorDepthRates(StreamRateConfig(max_fps=30), StreamRateConfig(max_fps=30, min_fps=0.5),
+                            BitrateConfig(max_kbps=2000, min_kbps=300))
+    t = 0.0
+    while rates.depth.fps > 0.5:
+        t += 1.0
+        rates.on_feedback(stream_feedback("depth", frames=1, queue_ms=300), now_s=t)
+    t += 1.0
+    lost = StreamFeedback(camera="main", stream="depth", window_s=2.0, frames=1, frames_lost=3, bytes_received=1_000_000,
+                          latency_p50_ms=500.0, queue_delay_ms=0.0)
+    rates.on_feedback(lost, now_s=t)
+    assert rates.bitrate.kbps == pytest.approx(1600)
+    t += 1.0
+    rates.on_feedback(stream_feedback("depth", frames=0), now_s=t)  # sent, none arrived
+    assert rates.bitrate.kbps == pytest.approx(1280) and rates.color.fps == 30
