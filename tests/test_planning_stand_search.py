@@ -219,3 +219,12 @@ def test_a_refusal_names_the_object_no_stand_point_serves(ik: ArmIk) -> None:
     tops = np.array([[2.0, -0.25, 0.06], [1.0, 1.0, 0.06]])
     with pytest.raises((StandPointError, RouteError), match="selected object 2 cannot be served on its own"):
         plan_legs(grid, tops, np.array([2.0, 0.0, 0.035]), np.zeros(3), algorithm="astar", config=PLAN, arm=ARM, ik=ik)
+
+
+def test_only_a_silent_robot_before_the_grasp_is_tried_again() -> None:
+    from local_site.planning.service import starved_before_grasp
+
+    assert starved_before_grasp("move_above_pick: gripper open refused: no answer: Timeout on farside/youbot/arm/gripper")
+    assert starved_before_grasp("move_above_pick: program 5f55e3aa ended as running: ")
+    assert not starved_before_grasp("ascend: no answer: Timeout on farside/youbot/arm/program")  # holding it: no
+    assert not starved_before_grasp("move_above_pick: (0.700, 0.000, 0.130) has no IK solution")  # not the host's fault

@@ -41,6 +41,7 @@ from local_site.perception.service import MARKER_HSV, MARKERS_XY_M, PerceptionCo
 from local_site.planning.arm_task import ArmTask, ArmTaskConfig
 from local_site.planning.floor_map import FloorFusion, FloorMapConfig, raw_floor_grid, robot_mask
 from local_site.planning.occupancy import OccupancyGrid
+from local_site.planning.pick_fsm import PickState
 from local_site.planning.pose_correction import PoseCorrection, PoseCorrectionConfig, route_in_odom
 from local_site.planning.route import Route, RouteEdit, RouteEditError, RouteError, min_clearance_m
 from local_site.planning.stand_point import StandPoint, StandPointError
@@ -72,6 +73,8 @@ class PlanningConfig:
     lift_check_timeout_s: float = 1.5  # wait for an overhead frame taken after the ascent (the camera runs at 2 fps)
     base_silent_s: float = 10.0  # route refreshes unanswered this long: the task fails
     max_resumes: int = 5  # routes the robot ended for this site's silence, resumed from where the base stands
+    arm_pauses: int = 2  # an object the robot did not answer for before its grasp: tried again this often
+    arm_pause_s: float = 3.0
     resume_wait_s: float = 1.0
     pose: PoseCorrectionConfig = PoseCorrectionConfig()  # odometry corrected by the camera's base fits
     arm: ArmTaskConfig = ArmTaskConfig()
@@ -114,6 +117,13 @@ def rose_with_gripper(objects: ObjectList, track_id: int, planned_top: np.ndarra
         return True
     standing = np.linalg.norm(top[:2] - planned_top[:2]) < gate_m and abs(top[2] - planned_top[2]) < STANDING_DZ_M
     return False if objects.hits[k] > hits_before and standing else None
+
+
+def starved_before_grasp(reason: str) -> bool:
+    """Whether an arm failure is the robot not answering (or a program left running) while
+    moving above the pick spot: before any grasp, so trying again is safe."""
+    return reason.startswith(PickState.MOVE_ABOVE_PICK.value) and any(
+        why in reason for why in (NO_ANSWER, "Timeout", "ended as running"))
 
 
 def leg_items(items: list[Item], leg: Leg) -> list[Item]:
@@ -560,10 +570,20 @@ class PlanningService:
             def seen(k: int = index) -> np.ndarray | None:
                 return transform_points(invert(planar_pose(*self.pose())), self.current_top(plan, k)[None])[0]
 
-            outcome = self.arm.pick_and_place(transform_points(base_from_world, top[None])[0],
-                                              transform_points(base_from_world, box_world[None])[0], index, others,
-                                              seen_top_in_base=seen, lifted=lambda k=index: self.lifted(plan, k),
-                                              stop=stop)
+            for attempt in range(1 + self.config.arm_pauses):
+                outcome = self.arm.pick_and_place(transform_points(base_from_world, top[None])[0],
+                                                  transform_points(base_from_world, box_world[None])[0], index, others,
+                                                  seen_top_in_base=seen, lifted=lambda k=index: self.lifted(plan, k),
+                                                  stop=stop)
+                # A starved host: the robot did not answer before anything was grasped. Pause
+                # and try the object again rather than fail it (nothing is held, so nothing drops).
+                if outcome.ok or not starved_before_grasp(outcome.reason) or attempt == self.config.arm_pauses:
+                    break
+                self.node.log.warning("object %d: %s; pausing %.0f s, then again (%d of %d)", track_id, outcome.reason,
+                                      self.config.arm_pause_s, attempt + 1, self.config.arm_pauses)
+                if stop.wait(self.config.arm_pause_s):
+                    break
+                base_from_world = invert(planar_pose(*self.pose()))
             self.node.log.info("object %d: top %s, box %s (base frame): %s; %s", track_id,
                                np.round(transform_points(base_from_world, top[None])[0], 3).tolist(),
                                np.round(transform_points(base_from_world, box_world[None])[0], 3).tolist(),
