@@ -137,8 +137,10 @@ class Driver:
                 ok, reason = refused is None, refused or f"{who} has control"
             after = self.control.current()
             state = self._control_state()
-            holding_arm = before is not None and after != before and self.arm.mode == STREAMING
-            if holding_arm:  # the old holder's stream must not run on under the new one
+            # Passed to another: the old holder's stream must not run on under the new one. A
+            # holder's own release keeps its last target (the deadman then holds there).
+            holding_arm = before is not None and after is not None and after != before and self.arm.mode == STREAMING
+            if holding_arm:
                 self.arm.hold(f"control passed from {before}")
         if after != before:
             self.node.log.info("control: %s", f"held by {after}" if after else f"released by {before}")
@@ -159,11 +161,11 @@ class Driver:
         return reason
 
     def _expire_control(self) -> None:
-        """A silent holder loses control; its arm stream holds (a program runs on: it has its own watch)."""
+        """A holder silent on control/lease loses control. Its motion is not stopped here: a
+        stream that stops makes the deadman hold, a program has the operator watch, and a
+        stream still arriving (its renewals lost on a loaded link) must not be cut short."""
         with self._lock:
             lapsed = self.control.expire()
-            if lapsed is not None and self.arm.mode == STREAMING:
-                self.arm.hold(f"control of {lapsed} lapsed")
             state = self._control_state()
         if lapsed is not None:
             self.node.log.warning("control: %s silent for %.1f s: control lapsed", lapsed, self.control.timeout_s)

@@ -289,9 +289,12 @@ def test_a_gamepad_drives_only_while_its_deadman_is_held(teleop: Teleop) -> None
         time.sleep(0.6)
         assert t.cmd_vel.moving_after(t0) == 0 and np.allclose(t.pose(), before, atol=1e-3)  # no deadman: nothing
         _pad(page, "p.buttons[4].pressed = true; p.buttons[4].value = 1")
-        assert wait_for(lambda: t.pose()[0] < before[0] - 0.03, 15.0, period_s=0.01), \
+        back = lambda: -(np.cos(before[2]) * (t.pose()[0] - before[0]) + np.sin(before[2]) * (t.pose()[1] - before[1]))  # noqa: E731
+        assert wait_for(lambda: back() > 0.03, 15.0, period_s=0.01), \
             (before, t.pose(), page.locator("#teleop-answer").inner_text())
-        assert abs(t.pose()[1] - before[1]) < 0.02  # straight back, no strafe
+        moved = t.pose()[:2] - before[:2]
+        lateral = -np.sin(before[2]) * moved[0] + np.cos(before[2]) * moved[1]  # in the base frame
+        assert abs(lateral) < 0.02, (moved, before)  # straight back, no strafe
         let_go = time.monotonic()
         _pad(page, "p.buttons[4].pressed = false; p.buttons[4].value = 0")
         _assert_stopped(t, let_go)
