@@ -49,7 +49,8 @@ class TaskPlanConfig:
     clearance_weight: float = 6.0  # cost per metre at the inflated boundary (x 7): routes keep to the middle of gaps
     clearance_falloff_m: float = 0.3
     map_grow_m: float = 0.03  # what the floor map added around everything it saw
-    stand_item_margin_m: float = 0.005  # base to the items at the stand point (exact outlines, grown by uncertainty)
+    stand_item_margin_m: float = 0.025  # base to the items at the stand point (exact outlines, grown by uncertainty):
+    # the base stops within ~2 cm of where it was sent (hard seed 5 with 5 mm: it touched the box)
     uncertainty_k: float = 2.0  # items grown by this many standard deviations of their perceived position
     heading_offsets_rad: tuple[float, ...] = (0.0, -0.15, 0.15, -0.3, 0.3)  # stand headings tried, off the centroid
     radial_step_m: float = 0.02
