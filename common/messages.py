@@ -273,7 +273,7 @@ class ProgramStatus(Message):
 
     SCHEMA: ClassVar[str] = "farside.ProgramStatus"
     program_id: str = text(max_len=128)
-    state: str = text()  # "running" | "done" | "aborted"
+    state: str = text()  # "running" | "paused" | "done" | "aborted"
     progress: float
     reason: str = text("", max_len=1024)
 

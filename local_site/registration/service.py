@@ -240,10 +240,16 @@ class RegistrationService:
             raise RunFailed(f"the driver refused the move: {reply.reason}")
         deadline = time.monotonic() + duration_s + cfg.move_timeout_s
         status = None
-        while time.monotonic() < deadline and (status is None or status.state == "running"):
+        # A program the driver paused (the operator's heartbeat lapsed: a starved host, a
+        # link's hiccup) resumes where it stopped if the operator is back within the driver's
+        # grace, else the driver aborts it: wait it out, the deadline moved by the pause.
+        while time.monotonic() < deadline and (status is None or status.state in ("running", "paused")):
             if stop.is_set():
                 raise RunFailed("the registration service is shutting down; the arm finishes its current move")
+            t0 = time.monotonic()
             status = self.robot.wait_program(pid, 0.1)
+            if status is not None and status.state == "paused":
+                deadline += time.monotonic() - t0
         if status is None or status.state != "done":
             raise RunFailed(f"arm program {pid} {status.state if status else 'did not finish'}"
                             f"{': ' + status.reason if status and status.reason else ''}; the arm is left where it is")
