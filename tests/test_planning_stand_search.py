@@ -161,14 +161,15 @@ def test_the_camera_confirms_only_what_stands_inside_the_box() -> None:
     from common.messages import ObjectList
     from local_site.planning.service import seen_in_box
 
-    box, yaw, inner = np.array([2.0, 0.5, 0.035]), math.radians(30), 0.052
+    box, yaw, inner = np.array([2.0, 0.5, 0.035]), math.radians(30), 0.037
     c, s = math.cos(yaw), math.sin(yaw)
     inside = box[:2] + np.array([c * 0.03 - s * 0.03, s * 0.03 + c * 0.03])  # a slot, in the box's frame
-    corner_outside = box[:2] + np.array([c * 0.07, s * 0.07])  # beyond the wall along the box's x
-    objects = ObjectList(camera="overhead", ids=[1, 2, 3, 4], labels=["red", "yellow", "green", "box"],
-                         positions_in_world_m=np.array([[*inside, 0.068], [*corner_outside, 0.068], [1.2, 0.0, 0.03],
-                                                        box]),
-                         positions_in_base_m=np.zeros((4, 3)), hits=[5, 5, 5, 5])
+    on_wall = box[:2] + np.array([c * 0.05, s * 0.05])  # over the wall along the box's x
+    leaning = box[:2] + np.array([-s * 0.03, c * 0.03])  # inside the outline, but its top too high: leaning over
+    objects = ObjectList(camera="overhead", ids=[1, 2, 3, 4, 5], labels=["red", "yellow", "green", "box", "magenta"],
+                         positions_in_world_m=np.array([[*inside, 0.068], [*on_wall, 0.068], [1.2, 0.0, 0.03],
+                                                        box, [*leaning, 0.09]]),
+                         positions_in_base_m=np.zeros((5, 3)), hits=[5, 5, 5, 5, 5])
     assert seen_in_box(objects, ["red", "yellow", "green", "magenta"], box, yaw, inner) == [True, False, False, False]
     high = ObjectList(camera="overhead", ids=[1], labels=["red"], positions_in_world_m=np.array([[*inside, 0.15]]),
                       positions_in_base_m=np.zeros((1, 3)), hits=[5])

@@ -98,7 +98,7 @@ class Plan:
     box_yaw: float = 0.0
 
 
-VERIFY_MAX_TOP_M = 0.09  # a bottle standing in the box shows its top at ~0.07 m (floor 8 mm, 6 cm tall)
+VERIFY_TOP_M, VERIFY_TOP_BAND_M = 0.068, 0.012  # a bottle standing in the box: its top at the floor (8 mm) + 6 cm
 PLAN_OPS = ("plan", "edit")
 OPERATOR_GONE = "operator gone"  # how the robot says it ended a route for this site's silence  # the long requests: on the planning lane
 STANDING_DZ_M = 0.008  # a top this close to its height on the floor is standing (the median of its face's depths)
@@ -133,10 +133,11 @@ def leg_items(items: list[Item], leg: Leg) -> list[Item]:
 
 
 def seen_in_box(objects: ObjectList, labels: list[str], box_xy: np.ndarray, box_yaw: float, inner_half_m: float,
-                tolerance_m: float = 0.01) -> list[bool]:
-    """Per label: does the overhead camera hold a track of it inside the box's inner outline
-    (its centre within the inner walls, widened by ``tolerance_m``, and below the rim: not
-    lying on a wall)? A knocked-over bottle by its pick spot or one that missed the box is not."""
+                tolerance_m: float = 0.005) -> list[bool]:
+    """Per label: does the overhead camera hold a track of it standing in the box (its top's
+    centre within ``inner_half_m`` of the box centre, widened by ``tolerance_m``, at the height
+    of a bottle standing on the box's floor)? A knocked-over bottle by its pick spot, one that
+    missed the box or one leaning over a wall (its top higher or lower) is not."""
     c, s = math.cos(box_yaw), math.sin(box_yaw)
     out = []
     for label in labels:
@@ -146,7 +147,7 @@ def seen_in_box(objects: ObjectList, labels: list[str], box_xy: np.ndarray, box_
                 continue
             d = np.asarray(p[:2], float) - np.asarray(box_xy, float)[:2]
             local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-            found |= bool(np.all(np.abs(local) <= inner_half_m + tolerance_m) and p[2] < VERIFY_MAX_TOP_M)
+            found |= bool(np.all(np.abs(local) <= inner_half_m + tolerance_m) and abs(p[2] - VERIFY_TOP_M) < VERIFY_TOP_BAND_M)
         out.append(found)
     return out
 
@@ -607,7 +608,9 @@ class PlanningService:
             self.node.log.warning("the arm could not clear the camera's view of the box: %s", why)
         arm = self.robot.arm_state
         since_s = arm.sim_time_s if arm is not None else -math.inf
-        inner = self.config.arm.box_half_m - self.config.arm.box_wall_m
+        # where a standing bottle's centre can be: inside the walls by its radius (hard seed 0:
+        # one leaning over a wall, 3.7 cm outside, read as inside with the walls alone)
+        inner = self.config.arm.box_half_m - self.config.arm.box_wall_m - self.config.arm.object_radius_m
         seen = [False] * len(plan.labels)
         for _ in range(self.config.verify_frames):  # a frame taken after the arm moved clear; one more if any is missing
             if not wait_for(lambda: self.objects is not None and self.objects.frame_sim_time_s > since_s,
