@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common.robot_model import ARM_LIMITS_RAD, ARM_VELOCITY_LIMIT_RAD_S
-from local_site.console.inbound import BadRequest, Control, Drive, Jog, ServiceRequest, parse
+from local_site.console.inbound import BadRequest, Control, Drive, ServiceRequest, parse
 from local_site.console.jog import ArmJog
 from local_site.console.lease import ControlLease, Holder
 

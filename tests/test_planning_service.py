@@ -26,7 +26,7 @@ from local_site.planning.occupancy import OccupancyGrid, footprint_free  # noqa:
 from local_site.planning.route import RouteEdit, RouteError, footprint_collision  # noqa: E402
 from local_site.planning.service import rose_with_gripper  # noqa: E402
 from local_site.planning.stand_point import StandPointError  # noqa: E402
-from local_site.planning.task_plan import (TaskPlanConfig, blocked_ahead, clutter_grid, items_grid, items_hit,  # noqa: E402
+from local_site.planning.task_plan import (TaskPlanConfig, blocked_ahead, clutter_grid, items_hit,  # noqa: E402
                                            items_of, plan_task, replan_from, route_to)
 from local_site.teaching.ik import ArmIk  # noqa: E402
 from remote_site import scenario_world as sw  # noqa: E402

@@ -166,7 +166,6 @@ def plan_task(full_grid: OccupancyGrid, tops: np.ndarray, box: np.ndarray, start
     ``uncertainty_m`` (one per object, then the box) grows each item's outline."""
     tops, box, start = np.asarray(tops, float).reshape(-1, 3), np.asarray(box, float), np.asarray(start, float)
     items = items_of(tops, box, arm, box_yaw_rad, uncertainty_m, config.uncertainty_k)
-    grid = task_grid(full_grid, items, config)  # clutter and items: for yaws planned with the items
     clutter = clutter_grid(full_grid, items, config)  # the stand point and the route, with the full margin
     routes: dict[tuple[float, float], Route] = {}
     reasons: list[str] = []

@@ -24,7 +24,7 @@ import numpy as np
 from common.messages import (ArmState, BasePose, ObjectList, Odometry, PlannedRoute, Reply, SimTruth, TaskRequest,
                              TaskStatus)
 from common.node import NO_ANSWER, Node
-from common.transforms import invert, planar_of, planar_pose, transform_points, wrap_angle
+from common.transforms import invert, planar_of, transform_points, wrap_angle
 from local_site.planning.item_clearance import Prism, floor_distance_m, floor_prism
 from local_site.scenarios.runner import Pace, run_scenario
 
