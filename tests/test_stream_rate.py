@@ -158,16 +158,22 @@ def test_bad_bitrate_settings_are_refused(kwargs):
         BitrateConfig(**{"max_kbps": 2000, "min_kbps": 300, **kwargs})
 
 
-def test_a_depth_at_its_floor_that_still_queues_does_not_cut_the_colour_which_recovers_beside_it():
-    """On LTE the 0.5 fps depth (1 Mbit a frame, behind the colour at a lower priority, TCP
-    retransmits on 0.5 % loss) read as congested at every window: cutting the colour for it
-    ratcheted the colour down to ~1 fps, and nothing came back while the depth stayed congested."""
+def depth_at_its_floor() -> tuple[ColorDepthRates, float]:
+    """A controller whose depth a queueing link has cut to its 0.5 fps floor; and the time then."""
     rates = ColorDepthRates(StreamRateConfig(max_fps=30), StreamRateConfig(max_fps=30, min_fps=0.5),
                             BitrateConfig(max_kbps=2000, min_kbps=300))
     t = 0.0
     while rates.depth.fps > 0.5:
         t += 1.0
         rates.on_feedback(stream_feedback("depth", frames=1, queue_ms=300), now_s=t)
+    return rates, t
+
+
+def test_a_depth_at_its_floor_that_still_queues_does_not_cut_the_colour_which_recovers_beside_it():
+    """On LTE the 0.5 fps depth (1 Mbit a frame, behind the colour at a lower priority, TCP
+    retransmits on 0.5 % loss) read as congested at every window: cutting the colour for it
+    ratcheted the colour down to ~1 fps, and nothing came back while the depth stayed congested."""
+    rates, t = depth_at_its_floor()
     rates.on_feedback(stream_feedback("color", frames=20, queue_ms=300), now_s=t + 1.0)  # the colour queued once too
     assert rates.bitrate.kbps == pytest.approx(1600) and rates.color.fps == 30
     t += 1.0
@@ -182,12 +188,7 @@ def test_a_depth_at_its_floor_that_still_queues_does_not_cut_the_colour_which_re
 
 def test_a_depth_at_its_floor_that_is_lost_still_makes_the_colour_give_way():
     """The colour must not starve the depth: lost or missing depth frames are not a queue."""
-    rates = ColorDepthRates(StreamRateConfig(max_fps=30), StreamRateConfig(max_fps=30, min_fps=0.5),
-                            BitrateConfig(max_kbps=2000, min_kbps=300))
-    t = 0.0
-    while rates.depth.fps > 0.5:
-        t += 1.0
-        rates.on_feedback(stream_feedback("depth", frames=1, queue_ms=300), now_s=t)
+    rates, t = depth_at_its_floor()
     t += 1.0
     lost = StreamFeedback(camera="main", stream="depth", window_s=2.0, frames=1, frames_lost=3, bytes_received=1_000_000,
                           latency_p50_ms=500.0, queue_delay_ms=0.0)
