@@ -252,9 +252,13 @@ def test_a_stream_nobody_takes_from_stops_listening_and_rejoins_at_a_keyframe_qu
         for _ in range(20):
             send()
         assert stream.h264.decoded == paused_at  # nothing reaches it, nothing is decoded
-        asked = stream.h264.keyframe_requests
+        asked, skipped = stream.h264.keyframe_requests, stream.h264.skipped_joining
         assert take_while_sending(), "no picture after taking again"
-        assert stream.h264.keyframe_requests > asked  # it joined mid-stream and asked
+        # Joined mid-stream: it skipped the pictures before a keyframe and asked for one; or the
+        # first picture it heard was a keyframe (x264 puts one at a scene cut, the test's
+        # pictures cycle; or a late request of the first join was served) and it had no need.
+        assert stream.h264.keyframe_requests > asked or stream.h264.skipped_joining == skipped, \
+            (stream.h264.keyframe_requests, asked, stream.h264.skipped_joining, skipped)
         assert receiver.rejections.counts.get(f"{KEYS.camera_color('main')}: keyframe", 0) == 0
     finally:
         stream.close()

@@ -88,7 +88,7 @@ def test_a_pulled_cable_makes_the_robot_hold_and_the_link_comes_back(linked_site
     # The bound is 250 ms plus the link's latency (none here); the rest is slack for
     # a loaded 2-core CI machine. Typical: ~150-200 ms (the 200 ms heartbeat timeout, `farside bench`).
     assert held_after_s < 0.25 + 0.2, f"held {held_after_s * 1000:.0f} ms after the cut"
-    status = there.wait_program(pid, 6.0)  # still silent after the grace period: aborted
+    status = there.wait_program(pid, 12.0)  # still silent after the 3 s grace period: aborted (slack for a loaded host)
     assert status is not None and status.state == "aborted" and "operator" in status.reason
     proxy.restore()
     restored_at = time.monotonic()

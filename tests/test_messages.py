@@ -205,7 +205,7 @@ def _object_list() -> m.ObjectList:
     return m.ObjectList(camera="overhead", frame_sim_time_s=1.5, ids=[1, 2], labels=["red", "box"],
                         positions_in_world_m=np.array([[2.9, 0.1, 0.06], [3.0, 0.2, 0.01]]),
                         positions_in_base_m=np.array([[0.4, 0.1, 0.06], [0.4, -0.1, 0.01]]), hits=[3, 4],
-                        yaws_rad=np.array([0.0, 1.2]))
+                        yaws_rad=np.array([0.0, 1.2]), position_std_m=np.array([0.004, 0.002]))
 
 
 def _base_pose() -> m.BasePose:

@@ -174,11 +174,20 @@ def test_base_drives_then_stops_when_cmd_vel_goes_stale(robot):
     robot.cmd_vel(0.0, 0.0, 0.0)
 
 
-def test_over_limit_cmd_vel_is_refused(sites, robot):
-    robot.cmd_vel(2.0, 0.0, 0.0)
-    assert wait_for(lambda: any("cmd_vel: limit" in k for k in sites.rejected("remote/base")), 3.0)
-    time.sleep(0.2)
-    assert abs(robot.odom.vx_m_s) < 0.05
+def test_over_limit_cmd_vel_is_clamped_to_the_limits_and_counted(sites, robot):
+    # A real base drives at its limit and says so (it used to refuse, leaving the previous
+    # command in force until its timeout): the base moves, never beyond its limit.
+    fastest, t0 = 0.0, time.monotonic()
+    while time.monotonic() - t0 < 1.0:
+        robot.cmd_vel(-2.0, 0.0, 0.0)  # backwards: the table is in front
+        fastest = max(fastest, abs(robot.odom.vx_m_s))
+        time.sleep(0.03)
+    assert robot.odom.vx_m_s < -0.1 and fastest <= 0.8 + 1e-3, (robot.odom.vx_m_s, fastest)
+    assert wait_for(lambda: sites.health.get("remote/base") is not None
+                    and sites.health["remote/base"].stats.get("cmd_vel_clamped", 0) > 0, 3.0)
+    assert not any("cmd_vel" in k for k in sites.rejected("remote/base"))  # not refused
+    robot.cmd_vel(0.0, 0.0, 0.0)
+    assert wait_for(lambda: abs(robot.odom.vx_m_s) < 0.01, 5.0)
 
 
 def test_stop_is_answered_by_arm_and_base_and_aborts_a_program(robot):

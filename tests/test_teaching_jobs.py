@@ -152,6 +152,9 @@ def test_save_never_replaces_a_foreign_file_and_names_are_json_or_xml(served: Se
         reply = served.command("save", path=name)
         assert not reply.ok and "takes a .json file name" in reply.reason, reply.reason
     assert not (served.files / "probe.conf").exists()
+    for command in ("save", "load"):  # a name longer than the file system allows: refused, not an OSError
+        reply = served.command(command, path="a" * 300 + ".json")
+        assert not reply.ok and "at most 255 bytes" in reply.reason, reply.reason
 
 
 def test_the_default_files_directory_is_the_users_data_dir_not_the_launch_dir(monkeypatch, tmp_path: Path) -> None:

@@ -109,6 +109,9 @@ class CameraView:
     base_from_camera: np.ndarray | None = None
 
 
+MAX_FILE_NAME_BYTES = 255  # NAME_MAX of Linux file systems: a longer name is refused, not an OSError
+
+
 class TeachingService:
     def __init__(self, node: Node, config: TeachingConfig) -> None:
         self.node, self.config = node, config
@@ -378,6 +381,8 @@ class TeachingService:
         suffix = FILE_SUFFIXES[msg.command]
         if path.suffix != suffix:
             raise PathEditError(f"{msg.command} takes a {suffix} file name, got {msg.path!r}")
+        if any(len(part.encode()) > MAX_FILE_NAME_BYTES for part in path.relative_to(self.files_dir).parts):
+            raise PathEditError(f"a file name is at most {MAX_FILE_NAME_BYTES} bytes, got {msg.path[:40]!r}...")
         return path
 
     def _file_to_write(self, msg: TeachCommand) -> Path:
