@@ -14,7 +14,10 @@ from common.keys import Keys
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMON_README = ROOT / "common" / "README.md"
-DOCS = sorted(p for p in ROOT.rglob("*.md") if not any(part.startswith(".") for part in p.relative_to(ROOT).parts))
+_NOT_OURS = {"build", "dist", "node_modules"}  # a wheel build leaves copies in build/
+DOCS = sorted(p for p in ROOT.rglob("*.md")
+              if not any(part.startswith(".") or part in _NOT_OURS or part.endswith(".egg-info")
+                         for part in p.relative_to(ROOT).parts))
 
 
 def code_keys() -> set[str]:
