@@ -203,8 +203,8 @@ class TriangulationSensor:
         s = self.spec
         valid = (z >= s.min_range_m) & (z <= s.max_range_m)
         valid &= ~self.shadowed(z)
-        edge = _edges(z, threshold_m=0.05)
-        z = self._flying_pixels(z, edge & valid)
+        near, far = _neighbours(z)
+        z = self._flying_pixels(z, _edges(z, near, far, threshold_m=0.05) & valid, near, far)
         disparity = np.zeros_like(z)
         np.divide(s.fb, z, out=disparity, where=valid)
         disparity += self._correlated_noise(z.shape) * np.float32(s.disparity_sigma_px)
@@ -233,11 +233,11 @@ class TriangulationSensor:
         blocker = np.concatenate([np.full((h, 1), -np.inf, np.float32), blocker[:, :-1]], axis=1)
         return (z > 0) & (u_proj < blocker - 0.5)
 
-    def _flying_pixels(self, z: np.ndarray, edge: np.ndarray) -> np.ndarray:
+    def _flying_pixels(self, z: np.ndarray, edge: np.ndarray, near: np.ndarray, far: np.ndarray) -> np.ndarray:
         idx = np.flatnonzero(edge)
         idx = idx[self._rng.random(idx.size) < self.spec.flying_pixel_probability]
         if idx.size:
-            near, far = cv2.erode(z, _CROSS).reshape(-1)[idx], cv2.dilate(z, _CROSS).reshape(-1)[idx]
+            near, far = near.reshape(-1)[idx], far.reshape(-1)[idx]
             mix = self._rng.random(idx.size, dtype=np.float32)
             z.reshape(-1)[idx] = np.where(near > 0, near, far) * (1 - mix) + far * mix
         return z
@@ -275,7 +275,7 @@ class TimeOfFlightSensor:
         valid = (z >= s.min_range_m) & (z <= s.max_range_m)
         if rgb is not None:  # the colour's brightness stands in for the surface's IR reflectance
             valid &= cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY) >= 255 * s.min_reflectance
-        valid &= ~_edges(z, threshold_m=0.1)  # mixed pixels: the ToF's own filter drops them
+        valid &= ~_edges(z, *_neighbours(z), threshold_m=0.1)  # mixed pixels: the ToF's own filter drops them
         out = z + self.offset_m + self._gaussian(z.size).reshape(z.shape) * (
             np.float32(s.sigma_base_m) + np.float32(s.sigma_fraction) * z)
         out += np.float32(s.multipath_m) * self.concavity(z)
@@ -299,6 +299,11 @@ def _clean(depth_m: np.ndarray) -> np.ndarray:
     return z
 
 
-def _edges(z: np.ndarray, *, threshold_m: float) -> np.ndarray:
+def _neighbours(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's nearest and farthest depth among itself and its 4-neighbours."""
+    return cv2.erode(z, _CROSS), cv2.dilate(z, _CROSS)
+
+
+def _edges(z: np.ndarray, near: np.ndarray, far: np.ndarray, *, threshold_m: float) -> np.ndarray:
     """Pixels whose depth jumps to a 4-neighbour by more than the threshold."""
-    return ((cv2.dilate(z, _CROSS) - z) > threshold_m) | ((z - cv2.erode(z, _CROSS)) > threshold_m)
+    return ((far - z) > threshold_m) | ((z - near) > threshold_m)
