@@ -264,12 +264,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def sensor_overrides(sensors: list[str], *, factory_calibration: bool) -> tuple[str, ...]:
-    """``--sensor CAMERA=MODEL`` and ``--factory-calibration`` as remote-site overrides."""
+    """``--sensor CAMERA=MODEL`` and ``--factory-calibration`` as remote-site overrides; a
+    ValueError says what is wrong, before anything starts."""
+    from remote_site.depth_sensors import SENSOR_NAMES  # the remote site's own list: only the demo needs it
+
     out = []
     for item in sensors:
         camera, sep, model = item.partition("=")
         if not sep or not camera or not model:
-            raise SystemExit(f"farside demo: error: --sensor wants CAMERA=MODEL, got {item!r}")
+            raise ValueError(f"--sensor wants CAMERA=MODEL, got {item!r}")
+        if model not in SENSOR_NAMES:
+            raise ValueError(f"--sensor {item!r}: the model must be one of {', '.join(SENSOR_NAMES)}")
         out.append(f"camera_{camera}.sensor={model}")
     if factory_calibration:
         out += [f"camera_{camera}.factory_calibration=true" for camera in ("main", "overhead")]
@@ -318,7 +323,11 @@ def main(argv: list[str] | None = None) -> int:
     from common.demo import drive_overrides, pick_place_overrides, run_demo  # only the demo needs it
 
     overrides = ("camera_main.depth_noise=false",) if args.depth_noise == "off" else ()
-    overrides += sensor_overrides(args.sensor, factory_calibration=args.factory_calibration)
+    try:
+        overrides += sensor_overrides(args.sensor, factory_calibration=args.factory_calibration)
+    except ValueError as exc:
+        print(f"farside demo: error: {exc}", file=sys.stderr)
+        return 2
     settings = None
     if args.scenario == "pick-place":
         overrides += pick_place_overrides(clutter=args.clutter, objects=args.objects, seed=args.seed,

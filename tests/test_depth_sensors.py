@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common import cli
 from common.messages import CameraInfo
 from remote_site.depth_sensors import (AZURE_KINECT_NFOV, KINECT_V1, REALSENSE_D435, SENSOR_NAMES, TimeOfFlightSensor,
                                        TriangulationSensor, TriangulationSpec, make_depth_sensor)
@@ -147,3 +148,9 @@ def test_a_factory_calibration_reports_intrinsics_off_by_its_error_the_same_for_
     assert max(abs(r.fx / truth.fx - 1) for r in reported) > FOCAL_ERROR_FRACTION / 2  # it is off, not nearly exact
     assert factory_intrinsics(truth, seed=7) == factory_intrinsics(truth, seed=7)
     assert factory_intrinsics(truth, seed=7) != factory_intrinsics(truth, seed=8)
+
+
+@pytest.mark.parametrize("bad", ["main=kinect_v9", "main", "=kinect_v1"])
+def test_the_demo_refuses_a_bad_sensor_flag_before_starting_anything(bad: str, capsys: pytest.CaptureFixture) -> None:
+    assert cli.main(["demo", "--sensor", bad, "--duration", "1"]) == 2
+    assert "--sensor" in capsys.readouterr().err
