@@ -62,8 +62,10 @@ def run_site(site: str, args: argparse.Namespace) -> int:
     listen = tuple(args.listen) if args.listen else spec.listen
     connect = tuple(args.connect) if getattr(args, "connect", None) else spec.connect
     if site == "local" and not connect and not beyond_loopback(listen):
-        raise ValueError("farside local needs --connect ENDPOINT (the remote site's router, or a relay's), "
-                         "or a --listen endpoint beyond loopback for a robot that dials out")
+        raise ValueError(
+            "farside local needs --connect ENDPOINT (the remote site's router, or a relay's), "
+            "or a --listen endpoint beyond loopback for a robot that dials out"
+        )
     if not listen:
         raise ValueError(f"farside {site} needs a --listen endpoint for its services")
     profile = impairment_for(args)
@@ -83,7 +85,9 @@ def run_site(site: str, args: argparse.Namespace) -> int:
         listen = tuple(link_endpoint(e, link) if beyond_loopback((e,)) else e for e in listen)
     connect = tuple(link_endpoint(e, link, secure=secure) for e in connect)
     if certs is not None:  # services stay on loopback TCP
-        extra = router_settings(site, certs, Keys(spec.robot))  # a missing identity file fails here, before anything starts
+        extra = router_settings(
+            site, certs, Keys(spec.robot)
+        )  # a missing identity file fails here, before anything starts
     with contextlib.ExitStack() as stack:
         services_endpoint = local_endpoint(listen[0])
         if profile is not None and connect:  # on the way out, to the router this site dials
@@ -123,13 +127,25 @@ def check_clear_listen(site: str, listen: tuple[str, ...], *, insecure: bool) ->
         raise ValueError(
             f"refusing to listen on {', '.join(open_)}: beyond loopback without TLS, anyone who reaches the port "
             f"could command the robot. Make certificates with `farside certs DIR` and run `farside {site} --secure DIR` "
-            "(common/security/README.md), listen on loopback (tcp/127.0.0.1:PORT), or pass --insecure on a network you trust")
-    log.warning("%s site: --insecure: listening in the clear beyond loopback on %s; anyone who reaches it can "
-                "command the robot (use --secure DIR)", site, ", ".join(open_))
+            "(common/security/README.md), listen on loopback (tcp/127.0.0.1:PORT), or pass --insecure on a network you trust"
+        )
+    log.warning(
+        "%s site: --insecure: listening in the clear beyond loopback on %s; anyone who reaches it can "
+        "command the robot (use --secure DIR)",
+        site,
+        ", ".join(open_),
+    )
 
 
-def _serve_site(site: str, args: argparse.Namespace, spec: SiteSpec, listen: tuple[str, ...],
-                connect: tuple[str, ...], services_endpoint: str, extra: dict[str, object] | None = None) -> int:
+def _serve_site(
+    site: str,
+    args: argparse.Namespace,
+    spec: SiteSpec,
+    listen: tuple[str, ...],
+    connect: tuple[str, ...],
+    services_endpoint: str,
+    extra: dict[str, object] | None = None,
+) -> int:
     zconf = ZenohConfig(
         mode="router",
         listen=listen,
@@ -138,19 +154,32 @@ def _serve_site(site: str, args: argparse.Namespace, spec: SiteSpec, listen: tup
         extra=extra or {},
     )
     stop = stop_on_signals()
-    rerun = RerunLauncher(parse_rerun(args.rerun, args.rerun_id), cameras=cameras_of([s.settings for s in spec.services]),
-                          name=f"{site}-launcher", send_blueprint=not args.rerun_no_blueprint)
+    rerun = RerunLauncher(
+        parse_rerun(args.rerun, args.rerun_id),
+        cameras=cameras_of([s.settings for s in spec.services]),
+        name=f"{site}-launcher",
+        send_blueprint=not args.rerun_no_blueprint,
+    )
     with rerun, open_session(zconf) as session:
-        log.info("%s site: router listening on %s%s", site, ", ".join(listen),
-                 f", connected to {', '.join(connect)}" if connect else "")
+        log.info(
+            "%s site: router listening on %s%s",
+            site,
+            ", ".join(listen),
+            f", connected to {', '.join(connect)}" if connect else "",
+        )
         beats = None
         if site == "local":  # the operator's presence, watched by the robot side
             beats = threading.Thread(target=publish_heartbeats, args=(session, Keys(spec.robot), stop), daemon=True)
             beats.start()
         state_dir = Path(args.state_dir) if getattr(args, "state_dir", None) else default_state_dir(site)
         log.info("%s site: state directory %s", site, state_dir)
-        Supervisor(spec, router_endpoint=services_endpoint, seed=args.seed, log_level=args.log_level,
-                   extra_args=(*rerun.child.args(), "--state-dir", str(state_dir))).run(stop)
+        Supervisor(
+            spec,
+            router_endpoint=services_endpoint,
+            seed=args.seed,
+            log_level=args.log_level,
+            extra_args=(*rerun.child.args(), "--state-dir", str(state_dir)),
+        ).run(stop)
         if beats is not None:
             beats.join(timeout=1.0)
     return 0
@@ -165,14 +194,25 @@ def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
     _rerun_flags(p)
     _secure_flag(p)
     _link_flag(p)
-    p.add_argument("--insecure", action="store_true",
-                   help="allow a plain (not TLS) --listen endpoint beyond loopback: no authentication, no access "
-                        "control; only on a network you trust (logged as a warning at every start)")
-    p.add_argument("--state-dir", metavar="DIR",
-                   help="where this site's services journal what the operator did (taught path, registrations, "
-                        "calibration), restored when a service restarts (default: <user data dir>/farside/state/<site>)")
-    p.add_argument("--set", action="append", default=[], metavar="SERVICE.KEY=VALUE",
-                   help="override one service setting, VALUE in JSON (e.g. camera_main.fps=15)")
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow a plain (not TLS) --listen endpoint beyond loopback: no authentication, no access "
+        "control; only on a network you trust (logged as a warning at every start)",
+    )
+    p.add_argument(
+        "--state-dir",
+        metavar="DIR",
+        help="where this site's services journal what the operator did (taught path, registrations, "
+        "calibration), restored when a service restarts (default: <user data dir>/farside/state/<site>)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        help="override one service setting, VALUE in JSON (e.g. camera_main.fps=15)",
+    )
 
 
 def _rerun_flags(p: argparse.ArgumentParser, *, default_help: str = "off") -> None:
@@ -182,23 +222,32 @@ def _rerun_flags(p: argparse.ArgumentParser, *, default_help: str = "off") -> No
 
 
 def _impair_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--impair", metavar="PROFILE",
-                   help="impair the link between the sites: a name from deploy/impairment_profiles.toml "
-                        "(lan, wifi, lte, satellite, lossy, congested, ...) or e.g. latency=120ms,jitter=30ms,loss=5%%,rate=20mbit; "
-                        "per direction: to_remote:latency=50ms;to_local:rate=5mbit")
+    p.add_argument(
+        "--impair",
+        metavar="PROFILE",
+        help="impair the link between the sites: a name from deploy/impairment_profiles.toml "
+        "(lan, wifi, lte, satellite, lossy, congested, ...) or e.g. latency=120ms,jitter=30ms,loss=5%%,rate=20mbit; "
+        "per direction: to_remote:latency=50ms;to_local:rate=5mbit",
+    )
 
 
 def _link_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--link", choices=LINKS,
-                   help="the link between the sites: tcp (tls/ with --secure), udp (Zenoh's reliable UDP, a stream "
-                        "per priority; quic/ with --secure) or quic (UDP with TLS, needs --secure); default: the "
-                        "endpoint's own scheme")
+    p.add_argument(
+        "--link",
+        choices=LINKS,
+        help="the link between the sites: tcp (tls/ with --secure), udp (Zenoh's reliable UDP, a stream "
+        "per priority; quic/ with --secure) or quic (UDP with TLS, needs --secure); default: the "
+        "endpoint's own scheme",
+    )
 
 
 def _secure_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--secure", metavar="DIR",
-                   help="TLS with mutual authentication between the sites and access control on the remote "
-                        "router, with the certificates made by `farside certs DIR`")
+    p.add_argument(
+        "--secure",
+        metavar="DIR",
+        help="TLS with mutual authentication between the sites and access control on the remote "
+        "router, with the certificates made by `farside certs DIR`",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -207,10 +256,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     remote = sub.add_parser("remote", help="run the remote site (robot, simulator, cameras)")
-    _site_flags(remote, listen_help=f"router endpoint to listen on (default from the site file, {DEFAULT_REMOTE_LISTEN})")
-    remote.add_argument("--connect", action="append",
-                        help="dial out instead of (or beside) listening: the operator's router (farside local --listen) "
-                             "or a relay's (farside relay), e.g. tcp/203.0.113.5:7447")
+    _site_flags(
+        remote, listen_help=f"router endpoint to listen on (default from the site file, {DEFAULT_REMOTE_LISTEN})"
+    )
+    remote.add_argument(
+        "--connect",
+        action="append",
+        help="dial out instead of (or beside) listening: the operator's router (farside local --listen) "
+        "or a relay's (farside relay), e.g. tcp/203.0.113.5:7447",
+    )
 
     local = sub.add_parser("local", help="run the local site (operator side)")
     local.add_argument("--connect", action="append", help="the remote site's router endpoint, e.g. tcp/10.0.0.2:7447")
@@ -220,45 +274,91 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--report", help="write the JSON report here")
-    demo.add_argument("--scenario", default="check", choices=("check", "weld-path", "pick-place", "drive"),
-                      help="what the simulated operator does (default: the foundation check)")
-    demo.add_argument("--clutter", choices=("easy", "medium", "hard"), default="easy",
-                      help="pick-place, drive: obstacles between the start and the objects (the goal)")
-    demo.add_argument("--objects", type=int, default=3, choices=range(1, 5), help="pick-place: objects to pick and place")
-    demo.add_argument("--disturb", action="append", choices=("slip",), default=[],
-                      help="pick-place: disturbances, seeded (repeatable): slip = odometry drift (a few %% scale "
-                           "error and a yaw bias while moving), which the camera-corrected odometry must absorb")
+    demo.add_argument(
+        "--scenario",
+        default="check",
+        choices=("check", "weld-path", "pick-place", "drive"),
+        help="what the simulated operator does (default: the foundation check)",
+    )
+    demo.add_argument(
+        "--clutter",
+        choices=("easy", "medium", "hard"),
+        default="easy",
+        help="pick-place, drive: obstacles between the start and the objects (the goal)",
+    )
+    demo.add_argument(
+        "--objects", type=int, default=3, choices=range(1, 5), help="pick-place: objects to pick and place"
+    )
+    demo.add_argument(
+        "--disturb",
+        action="append",
+        choices=("slip",),
+        default=[],
+        help="pick-place: disturbances, seeded (repeatable): slip = odometry drift (a few %% scale "
+        "error and a yaw bias while moving), which the camera-corrected odometry must absorb",
+    )
     _impair_flag(demo)
-    _rerun_flags(demo, default_help="spawn where a display and viewer exist, else save to $TMPDIR/farside-demo-<time>.rrd")
+    _rerun_flags(
+        demo, default_help="spawn where a display and viewer exist, else save to $TMPDIR/farside-demo-<time>.rrd"
+    )
     _secure_flag(demo)
     _link_flag(demo)
     config = sub.add_parser("config", help="write out the shipped site files, Zenoh configs and systemd units to edit")
     config_sub = config.add_subparsers(dest="config_command", required=True)
-    export = config_sub.add_parser("export", help="copy them into DIR (then run a site with --config DIR/remote_site.toml)")
+    export = config_sub.add_parser(
+        "export", help="copy them into DIR (then run a site with --config DIR/remote_site.toml)"
+    )
     export.add_argument("dir", help="directory to write them to")
     export.add_argument("--force", action="store_true", help="replace files already in DIR")
     relay = sub.add_parser("relay", help="a plain router both sites dial, for when neither can reach the other")
-    relay.add_argument("--listen", action="append", required=True, help="where both sites dial in, e.g. tcp/0.0.0.0:7447")
+    relay.add_argument(
+        "--listen", action="append", required=True, help="where both sites dial in, e.g. tcp/0.0.0.0:7447"
+    )
     relay.add_argument("--zenoh-config", help="a Zenoh JSON5 file for the relay's router")
-    relay.add_argument("--link", choices=("tcp", "udp"), help="the links the sites dial (default: the endpoint's scheme)")
-    relay.add_argument("--insecure", action="store_true",
-                       help="allow a --listen endpoint beyond loopback (the relay is plain: no TLS, no access control)")
-    certs = sub.add_parser("certs", help="make a certificate authority, site and monitor certificates and Zenoh TLS configs")
+    relay.add_argument(
+        "--link", choices=("tcp", "udp"), help="the links the sites dial (default: the endpoint's scheme)"
+    )
+    relay.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow a --listen endpoint beyond loopback (the relay is plain: no TLS, no access control)",
+    )
+    certs = sub.add_parser(
+        "certs", help="make a certificate authority, site and monitor certificates and Zenoh TLS configs"
+    )
     certs.add_argument("dir", help="directory to write them to")
-    certs.add_argument("--host", action="append", default=[],
-                       help="a name or address the local site uses to reach the remote site (repeatable)")
-    certs.add_argument("--console-host", action="append", default=[],
-                       help="a name or address browsers use to reach the operator console over HTTPS (repeatable)")
+    certs.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        help="a name or address the local site uses to reach the remote site (repeatable)",
+    )
+    certs.add_argument(
+        "--console-host",
+        action="append",
+        default=[],
+        help="a name or address browsers use to reach the operator console over HTTPS (repeatable)",
+    )
     certs.add_argument("--robot", default="youbot", help="robot name in the access-control keys")
     certs.add_argument("--force", action="store_true", help="replace certificates already in DIR")
-    sub.add_parser("bench", help="both sites over each link profile: latency, fps, round trip, exactly-once, safe stop",
-                   add_help=False)
+    sub.add_parser(
+        "bench",
+        help="both sites over each link profile: latency, fps, round trip, exactly-once, safe stop",
+        add_help=False,
+    )
     demo.add_argument("--depth-noise", choices=("on", "off"), default="on", help="the cameras' depth noise model")
-    demo.add_argument("--sensor", action="append", default=[], metavar="CAMERA=MODEL",
-                      help="a camera's depth-sensor model, e.g. main=kinect_v1 (remote_site/depth_sensors.py); "
-                           "repeatable")
-    demo.add_argument("--factory-calibration", action="store_true",
-                      help="the cameras publish intrinsics off by a factory calibration's error, not the render's truth")
+    demo.add_argument(
+        "--sensor",
+        action="append",
+        default=[],
+        metavar="CAMERA=MODEL",
+        help="a camera's depth-sensor model, e.g. main=kinect_v1 (remote_site/depth_sensors.py); repeatable",
+    )
+    demo.add_argument(
+        "--factory-calibration",
+        action="store_true",
+        help="the cameras publish intrinsics off by a factory calibration's error, not the render's truth",
+    )
     operator_cli.add_parsers(sub, default_connect=local_endpoint(DEFAULT_LOCAL_LISTEN))
     return parser
 
@@ -286,7 +386,9 @@ def main(argv: list[str] | None = None) -> int:
     args, rest = parser.parse_known_args(argv)
     if args.command == "bench":  # the benchmark is a local-site program with flags of its own
         # In place of this process (same pid): a signal to `farside bench` reaches it, and no parent is left to die.
-        module = "local_site.soak" if any(a == "--soak" or a.startswith("--soak=") for a in rest) else "local_site.bench"
+        module = (
+            "local_site.soak" if any(a == "--soak" or a.startswith("--soak=") for a in rest) else "local_site.bench"
+        )
         os.execv(sys.executable, [sys.executable, "-m", module, *rest])
     if rest:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
@@ -298,16 +400,24 @@ def main(argv: list[str] | None = None) -> int:
             from common.relay import RelayConfig, run_relay
 
             check_clear_listen("relay", tuple(args.listen), insecure=args.insecure)
-            config = RelayConfig(listen=tuple(args.listen), link=args.link,
-                                 zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None)
+            config = RelayConfig(
+                listen=tuple(args.listen),
+                link=args.link,
+                zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None,
+            )
             return run_relay(config, stop_on_signals())
         if args.command == "config":
             for path in export_config(Path(args.dir), force=args.force):
                 print(path)
             return 0
         if args.command == "certs":
-            for path in make_secure_dir(Path(args.dir), keys=Keys(args.robot), hosts=tuple(args.host),
-                                        console_hosts=tuple(args.console_host), force=args.force):
+            for path in make_secure_dir(
+                Path(args.dir),
+                keys=Keys(args.robot),
+                hosts=tuple(args.host),
+                console_hosts=tuple(args.console_host),
+                force=args.force,
+            ):
                 print(path)
             return 0
         impairment = impairment_for(args) if args.command == "demo" else None
@@ -330,15 +440,26 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     settings = None
     if args.scenario == "pick-place":
-        overrides += pick_place_overrides(clutter=args.clutter, objects=args.objects, seed=args.seed,
-                                          disturb=tuple(args.disturb))
+        overrides += pick_place_overrides(
+            clutter=args.clutter, objects=args.objects, seed=args.seed, disturb=tuple(args.disturb)
+        )
         settings = {"clutter": args.clutter, "objects": args.objects, "disturb": list(args.disturb)}
     if args.scenario == "drive":
         overrides += drive_overrides(clutter=args.clutter, seed=args.seed)
         settings = {"clutter": args.clutter}
-    return run_demo(duration_s=args.duration, seed=args.seed, report_path=args.report, log_level=args.log_level,
-                    scenario=args.scenario, remote_overrides=overrides, scenario_settings=settings,
-                    impairment=impairment, secure=secure, link=args.link, rerun=rerun)
+    return run_demo(
+        duration_s=args.duration,
+        seed=args.seed,
+        report_path=args.report,
+        log_level=args.log_level,
+        scenario=args.scenario,
+        remote_overrides=overrides,
+        scenario_settings=settings,
+        impairment=impairment,
+        secure=secure,
+        link=args.link,
+        rerun=rerun,
+    )
 
 
 if __name__ == "__main__":

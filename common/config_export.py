@@ -11,8 +11,11 @@ from common.paths import DEPLOY_DIR
 
 def shipped_files() -> list[Path]:
     """Every file farside reads from ``deploy/`` (relative paths; docs and caches left out)."""
-    return sorted(p.relative_to(DEPLOY_DIR) for p in DEPLOY_DIR.rglob("*")
-                  if p.is_file() and p.suffix != ".md" and "__pycache__" not in p.parts)
+    return sorted(
+        p.relative_to(DEPLOY_DIR)
+        for p in DEPLOY_DIR.rglob("*")
+        if p.is_file() and p.suffix != ".md" and "__pycache__" not in p.parts
+    )
 
 
 def export_config(dest: Path, *, force: bool = False) -> list[Path]:
@@ -21,7 +24,9 @@ def export_config(dest: Path, *, force: bool = False) -> list[Path]:
     files = shipped_files()
     existing = [dest / f for f in files if (dest / f).exists()]
     if existing and not force:
-        raise FileExistsError(f"{len(existing)} file(s) already in {dest} (e.g. {existing[0]}): pass --force to replace them")
+        raise FileExistsError(
+            f"{len(existing)} file(s) already in {dest} (e.g. {existing[0]}): pass --force to replace them"
+        )
     written = []
     for f in files:
         target = dest / f

@@ -37,8 +37,10 @@ class ControlLease(Generic[H]):
         another holder has it and is not silent."""
         now = self._clock()
         if self.holder is not None and self.holder != who and now - self._seen_s <= self.timeout_s:
-            return (f"control is held by {self.holder.label} (for {now - self.since_s:.0f} s); you are watching: "
-                    f"take over once they release it or go silent for {self.timeout_s:g} s")
+            return (
+                f"control is held by {self.holder.label} (for {now - self.since_s:.0f} s); you are watching: "
+                f"take over once they release it or go silent for {self.timeout_s:g} s"
+            )
         if self.holder != who:
             self.holder, self.since_s = who, now
         self._seen_s = now

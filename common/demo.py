@@ -55,8 +55,13 @@ def pick_place_overrides(*, clutter: str, objects: int, seed: int, disturb: tupl
     "slip": the base's odometry drifts, seeded: a 2-4 % scale error and a 0.005-0.015 rad/s
     yaw bias while moving, either sign (constant through the run)."""
     world = json.dumps(f"pick-place:{clutter}:{objects}:{seed}")
-    out = (f"driver.world={world}", f"camera_main.world={world}", f"camera_overhead.world={world}",
-           "camera_overhead.fps=2.0", "camera_main.fps=5.0")
+    out = (
+        f"driver.world={world}",
+        f"camera_main.world={world}",
+        f"camera_overhead.world={world}",
+        "camera_overhead.fps=2.0",
+        "camera_main.fps=5.0",
+    )
     if "slip" in disturb:
         rng = random.Random(f"slip:{seed}")
         scale = rng.uniform(0.02, 0.04) * rng.choice((-1, 1))
@@ -69,8 +74,13 @@ def drive_overrides(*, clutter: str, seed: int) -> tuple[str, ...]:
     """Remote settings for ``--scenario drive``: the pick-place course (one bottle: the box
     marks the goal); the person steers by odometry, so the cameras stream slowly."""
     world = json.dumps(f"pick-place:{clutter}:1:{seed}")
-    return (f"driver.world={world}", f"camera_main.world={world}", f"camera_overhead.world={world}",
-            "camera_overhead.fps=2.0", "camera_main.fps=5.0")
+    return (
+        f"driver.world={world}",
+        f"camera_main.world={world}",
+        f"camera_overhead.world={world}",
+        "camera_overhead.fps=2.0",
+        "camera_main.fps=5.0",
+    )
 
 
 def console_login(tmp: Path) -> tuple[tuple[str, ...], dict[str, str]]:
@@ -79,23 +89,36 @@ def console_login(tmp: Path) -> tuple[tuple[str, ...], dict[str, str]]:
     token_file = tmp / "console.token"
     token_file.write_text(secrets.token_urlsafe(32))
     token_file.chmod(0o600)
-    return (("--set", f"console.port={free_port()}", "--set", f"console.token_file={token_file}"),
-            {"console_token_file": str(token_file)})
+    return (
+        ("--set", f"console.port={free_port()}", "--set", f"console.token_file={token_file}"),
+        {"console_token_file": str(token_file)},
+    )
 
 
 def run_demo(*, rerun: RerunSpec | None = None, **kwargs: Any) -> int:
     """Both sites and the scenario, all logging into one Rerun recording (sent its blueprint
     here); with ``save``, the parts are merged once everything has stopped."""
     spec = rerun or RerunSpec()
-    with RerunLauncher(spec, cameras=cameras_of([s.settings for s in load_site(DEPLOY_DIR / "remote_site.toml").services]),
-                       name="demo") as launcher:
+    with RerunLauncher(
+        spec, cameras=cameras_of([s.settings for s in load_site(DEPLOY_DIR / "remote_site.toml").services]), name="demo"
+    ) as launcher:
         return _run_demo(**kwargs, rerun=launcher)
 
 
-def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, report_path: str | None, log_level: str = "info",
-             scenario: str = "check", scenario_settings: dict | None = None,
-             remote_overrides: tuple[str, ...] = (), impairment: ImpairmentProfile | None = None,
-             secure: CertDir | None = None, link: str | None = None) -> int:
+def _run_demo(
+    *,
+    rerun: RerunLauncher,
+    duration_s: float | None,
+    seed: int,
+    report_path: str | None,
+    log_level: str = "info",
+    scenario: str = "check",
+    scenario_settings: dict | None = None,
+    remote_overrides: tuple[str, ...] = (),
+    impairment: ImpairmentProfile | None = None,
+    secure: CertDir | None = None,
+    link: str | None = None,
+) -> int:
     stop = stop_on_signals()
     start_s = time.monotonic()
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -109,9 +132,16 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
         if scenario == "drive":  # the person drives through the console's page
             local_sets, login = console_login(Path(tmp))
             settings.update(login)
-        with linked_sites(impairment=impairment, seed=seed, log_level=log_level, link=link, secure=secure,
-                          stop_timeout_s=STOP_TIMEOUT_S, remote_args=(*sets, *rerun.site_args()),
-                          local_args=(*local_sets, *rerun.site_args())) as sites:
+        with linked_sites(
+            impairment=impairment,
+            seed=seed,
+            log_level=log_level,
+            link=link,
+            secure=secure,
+            stop_timeout_s=STOP_TIMEOUT_S,
+            remote_args=(*sets, *rerun.site_args()),
+            local_args=(*local_sets, *rerun.site_args()),
+        ) as sites:
             proxy, local_ep = sites.proxy, sites.local_endpoint
             log.info("demo: remote site router on %s, local site router on %s", sites.remote_endpoint, local_ep)
             check = start_child([
@@ -138,15 +168,25 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
             finally:
                 cpu_percent = health.cpu_percent() if health is not None else {}
                 monitor = health.latest.get("local/monitor") if health is not None else None
-                streams = {cam: stream_figures(monitor.stats, cam) for cam in cameras_of(
-                    [s.settings for s in load_site(DEPLOY_DIR / "remote_site.toml").services])
-                    if f"camera/{cam}/frames" in monitor.stats} if monitor else {}
+                streams = (
+                    {
+                        cam: stream_figures(monitor.stats, cam)
+                        for cam in cameras_of([s.settings for s in load_site(DEPLOY_DIR / "remote_site.toml").services])
+                        if f"camera/{cam}/frames" in monitor.stats
+                    }
+                    if monitor
+                    else {}
+                )
                 if health is not None:
                     health.close()
                 if watch_session is not None:
                     watch_session.close()
         link_stats = proxy.stats() if proxy is not None else None  # the proxy is stopped; its counts stay
-        report = json.loads(check_report.read_text()) if check_report.exists() else {"success": False, "error": "the check wrote no report"}
+        report = (
+            json.loads(check_report.read_text())
+            if check_report.exists()
+            else {"success": False, "error": "the check wrote no report"}
+        )
     # Stopped before the scenario finished: its own report says so, or there is none.
     report.setdefault("interrupted", stop.is_set())
     report["duration_s"] = round(time.monotonic() - start_s, 1)
@@ -157,8 +197,11 @@ def _run_demo(*, rerun: RerunLauncher, duration_s: float | None, seed: int, repo
     report["remote_overrides"] = list(remote_overrides)
     report["secure"] = secure is not None
     report["link"] = sites.remote_endpoint.partition("/")[0]  # tcp, tls, udp or quic
-    report["rerun"] = {"mode": rerun.spec.mode, "target": rerun.spec.target or rerun.url,
-                        "recording_id": rerun.spec.recording_id}
+    report["rerun"] = {
+        "mode": rerun.spec.mode,
+        "target": rerun.spec.target or rerun.url,
+        "recording_id": rerun.spec.recording_id,
+    }
     if proxy is not None:
         report["impairment"] = {"profile": impairment.describe(), "realised": link_stats}
     text = json.dumps(report, indent=2)

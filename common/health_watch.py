@@ -61,14 +61,25 @@ def stream_figures(stats: dict[str, float], camera: str) -> dict[str, dict[str, 
     """Per stream of ``camera`` (colour; RGB-D, i.e. depth with its colour), from the local
     monitor's health stats: decoded fps and capture → decoded latency, and what arrives
     (fps, Mbit/s, queueing)."""
+
     def get(name: str) -> float:
         return round(stats.get(f"camera/{camera}/{name}", float("nan")), 2)
 
     return {
-        "color": {"fps": get("color/fps"), "latency_p50_ms": get("color/latency_p50_ms"),
-                  "latency_p99_ms": get("color/latency_p99_ms"), "arrived_fps": get("color/arrived_fps"),
-                  "mbit_s": get("color/mbit_s"), "queue_delay_ms": get("color/queue_delay_ms")},
-        "depth": {"fps": get("fps"), "latency_p50_ms": get("latency_p50_ms"), "latency_p99_ms": get("latency_p99_ms"),
-                  "arrived_fps": get("depth/arrived_fps"), "mbit_s": get("depth/mbit_s"),
-                  "queue_delay_ms": get("depth/queue_delay_ms")},
+        "color": {
+            "fps": get("color/fps"),
+            "latency_p50_ms": get("color/latency_p50_ms"),
+            "latency_p99_ms": get("color/latency_p99_ms"),
+            "arrived_fps": get("color/arrived_fps"),
+            "mbit_s": get("color/mbit_s"),
+            "queue_delay_ms": get("color/queue_delay_ms"),
+        },
+        "depth": {
+            "fps": get("fps"),
+            "latency_p50_ms": get("latency_p50_ms"),
+            "latency_p99_ms": get("latency_p99_ms"),
+            "arrived_fps": get("depth/arrived_fps"),
+            "mbit_s": get("depth/mbit_s"),
+            "queue_delay_ms": get("depth/queue_delay_ms"),
+        },
     }

@@ -34,11 +34,16 @@ HEARTBEAT_TIMEOUT_MS = 200.0
 BASE_HISTORY_S = 30.0  # the least heartbeat age over this long is the link's base delay
 
 
-def publish_heartbeats(session: zenoh.Session, keys: Keys, stop: threading.Event,
-                       period_ms: float = HEARTBEAT_PERIOD_MS) -> None:
+def publish_heartbeats(
+    session: zenoh.Session, keys: Keys, stop: threading.Event, period_ms: float = HEARTBEAT_PERIOD_MS
+) -> None:
     """Send heartbeats until ``stop`` (run it in a thread of the local site's supervisor)."""
-    publisher = session.declare_publisher(keys.operator_heartbeat, priority=zenoh.Priority.REAL_TIME,
-                                          express=True, congestion_control=zenoh.CongestionControl.DROP)
+    publisher = session.declare_publisher(
+        keys.operator_heartbeat,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+        congestion_control=zenoh.CongestionControl.DROP,
+    )
     seq = 0
     try:
         while not stop.wait(period_ms / 1000.0):
@@ -51,8 +56,14 @@ def publish_heartbeats(session: zenoh.Session, keys: Keys, stop: threading.Event
 class OperatorWatch:
     """Tells a robot-side service whether its operator is present; logs each change once."""
 
-    def __init__(self, node: Node, *, timeout_ms: float = HEARTBEAT_TIMEOUT_MS,
-                 on_change: Callable[[bool], None] | None = None, watch_site: bool = False) -> None:
+    def __init__(
+        self,
+        node: Node,
+        *,
+        timeout_ms: float = HEARTBEAT_TIMEOUT_MS,
+        on_change: Callable[[bool], None] | None = None,
+        watch_site: bool = False,
+    ) -> None:
         self.node, self.timeout_s, self.on_change = node, timeout_ms / 1000.0, on_change
         self._last_s: float | None = None
         self._present = False

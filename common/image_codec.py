@@ -44,8 +44,7 @@ def encode_color_jpeg(rgb: np.ndarray, quality: int = 85) -> bytes:
         raise ValueError(f"expected an (H, W, 3) uint8 RGB array, got {_describe(rgb)}")
     if not 1 <= quality <= 100:
         raise ValueError(f"quality must be in [1, 100], got {quality}")
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise ValueError("OpenCV failed to encode the JPEG")
     return buf.tobytes()
@@ -63,8 +62,7 @@ def decode_color_jpeg(data: bytes, expected_hw: tuple[int, int] | None = None) -
     # Ignore EXIF orientation: the decoded size must be the size the header states.
     bgr = _imdecode(data, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION, "jpeg")
     if bgr.dtype != np.uint8 or bgr.shape != (height, width, 3):
-        raise WireError(f"JPEG decoded to {_describe(bgr)}, expected ({height}, {width}, 3) uint8",
-                        cause="shape")
+        raise WireError(f"JPEG decoded to {_describe(bgr)}, expected ({height}, {width}, 3) uint8", cause="shape")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
@@ -87,19 +85,23 @@ def decode_depth_png(data: bytes, expected_hw: tuple[int, int] | None = None) ->
         raise WireError("PNG is truncated (no IEND chunk at the end)", cause="png")
     width, height, bit_depth, colour_type = struct.unpack(">IIBB", data[16:26])
     if bit_depth != 16 or colour_type != 0:
-        raise WireError(f"PNG is bit depth {bit_depth}, colour type {colour_type}; "
-                        "expected 16-bit grayscale (type 0)", cause="dtype")
+        raise WireError(
+            f"PNG is bit depth {bit_depth}, colour type {colour_type}; expected 16-bit grayscale (type 0)",
+            cause="dtype",
+        )
     _check_size(height, width, expected_hw)
     depth = _imdecode(data, cv2.IMREAD_UNCHANGED, "png")
     if depth.dtype != np.uint16 or depth.shape != (height, width):
-        raise WireError(f"PNG decoded to {_describe(depth)}, expected ({height}, {width}) uint16",
-                        cause="dtype")
+        raise WireError(f"PNG decoded to {_describe(depth)}, expected ({height}, {width}) uint16", cause="dtype")
     return depth
 
 
 _BLOSC2_HEADER = struct.Struct("<BBBBiii")  # version, versionlz, flags, typesize, nbytes, blocksize, cbytes
 _BLOSC2_EXTENDED = 0x05  # both shuffle bits in ``flags``: a 32-byte extended header follows
-_BLOSC2_SPECIALS = {0: "none", 1: "zeros"}  # byte 31, bits 4-6: what a chunk may stand for (an all-zero depth is "zeros";
+_BLOSC2_SPECIALS = {
+    0: "none",
+    1: "zeros",
+}  # byte 31, bits 4-6: what a chunk may stand for (an all-zero depth is "zeros";
 # "uninit" would hand out whatever memory the receiver had there, and the camera never sends "nan" or "value")
 
 
@@ -112,8 +114,11 @@ def encode_depth(depth_mm: np.ndarray, codec: str) -> bytes:
     if not isinstance(depth_mm, np.ndarray) or depth_mm.dtype != np.uint16 or depth_mm.ndim != 2:
         raise ValueError(f"expected an (H, W) uint16 array, got {_describe(depth_mm)}")
     # One thread: the camera already runs colour and depth in parallel on a 2-core host.
-    return bytes(imagecodecs.blosc2_encode(np.ascontiguousarray(depth_mm), level=1, compressor="zstd",
-                                           shuffle="shuffle", typesize=2, numthreads=1))
+    return bytes(
+        imagecodecs.blosc2_encode(
+            np.ascontiguousarray(depth_mm), level=1, compressor="zstd", shuffle="shuffle", typesize=2, numthreads=1
+        )
+    )
 
 
 def decode_depth(data: bytes, codec: str, expected_hw: tuple[int, int]) -> np.ndarray:
@@ -132,13 +137,19 @@ def decode_depth(data: bytes, codec: str, expected_hw: tuple[int, int]) -> np.nd
         raise WireError(f"zstd depth of {len(data)} bytes is shorter than its header", cause="zstd")
     _version, _lz, _flags, typesize, nbytes, _block, cbytes = _BLOSC2_HEADER.unpack_from(data)
     if typesize != 2 or nbytes != height * width * 2 or cbytes != len(data):
-        raise WireError(f"zstd depth header says {nbytes} bytes of {typesize}-byte items in {cbytes} bytes; "
-                        f"expected {height * width * 2} of 2 in {len(data)}", cause="zstd")
+        raise WireError(
+            f"zstd depth header says {nbytes} bytes of {typesize}-byte items in {cbytes} bytes; "
+            f"expected {height * width * 2} of 2 in {len(data)}",
+            cause="zstd",
+        )
     if _flags & _BLOSC2_EXTENDED == _BLOSC2_EXTENDED:
         special = (data[31] >> 4) & 0x7 if len(data) >= 32 else None
         if special not in _BLOSC2_SPECIALS:
-            raise WireError(f"zstd depth is a Blosc2 special chunk of kind {special} (or its header is cut): "
-                            f"only {sorted(_BLOSC2_SPECIALS.values())} are depth", cause="zstd")
+            raise WireError(
+                f"zstd depth is a Blosc2 special chunk of kind {special} (or its header is cut): "
+                f"only {sorted(_BLOSC2_SPECIALS.values())} are depth",
+                cause="zstd",
+            )
     try:
         raw = imagecodecs.blosc2_decode(data, numthreads=1)
     except imagecodecs.Blosc2Error as exc:
@@ -178,11 +189,9 @@ def _as_bytes(data: object, cause: str) -> bytes:
 
 def _check_size(height: int, width: int, expected_hw: tuple[int, int] | None) -> None:
     if height <= 0 or width <= 0 or height * width > MAX_IMAGE_PIXELS:
-        raise WireError(f"image size {width}x{height} is empty or above {MAX_IMAGE_PIXELS} px",
-                        cause="shape")
+        raise WireError(f"image size {width}x{height} is empty or above {MAX_IMAGE_PIXELS} px", cause="shape")
     if expected_hw is not None and (height, width) != tuple(expected_hw):
-        raise WireError(f"image is (h, w) = {(height, width)}, expected {tuple(expected_hw)}",
-                        cause="shape")
+        raise WireError(f"image is (h, w) = {(height, width)}, expected {tuple(expected_hw)}", cause="shape")
 
 
 def _jpeg_header(data: bytes) -> tuple[int, int, int]:

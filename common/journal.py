@@ -82,7 +82,7 @@ def write_all(fd: int, data: bytes) -> None:
     """The write boundary (tests inject disk faults here): all of ``data`` or an OSError."""
     view = memoryview(data)
     while view:
-        view = view[os.write(fd, view):]
+        view = view[os.write(fd, view) :]
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -112,9 +112,16 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 def encode_record(record: str, version: int, body: Any, *, written_ns: int | None = None) -> bytes:
     inner = pack(body)
-    return pack({"format": FORMAT, "record": record, "version": version,
-                 "written_ns": time.time_ns() if written_ns is None else written_ns,
-                 "crc32": zlib.crc32(inner), "body": inner})
+    return pack(
+        {
+            "format": FORMAT,
+            "record": record,
+            "version": version,
+            "written_ns": time.time_ns() if written_ns is None else written_ns,
+            "crc32": zlib.crc32(inner),
+            "body": inner,
+        }
+    )
 
 
 def decode_record(data: bytes, record: str, max_version: int) -> Restored:
@@ -210,7 +217,9 @@ class Journal:
                     os.rename(file, aside)
                     return f"kept aside as {aside.name}"
                 except OSError as exc:
-                    return f"could not keep it aside ({_os_reason(exc)}); it is left in place and will not be overwritten"
+                    return (
+                        f"could not keep it aside ({_os_reason(exc)}); it is left in place and will not be overwritten"
+                    )
         return "could not keep it aside (too many earlier copies); it is left in place"
 
     def _note_restore(self, record: str, reason: str) -> None:
@@ -272,9 +281,14 @@ class Journal:
     def report(self, stats: dict[str, float], notes: dict[str, str]) -> None:
         """Put the journal's state into a Node's health (``node.stats``, ``node.notes``)."""
         with self._lock:
-            stats.update({"journal/ok": float(self.directory is not None and not self.write_faults),
-                          "journal/writes": float(self.writes), "journal/failed_writes": float(self.failed_writes),
-                          "journal/restore_faults": float(len(self.restore_faults))})
+            stats.update(
+                {
+                    "journal/ok": float(self.directory is not None and not self.write_faults),
+                    "journal/writes": float(self.writes),
+                    "journal/failed_writes": float(self.failed_writes),
+                    "journal/restore_faults": float(len(self.restore_faults)),
+                }
+            )
         notes["journal"] = self.status()[:250]
 
 

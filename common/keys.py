@@ -1,38 +1,38 @@
 """Every Zenoh key farside uses is built here, so the key space is one readable list.
 
-    farside/<robot>/camera/<cam>/{color,depth,info}   remote → local   frames, intrinsics
-    farside/<robot>/camera/<cam>/feedback            local → remote   StreamFeedback (the camera fits the link)
-    farside/<robot>/camera/<cam>/keyframe            local → remote   KeyframeRequest (an H.264 receiver joined or lost a picture)
-    farside/<robot>/arm/state                        remote → local   ArmState
-    farside/<robot>/arm/target                       local → remote   JointTarget (stream)
-    farside/<robot>/arm/program                      local → remote   JointTrajectory (query)
-    farside/<robot>/arm/program/status               remote → local   ProgramStatus
-    farside/<robot>/arm/gripper                      local → remote   GripperCommand (query)
-    farside/<robot>/stop                             local → remote   StopRequest (query)
-    farside/<robot>/base/cmd_vel                     local → remote   Twist (stream)
-    farside/<robot>/base/odom                        remote → local   Odometry
-    farside/<robot>/base/wheel/{cmd,state}           remote only      wheel speeds ↔ simulator
-    farside/<robot>/sim/world                        remote only      SimWorld (simulated sensors)
-    farside/<robot>/sim/truth                        scoring only     SimTruth (no service reads it)
-    farside/<robot>/imu/{attitude,buttons}           local only       ImuAttitude, ImuButtons
-    farside/<robot>/registration/run                 any → local      RegistrationRequest (query)
-    farside/<robot>/registration/camera/<cam>        local            RegistrationResult
-    farside/<robot>/teach/edit                       any → local      PathEdit (query)
-    farside/<robot>/teach/command                    any → local      TeachCommand (query)
-    farside/<robot>/teach/path                       local            TaughtPath
-    farside/<robot>/teach/preview/<cam>              local            ColorFrame (AR preview)
-    farside/<robot>/operator/heartbeat               local → remote   OperatorHeartbeat (20 Hz)
-    farside/<robot>/base/route                       local → remote   BaseRoute (query, refreshed)
-    farside/<robot>/base/route/status                remote → local   RouteStatus
-    farside/<robot>/perception/objects               local            ObjectList (tracked objects)
-    farside/<robot>/perception/base_pose             local            BasePose (the base seen by the overhead camera)
-    farside/<robot>/planning/task                    any → local      TaskRequest (query)
-    farside/<robot>/planning/route                   local            PlannedRoute
-    farside/<robot>/planning/status                  local            TaskStatus
-    farside/<robot>/control/lease                    local → remote   ControlRequest (query: claim, renew, release)
-    farside/<robot>/control/state                    remote → local   ControlState (who holds control)
-    farside/<robot>/health/<site>/<service>          both             ServiceHealth
-    farside/<robot>/alive/<site>/<service>           both             liveliness tokens
+farside/<robot>/camera/<cam>/{color,depth,info}   remote → local   frames, intrinsics
+farside/<robot>/camera/<cam>/feedback            local → remote   StreamFeedback (the camera fits the link)
+farside/<robot>/camera/<cam>/keyframe            local → remote   KeyframeRequest (an H.264 receiver joined or lost a picture)
+farside/<robot>/arm/state                        remote → local   ArmState
+farside/<robot>/arm/target                       local → remote   JointTarget (stream)
+farside/<robot>/arm/program                      local → remote   JointTrajectory (query)
+farside/<robot>/arm/program/status               remote → local   ProgramStatus
+farside/<robot>/arm/gripper                      local → remote   GripperCommand (query)
+farside/<robot>/stop                             local → remote   StopRequest (query)
+farside/<robot>/base/cmd_vel                     local → remote   Twist (stream)
+farside/<robot>/base/odom                        remote → local   Odometry
+farside/<robot>/base/wheel/{cmd,state}           remote only      wheel speeds ↔ simulator
+farside/<robot>/sim/world                        remote only      SimWorld (simulated sensors)
+farside/<robot>/sim/truth                        scoring only     SimTruth (no service reads it)
+farside/<robot>/imu/{attitude,buttons}           local only       ImuAttitude, ImuButtons
+farside/<robot>/registration/run                 any → local      RegistrationRequest (query)
+farside/<robot>/registration/camera/<cam>        local            RegistrationResult
+farside/<robot>/teach/edit                       any → local      PathEdit (query)
+farside/<robot>/teach/command                    any → local      TeachCommand (query)
+farside/<robot>/teach/path                       local            TaughtPath
+farside/<robot>/teach/preview/<cam>              local            ColorFrame (AR preview)
+farside/<robot>/operator/heartbeat               local → remote   OperatorHeartbeat (20 Hz)
+farside/<robot>/base/route                       local → remote   BaseRoute (query, refreshed)
+farside/<robot>/base/route/status                remote → local   RouteStatus
+farside/<robot>/perception/objects               local            ObjectList (tracked objects)
+farside/<robot>/perception/base_pose             local            BasePose (the base seen by the overhead camera)
+farside/<robot>/planning/task                    any → local      TaskRequest (query)
+farside/<robot>/planning/route                   local            PlannedRoute
+farside/<robot>/planning/status                  local            TaskStatus
+farside/<robot>/control/lease                    local → remote   ControlRequest (query: claim, renew, release)
+farside/<robot>/control/state                    remote → local   ControlState (who holds control)
+farside/<robot>/health/<site>/<service>          both             ServiceHealth
+farside/<robot>/alive/<site>/<service>           both             liveliness tokens
 """
 
 from __future__ import annotations

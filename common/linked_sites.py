@@ -44,31 +44,67 @@ def site_link_args(*, link: str | None, secure: CertDir | None) -> tuple[str, ..
 
 
 @contextmanager
-def linked_sites(*, impairment: ImpairmentProfile | None = None, seed: int = 0, log_level: str = "warning",
-                 link: str | None = None, secure: CertDir | None = None, stop_timeout_s: float = 15.0,
-                 remote_args: tuple[str, ...] = (), local_args: tuple[str, ...] = ()) -> Iterator[LinkedSites]:
+def linked_sites(
+    *,
+    impairment: ImpairmentProfile | None = None,
+    seed: int = 0,
+    log_level: str = "warning",
+    link: str | None = None,
+    secure: CertDir | None = None,
+    stop_timeout_s: float = 15.0,
+    remote_args: tuple[str, ...] = (),
+    local_args: tuple[str, ...] = (),
+) -> Iterator[LinkedSites]:
     """Start the remote site, the proxy (with ``impairment``) and the local site over ``link``
     (tcp, udp or quic; None: tcp), with TLS when ``secure``; stop all on exit."""
-    remote_ep = link_endpoint(f"tcp/127.0.0.1:{free_port()}", link, secure=secure is not None)  # a ValueError before anything starts
+    remote_ep = link_endpoint(
+        f"tcp/127.0.0.1:{free_port()}", link, secure=secure is not None
+    )  # a ValueError before anything starts
     local_ep = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     state = tempfile.mkdtemp(prefix="farside-state-")  # each pair a new world: journals (issue 17) of its own
     common = ("--seed", str(seed), *site_link_args(link=link, secure=secure))
-    remote = start_child(farside_command("remote", "--listen", remote_ep, *common, "--state-dir", f"{state}/remote", *remote_args,
-                                         log_level=log_level), env=env)
+    remote = start_child(
+        farside_command(
+            "remote",
+            "--listen",
+            remote_ep,
+            *common,
+            "--state-dir",
+            f"{state}/remote",
+            *remote_args,
+            log_level=log_level,
+        ),
+        env=env,
+    )
     proxy = local = sites = None
     try:
         link_ep = remote_ep
         if impairment is not None:
             proxy = link_proxy(remote_ep, listen=("127.0.0.1", 0), profile=impairment).start()
             link_ep = through(proxy, remote_ep)
-        local = start_child(farside_command("local", "--connect", link_ep, "--listen", local_ep, *common,
-                                            "--state-dir", f"{state}/local", *local_args, log_level=log_level), env=env)
+        local = start_child(
+            farside_command(
+                "local",
+                "--connect",
+                link_ep,
+                "--listen",
+                local_ep,
+                *common,
+                "--state-dir",
+                f"{state}/local",
+                *local_args,
+                log_level=log_level,
+            ),
+            env=env,
+        )
         sites = LinkedSites(remote_ep, local_ep, remote, local, proxy)
         yield sites
     finally:
         running = {**(sites.companions if sites else {}), "local site": local, "remote site": remote}
-        clean = all(stop_processes({k: p for k, p in running.items() if p is not None}, timeout_s=stop_timeout_s).values())
+        clean = all(
+            stop_processes({k: p for k, p in running.items() if p is not None}, timeout_s=stop_timeout_s).values()
+        )
         if proxy is not None:
             proxy.stop()
         shutil.rmtree(state, ignore_errors=True)

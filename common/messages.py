@@ -262,9 +262,16 @@ class JointTrajectory(Message):
         n = len(self.time_from_start_s)
         _require(type(self), len(self.program_id) > 0, "program_id", "must not be empty")
         _require(type(self), n > 0, "time_from_start_s", "a program needs at least one waypoint")
-        _require(type(self), self.position_rad.shape[0] == n, "position_rad", f"has {self.position_rad.shape[0]} rows for {n} times")
+        _require(
+            type(self),
+            self.position_rad.shape[0] == n,
+            "position_rad",
+            f"has {self.position_rad.shape[0]} rows for {n} times",
+        )
         _require(type(self), bool(self.time_from_start_s[0] >= 0), "time_from_start_s", "must start at or after 0")
-        _require(type(self), bool(np.all(np.diff(self.time_from_start_s) > 0)), "time_from_start_s", "must increase strictly")
+        _require(
+            type(self), bool(np.all(np.diff(self.time_from_start_s) > 0)), "time_from_start_s", "must increase strictly"
+        )
 
 
 @dataclass(kw_only=True)
@@ -291,7 +298,12 @@ class GripperCommand(Message):
 
     def check(self) -> None:
         _check_ttl(self)
-        _require(type(self), self.command in GRIPPER_COMMANDS, "command", f"{self.command!r} is not one of {GRIPPER_COMMANDS}")
+        _require(
+            type(self),
+            self.command in GRIPPER_COMMANDS,
+            "command",
+            f"{self.command!r} is not one of {GRIPPER_COMMANDS}",
+        )
 
 
 @dataclass(kw_only=True)
@@ -408,8 +420,12 @@ class ColorFrame(Message):
     def check(self) -> None:
         cls = type(self)
         _require(cls, self.codec in COLOR_CODECS, "codec", f"{self.codec!r} is not one of {COLOR_CODECS}")
-        _require(cls, bool(self.image_bytes), "jpeg" if self.codec == "jpeg" else "data",
-                 f"a {self.codec} frame without its image")
+        _require(
+            cls,
+            bool(self.image_bytes),
+            "jpeg" if self.codec == "jpeg" else "data",
+            f"a {self.codec} frame without its image",
+        )
 
     @property
     def image_bytes(self) -> bytes:
@@ -464,8 +480,12 @@ class StreamFeedback(Message):
         cls = type(self)
         _require(cls, self.stream in CAMERA_STREAMS, "stream", f"{self.stream!r} is not one of {CAMERA_STREAMS}")
         _require(cls, 0 < self.window_s <= 60, "window_s", "must be in (0, 60] s")
-        _require(cls, self.frames >= 0 and self.frames_lost >= 0 and self.bytes_received >= 0, "frames",
-                 "counts must be >= 0")
+        _require(
+            cls,
+            self.frames >= 0 and self.frames_lost >= 0 and self.bytes_received >= 0,
+            "frames",
+            "counts must be >= 0",
+        )
         _require(cls, self.queue_delay_ms >= 0, "queue_delay_ms", "must be >= 0")
 
 
@@ -529,7 +549,9 @@ class ImuAttitude(Message):
     source: str = text("", max_len=128)  # e.g. "udpin:0.0.0.0:14550"
 
     def check(self) -> None:
-        _require(type(self), abs(float(np.linalg.norm(self.quat_wxyz)) - 1.0) < 1e-3, "quat_wxyz", "is not a unit quaternion")
+        _require(
+            type(self), abs(float(np.linalg.norm(self.quat_wxyz)) - 1.0) < 1e-3, "quat_wxyz", "is not a unit quaternion"
+        )
 
 
 IMU_BUTTONS = ("start", "stop", "faster", "slower")
@@ -625,7 +647,9 @@ class TeachCommand(Message):
     overwrite: bool = False  # save/export: replace a file this service did not write
 
     def check(self) -> None:
-        _require(type(self), self.command in TEACH_COMMANDS, "command", f"{self.command!r} is not one of {TEACH_COMMANDS}")
+        _require(
+            type(self), self.command in TEACH_COMMANDS, "command", f"{self.command!r} is not one of {TEACH_COMMANDS}"
+        )
 
 
 # --- operator presence --------------------------------------------------------------
@@ -756,7 +780,9 @@ class BasePose(Message):
     def check(self) -> None:
         cls = type(self)
         _require(cls, self.sim_time_s >= 0, "sim_time_s", "must be >= 0")
-        _require(cls, abs(self.x_m) <= 1e3 and abs(self.y_m) <= 1e3, "x_m", "position out of range (|x|, |y| <= 1000 m)")
+        _require(
+            cls, abs(self.x_m) <= 1e3 and abs(self.y_m) <= 1e3, "x_m", "position out of range (|x|, |y| <= 1000 m)"
+        )
         _require(cls, abs(self.yaw_rad) <= math.pi + 1e-6, "yaw_rad", "must be in [-pi, pi]")
         _require(cls, 0 <= self.length_m <= 10 and 0 <= self.width_m <= 10, "length_m", "extent must be in [0, 10] m")
         _require(cls, 0 <= self.fill <= 1.5, "fill", "must be in [0, 1.5]")
@@ -786,7 +812,9 @@ class TaskRequest(Message):
     def check(self) -> None:
         cls = type(self)
         _require(cls, self.op in TASK_OPS, "op", f"{self.op!r} is not one of {TASK_OPS}")
-        _require(cls, self.algorithm in ("astar", "dijkstra"), "algorithm", f"{self.algorithm!r} is not astar or dijkstra")
+        _require(
+            cls, self.algorithm in ("astar", "dijkstra"), "algorithm", f"{self.algorithm!r} is not astar or dijkstra"
+        )
         if self.op == "plan":
             _require(cls, 0 < len(self.object_ids) <= 16, "object_ids", "select 1..16 objects")
             _require(cls, len(set(self.object_ids)) == len(self.object_ids), "object_ids", "has repeated ids")

@@ -164,7 +164,9 @@ class _Fanout:
         with self.node._fanout_lock, self._lock:  # copy-on-write: on_sample iterates without the lock
             self.slots = [s for s in self.slots if s is not handler]
             self.raw = [r for r in self.raw if r[0] is not handler]
-            self.typed = {t: hs for t, hs in ((t, [h for h in hs if h is not handler]) for t, hs in self.typed.items()) if hs}
+            self.typed = {
+                t: hs for t, hs in ((t, [h for h in hs if h is not handler]) for t, hs in self.typed.items()) if hs
+            }
             empty = not (self.slots or self.raw or self.typed)
             subscriber, self.subscriber = (self.subscriber, None) if empty else (None, self.subscriber)
             if subscriber is not None:
@@ -224,7 +226,9 @@ class _Fanout:
 class Node:
     """A service's Zenoh declarations. Close it (or use ``with``) to undeclare everything."""
 
-    def __init__(self, session: zenoh.Session, *, keys: Keys, site: str, name: str, rerun: RerunLog | None = None) -> None:
+    def __init__(
+        self, session: zenoh.Session, *, keys: Keys, site: str, name: str, rerun: RerunLog | None = None
+    ) -> None:
         self.session, self.keys, self.site, self.name = session, keys, site, name
         self.log = logging.getLogger(f"farside.{site}.{name}")
         self.rejections = Rejections(self.log)
@@ -266,8 +270,9 @@ class Node:
         sample for every callback of this type on ``key`` in this process)."""
         return self._register(key, callback, "typed", msg_type)
 
-    def subscribe_raw(self, key: str, callback: Callable[[bytes], None], *,
-                      max_bytes: int = DEFAULT_MAX_BYTES) -> Subscription:
+    def subscribe_raw(
+        self, key: str, callback: Callable[[bytes], None], *, max_bytes: int = DEFAULT_MAX_BYTES
+    ) -> Subscription:
         """Hand each sample's bytes to ``callback`` undecoded (for large payloads decoded later)."""
         return self._register(key, callback, "raw", max_bytes)
 
@@ -292,8 +297,14 @@ class Node:
 
         self._declared.append(self.session.liveliness().declare_subscriber(pattern, on_sample, history=True))
 
-    def serve(self, key: str, msg_type: type[M], handler: Callable[[M], Reply], *,
-              lane: Callable[[M], Executor | None] | None = None) -> None:
+    def serve(
+        self,
+        key: str,
+        msg_type: type[M],
+        handler: Callable[[M], Reply],
+        *,
+        lane: Callable[[M], Executor | None] | None = None,
+    ) -> None:
         """Answer requests on ``key``; malformed ones get a Reply with ok=False and why.
 
         A handler runs on Zenoh's receive thread, which also carries every other sample of
@@ -340,8 +351,14 @@ class Node:
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 
-    def request(self, key: str, msg: Message, *, timeout_s: float = 2.0,
-                priority: zenoh.Priority = zenoh.Priority.INTERACTIVE_HIGH) -> Reply:
+    def request(
+        self,
+        key: str,
+        msg: Message,
+        *,
+        timeout_s: float = 2.0,
+        priority: zenoh.Priority = zenoh.Priority.INTERACTIVE_HIGH,
+    ) -> Reply:
         """Send a request and wait for its Reply. No answer is a Reply with ok=False."""
         started = time.monotonic()
         replies = self.request_all(key, msg, timeout_s=timeout_s, priority=priority, everyone=False)
@@ -349,11 +366,22 @@ class Node:
             return replies[0]
         waited_s = time.monotonic() - started
         # Zenoh ends a query early when no queryable is reachable: say which it was.
-        why = f"within {timeout_s} s" if waited_s >= 0.9 * timeout_s else f"(no service reachable; ended after {waited_s:.2f} s)"
+        why = (
+            f"within {timeout_s} s"
+            if waited_s >= 0.9 * timeout_s
+            else f"(no service reachable; ended after {waited_s:.2f} s)"
+        )
         return Reply(ok=False, reason=f"{NO_ANSWER}: no service answered on {key} {why}")
 
-    def request_all(self, key: str, msg: Message, *, timeout_s: float = 2.0,
-                    priority: zenoh.Priority = zenoh.Priority.INTERACTIVE_HIGH, everyone: bool = True) -> list[Reply]:
+    def request_all(
+        self,
+        key: str,
+        msg: Message,
+        *,
+        timeout_s: float = 2.0,
+        priority: zenoh.Priority = zenoh.Priority.INTERACTIVE_HIGH,
+        everyone: bool = True,
+    ) -> list[Reply]:
         """Send a request to every service serving ``key`` and collect their Replies.
 
         Requests (and so their replies, which take the query's priority) default to
@@ -385,8 +413,9 @@ class Node:
         limit = limit_for(self._rate_limits, key)
         return None if limit is None else TokenBucket(limit)
 
-    def _refused_early(self, key: str, payload: zenoh.ZBytes | None, max_bytes: int,
-                       bucket: TokenBucket | None) -> str | None:
+    def _refused_early(
+        self, key: str, payload: zenoh.ZBytes | None, max_bytes: int, bucket: TokenBucket | None
+    ) -> str | None:
         """Why an input is refused before it is copied or decoded (a flood, an oversized
         payload), counted; None if it may be decoded. One comparison each: floods stay cheap."""
         if bucket is not None and not bucket.take():
@@ -420,9 +449,18 @@ class Node:
             cpu_now_s, wall_now_s = time.process_time(), time.monotonic()
             self.stats["cpu_percent"] = 100.0 * (cpu_now_s - cpu_s) / max(wall_now_s - wall_s, 1e-3)
             cpu_s, wall_s = cpu_now_s, wall_now_s
-            stats = {k: float(v) for k, v in {**self.stats, **self.rerun.stats()}.items() if math.isfinite(v)}  # nothing measured yet: left out
-            self._health.put(ServiceHealth(site=self.site, service=self.name, rejected=dict(self.rejections.counts), stats=stats,
-                                           notes=dict(self.notes)))
+            stats = {
+                k: float(v) for k, v in {**self.stats, **self.rerun.stats()}.items() if math.isfinite(v)
+            }  # nothing measured yet: left out
+            self._health.put(
+                ServiceHealth(
+                    site=self.site,
+                    service=self.name,
+                    rejected=dict(self.rejections.counts),
+                    stats=stats,
+                    notes=dict(self.notes),
+                )
+            )
 
     def close(self) -> None:
         self._stop.set()

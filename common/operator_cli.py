@@ -22,8 +22,16 @@ from common.rerun.stream import RerunLog
 from common.zenoh_session import ZenohConfig, open_session
 
 EDIT_OPS = ("add", "insert", "move", "delete", "reorder", "clear")
-COMMANDS = {"calibrate-imu": "calibrate_imu", "teach-attitude": "teach_attitude", "simulate": "simulate",
-            "execute": "execute", "save": "save", "load": "load", "export-xml": "export_xml", "import-xml": "import_xml"}
+COMMANDS = {
+    "calibrate-imu": "calibrate_imu",
+    "teach-attitude": "teach_attitude",
+    "simulate": "simulate",
+    "execute": "execute",
+    "save": "save",
+    "load": "load",
+    "export-xml": "export_xml",
+    "import-xml": "import_xml",
+}
 
 
 def add_parsers(sub: argparse._SubParsersAction, default_connect: str) -> None:
@@ -37,9 +45,15 @@ def add_parsers(sub: argparse._SubParsersAction, default_connect: str) -> None:
     teach.add_argument("--v", type=float, default=0.0, help="pixel row of the click")
     teach.add_argument("--index", type=int, default=-1)
     teach.add_argument("--order", default="", help="new order for reorder, e.g. 2,0,1")
-    teach.add_argument("--overwrite", action="store_true", help="save/export-xml: replace a file that is not a path file")
-    teach.add_argument("--revision", type=int, default=-1,
-                       help="simulate/execute: only if the path is still at this revision (see teach show)")
+    teach.add_argument(
+        "--overwrite", action="store_true", help="save/export-xml: replace a file that is not a path file"
+    )
+    teach.add_argument(
+        "--revision",
+        type=int,
+        default=-1,
+        help="simulate/execute: only if the path is still at this revision (see teach show)",
+    )
     for p in (reg, teach):
         p.add_argument("--connect", default=default_connect, help="the local site's router")
         p.add_argument("--robot", default="youbot")
@@ -55,15 +69,20 @@ def _print_reply(reply: Reply) -> int:
 def run(args: argparse.Namespace, rerun_spec: RerunSpec) -> int:
     name = f"cli_{args.command}"
     launcher = RerunLauncher(rerun_spec, cameras=(), name=name, send_blueprint=False)
-    with launcher, RerunLog(launcher.child, process=name) as rerun, \
-            open_session(ZenohConfig(mode="client", connect=(args.connect,)), wait_s=5.0) as session, \
-            Node(session, keys=Keys(args.robot), site="local", name=name, rerun=rerun) as node:
+    with (
+        launcher,
+        RerunLog(launcher.child, process=name) as rerun,
+        open_session(ZenohConfig(mode="client", connect=(args.connect,)), wait_s=5.0) as session,
+        Node(session, keys=Keys(args.robot), site="local", name=name, rerun=rerun) as node,
+    ):
         return register(node, args) if args.command == "register" else teach(node, args)
 
 
 def register(node: Node, args: argparse.Namespace) -> int:
     results: dict[str, RegistrationResult] = {}
-    node.subscribe(f"{node.keys.root}/registration/camera/*", RegistrationResult, lambda m: results.__setitem__(m.camera, m))
+    node.subscribe(
+        f"{node.keys.root}/registration/camera/*", RegistrationResult, lambda m: results.__setitem__(m.camera, m)
+    )
     sent_ns = time.time_ns()
     reply = node.request(node.keys.registration_run, RegistrationRequest(cameras=args.camera or []), timeout_s=10.0)
     if not reply.ok:
@@ -74,7 +93,9 @@ def register(node: Node, args: argparse.Namespace) -> int:
     for r in mine():
         node.rerun.registration(r)
         translation = np.round(r.base_from_camera[:3, 3], 4).tolist()
-        print(f"{r.camera}: {'ok' if r.ok else 'refused'}: {r.reason}; rms {r.rms_mm:.2f} mm; base_from_camera t = {translation} m")
+        print(
+            f"{r.camera}: {'ok' if r.ok else 'refused'}: {r.reason}; rms {r.rms_mm:.2f} mm; base_from_camera t = {translation} m"
+        )
     return 0 if mine() and all(r.ok for r in mine()) else 1
 
 
@@ -89,12 +110,15 @@ def teach(node: Node, args: argparse.Namespace) -> int:
         node.rerun.taught_path(path.positions_m)
         print(f"revision {path.revision}, speed x{path.speed_scale:.2f}, {path.status}")
         for i, (p, q, r) in enumerate(zip(path.positions_m, path.quats_wxyz, path.attitude_residual_deg)):
-            print(f"{i:3d}  xyz {np.round(p * 1000, 1).tolist()} mm  q(wxyz) {np.round(q, 4).tolist()}  residual {r:.1f} deg")
+            print(
+                f"{i:3d}  xyz {np.round(p * 1000, 1).tolist()} mm  q(wxyz) {np.round(q, 4).tolist()}  residual {r:.1f} deg"
+            )
         return 0
     if args.action in EDIT_OPS:
         order = [int(x) for x in args.order.split(",")] if args.order else []
         edit = PathEdit(op=args.action, camera=args.camera, u=args.u, v=args.v, index=args.index, order=order)
         return _print_reply(node.request(node.keys.teach_edit, edit, timeout_s=args.timeout))
-    command = TeachCommand(command=COMMANDS[args.action], path=args.file, overwrite=args.overwrite,
-                           revision=args.revision)
+    command = TeachCommand(
+        command=COMMANDS[args.action], path=args.file, overwrite=args.overwrite, revision=args.revision
+    )
     return _print_reply(node.request(node.keys.teach_command, command, timeout_s=args.timeout))

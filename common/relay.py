@@ -35,8 +35,9 @@ class RelayConfig:
             raise ValueError("farside relay has no TLS identity yet: use --link tcp or udp (see deploy/README.md)")
 
     def zenoh(self) -> ZenohConfig:
-        return ZenohConfig(mode="router", listen=tuple(link_endpoint(e, self.link) for e in self.listen),
-                           config_file=self.zenoh_config)
+        return ZenohConfig(
+            mode="router", listen=tuple(link_endpoint(e, self.link) for e in self.listen), config_file=self.zenoh_config
+        )
 
 
 def run_relay(config: RelayConfig, stop: threading.Event) -> int:

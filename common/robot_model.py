@@ -82,9 +82,7 @@ class ArmKinematics:
     def __init__(self, mjcf_path: Path = ROBOT_MJCF) -> None:
         self.model: pin.Model = pin.buildModelFromMJCF(str(mjcf_path))
         self.data: pin.Data = self.model.createData()
-        self.arm_idx_q: np.ndarray = np.array(
-            [self.model.joints[self.model.getJointId(n)].idx_q for n in ARM_JOINTS]
-        )
+        self.arm_idx_q: np.ndarray = np.array([self.model.joints[self.model.getJointId(n)].idx_q for n in ARM_JOINTS])
         self._base_frame_id = self.model.getFrameId("base_link")
         self._q = pin.neutral(self.model)
 

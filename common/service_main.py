@@ -48,8 +48,11 @@ def service_args(argv: list[str] | None, *, default_name: str, default_site: str
     parser.add_argument("--settings", default="{}", help="JSON table of this service's settings")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--log-level", default="info")
-    parser.add_argument("--state-dir", default="",
-                        help="the site's state directory (journals); default: under the user's data directory")
+    parser.add_argument(
+        "--state-dir",
+        default="",
+        help="the site's state directory (journals); default: under the user's data directory",
+    )
     add_rerun_flags(parser)
     return parser.parse_args(argv)
 
@@ -75,8 +78,11 @@ def run_service(
     stop = stop_on_signals(args.name)
     zconf = ZenohConfig(mode="client", connect=tuple(args.connect))
     rerun = rerun_log_for(parse_rerun(args.rerun, args.rerun_id), site=args.site, name=args.name)
-    with rerun, open_session(zconf) as session, Node(session, keys=Keys(args.robot), site=args.site, name=args.name,
-                                                     rerun=rerun) as node:
+    with (
+        rerun,
+        open_session(zconf) as session,
+        Node(session, keys=Keys(args.robot), site=args.site, name=args.name, rerun=rerun) as node,
+    ):
         node.log.info("started")
         body(node, config, stop)
         node.log.info("stopped")

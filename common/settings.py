@@ -33,6 +33,8 @@ def _coerce(owner: str, name: str, hint: Any, value: Any) -> Any:
         return tuple(_coerce(owner, name, item, v) for v in value)
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
-    if hint in (int, float, str, bool) and not (isinstance(value, hint) and not (hint is int and isinstance(value, bool))):
+    if hint in (int, float, str, bool) and not (
+        isinstance(value, hint) and not (hint is int and isinstance(value, bool))
+    ):
         raise ValueError(f"{owner}.{name}: expected {hint.__name__}, got {value!r}")
     return value

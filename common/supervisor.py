@@ -24,7 +24,6 @@ from common.processes import start_child, stop_processes
 log = logging.getLogger("farside.supervisor")
 
 
-
 @dataclass(frozen=True)
 class ServiceSpec:
     name: str
@@ -60,7 +59,9 @@ def load_site(path: Path) -> SiteSpec:
         router = raw.get("router", {})
         zconf = router.get("zenoh_config")
         services = tuple(
-            ServiceSpec(name=s["name"], module=s["module"], settings=s.get("settings", {}), enabled=s.get("enabled", True))
+            ServiceSpec(
+                name=s["name"], module=s["module"], settings=s.get("settings", {}), enabled=s.get("enabled", True)
+            )
             for s in raw.get("service", [])
         )
         site = raw["site"]
@@ -107,8 +108,15 @@ class _Child:
 class Supervisor:
     """Starts, watches and stops the services of one site."""
 
-    def __init__(self, spec: SiteSpec, *, router_endpoint: str, seed: int = 0, log_level: str = "info",
-                 extra_args: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        spec: SiteSpec,
+        *,
+        router_endpoint: str,
+        seed: int = 0,
+        log_level: str = "info",
+        extra_args: tuple[str, ...] = (),
+    ) -> None:
         self.spec, self.router_endpoint, self.seed, self.log_level = spec, router_endpoint, seed, log_level
         self.extra_args = extra_args
         self.children = [_Child(s) for s in spec.services if s.enabled]
@@ -151,11 +159,19 @@ class Supervisor:
                 continue
             child.restarts += 1
             delay_s = min(0.5 * 2 ** min(child.restarts - 1, 4), 5.0)
-            log.error("%s site: service %s exited with code %s; restarting in %.1f s (restart %d)",
-                      self.spec.site, child.spec.name, code, delay_s, child.restarts)
+            log.error(
+                "%s site: service %s exited with code %s; restarting in %.1f s (restart %d)",
+                self.spec.site,
+                child.spec.name,
+                code,
+                delay_s,
+                child.restarts,
+            )
             child.process, child.next_start_s = None, now + delay_s
 
     def shutdown(self, timeout_s: float = 5.0) -> None:
-        stop_processes({f"{self.spec.site} site: {c.spec.name}": c.process for c in self.children if c.process is not None},
-                       timeout_s=timeout_s)
+        stop_processes(
+            {f"{self.spec.site} site: {c.spec.name}": c.process for c in self.children if c.process is not None},
+            timeout_s=timeout_s,
+        )
         log.info("%s site: all services stopped", self.spec.site)

@@ -40,8 +40,9 @@ class EncodedPicture:
 class H264Encoder:
     """(H, W, 3) uint8 RGB pictures -> H.264 access units, one per picture, in order."""
 
-    def __init__(self, width: int, height: int, *, fps: float, bitrate_kbps: int,
-                 keyframe_interval_s: float = 2.0) -> None:
+    def __init__(
+        self, width: int, height: int, *, fps: float, bitrate_kbps: int, keyframe_interval_s: float = 2.0
+    ) -> None:
         if width % 2 or height % 2 or width <= 0 or height <= 0:
             raise ValueError(f"H.264 (4:2:0) needs an even, positive size, got {width}x{height}")
         if bitrate_kbps <= 0 or fps <= 0 or keyframe_interval_s <= 0:

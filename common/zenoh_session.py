@@ -99,8 +99,10 @@ def link_endpoint(endpoint: str, link: str | None = None, *, secure: bool = Fals
     if link is not None and link not in LINKS:
         raise ValueError(f"--link must be one of {LINKS}, not {link!r}")
     if link == "quic" and not secure:
-        raise ValueError("--link quic is UDP with TLS and needs the site certificates (--secure DIR); "
-                         "--link udp is the same link without TLS")
+        raise ValueError(
+            "--link quic is UDP with TLS and needs the site certificates (--secure DIR); "
+            "--link udp is the same link without TLS"
+        )
     scheme, host, port, tail = split_endpoint(endpoint)
     transport = "udp" if link == "quic" else link or link_of(endpoint)
     # Not secure and no --link: the scheme stands (tls/ or quic/ with a Zenoh file's own TLS).
@@ -165,7 +167,9 @@ class ZenohConfig:
         elif self.mode != "router":
             settings["listen/endpoints"] = []  # clients and peers accept no connections
         if self.connect:  # a router dials another site's router: one link per priority range
-            links = [e for c in self.connect for e in priority_links(c)] if self.mode == "router" else list(self.connect)
+            links = (
+                [e for c in self.connect for e in priority_links(c)] if self.mode == "router" else list(self.connect)
+            )
             settings["connect/endpoints"] = links
         settings.update(self.extra)
         for path, value in settings.items():

@@ -45,16 +45,25 @@ from local_site.scenarios.sweep import table as sweep_table
 log = logging.getLogger("farside.bench")
 
 
-def bench_profile(spec: str, *, duration_s: float, seed: int, link: str = "tcp",
-                  rerun: RerunLauncher | None = None) -> dict[str, Any]:
+def bench_profile(
+    spec: str, *, duration_s: float, seed: int, link: str = "tcp", rerun: RerunLauncher | None = None
+) -> dict[str, Any]:
     rerun = rerun or RerunLauncher(RerunSpec(), cameras=(), name="bench")
-    tag = spec.replace(";", "_").replace(",", "_").replace("=", "_").replace(":", "_").replace("%", "pct")  # an entity path part
+    tag = (
+        spec.replace(";", "_").replace(",", "_").replace("=", "_").replace(":", "_").replace("%", "pct")
+    )  # an entity path part
     tag = f"{tag}_{link}"
     profile = parse_profile(spec)
     with ExitStack() as stack:
-        sites = stack.enter_context(linked_sites(
-            impairment=type(profile)(profile.name, profile.to_remote, profile.to_local, seed), seed=seed, link=link,
-            remote_args=tuple(rerun.site_args()), local_args=tuple(rerun.site_args())))
+        sites = stack.enter_context(
+            linked_sites(
+                impairment=type(profile)(profile.name, profile.to_remote, profile.to_local, seed),
+                seed=seed,
+                link=link,
+                remote_args=tuple(rerun.site_args()),
+                local_args=tuple(rerun.site_args()),
+            )
+        )
         proxy = sites.proxy
         ls = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))))
         rs = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(sites.remote_endpoint,))))
@@ -64,7 +73,9 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, link: str = "tcp",
         health: dict[str, ServiceHealth] = {}
         watch = HealthWatch(ls, operator.keys)  # both sites' health reaches the local router
         stack.callback(watch.close)
-        operator.subscribe(f"{operator.keys.root}/health/local/monitor", ServiceHealth, lambda m: health.__setitem__("monitor", m))
+        operator.subscribe(
+            f"{operator.keys.root}/health/local/monitor", ServiceHealth, lambda m: health.__setitem__("monitor", m)
+        )
         # The driver repeats a program's last end each second (its original stamp kept):
         # completions are distinct (id, stamp) pairs, so a second run would still show.
         ends: set[tuple[str, int]] = set()
@@ -78,7 +89,9 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, link: str = "tcp",
                 aborted[s.program_id] = s.reason
 
         observer.subscribe(observer.keys.arm_program_status, ProgramStatus, on_status)
-        if not wait_for(lambda: here.arm_state is not None and there.arm_state is not None and "monitor" in health, 90.0):
+        if not wait_for(
+            lambda: here.arm_state is not None and there.arm_state is not None and "monitor" in health, 90.0
+        ):
             return {"profile": spec, "link": link, "error": "the sites did not come up"}
         time.sleep(2.0)
         proxy.reset_stats()
@@ -104,20 +117,31 @@ def bench_profile(spec: str, *, duration_s: float, seed: int, link: str = "tcp",
         result: dict[str, Any] = {
             "profile": spec,
             "link": link,
-            "frames_latency_ms": {k: round(stats.get(f"camera/main/latency_{k}_ms", float("nan")), 1) for k in ("p50", "p95", "p99")},
+            "frames_latency_ms": {
+                k: round(stats.get(f"camera/main/latency_{k}_ms", float("nan")), 1) for k in ("p50", "p95", "p99")
+            },
             "fps": round(stats.get("camera/main/fps", 0.0), 1),
             "frames_skipped": int(stats.get("camera/main/frames_skipped", 0)),
             "camera_mbit_s": round(link_stats["to_local"]["throughput_mbit"], 2),
             "command_rtt_ms": {k: v for k, v in rtt.summary().items() if k != "n"},
-            "programs": {"submitted": len(ids), "executed": sum(1 for i in ids if completions[i] >= 1),
-                         "executed_twice": sum(1 for i in ids if completions[i] > 1),
-                         "aborted": {i: aborted[i] for i in ids if i in aborted and completions[i] == 0}},
+            "programs": {
+                "submitted": len(ids),
+                "executed": sum(1 for i in ids if completions[i] >= 1),
+                "executed_twice": sum(1 for i in ids if completions[i] > 1),
+                "aborted": {i: aborted[i] for i in ids if i in aborted and completions[i] == 0},
+            },
         }
         result["streams"] = stream_figures(stats, "main")
         result["cpu_percent"] = watch.cpu_percent()  # before the cut: the streams' steady cost
         result.update(_cut_and_restore(proxy, here, there))
-        result["realised"] = {d: {"delay_ms": link_stats[d]["delay_ms"], "loss_rate": round(link_stats[d]["loss"]["rate"], 4),
-                                  "throughput_mbit": link_stats[d]["throughput_mbit"]} for d in ("to_remote", "to_local")}
+        result["realised"] = {
+            d: {
+                "delay_ms": link_stats[d]["delay_ms"],
+                "loss_rate": round(link_stats[d]["loss"]["rate"], 4),
+                "throughput_mbit": link_stats[d]["throughput_mbit"],
+            }
+            for d in ("to_remote", "to_local")
+        }
         return result
 
 
@@ -137,12 +161,22 @@ def _cut_and_restore(proxy: LinkProxy, here: RobotClient, there: RobotClient) ->
         _pid, reply = here.run_program(np.array([3.0]), goal[None, :])
         if wait_for(lambda: there.arm_state.mode == "program", START_WINDOW_S if reply.ok else 0.5):
             break  # this program, or an earlier one that started late: either is running now
-        reasons.append(f"attempt {attempt}: " + (f"refused: {reply.reason}" if not reply.ok else
-                                                 f"accepted, not started within {START_WINDOW_S:.0f} s (mode {there.arm_state.mode})"))
+        reasons.append(
+            f"attempt {attempt}: "
+            + (
+                f"refused: {reply.reason}"
+                if not reply.ok
+                else f"accepted, not started within {START_WINDOW_S:.0f} s (mode {there.arm_state.mode})"
+            )
+        )
         log.warning("safe-stop program did not start (%s); retrying", reasons[-1])
     else:
-        return {"safe_stop_ms": float("nan"), "reconnect_s": float("nan"), "safe_stop_attempts": START_ATTEMPTS,
-                "safe_stop_error": "; ".join(reasons)}
+        return {
+            "safe_stop_ms": float("nan"),
+            "reconnect_s": float("nan"),
+            "safe_stop_attempts": START_ATTEMPTS,
+            "safe_stop_error": "; ".join(reasons),
+        }
     figures: dict[str, Any] = {"safe_stop_attempts": attempt}
     proxy.cut(blackhole=True)
     cut = time.monotonic()
@@ -161,8 +195,10 @@ def _cut_and_restore(proxy: LinkProxy, here: RobotClient, there: RobotClient) ->
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    head = (f"{'profile':<34} {'link':<4} {'frames p50/p95/p99 ms':>22} {'fps':>5} {'skip':>5} {'Mbit/s':>7} {'rtt p50/p99':>12} {'once':>7} "
-            f"{'stop ms':>8} {'reconn s':>8} {'colour fps/Mbit/p50':>20} {'depth fps/Mbit/p50':>19}")
+    head = (
+        f"{'profile':<34} {'link':<4} {'frames p50/p95/p99 ms':>22} {'fps':>5} {'skip':>5} {'Mbit/s':>7} {'rtt p50/p99':>12} {'once':>7} "
+        f"{'stop ms':>8} {'reconn s':>8} {'colour fps/Mbit/p50':>20} {'depth fps/Mbit/p50':>19}"
+    )
     rows = [head, "-" * len(head)]
     for r in results:
         link = r.get("link", "tcp")
@@ -170,12 +206,17 @@ def table(results: list[dict[str, Any]]) -> str:
             rows.append(f"{r['profile']:<34} {link:<4} {r['error']}")
             continue
         f, c, p = r["frames_latency_ms"], r["command_rtt_ms"], r["programs"]
-        rows.append(f"{r['profile'][:34]:<34} {link:<4} {f['p50']:>6}/{f['p95']}/{f['p99']:<7} {r['fps']:>5} {r['frames_skipped']:>5} "
-                    f"{r['camera_mbit_s']:>7} {c['p50']:>5}/{c['p99']:<6} {p['executed']}/{p['submitted']:<4} "
-                    f"{_stop_cell(r):>8} {r['reconnect_s']:>8} {_stream_cell(r['streams']['color']):>20} "
-                    f"{_stream_cell(r['streams']['depth']):>19}")
-    notes = [f"{r['profile']} over {r.get('link', 'tcp')}: no safe-stop figure: {r['safe_stop_error']}"
-             for r in results if "safe_stop_error" in r]
+        rows.append(
+            f"{r['profile'][:34]:<34} {link:<4} {f['p50']:>6}/{f['p95']}/{f['p99']:<7} {r['fps']:>5} {r['frames_skipped']:>5} "
+            f"{r['camera_mbit_s']:>7} {c['p50']:>5}/{c['p99']:<6} {p['executed']}/{p['submitted']:<4} "
+            f"{_stop_cell(r):>8} {r['reconnect_s']:>8} {_stream_cell(r['streams']['color']):>20} "
+            f"{_stream_cell(r['streams']['depth']):>19}"
+        )
+    notes = [
+        f"{r['profile']} over {r.get('link', 'tcp')}: no safe-stop figure: {r['safe_stop_error']}"
+        for r in results
+        if "safe_stop_error" in r
+    ]
     return "\n".join(rows + notes)
 
 
@@ -191,8 +232,9 @@ def _stream_cell(s: dict[str, float]) -> str:
 
 def bench_scenario(args: argparse.Namespace) -> int:
     """The pick-place sweep: a table per clutter level; exit 0 only if every run succeeded."""
-    config = SweepConfig(clutter=tuple(args.clutter), seeds=tuple(range(args.seed, args.seed + args.seeds)),
-                         objects=args.objects)
+    config = SweepConfig(
+        clutter=tuple(args.clutter), seeds=tuple(range(args.seed, args.seed + args.seeds)), objects=args.objects
+    )
     result = sweep(config, report_path=args.report or "")
     print(sweep_table(result["summary"]))
     return 0 if all(s["success"] == s["runs"] for s in result["summary"].values()) else 1
@@ -200,16 +242,24 @@ def bench_scenario(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="farside bench", description=__doc__.splitlines()[0])
-    parser.add_argument("--impair", action="append", help="a profile to run (repeatable; default: lan, wifi, lte, lossy)")
-    parser.add_argument("--link", action="append", choices=("tcp", "udp"),
-                        help="the link between the sites (repeatable: each profile runs on each, side by side; default tcp)")
+    parser.add_argument(
+        "--impair", action="append", help="a profile to run (repeatable; default: lan, wifi, lte, lossy)"
+    )
+    parser.add_argument(
+        "--link",
+        action="append",
+        choices=("tcp", "udp"),
+        help="the link between the sites (repeatable: each profile runs on each, side by side; default tcp)",
+    )
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of measurement per profile")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", help="write the JSON here")
     add_rerun_flags(parser)
     scenario = parser.add_argument_group("scenario sweep (instead of the link profiles)")
     scenario.add_argument("--scenario", choices=("pick-place",), help="run this demo scenario over many seeds")
-    scenario.add_argument("--clutter", nargs="+", choices=("easy", "medium", "hard"), default=["easy", "medium", "hard"])
+    scenario.add_argument(
+        "--clutter", nargs="+", choices=("easy", "medium", "hard"), default=["easy", "medium", "hard"]
+    )
     scenario.add_argument("--seeds", type=int, default=20, help="seeds per clutter level, from --seed on")
     scenario.add_argument("--objects", type=int, choices=(1, 2, 3, 4), default=3)
     args = parser.parse_args(argv)
@@ -224,14 +274,22 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     with RerunLauncher(rerun_spec, cameras=("main",), name="bench") as rerun:
-        results = [bench_profile(spec, duration_s=args.duration, seed=args.seed, link=link, rerun=rerun)
-                   for spec in profiles for link in (args.link or ["tcp"])]
+        results = [
+            bench_profile(spec, duration_s=args.duration, seed=args.seed, link=link, rerun=rerun)
+            for spec in profiles
+            for link in (args.link or ["tcp"])
+        ]
     print(table(results))
     if args.report:
         with open(args.report, "w") as f:
             json.dump(results, f, indent=2)
-    ok = all("error" not in r and r["programs"]["executed"] == r["programs"]["submitted"]
-             and r["programs"]["executed_twice"] == 0 and "safe_stop_error" not in r for r in results)
+    ok = all(
+        "error" not in r
+        and r["programs"]["executed"] == r["programs"]["submitted"]
+        and r["programs"]["executed_twice"] == 0
+        and "safe_stop_error" not in r
+        for r in results
+    )
     return 0 if ok else 1
 
 

@@ -50,8 +50,10 @@ log = logging.getLogger("farside.chaos")
 
 FAULTS = ("sigkill", "sigstop", "cut")
 # The services whose loss matters to a weld-path run (the console and monitor only watch).
-TARGETS = {"weld-path": ("local/teaching", "local/registration", "local/imu_bridge", "remote/driver", "remote/camera_main"),
-           "pick-place": ("local/planning", "local/perception", "remote/driver", "remote/base", "remote/camera_main")}
+TARGETS = {
+    "weld-path": ("local/teaching", "local/registration", "local/imu_bridge", "remote/driver", "remote/camera_main"),
+    "pick-place": ("local/planning", "local/perception", "remote/driver", "remote/base", "remote/camera_main"),
+}
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,9 @@ class Fault:
         rng = random.Random(seed)
         kind = FAULTS[rng.randrange(len(FAULTS))]
         target = "link" if kind == "cut" else rng.choice(TARGETS[scenario])
-        return cls(kind=kind, target=target, at_s=round(rng.uniform(3.0, window_s), 1), hold_s=round(rng.uniform(1.0, 5.0), 1))
+        return cls(
+            kind=kind, target=target, at_s=round(rng.uniform(3.0, window_s), 1), hold_s=round(rng.uniform(1.0, 5.0), 1)
+        )
 
 
 def inject(fault: Fault, sites: LinkedSites) -> str:
@@ -90,8 +94,14 @@ def inject(fault: Fault, sites: LinkedSites) -> str:
     return f"{fault.target} (pid {pid}) SIGSTOPped for {fault.hold_s} s"
 
 
-def run_one(seed: int, *, scenario: str = "weld-path", window_s: float = 60.0, timeout_s: float = 300.0,
-            log_level: str = "warning") -> dict[str, Any]:
+def run_one(
+    seed: int,
+    *,
+    scenario: str = "weld-path",
+    window_s: float = 60.0,
+    timeout_s: float = 300.0,
+    log_level: str = "warning",
+) -> dict[str, Any]:
     fault = Fault.draw(seed, scenario, window_s)
     log.info("chaos seed %d: %s", seed, fault)
     states: dict[str, list[str]] = {}  # program id -> its states in order, repeats folded
@@ -104,19 +114,38 @@ def run_one(seed: int, *, scenario: str = "weld-path", window_s: float = 60.0, t
                 seen.append(msg.state)
 
     t0 = time.monotonic()
-    with tempfile.TemporaryDirectory() as tmp, \
-            linked_sites(impairment=parse_profile("none"), seed=seed, log_level=log_level,
-                         local_args=("--set", "console.port=0")) as sites, \
-            open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session, \
-            Node(session, keys=Keys(load_site(DEPLOY_DIR / "local_site.toml").robot), site="local", name="chaos") as node:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        linked_sites(
+            impairment=parse_profile("none"), seed=seed, log_level=log_level, local_args=("--set", "console.port=0")
+        ) as sites,
+        open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session,
+        Node(session, keys=Keys(load_site(DEPLOY_DIR / "local_site.toml").robot), site="local", name="chaos") as node,
+    ):
         node.subscribe(node.keys.arm_program_status, ProgramStatus, on_status)
         health = HealthWatch(session, node.keys)  # the fault's moment counts from when every target is up
         wait_for(lambda: set(TARGETS[scenario]) <= set(health.latest), 120.0)
         health.close()
         report_file = Path(tmp) / "report.json"
-        operator = start_child([sys.executable, "-m", SCENARIOS[scenario], "--connect", sites.local_endpoint,
-                                "--site", "local", "--name", f"scenario_{scenario.replace('-', '_')}", "--seed", str(seed),
-                                "--log-level", log_level, "--settings", json.dumps({"report_path": str(report_file)})])
+        operator = start_child(
+            [
+                sys.executable,
+                "-m",
+                SCENARIOS[scenario],
+                "--connect",
+                sites.local_endpoint,
+                "--site",
+                "local",
+                "--name",
+                f"scenario_{scenario.replace('-', '_')}",
+                "--seed",
+                str(seed),
+                "--log-level",
+                log_level,
+                "--settings",
+                json.dumps({"report_path": str(report_file)}),
+            ]
+        )
         sites.companions["operator"] = operator
         op_start = time.monotonic()
         done_fault = ""
@@ -130,17 +159,29 @@ def run_one(seed: int, *, scenario: str = "weld-path", window_s: float = 60.0, t
     with lock:
         teach = {pid: list(s) for pid, s in states.items() if pid.startswith("teach-")}
     # Running again after it ended (paused -> running is a resume, not a second run).
-    again = [pid for pid, s in teach.items()
-             if any(a in ("done", "aborted") and "running" in s[i + 1:] for i, a in enumerate(s))]
+    again = [
+        pid
+        for pid, s in teach.items()
+        if any(a in ("done", "aborted") and "running" in s[i + 1 :] for i, a in enumerate(s))
+    ]
     done_ids = [pid for pid, s in teach.items() if "done" in s]
     steps = report.get("steps", {})
     outcome = "hung" if hung else "completed" if report.get("success") else "stopped"
-    return {"seed": seed, "fault": asdict(fault), "injected": done_fault or "the run ended before the fault's moment",
-            "outcome": outcome, "reason": "" if outcome == "completed" else
-            f"{steps.get('failed_stage', report.get('interrupted_stage', '?'))}: {steps.get('reason', report.get('error', ''))}"[:300],
-            "teach_programs": teach, "teach_programs_done": len(done_ids),
-            "program_executed_twice": len(done_ids) > 1 or bool(again),
-            "duration_s": round(time.monotonic() - t0, 1)}
+    return {
+        "seed": seed,
+        "fault": asdict(fault),
+        "injected": done_fault or "the run ended before the fault's moment",
+        "outcome": outcome,
+        "reason": ""
+        if outcome == "completed"
+        else f"{steps.get('failed_stage', report.get('interrupted_stage', '?'))}: {steps.get('reason', report.get('error', ''))}"[
+            :300
+        ],
+        "teach_programs": teach,
+        "teach_programs_done": len(done_ids),
+        "program_executed_twice": len(done_ids) > 1 or bool(again),
+        "duration_s": round(time.monotonic() - t0, 1),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,8 +194,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log-level", default="warning")
     args = parser.parse_args(argv)
     setup_logging("info")
-    results = [run_one(s, scenario=args.scenario, window_s=args.window, timeout_s=args.timeout, log_level=args.log_level)
-               for s in args.seeds]
+    results = [
+        run_one(s, scenario=args.scenario, window_s=args.window, timeout_s=args.timeout, log_level=args.log_level)
+        for s in args.seeds
+    ]
     text = json.dumps(results, indent=2)
     if args.report:
         Path(args.report).write_text(text + "\n")

@@ -82,9 +82,11 @@ class RemoteControl:
         self._thread.join(timeout=2.0)
 
     def _request(self, op: str, holder: str) -> Reply:
-        reply = self.node.request(self.node.keys.control_lease, ControlRequest(op=op, holder=holder,
-                                                                               ttl_ms=REQUEST_TTL_MS),
-                                  timeout_s=self.timeout_s)
+        reply = self.node.request(
+            self.node.keys.control_lease,
+            ControlRequest(op=op, holder=holder, ttl_ms=REQUEST_TTL_MS),
+            timeout_s=self.timeout_s,
+        )
         now = time.monotonic()
         with self._lock:
             if holder == self.holder and op != "release":
@@ -122,4 +124,3 @@ class RemoteControl:
 
     def _period_s(self) -> float:
         return self._lease_s() / RENEWALS_PER_TIMEOUT
-

@@ -163,8 +163,9 @@ class DeviceLink:
         except OSError as exc:
             self._schedule_retry()
             if not self._down:
-                self._log.warning("cannot open %s (%s); retrying every <= %.1f s",
-                                  self.device, exc, REOPEN_BACKOFF_S[1])
+                self._log.warning(
+                    "cannot open %s (%s); retrying every <= %.1f s", self.device, exc, REOPEN_BACKOFF_S[1]
+                )
                 self._down = True
             return None
         if self._opened_before:
@@ -284,24 +285,38 @@ class ImuBridge:
         free = followed is None or followed.released(now_s, self.config.relock_after_ms / 1000.0, self.link.reopens)
         if free and msg.get_type() == "HEARTBEAT" and msg.autopilot != mavutil.mavlink.MAV_AUTOPILOT_INVALID:
             if followed is None:
-                self.node.log.info("following the device system %d component %d (type %d autopilot %d)",
-                                   *sender, msg.type, msg.autopilot)
+                self.node.log.info(
+                    "following the device system %d component %d (type %d autopilot %d)",
+                    *sender,
+                    msg.type,
+                    msg.autopilot,
+                )
             else:
-                self.node.log.warning("device system %d component %d silent for %.1f s or its port reopened: "
-                                      "now following system %d component %d", *followed.ids,
-                                      now_s - followed.heard_s, *sender)
+                self.node.log.warning(
+                    "device system %d component %d silent for %.1f s or its port reopened: "
+                    "now following system %d component %d",
+                    *followed.ids,
+                    now_s - followed.heard_s,
+                    *sender,
+                )
             self.followed = Followed(sender, heard_s=now_s, reopens=self.link.reopens)
             return True
         if free:  # joined mid-stream, or a sender that never announces itself: not an error
             if not self.unannounced_messages:
-                self.node.log.info("waiting for a device's heartbeat; ignoring %s from system %d component %d until then",
-                                   msg.get_type(), *sender)
+                self.node.log.info(
+                    "waiting for a device's heartbeat; ignoring %s from system %d component %d until then",
+                    msg.get_type(),
+                    *sender,
+                )
             self.unannounced_messages += 1
             return False
         # Cause per sender: each one is logged once and counted apart.
-        self.node.rejections.add(self.config.device, f"{msg.get_type()} from system {sender[0]} component {sender[1]}, "
-                                 f"not the device followed (system {followed.ids[0]} component {followed.ids[1]})",
-                                 cause=f"sender_{sender[0]}_{sender[1]}")
+        self.node.rejections.add(
+            self.config.device,
+            f"{msg.get_type()} from system {sender[0]} component {sender[1]}, "
+            f"not the device followed (system {followed.ids[0]} component {followed.ids[1]})",
+            cause=f"sender_{sender[0]}_{sender[1]}",
+        )
         self.other_messages += 1
         return False
 

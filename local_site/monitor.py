@@ -61,8 +61,12 @@ class CameraStream:
                 self.color_rate.tick()
                 latency_ms = (frame.decoded_ns - frame.capture_ns) / 1e6
                 self.color_latency_ms.add(latency_ms)
-                self.node.rerun.scalars(f"camera/{self.camera}/color", {"latency_ms": latency_ms},
-                                        sim_time_s=frame.sim_time_s, stamp_ns=frame.capture_ns)
+                self.node.rerun.scalars(
+                    f"camera/{self.camera}/color",
+                    {"latency_ms": latency_ms},
+                    sim_time_s=frame.sim_time_s,
+                    stamp_ns=frame.capture_ns,
+                )
                 self.last_frame_s = time.monotonic()
 
     def pump(self, stop: threading.Event) -> None:
@@ -72,8 +76,12 @@ class CameraStream:
                 self.rate.tick()
                 latency_ms = (frame.decoded_ns - frame.capture_ns) / 1e6
                 self.latency_ms.add(latency_ms)
-                self.node.rerun.scalars(f"camera/{self.camera}", {"latency_ms": latency_ms}, sim_time_s=frame.sim_time_s,
-                                        stamp_ns=frame.capture_ns)
+                self.node.rerun.scalars(
+                    f"camera/{self.camera}",
+                    {"latency_ms": latency_ms},
+                    sim_time_s=frame.sim_time_s,
+                    stamp_ns=frame.capture_ns,
+                )
                 self.last_frame_s = time.monotonic()
             self.check_stale()
         self.stream.close()
@@ -100,21 +108,34 @@ class CameraStream:
         p50, p95, p99 = self.latency_ms.percentiles(50, 95, 99)
         c50, c95, c99 = self.color_latency_ms.percentiles(50, 95, 99)
         prefix = f"camera/{self.camera}"
-        return {f"{prefix}/frames": float(self.rate.count), f"{prefix}/fps": self.rate.rate_hz,
-                f"{prefix}/latency_p50_ms": p50, f"{prefix}/latency_p95_ms": p95, f"{prefix}/latency_p99_ms": p99,
-                f"{prefix}/frames_skipped": float(self.stream.skipped), f"{prefix}/unpaired": float(self.stream.unpaired),
-                f"{prefix}/color/frames": float(self.color_rate.count), f"{prefix}/color/fps": self.color_rate.rate_hz,
-                f"{prefix}/color/latency_p50_ms": c50, f"{prefix}/color/latency_p95_ms": c95,
-                f"{prefix}/color/latency_p99_ms": c99,
-                f"{prefix}/age_ms": self.age_ms(), f"{prefix}/stale": float(self.stale),
-                **self._arrival_stats(prefix)}
+        return {
+            f"{prefix}/frames": float(self.rate.count),
+            f"{prefix}/fps": self.rate.rate_hz,
+            f"{prefix}/latency_p50_ms": p50,
+            f"{prefix}/latency_p95_ms": p95,
+            f"{prefix}/latency_p99_ms": p99,
+            f"{prefix}/frames_skipped": float(self.stream.skipped),
+            f"{prefix}/unpaired": float(self.stream.unpaired),
+            f"{prefix}/color/frames": float(self.color_rate.count),
+            f"{prefix}/color/fps": self.color_rate.rate_hz,
+            f"{prefix}/color/latency_p50_ms": c50,
+            f"{prefix}/color/latency_p95_ms": c95,
+            f"{prefix}/color/latency_p99_ms": c99,
+            f"{prefix}/age_ms": self.age_ms(),
+            f"{prefix}/stale": float(self.stale),
+            **self._arrival_stats(prefix),
+        }
 
     def _arrival_stats(self, prefix: str) -> dict[str, float]:
         out: dict[str, float] = {}
         for stream, fb in self.feedback.items():
-            out.update({f"{prefix}/{stream}/arrived_fps": fb.frames / fb.window_s,
-                        f"{prefix}/{stream}/queue_delay_ms": fb.queue_delay_ms,
-                        f"{prefix}/{stream}/mbit_s": fb.bytes_received * 8 / 1e6 / fb.window_s})
+            out.update(
+                {
+                    f"{prefix}/{stream}/arrived_fps": fb.frames / fb.window_s,
+                    f"{prefix}/{stream}/queue_delay_ms": fb.queue_delay_ms,
+                    f"{prefix}/{stream}/mbit_s": fb.bytes_received * 8 / 1e6 / fb.window_s,
+                }
+            )
         if self.feedback:  # the camera's whole stream, as before the split
             out[f"{prefix}/mbit_s"] = sum(out[f"{prefix}/{s}/mbit_s"] for s in self.feedback)
         return out
@@ -150,16 +171,26 @@ class Monitor:
                 stats.update(s.stats())
             self.node.stats.update(stats)
             self.node.rerun.scalars("", {k: v for k, v in stats.items() if k.startswith("camera/")})
-            self.node.rerun.scalars("link", {"alive_services": float(len(self.alive)), "arm_state_hz": stats["arm_state_hz"],
-                                             "stale_streams": float(sum(s.stale for s in self.streams)), "odom_hz": stats["odom_hz"]})
+            self.node.rerun.scalars(
+                "link",
+                {
+                    "alive_services": float(len(self.alive)),
+                    "arm_state_hz": stats["arm_state_hz"],
+                    "stale_streams": float(sum(s.stale for s in self.streams)),
+                    "odom_hz": stats["odom_hz"],
+                },
+            )
             if time.monotonic() >= next_report:
                 next_report += self.config.report_period_s
                 cams = ", ".join(
                     f"{s.camera} colour {s.color_rate.rate_hz:.1f} fps p50 {s.color_latency_ms.percentiles(50)[0]:.1f} ms, "
                     f"RGB-D {s.rate.rate_hz:.1f} fps p50 {s.latency_ms.percentiles(50)[0]:.1f} ms"
-                    + (f" STALE {s.age_ms():.0f} ms" if s.stale else "") for s in self.streams
+                    + (f" STALE {s.age_ms():.0f} ms" if s.stale else "")
+                    for s in self.streams
                 )
-                self.node.log.info("%s | arm state %.0f Hz | alive: %s", cams, self.arm_rate.rate_hz, " ".join(sorted(self.alive)))
+                self.node.log.info(
+                    "%s | arm state %.0f Hz | alive: %s", cams, self.arm_rate.rate_hz, " ".join(sorted(self.alive))
+                )
         join()
 
 

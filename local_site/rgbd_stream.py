@@ -44,7 +44,9 @@ from common.video_codec import to_rgb
 from local_site.h264_receiver import H264Receiver
 
 IDLE_AFTER_S = 5.0  # no take for this long: stop listening until the next one
-RECENT_COLOR_FRAMES = 32  # colour messages (with their H.264 pictures: ~0.46 MB each at 640x480) kept for a later depth (~1 s at 30 fps)
+RECENT_COLOR_FRAMES = (
+    32  # colour messages (with their H.264 pictures: ~0.46 MB each at 640x480) kept for a later depth (~1 s at 30 fps)
+)
 DECODED_COLOR_FRAMES = 4  # decoded colour images kept for reuse
 
 
@@ -110,8 +112,10 @@ class RgbdStream:
                 if self.h264 is not None:
                     self.h264.rejoin()
                 keys = self.node.keys
-                self._listening = [self.node.subscribe(keys.camera_color(self.camera), ColorFrame, self._on_color),
-                                   self.node.subscribe(keys.camera_depth(self.camera), DepthFrame, self._on_depth)]
+                self._listening = [
+                    self.node.subscribe(keys.camera_color(self.camera), ColorFrame, self._on_color),
+                    self.node.subscribe(keys.camera_depth(self.camera), DepthFrame, self._on_depth),
+                ]
         try:
             yield
         finally:
@@ -149,7 +153,9 @@ class RgbdStream:
             self._keep_color(_Color(msg, None))
             return
         if self.h264 is None:
-            self.h264 = H264Receiver(self.node, self.camera, lambda m, picture, _arrival_ns: self._keep_color(_Color(m, picture)))
+            self.h264 = H264Receiver(
+                self.node, self.camera, lambda m, picture, _arrival_ns: self._keep_color(_Color(m, picture))
+            )
         self.h264.put(msg)
 
     def _keep_color(self, color: _Color) -> None:
@@ -190,8 +196,10 @@ class RgbdStream:
             if color.picture is None:
                 rgb = decode_color_jpeg(color.msg.jpeg, (k.height, k.width))
             elif (color.picture.height, color.picture.width) != (k.height, k.width):
-                raise WireError(f"H.264 picture is {color.picture.width}x{color.picture.height}, "
-                                f"the camera's {k.width}x{k.height}", cause="shape")
+                raise WireError(
+                    f"H.264 picture is {color.picture.width}x{color.picture.height}, the camera's {k.width}x{k.height}",
+                    cause="shape",
+                )
             else:
                 rgb = to_rgb(color.picture)
             with self._cond:

@@ -79,8 +79,15 @@ class RobotClient:
 
     # --- arm -------------------------------------------------------------------------
 
-    def run_program(self, times_s: np.ndarray, positions_rad: np.ndarray, *, program_id: str | None = None,
-                    timeout_s: float = 2.0, attempts: int = 4) -> tuple[str, Reply]:
+    def run_program(
+        self,
+        times_s: np.ndarray,
+        positions_rad: np.ndarray,
+        *,
+        program_id: str | None = None,
+        timeout_s: float = 2.0,
+        attempts: int = 4,
+    ) -> tuple[str, Reply]:
         """Submit a joint trajectory; returns its id and the driver's accept/reject reply.
 
         Unanswered requests are sent again (with backoff) under the same program id: the
@@ -90,8 +97,13 @@ class RobotClient:
         times, positions = np.asarray(times_s, float), np.asarray(positions_rad, float)
 
         def send() -> Reply:
-            msg = JointTrajectory(program_id=pid, time_from_start_s=times, position_rad=positions,
-                                  ttl_ms=REQUEST_TTL_MS, holder=self.control.holder)  # a fresh stamp each time
+            msg = JointTrajectory(
+                program_id=pid,
+                time_from_start_s=times,
+                position_rad=positions,
+                ttl_ms=REQUEST_TTL_MS,
+                holder=self.control.holder,
+            )  # a fresh stamp each time
             sent_ns = time.time_ns()
             reply = self.node.request(self.node.keys.arm_program, msg, timeout_s=timeout_s)
             self.node.rerun.scalars("command", {"program_rtt_ms": (time.time_ns() - sent_ns) / 1e6}, stamp_ns=sent_ns)
@@ -101,6 +113,7 @@ class RobotClient:
 
     def wait_program(self, program_id: str, timeout_s: float) -> ProgramStatus | None:
         """The program's final status (done or aborted), or None on timeout."""
+
         def ended() -> bool:
             status = self.program_status.get(program_id)
             return status is not None and status.state in ("done", "aborted")
@@ -109,29 +122,37 @@ class RobotClient:
         return self.program_status.get(program_id)
 
     def stream_target(self, position_rad: np.ndarray) -> None:
-        self._target_out.put(JointTarget(position_rad=np.asarray(position_rad, float), ttl_ms=TARGET_TTL_MS,
-                                         holder=self.control.holder))
+        self._target_out.put(
+            JointTarget(position_rad=np.asarray(position_rad, float), ttl_ms=TARGET_TTL_MS, holder=self.control.holder)
+        )
 
     def gripper(self, command: str, timeout_s: float = 2.0, attempts: int = 3) -> Reply:
         """Open or close the gripper. Unanswered requests are sent again: open and close are
         idempotent, so a retry over a lossy link (or a busy host) is safe."""
-        return _until_answered(lambda: self.node.request(
-            self.node.keys.arm_gripper, GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS,
-                                                          holder=self.control.holder), timeout_s=timeout_s),
-            attempts, self._stop)
+        return _until_answered(
+            lambda: self.node.request(
+                self.node.keys.arm_gripper,
+                GripperCommand(command=command, ttl_ms=REQUEST_TTL_MS, holder=self.control.holder),
+                timeout_s=timeout_s,
+            ),
+            attempts,
+            self._stop,
+        )
 
     # --- base ------------------------------------------------------------------------
 
     def cmd_vel(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float) -> None:
-        self._cmd_vel_out.put(Twist(vx_m_s=vx_m_s, vy_m_s=vy_m_s, wz_rad_s=wz_rad_s, ttl_ms=CMD_VEL_TTL_MS,
-                                    holder=self.control.holder))
+        self._cmd_vel_out.put(
+            Twist(vx_m_s=vx_m_s, vy_m_s=vy_m_s, wz_rad_s=wz_rad_s, ttl_ms=CMD_VEL_TTL_MS, holder=self.control.holder)
+        )
 
     # --- both ------------------------------------------------------------------------
 
     def stop(self, reason: str = "operator stop", timeout_s: float = 1.0) -> list[Reply]:
         """Stop the arm and the base: every service serving the stop key answers."""
-        return self.node.request_all(self.node.keys.stop, StopRequest(reason=reason), timeout_s=timeout_s,
-                                     priority=zenoh.Priority.REAL_TIME)
+        return self.node.request_all(
+            self.node.keys.stop, StopRequest(reason=reason), timeout_s=timeout_s, priority=zenoh.Priority.REAL_TIME
+        )
 
     def wait_arm_state(self, timeout_s: float) -> ArmState | None:
         self._wait(lambda: self.arm_state is not None, timeout_s)
@@ -139,10 +160,13 @@ class RobotClient:
 
     def wait_settled(self, position_rad: np.ndarray, *, tolerance_rad: float, timeout_s: float) -> bool:
         """Wait until the arm is at ``position_rad`` and still."""
+
         def settled() -> bool:
             s = self.arm_state
-            return s is not None and bool(np.max(np.abs(s.position_rad - position_rad)) < tolerance_rad
-                                          and np.max(np.abs(s.velocity_rad_s)) < 0.01)
+            return s is not None and bool(
+                np.max(np.abs(s.position_rad - position_rad)) < tolerance_rad
+                and np.max(np.abs(s.velocity_rad_s)) < 0.01
+            )
 
         return self._wait(settled, timeout_s)
 

@@ -44,7 +44,7 @@ _TICKS_S = os.sysconf("SC_CLK_TCK")
 
 
 def services_of(site_pids: dict[str, int]) -> dict[str, int]:
-    """"site/service" -> pid, for the children of each site launcher (its supervised services)."""
+    """ "site/service" -> pid, for the children of each site launcher (its supervised services)."""
     found: dict[str, int] = {}
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
@@ -72,7 +72,10 @@ def usage(pid: int) -> dict[str, float] | None:
             fields = f.read().rsplit(")", 1)[1].split()
     except (OSError, ValueError, IndexError):
         return None
-    return {"rss_mb": round(rss_pages * _PAGE_KB / 1024, 1), "cpu_s": round((int(fields[11]) + int(fields[12])) / _TICKS_S, 2)}
+    return {
+        "rss_mb": round(rss_pages * _PAGE_KB / 1024, 1),
+        "cpu_s": round((int(fields[11]) + int(fields[12])) / _TICKS_S, 2),
+    }
 
 
 def snapshot(site_pids: dict[str, int]) -> dict[str, dict[str, float]]:
@@ -84,15 +87,31 @@ def snapshot(site_pids: dict[str, int]) -> dict[str, dict[str, float]]:
     return out
 
 
-def soak(*, duration_s: float, interval_s: float = 600.0, camera: str = "main", seed: int = 0,
-         edit_period_s: float = 2.0, plan_period_s: float = 30.0, log_level: str = "warning") -> dict[str, Any]:
+def soak(
+    *,
+    duration_s: float,
+    interval_s: float = 600.0,
+    camera: str = "main",
+    seed: int = 0,
+    edit_period_s: float = 2.0,
+    plan_period_s: float = 30.0,
+    log_level: str = "warning",
+) -> dict[str, Any]:
     counts: dict[str, Any] = {"edits_ok": 0, "edits_refused": 0, "plans_ok": 0, "plans_refused": 0, "last_refusal": ""}
-    with tempfile.TemporaryDirectory() as files, \
-            linked_sites(seed=seed, log_level=log_level, local_args=("--set", f"teaching.files_dir={files}", "--set", "console.port=0")) as sites, \
-            open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session, \
-            Node(session, keys=Keys(), site="local", name="soak") as node:
+    with (
+        tempfile.TemporaryDirectory() as files,
+        linked_sites(
+            seed=seed,
+            log_level=log_level,
+            local_args=("--set", f"teaching.files_dir={files}", "--set", "console.port=0"),
+        ) as sites,
+        open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session,
+        Node(session, keys=Keys(), site="local", name="soak") as node,
+    ):
         positions = np.array([[0.32 + 0.1 * (i % 2), -0.12 + 0.24 * i / 11, 0.2] for i in range(12)])
-        program_io.save_json(Path(files) / "soak.json", program_io.SavedPath(positions, np.tile(TOOL_DOWN_WXYZ, (12, 1))))
+        program_io.save_json(
+            Path(files) / "soak.json", program_io.SavedPath(positions, np.tile(TOOL_DOWN_WXYZ, (12, 1)))
+        )
         health = HealthWatch(session, node.keys)
         site_pids = {"local": sites.local.pid, "remote": sites.remote.pid}
         if not wait_for(lambda: {"local/teaching", "local/monitor"} <= set(health.latest), 120.0):
@@ -106,14 +125,21 @@ def soak(*, duration_s: float, interval_s: float = 600.0, camera: str = "main", 
         while (now := time.monotonic()) - t0 < duration_s:
             if now >= next_edit:
                 next_edit += edit_period_s
-                msg: Any = [TeachCommand(command="load", path="soak.json"), PathEdit(op="delete", index=0),
-                            PathEdit(op="reorder", order=list(range(10, -1, -1)))][step % 3]
+                msg: Any = [
+                    TeachCommand(command="load", path="soak.json"),
+                    PathEdit(op="delete", index=0),
+                    PathEdit(op="reorder", order=list(range(10, -1, -1))),
+                ][step % 3]
                 key = node.keys.teach_command if isinstance(msg, TeachCommand) else node.keys.teach_edit
                 step += 1
                 _count(counts, "edits", node.request(key, msg, timeout_s=5.0))
             if now >= next_plan:
                 next_plan += plan_period_s
-                _count(counts, "plans", node.request(node.keys.teach_command, TeachCommand(command="simulate"), timeout_s=30.0))
+                _count(
+                    counts,
+                    "plans",
+                    node.request(node.keys.teach_command, TeachCommand(command="simulate"), timeout_s=30.0),
+                )
             if baseline is None and now - t0 >= warmup_s:
                 baseline = snapshot(site_pids)
             if now >= next_interval:
@@ -129,14 +155,25 @@ def soak(*, duration_s: float, interval_s: float = 600.0, camera: str = "main", 
     services = {}
     for name in sorted(set(start) | set(end)):
         b, e = baseline.get(name, {}), end.get(name, {})
-        services[name] = {"rss_mb_start": start.get(name, {}).get("rss_mb"), "rss_mb_baseline": b.get("rss_mb"),
-                          "rss_mb_end": e.get("rss_mb"),
-                          "rss_growth_pct": round(100 * (e["rss_mb"] / b["rss_mb"] - 1), 1) if b and e else None,
-                          "cpu_s_start": start.get(name, {}).get("cpu_s"), "cpu_s_end": e.get("cpu_s"),
-                          "cpu_percent_mean": cpu.get(name),
-                          "restarted": bool(e and start.get(name) and e["pid"] != start[name]["pid"])}
-    return {"duration_s": duration_s, "interval_s": interval_s, "warmup_s": warmup_s, "load": counts,
-            "services": services, "intervals": intervals, "loadavg": os.getloadavg()}
+        services[name] = {
+            "rss_mb_start": start.get(name, {}).get("rss_mb"),
+            "rss_mb_baseline": b.get("rss_mb"),
+            "rss_mb_end": e.get("rss_mb"),
+            "rss_growth_pct": round(100 * (e["rss_mb"] / b["rss_mb"] - 1), 1) if b and e else None,
+            "cpu_s_start": start.get(name, {}).get("cpu_s"),
+            "cpu_s_end": e.get("cpu_s"),
+            "cpu_percent_mean": cpu.get(name),
+            "restarted": bool(e and start.get(name) and e["pid"] != start[name]["pid"]),
+        }
+    return {
+        "duration_s": duration_s,
+        "interval_s": interval_s,
+        "warmup_s": warmup_s,
+        "load": counts,
+        "services": services,
+        "intervals": intervals,
+        "loadavg": os.getloadavg(),
+    }
 
 
 def _count(counts: dict[str, Any], what: str, reply: Reply) -> None:
@@ -149,9 +186,16 @@ def _interval(t_s: float, health: HealthWatch, camera: str, site_pids: dict[str,
     monitor = health.latest.get("local/monitor")
     figures = stream_figures(monitor.stats, camera) if monitor else {}
     snap = snapshot(site_pids)
-    return {"t_s": round(t_s, 1), "rss_mb_total": round(sum(s["rss_mb"] for s in snap.values()), 1),
-            **{f"{stream}_{k}": v for stream, f in figures.items() for k, v in f.items()
-               if k in ("fps", "latency_p50_ms", "latency_p99_ms", "queue_delay_ms")}}
+    return {
+        "t_s": round(t_s, 1),
+        "rss_mb_total": round(sum(s["rss_mb"] for s in snap.values()), 1),
+        **{
+            f"{stream}_{k}": v
+            for stream, f in figures.items()
+            for k, v in f.items()
+            if k in ("fps", "latency_p50_ms", "latency_p99_ms", "queue_delay_ms")
+        },
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,7 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log-level", default="warning")
     args = parser.parse_args(argv)
     setup_logging("info")
-    result = soak(duration_s=args.soak, interval_s=min(args.interval, args.soak), seed=args.seed, log_level=args.log_level)
+    result = soak(
+        duration_s=args.soak, interval_s=min(args.interval, args.soak), seed=args.seed, log_level=args.log_level
+    )
     text = json.dumps(result, indent=2)
     if args.report:
         Path(args.report).write_text(text + "\n")

@@ -88,16 +88,28 @@ class FeedbackMeter:
             window = recent if len(recent) >= MIN_FRAMES else list(arrivals.arrivals)[-MIN_FRAMES:]
             base_ms = arrivals.base.least or 0.0
         if not window:
-            return StreamFeedback(camera=self.camera, stream=stream, window_s=MAX_WINDOW_S, frames=0, frames_lost=0,
-                                  bytes_received=0, latency_p50_ms=0.0, queue_delay_ms=0.0)
+            return StreamFeedback(
+                camera=self.camera,
+                stream=stream,
+                window_s=MAX_WINDOW_S,
+                frames=0,
+                frames_lost=0,
+                bytes_received=0,
+                latency_p50_ms=0.0,
+                queue_delay_ms=0.0,
+            )
         span_s = min(MAX_WINDOW_S, max(self.window_s, now_s - window[0].at_s))
         seqs = [a.seq for a in window]
         restart = max((i for i in range(1, len(seqs)) if seqs[i] < seqs[i - 1]), default=0)
         seqs = seqs[restart:]  # a restarted camera numbers from 1 again: count losses since then
         latencies = [a.latency_ms for a in window]
         return StreamFeedback(
-            camera=self.camera, stream=stream, window_s=span_s, frames=len(window),
+            camera=self.camera,
+            stream=stream,
+            window_s=span_s,
+            frames=len(window),
             frames_lost=max(0, max(seqs) - min(seqs) + 1 - len(set(seqs))),
-            bytes_received=sum(a.bytes for a in window), latency_p50_ms=float(np.median(latencies)),
+            bytes_received=sum(a.bytes for a in window),
+            latency_p50_ms=float(np.median(latencies)),
             queue_delay_ms=max(0.0, min(latencies) - base_ms),
         )

@@ -54,7 +54,9 @@ class Program:
     def position_at(self, t_s: float) -> np.ndarray:
         """Linear interpolation in joint space; waypoints are reached at their times."""
         t = np.clip(t_s - self.started_s, 0.0, self.duration_s)
-        return np.array([np.interp(t, self.times_s, self.positions_rad[:, j]) for j in range(self.positions_rad.shape[1])])
+        return np.array(
+            [np.interp(t, self.times_s, self.positions_rad[:, j]) for j in range(self.positions_rad.shape[1])]
+        )
 
 
 @dataclass
@@ -87,7 +89,9 @@ class ArmController:
         self.mode, self.goal_rad, self._last_target_s = STREAMING, np.array(q_rad, dtype=float), now_s
         return None
 
-    def start_program(self, program_id: str, times_s: np.ndarray, positions_rad: np.ndarray, now_s: float) -> str | None:
+    def start_program(
+        self, program_id: str, times_s: np.ndarray, positions_rad: np.ndarray, now_s: float
+    ) -> str | None:
         for i, q in enumerate(positions_rad):
             reason = self.limits.position_violation(q)
             if reason:
@@ -157,8 +161,11 @@ class ArmController:
         # Done when the time is up *and* the reference is at the end: when the physics loop
         # drops time (a loaded host), the velocity-limited reference lags the program's clock,
         # and a "done" before it arrived would have the next program start from the wrong angles.
-        if (self.mode == PROGRAM and now_s - self.program.started_s >= self.program.duration_s
-                and np.allclose(self.reference_rad, self.goal_rad, atol=1e-9)):
+        if (
+            self.mode == PROGRAM
+            and now_s - self.program.started_s >= self.program.duration_s
+            and np.allclose(self.reference_rad, self.goal_rad, atol=1e-9)
+        ):
             finished = self.program
             self.mode, self.program = HOLD, None
             log.info("arm: program %s done -> hold", finished.program_id)

@@ -23,8 +23,17 @@ import numpy as np
 import zenoh
 
 from common.control_lease import command_refusal
-from common.messages import (BaseRoute, ControlState, Odometry, Reply, RouteStatus, StopRequest, Twist, WheelCommand,
-                             WheelState)
+from common.messages import (
+    BaseRoute,
+    ControlState,
+    Odometry,
+    Reply,
+    RouteStatus,
+    StopRequest,
+    Twist,
+    WheelCommand,
+    WheelState,
+)
 from common.heartbeat import OperatorWatch
 from common.node import Node
 from common.service_main import run_service
@@ -59,8 +68,9 @@ class BaseConfig:
             raise ValueError("odometry_scale_error must be in (-0.5, 0.5) and |odometry_yaw_bias_rad_s| <= 0.5")
 
 
-def integrate_odometry(odom: np.ndarray, twist: np.ndarray, dt_s: float, *, scale_error: float = 0.0,
-                       yaw_bias_rad_s: float = 0.0) -> np.ndarray:
+def integrate_odometry(
+    odom: np.ndarray, twist: np.ndarray, dt_s: float, *, scale_error: float = 0.0, yaw_bias_rad_s: float = 0.0
+) -> np.ndarray:
     """The odometry pose (x, y, yaw) after moving at the base-frame ``twist`` for ``dt_s``
     (midpoint heading), with the configured errors: twist x (1 + scale_error), yaw rate + bias."""
     vx, vy, wz = np.asarray(twist, float) * (1.0 + scale_error)
@@ -137,8 +147,11 @@ class BaseService:
             if taken:  # the cmd_vel in force is not the holder's: it stops driving now, not at its timeout
                 self._wanted, self._wanted_at_s = np.zeros(3), -math.inf
         if taken:
-            self.node.log.warning("control held by %s: the cmd_vel of %s no longer drives", msg.holder,
-                                  self._wanted_from or "a client without control")
+            self.node.log.warning(
+                "control held by %s: the cmd_vel of %s no longer drives",
+                msg.holder,
+                self._wanted_from or "a client without control",
+            )
 
     def _holder(self, now: float) -> str:
         """Who holds control ("" = free, or unknown: no fresh control/state); call under the lock."""
@@ -149,11 +162,19 @@ class BaseService:
         with self._lock:
             if msg.op == "cancel":
                 cancelled = self.routes.cancel("cancelled by the planner", msg.route_id)
-                return Reply(ok=True, request_id=msg.route_id,
-                             reason=f"route {msg.route_id} cancelled" if cancelled else f"route {msg.route_id} not active")
-            ok, reason = self.routes.follow(msg.route_id, msg.waypoints_xy_m, msg.headings_rad,
-                                            msg.goal_yaw_rad if msg.has_goal_yaw else None, time.monotonic(),
-                                            continues=msg.continues)
+                return Reply(
+                    ok=True,
+                    request_id=msg.route_id,
+                    reason=f"route {msg.route_id} cancelled" if cancelled else f"route {msg.route_id} not active",
+                )
+            ok, reason = self.routes.follow(
+                msg.route_id,
+                msg.waypoints_xy_m,
+                msg.headings_rad,
+                msg.goal_yaw_rad if msg.has_goal_yaw else None,
+                time.monotonic(),
+                continues=msg.continues,
+            )
         return Reply(ok=ok, request_id=msg.route_id, reason=reason)  # a refusal is counted by the node
 
     def on_stop(self, msg: StopRequest) -> Reply:
@@ -168,8 +189,13 @@ class BaseService:
         with self._lock:
             if self._last_wheel_sim_s is not None:
                 dt = max(0.0, msg.sim_time_s - self._last_wheel_sim_s)
-                self._odom = integrate_odometry(self._odom, twist, dt, scale_error=self.config.odometry_scale_error,
-                                                yaw_bias_rad_s=self.config.odometry_yaw_bias_rad_s)
+                self._odom = integrate_odometry(
+                    self._odom,
+                    twist,
+                    dt,
+                    scale_error=self.config.odometry_scale_error,
+                    yaw_bias_rad_s=self.config.odometry_yaw_bias_rad_s,
+                )
             self._last_wheel_sim_s, self._sim_time_s, self._measured = msg.sim_time_s, msg.sim_time_s, twist
 
     # --- the control tick ------------------------------------------------------------
@@ -194,15 +220,29 @@ class BaseService:
                 self.node.log.warning("cmd_vel stale for %.0f ms: stopping the base", 1000 * (now - self._wanted_at_s))
             self._stale_logged = stale
             self._applied = step_towards(self._applied, wanted, dt_s, self.config.limits)
-            applied, odom, measured, sim_time_s = self._applied.copy(), self._odom.copy(), self._measured, self._sim_time_s
+            applied, odom, measured, sim_time_s = (
+                self._applied.copy(),
+                self._odom.copy(),
+                self._measured,
+                self._sim_time_s,
+            )
             cmd_vel_stamp_ns = self._wanted_stamp_ns
             if self._ticks % self._status_every == 0:
-                self.node.stats.update({"cmd_vel_clamped": float(self.clamped),
-                                        "control_refused": float(self.control_refused)})
+                self.node.stats.update(
+                    {"cmd_vel_clamped": float(self.clamped), "control_refused": float(self.control_refused)}
+                )
         self.wheel_out.put(WheelCommand(wheel_rad_s=self.config.geometry.wheel_speeds(*applied)))
-        odometry = Odometry(sim_time_s=sim_time_s, x_m=odom[0], y_m=odom[1], yaw_rad=odom[2],
-                            vx_m_s=measured[0], vy_m_s=measured[1], wz_rad_s=measured[2], commanded=applied,
-                            cmd_vel_stamp_ns=cmd_vel_stamp_ns)
+        odometry = Odometry(
+            sim_time_s=sim_time_s,
+            x_m=odom[0],
+            y_m=odom[1],
+            yaw_rad=odom[2],
+            vx_m_s=measured[0],
+            vy_m_s=measured[1],
+            wz_rad_s=measured[2],
+            commanded=applied,
+            cmd_vel_stamp_ns=cmd_vel_stamp_ns,
+        )
         self.odom_out.put(odometry)
         if route_status is not None:
             self.route_status_out.put(RouteStatus(**route_status))

@@ -52,7 +52,9 @@ def route_problem(waypoints_xy: np.ndarray, headings_rad: np.ndarray) -> str | N
         return "route values must be finite"
     if np.max(np.abs(p)) > MAX_ROUTE_COORD_M or np.max(np.abs(h)) > 4 * math.pi:
         # finite but absurd values would overflow the follower's arithmetic into NaN speeds
-        return f"route waypoints must be within {MAX_ROUTE_COORD_M:.0f} m of the odometry origin and headings within 4 pi"
+        return (
+            f"route waypoints must be within {MAX_ROUTE_COORD_M:.0f} m of the odometry origin and headings within 4 pi"
+        )
     return None
 
 
@@ -63,8 +65,15 @@ def _wrap(angle: float) -> float:
 class RouteFollower:
     """Follows one route; ``command(pose)`` per control tick until ``done``."""
 
-    def __init__(self, waypoints_xy: np.ndarray, headings_rad: np.ndarray, *, goal_yaw_rad: float | None,
-                 config: FollowerConfig = FollowerConfig(), limits: BaseLimits = BaseLimits()) -> None:
+    def __init__(
+        self,
+        waypoints_xy: np.ndarray,
+        headings_rad: np.ndarray,
+        *,
+        goal_yaw_rad: float | None,
+        config: FollowerConfig = FollowerConfig(),
+        limits: BaseLimits = BaseLimits(),
+    ) -> None:
         problem = route_problem(waypoints_xy, headings_rad)
         if problem:
             raise ValueError(problem)
@@ -80,7 +89,7 @@ class RouteFollower:
     def remaining_m(self) -> float:
         if self.done:
             return 0.0
-        legs = np.linalg.norm(np.diff(self.points[self.segment:], axis=0), axis=1)
+        legs = np.linalg.norm(np.diff(self.points[self.segment :], axis=0), axis=1)
         return float(legs.sum())
 
     def _target_yaw(self) -> float | None:
@@ -121,8 +130,12 @@ class RouteFollower:
             self.turning = True
             return self.command(pose, speed_m_s, turn_rad_s)
         decel = cfg.decel_share * self.limits.max_linear_accel_m_s2
-        speed = min(cfg.max_speed_m_s, self.limits.max_linear_m_s, math.sqrt(2.0 * decel * max(remaining, 0.0)),
-                    cfg.cross_track_gain_1_s * max(remaining, 0.0) + 0.02)
+        speed = min(
+            cfg.max_speed_m_s,
+            self.limits.max_linear_m_s,
+            math.sqrt(2.0 * decel * max(remaining, 0.0)),
+            cfg.cross_track_gain_1_s * max(remaining, 0.0) + 0.02,
+        )
         if remaining < 0:  # overshot: come back
             speed = cfg.cross_track_gain_1_s * remaining
         velocity = speed * t - cfg.cross_track_gain_1_s * across
@@ -132,8 +145,12 @@ class RouteFollower:
     def _turn_rate(self, err: float) -> float:
         cfg = self.config
         decel = cfg.decel_share * self.limits.max_angular_accel_rad_s2
-        rate = min(cfg.max_turn_rad_s, self.limits.max_angular_rad_s, math.sqrt(2.0 * decel * abs(err)),
-                   cfg.yaw_gain_1_s * abs(err))
+        rate = min(
+            cfg.max_turn_rad_s,
+            self.limits.max_angular_rad_s,
+            math.sqrt(2.0 * decel * abs(err)),
+            cfg.yaw_gain_1_s * abs(err),
+        )
         return math.copysign(rate, err)
 
     def _to_base(self, velocity_world: np.ndarray, wz: float, yaw: float) -> np.ndarray:
@@ -177,8 +194,15 @@ class RouteKeeper:
         self._paused_at_s: float | None = None
         self._ended: dict[str, str] = {}  # route id -> why it ended (done / cancelled ...)
 
-    def follow(self, route_id: str, waypoints_xy: np.ndarray, headings_rad: np.ndarray,
-               goal_yaw_rad: float | None, now_s: float, continues: str = "") -> tuple[bool, str]:
+    def follow(
+        self,
+        route_id: str,
+        waypoints_xy: np.ndarray,
+        headings_rad: np.ndarray,
+        goal_yaw_rad: float | None,
+        now_s: float,
+        continues: str = "",
+    ) -> tuple[bool, str]:
         """Start or refresh a route; (accepted, reason). ``continues``: the id of the active
         route this one re-expresses (the same waypoints, the planner's odometry correction
         changed): the follower keeps its segment and phase instead of starting over, so the
@@ -198,12 +222,16 @@ class RouteKeeper:
         active = self.follower is not None and self.state in ("following", "stale", "paused")
         if continues and not (active and continues == self.route_id and len(waypoints_xy) == len(self.follower.points)):
             ended = self._ended.get(continues, "not the active route" if continues != self.route_id else self.state)
-            return False, f"route {route_id} continues route {continues}, which is not active ({ended}) or has other waypoints"
+            return (
+                False,
+                f"route {route_id} continues route {continues}, which is not active ({ended}) or has other waypoints",
+            )
         resumed = (self.follower.segment, self.follower.turning) if continues and self.follower is not None else None
         if self.follower is not None and self.state in ("following", "stale", "paused"):
             self._end(f"replaced by route {route_id}", "cancelled")
-        self.follower = RouteFollower(waypoints_xy, headings_rad, goal_yaw_rad=goal_yaw_rad,
-                                      config=self.config.follower, limits=self.limits)
+        self.follower = RouteFollower(
+            waypoints_xy, headings_rad, goal_yaw_rad=goal_yaw_rad, config=self.config.follower, limits=self.limits
+        )
         if resumed is not None:
             self.follower.segment, self.follower.turning = resumed
         self.route_id, self.state, self.reason, self._refreshed_s = route_id, "following", "", now_s
@@ -264,5 +292,10 @@ class RouteKeeper:
 
     def status(self) -> dict[str, object]:
         f = self.follower
-        return {"route_id": self.route_id, "state": self.state, "segment": f.segment if f else 0,
-                "remaining_m": f.remaining_m if f else 0.0, "reason": self.reason}
+        return {
+            "route_id": self.route_id,
+            "state": self.state,
+            "segment": f.segment if f else 0,
+            "remaining_m": f.remaining_m if f else 0.0,
+            "reason": self.reason,
+        }

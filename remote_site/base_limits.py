@@ -20,7 +20,12 @@ class BaseLimits:
     max_angular_accel_rad_s2: float = 1.0
 
     def __post_init__(self) -> None:
-        values = (self.max_linear_m_s, self.max_linear_accel_m_s2, self.max_angular_rad_s, self.max_angular_accel_rad_s2)
+        values = (
+            self.max_linear_m_s,
+            self.max_linear_accel_m_s2,
+            self.max_angular_rad_s,
+            self.max_angular_accel_rad_s2,
+        )
         if not all(math.isfinite(v) and v > 0 for v in values):
             raise ValueError("base limits must be positive")
 
@@ -56,5 +61,7 @@ def step_towards(current: np.ndarray, wanted: np.ndarray, dt_s: float, limits: B
     max_step = limits.max_linear_accel_m_s2 * dt_s
     norm = np.hypot(delta[0], delta[1])
     out[:2] += delta if norm <= max_step else delta * (max_step / norm)
-    out[2] += np.clip(wanted[2] - out[2], -limits.max_angular_accel_rad_s2 * dt_s, limits.max_angular_accel_rad_s2 * dt_s)
+    out[2] += np.clip(
+        wanted[2] - out[2], -limits.max_angular_accel_rad_s2 * dt_s, limits.max_angular_accel_rad_s2 * dt_s
+    )
     return out

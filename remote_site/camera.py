@@ -112,7 +112,9 @@ class CameraConfig:
         """The H.264 bitrate the link controller may set (None: JPEG has none)."""
         if self.codec != "h264":
             return None
-        return BitrateConfig(max_kbps=self.h264_bitrate_kbps, min_kbps=min(self.min_h264_bitrate_kbps, self.h264_bitrate_kbps))
+        return BitrateConfig(
+            max_kbps=self.h264_bitrate_kbps, min_kbps=min(self.min_h264_bitrate_kbps, self.h264_bitrate_kbps)
+        )
 
 
 @dataclass
@@ -155,24 +157,39 @@ class CameraService:
 
     def on_feedback(self, fb: StreamFeedback) -> None:
         if fb.camera != self.config.camera:
-            self.node.rejections.add(self.node.keys.camera_feedback(self.config.camera),
-                                     f"feedback for camera {fb.camera!r}", "camera")
+            self.node.rejections.add(
+                self.node.keys.camera_feedback(self.config.camera), f"feedback for camera {fb.camera!r}", "camera"
+            )
             return
         now_s = time.monotonic()
         rates = self.rates
         before, was_congested = (rates.color.fps, rates.depth.fps), rates.congested
         rates.on_feedback(fb, now_s, sending=now_s - self._last_sent_s[fb.stream] < fb.window_s)
         if rates.congested and not was_congested:
-            decreases = rates.color.decreases + rates.depth.decreases + (rates.bitrate.decreases if rates.bitrate else 0)
+            decreases = (
+                rates.color.decreases + rates.depth.decreases + (rates.bitrate.decreases if rates.bitrate else 0)
+            )
             log = self.node.log.debug if decreases > 1 else self.node.log.warning  # once; then health
-            log("link congested at %.1f / %.1f fps colour / depth (%s: queueing %.0f ms, %d of %d frames lost, %d arrived): "
-                "now %.1f / %.1f fps", *before, fb.stream, fb.queue_delay_ms, fb.frames_lost, fb.frames + fb.frames_lost,
-                fb.frames, rates.color.fps, rates.depth.fps)
+            log(
+                "link congested at %.1f / %.1f fps colour / depth (%s: queueing %.0f ms, %d of %d frames lost, %d arrived): "
+                "now %.1f / %.1f fps",
+                *before,
+                fb.stream,
+                fb.queue_delay_ms,
+                fb.frames_lost,
+                fb.frames + fb.frames_lost,
+                fb.frames,
+                rates.color.fps,
+                rates.depth.fps,
+            )
 
     def on_keyframe_request(self, req: KeyframeRequest) -> None:
         if req.camera != self.config.camera:
-            self.node.rejections.add(self.node.keys.camera_keyframe(self.config.camera),
-                                     f"keyframe request for camera {req.camera!r}", "camera")
+            self.node.rejections.add(
+                self.node.keys.camera_keyframe(self.config.camera),
+                f"keyframe request for camera {req.camera!r}",
+                "camera",
+            )
             return
         self.keyframe_requests += 1
         self._keyframe_asked = True  # honoured by the encoder at its next picture (min_keyframe_gap_s apart)
@@ -184,8 +201,16 @@ class CameraService:
         with RgbdRenderer(self.model, camera_name=cfg.camera, width=cfg.width, height=cfg.height) as renderer:
             k = renderer.intrinsics
             self.sensor = make_depth_sensor(cfg.sensor if cfg.depth_noise else "ideal", focal_px=k.fx, seed=cfg.seed)
-            self.info = CameraInfo(camera=cfg.camera, width=k.width, height=k.height, fx=k.fx, fy=k.fy,
-                                   cx=k.cx, cy=k.cy, depth_scale_m=DEPTH_SCALE_M)
+            self.info = CameraInfo(
+                camera=cfg.camera,
+                width=k.width,
+                height=k.height,
+                fx=k.fx,
+                fy=k.fy,
+                cx=k.cx,
+                cy=k.cy,
+                depth_scale_m=DEPTH_SCALE_M,
+            )
             if cfg.factory_calibration:
                 self.info = factory_intrinsics(self.info, seed=cfg.seed)
             index, sim_time_s = 0, None
@@ -199,7 +224,9 @@ class CameraService:
                     mujoco.mj_camlight(self.model, self.data)
                     sim_time_s = world.sim_time_s
                 elif world is not None:
-                    self.node.rejections.add(self.node.keys.sim_world, f"qpos of {world.qpos.shape}, model has {self.model.nq}", "shape")
+                    self.node.rejections.add(
+                        self.node.keys.sim_world, f"qpos of {world.qpos.shape}, model has {self.model.nq}", "shape"
+                    )
                 if sim_time_s is None:
                     continue  # no simulator yet: nothing true to show
                 capture_ns = time.time_ns()
@@ -236,7 +263,9 @@ class CameraService:
                     continue
                 t0 = time.perf_counter()
                 depth = depth_pool.submit(self._encode_depth, frame) if self._depth_due(frame) else None
-                header = dict(camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
+                header = dict(
+                    camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns
+                )
                 color = self._encode_color(frame, encoder, header)
                 self.color_out.put(color)
                 self._sent("color", self.rate, t0, self.encode_ms)
@@ -246,10 +275,12 @@ class CameraService:
                     self.depth_out.put(DepthFrame(codec=self.config.depth_codec, data=data, **header))
                     self._sent("depth", self.depth_rate, t0, self.depth_encode_ms)
                 if color.codec == "h264":  # every sample: each picture may be the next one's reference
-                    self.node.rerun.camera_video(cam, color.data, color.keyframe, sim_time_s=frame.sim_time_s,
-                                                 capture_ns=frame.capture_ns)
-                self.node.rerun.camera_frame(cam, color.jpeg or None, depth_mm, sim_time_s=frame.sim_time_s,
-                                             capture_ns=frame.capture_ns)
+                    self.node.rerun.camera_video(
+                        cam, color.data, color.keyframe, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns
+                    )
+                self.node.rerun.camera_frame(
+                    cam, color.jpeg or None, depth_mm, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns
+                )
         if encoder is not None:
             encoder.close()
 
@@ -257,8 +288,13 @@ class CameraService:
         cfg = self.config
         if cfg.codec != "h264":
             return None
-        return H264Encoder(cfg.width, cfg.height, fps=cfg.fps, bitrate_kbps=cfg.h264_bitrate_kbps,
-                           keyframe_interval_s=cfg.keyframe_interval_s)
+        return H264Encoder(
+            cfg.width,
+            cfg.height,
+            fps=cfg.fps,
+            bitrate_kbps=cfg.h264_bitrate_kbps,
+            keyframe_interval_s=cfg.keyframe_interval_s,
+        )
 
     def _encode_color(self, frame: RawFrame, encoder: H264Encoder | None, header: dict) -> ColorFrame:
         if encoder is None:

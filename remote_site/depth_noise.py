@@ -55,8 +55,7 @@ class DepthNoiseConfig:
         if self.sigma_at_1m_m < 0 or self.quantisation_m < 0:
             raise ValueError("sigma_at_1m_m and quantisation_m must be >= 0")
         if not 0 <= self.min_range_m < self.max_range_m:
-            raise ValueError(f"need 0 <= min_range_m < max_range_m, got "
-                             f"{self.min_range_m}, {self.max_range_m}")
+            raise ValueError(f"need 0 <= min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
         if self.edge_dropout_threshold_m <= 0:
             raise ValueError("edge_dropout_threshold_m must be > 0")
         if not 0 <= self.edge_dropout_probability <= 1:

@@ -115,26 +115,49 @@ class TimeOfFlightSpec:
 # 0.5–5 m. The 9×9 correlation window and the projector's shadow are from the same paper
 # and from Smisek et al., "3D with Kinect", ICCV workshops 2011 (which also measured the
 # fixed low-frequency distortion of a few mm).
-KINECT_V1 = TriangulationSpec(focal_px=580.0, baseline_m=0.075, subpixel=1 / 8, disparity_sigma_px=0.065,
-                              window_px=9, min_range_m=0.5, max_range_m=5.0, distortion_at_1m_m=0.002,
-                              flying_pixel_probability=0.5)
+KINECT_V1 = TriangulationSpec(
+    focal_px=580.0,
+    baseline_m=0.075,
+    subpixel=1 / 8,
+    disparity_sigma_px=0.065,
+    window_px=9,
+    min_range_m=0.5,
+    max_range_m=5.0,
+    distortion_at_1m_m=0.002,
+    flying_pixel_probability=0.5,
+)
 
 # RealSense D435 (active stereo). Intel RealSense D400 series datasheet (rev. 0.7+): baseline
 # 50 mm, depth FOV 87°×58° (focal ≈ 424 px at 848×480), subpixel RMS 0.08 px ("≤ 2 % at 2 m"
 # RMS error), disparity resolution 1/32 px, min-Z ~0.2–0.3 m; Grunnet-Jepsen et al., "Tuning
 # depth cameras for best performance" (Intel whitepaper): the 7×7 census window; the left
 # imager's occlusion band on the left of foreground objects (the right imager is on +x).
-REALSENSE_D435 = TriangulationSpec(focal_px=424.0, baseline_m=0.050, subpixel=1 / 32, disparity_sigma_px=0.08,
-                                   window_px=7, min_range_m=0.3, max_range_m=6.0, distortion_at_1m_m=0.003,
-                                   flying_pixel_probability=0.3)
+REALSENSE_D435 = TriangulationSpec(
+    focal_px=424.0,
+    baseline_m=0.050,
+    subpixel=1 / 32,
+    disparity_sigma_px=0.08,
+    window_px=7,
+    min_range_m=0.3,
+    max_range_m=6.0,
+    distortion_at_1m_m=0.003,
+    flying_pixel_probability=0.3,
+)
 
 # Azure Kinect DK, NFOV unbinned. Microsoft's hardware specification: systematic error
 # < 11 mm + 0.1 % of distance, random error σ ≤ 17 mm, range 0.5–3.86 m; Tölgyessy et al.,
 # "Evaluation of the Azure Kinect and Its Comparison to Kinect V1 and Kinect V2", Sensors
 # 21(2), 2021, measured σ of ~1 mm plus ~0.1 % of range on a wall, and multipath and low-
 # reflectance dropouts. The floor under the overhead camera is at 3.2 m: inside the range.
-AZURE_KINECT_NFOV = TimeOfFlightSpec(sigma_base_m=0.001, sigma_fraction=0.001, offset_bound_m=0.004,
-                                     multipath_m=0.01, min_reflectance=0.04, min_range_m=0.5, max_range_m=3.86)
+AZURE_KINECT_NFOV = TimeOfFlightSpec(
+    sigma_base_m=0.001,
+    sigma_fraction=0.001,
+    offset_bound_m=0.004,
+    multipath_m=0.01,
+    min_reflectance=0.04,
+    min_range_m=0.5,
+    max_range_m=3.86,
+)
 
 SENSORS: dict[str, TriangulationSpec | TimeOfFlightSpec | None] = {
     "kinect_v1": KINECT_V1,
@@ -224,7 +247,9 @@ class TriangulationSensor:
         h, w = z.shape
         u = np.arange(w, dtype=np.float32)
         with np.errstate(divide="ignore"):
-            u_proj = np.where(z > 0, u - self.render_fb / np.where(z > 0, z, 1.0), np.inf if self.render_fb > 0 else -np.inf)
+            u_proj = np.where(
+                z > 0, u - self.render_fb / np.where(z > 0, z, 1.0), np.inf if self.render_fb > 0 else -np.inf
+            )
         if self.render_fb > 0:  # the nearest thing to the right, in projector columns
             blocker = np.minimum.accumulate(u_proj[:, ::-1], axis=1)[:, ::-1]
             blocker = np.concatenate([blocker[:, 1:], np.full((h, 1), np.inf, np.float32)], axis=1)
@@ -274,10 +299,15 @@ class TimeOfFlightSensor:
         s = self.spec
         valid = (z >= s.min_range_m) & (z <= s.max_range_m)
         if rgb is not None:  # the colour's brightness stands in for the surface's IR reflectance
-            valid &= cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY) >= 255 * s.min_reflectance
+            valid &= (
+                cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2GRAY) >= 255 * s.min_reflectance
+            )
         valid &= ~_edges(z, *_neighbours(z), threshold_m=0.1)  # mixed pixels: the ToF's own filter drops them
-        out = z + self.offset_m + self._gaussian(z.size).reshape(z.shape) * (
-            np.float32(s.sigma_base_m) + np.float32(s.sigma_fraction) * z)
+        out = (
+            z
+            + self.offset_m
+            + self._gaussian(z.size).reshape(z.shape) * (np.float32(s.sigma_base_m) + np.float32(s.sigma_fraction) * z)
+        )
         out += np.float32(s.multipath_m) * self.concavity(z)
         out[~valid] = 0.0
         return np.maximum(out, 0.0, out=out)

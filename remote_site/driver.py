@@ -96,8 +96,9 @@ class Driver:
         self.control: ControlLease[Named] = ControlLease(timeout_s=config.control_timeout_ms / 1000.0)
         self.control_refused = 0
         keys = node.keys
-        self.operator = OperatorWatch(node, timeout_ms=config.operator_timeout_ms, on_change=self.on_operator,
-                                      watch_site=True)
+        self.operator = OperatorWatch(
+            node, timeout_ms=config.operator_timeout_ms, on_change=self.on_operator, watch_site=True
+        )
         node.subscribe(keys.arm_target, JointTarget, self.on_target)
         node.subscribe(keys.base_wheel_cmd, WheelCommand, self.on_wheels)
         node.serve(keys.arm_program, JointTrajectory, self.on_program)
@@ -149,8 +150,12 @@ class Driver:
 
     def _control_state(self) -> ControlState:
         holder = self.control.current()
-        return ControlState(holder=holder or "", held_s=self.control.held_s() if holder else 0.0,
-                            timeout_ms=self.config.control_timeout_ms, refused=self.control_refused)
+        return ControlState(
+            holder=holder or "",
+            held_s=self.control.held_s() if holder else 0.0,
+            timeout_ms=self.config.control_timeout_ms,
+            refused=self.control_refused,
+        )
 
     def _not_holder(self, key: str, holder: str) -> str | None:
         """Why a motion command from ``holder`` is refused (another holds control), counted; call under the lock."""
@@ -190,16 +195,26 @@ class Driver:
                 return Reply(ok=False, request_id=msg.program_id, reason=refused)
             replaced = self.arm.program
             reason = self.arm.start_program(msg.program_id, msg.time_from_start_s, msg.position_rad, time.monotonic())
-            reply = Reply(ok=reason is None, request_id=msg.program_id,
-                          reason=reason or f"program {msg.program_id} accepted: {len(msg.time_from_start_s)} waypoints, "
-                                           f"{msg.time_from_start_s[-1]:.2f} s")
+            reply = Reply(
+                ok=reason is None,
+                request_id=msg.program_id,
+                reason=reason
+                or f"program {msg.program_id} accepted: {len(msg.time_from_start_s)} waypoints, "
+                f"{msg.time_from_start_s[-1]:.2f} s",
+            )
             self._answered[msg.program_id] = reply
             while len(self._answered) > 1000:
                 self._answered.popitem(last=False)
         if reply.ok:
             if replaced is not None:  # the newest program wins, and the one it replaced ends, said so
-                self.report_status(ProgramStatus(program_id=replaced.program_id, state="aborted", progress=0.0,
-                                                 reason=f"replaced by program {msg.program_id}"))
+                self.report_status(
+                    ProgramStatus(
+                        program_id=replaced.program_id,
+                        state="aborted",
+                        progress=0.0,
+                        reason=f"replaced by program {msg.program_id}",
+                    )
+                )
             self.report_status(ProgramStatus(program_id=msg.program_id, state="running", progress=0.0))
         return reply
 
@@ -216,7 +231,9 @@ class Driver:
         with self._lock:
             aborted = self.arm.hold(f"stop requested: {msg.reason or 'no reason given'}")
         if aborted is not None:
-            self.report_status(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0, reason="stopped"))
+            self.report_status(
+                ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0, reason="stopped")
+            )
         return Reply(ok=True, reason="arm holding" + (f"; program {aborted.program_id} aborted" if aborted else ""))
 
     def on_operator(self, present: bool) -> None:
@@ -227,9 +244,14 @@ class Driver:
             changed = self.arm.resume(now) if present else self.arm.pause(now, "operator silent")
             program = self.arm.program
         if changed:
-            self.report_status(ProgramStatus(program_id=program.program_id, state="running" if present else "paused",
-                                              progress=self.arm.progress(now),
-                                              reason="" if present else "operator silent: holding"))
+            self.report_status(
+                ProgramStatus(
+                    program_id=program.program_id,
+                    state="running" if present else "paused",
+                    progress=self.arm.progress(now),
+                    reason="" if present else "operator silent: holding",
+                )
+            )
 
     def on_wheels(self, msg: WheelCommand) -> None:
         twist = self.geometry.twist(msg.wheel_rad_s)
@@ -261,8 +283,14 @@ class Driver:
         self.sim.base_velocity(self._base_applied)
         self.sim.step()
         if aborted is not None:
-            self.report_status(ProgramStatus(program_id=aborted.program_id, state="aborted", progress=0.0,
-                                              reason=f"operator gone for more than {grace_ms:.0f} ms"))
+            self.report_status(
+                ProgramStatus(
+                    program_id=aborted.program_id,
+                    state="aborted",
+                    progress=0.0,
+                    reason=f"operator gone for more than {grace_ms:.0f} ms",
+                )
+            )
         if finished is not None:
             self.report_status(ProgramStatus(program_id=finished.program_id, state="done", progress=1.0))
 
@@ -273,8 +301,9 @@ class Driver:
             program = self.arm.program
             gripper_target = self.gripper_target_m
             if program is not None and mode == PROGRAM:  # under the lock: never after its end
-                self.report_status(ProgramStatus(program_id=program.program_id, state="running",
-                                                  progress=self.arm.progress(now_s)))
+                self.report_status(
+                    ProgramStatus(program_id=program.program_id, state="running", progress=self.arm.progress(now_s))
+                )
         ee_pos, ee_quat = sim.ee_in_base()
         state = ArmState(
             sim_time_s=sim.time_s, position_rad=sim.arm_position, velocity_rad_s=sim.arm_velocity, target_rad=target,
@@ -284,7 +313,9 @@ class Driver:
         )  # fmt: skip
         self.state_out.put(state)
         self.node.rerun.arm_state(state)  # thinned and logged off this thread
-        self.wheel_state_out.put(WheelState(sim_time_s=sim.time_s, wheel_rad_s=self.geometry.wheel_speeds(*sim.base_twist)))
+        self.wheel_state_out.put(
+            WheelState(sim_time_s=sim.time_s, wheel_rad_s=self.geometry.wheel_speeds(*sim.base_twist))
+        )
 
     def publish_truth(self) -> None:
         positions, quats = self.sim.free_body_poses()
@@ -300,9 +331,15 @@ class Driver:
     def run(self, stop: threading.Event) -> None:
         cfg = self.config
         dt_s = 1.0 / cfg.physics_rate_hz
-        every = {name: max(1, round(cfg.physics_rate_hz / rate))
-                 for name, rate in (("state", cfg.state_rate_hz), ("world", cfg.world_rate_hz), ("truth", cfg.truth_rate_hz),
-                                    ("control", cfg.control_state_hz))}
+        every = {
+            name: max(1, round(cfg.physics_rate_hz / rate))
+            for name, rate in (
+                ("state", cfg.state_rate_hz),
+                ("world", cfg.world_rate_hz),
+                ("truth", cfg.truth_rate_hz),
+                ("control", cfg.control_state_hz),
+            )
+        }
         start_s = time.monotonic()
         steps = dropped = 0
         window = (start_s, self.sim.time_s)
@@ -318,8 +355,13 @@ class Driver:
                 if steps % every["state"] == 0:
                     self.publish_state(now_s)
                 if steps % every["world"] == 0:
-                    self.world_out.put(SimWorld(sim_time_s=self.sim.time_s, qpos=self.sim.data.qpos.copy(),
-                                                realtime_factor=self.node.stats.get("realtime_factor", 1.0)))
+                    self.world_out.put(
+                        SimWorld(
+                            sim_time_s=self.sim.time_s,
+                            qpos=self.sim.data.qpos.copy(),
+                            realtime_factor=self.node.stats.get("realtime_factor", 1.0),
+                        )
+                    )
                 if steps % every["truth"] == 0:
                     self.publish_truth()
                 if steps % every["control"] == 0:
@@ -329,10 +371,16 @@ class Driver:
                     self.status_out.put(self._last_end)
                 rtf = (self.sim.time_s - window[1]) / (now_s - window[0])
                 total = self.sim.time_s / max(now_s - start_s, 1e-9)
-                self.node.stats.update({"realtime_factor": total, "realtime_factor_1s": rtf, "sim_time_s": self.sim.time_s,
-                                        "operator_services": float(len(self.operator.site_services)),
-                                        "control_refused": float(self.control_refused),
-                                        "control_held": float(self.control.current() is not None)})
+                self.node.stats.update(
+                    {
+                        "realtime_factor": total,
+                        "realtime_factor_1s": rtf,
+                        "sim_time_s": self.sim.time_s,
+                        "operator_services": float(len(self.operator.site_services)),
+                        "control_refused": float(self.control_refused),
+                        "control_held": float(self.control.current() is not None),
+                    }
+                )
                 window = (now_s, self.sim.time_s)
             stop.wait(max(0.0, start_s + (steps + dropped + 1) * dt_s - time.monotonic()))
 

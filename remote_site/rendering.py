@@ -20,8 +20,7 @@ from common.camera_model import PinholeIntrinsics, intrinsics_from_fovy, world_f
 # Off for speed (about 8x faster on software GL) and because none of them is part of what a
 # depth camera sees; anti-aliasing (offsamples) is also forced off because it blends depth
 # across object edges.
-_FLAGS_OFF = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-              mujoco.mjtRndFlag.mjRND_SKYBOX)
+_FLAGS_OFF = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX)
 
 
 class RgbdRenderer:
@@ -31,8 +30,9 @@ class RgbdRenderer:
     the rendering thread (there is no ``__del__``: GC may run in another thread).
     """
 
-    def __init__(self, model: mujoco.MjModel, *, camera_name: str, width: int, height: int,
-                 max_geom: int = 10_000) -> None:
+    def __init__(
+        self, model: mujoco.MjModel, *, camera_name: str, width: int, height: int, max_geom: int = 10_000
+    ) -> None:
         self._gl: mujoco.GLContext | None = None
         self._con: mujoco.MjrContext | None = None
         if width <= 0 or height <= 0:
@@ -41,7 +41,8 @@ class RgbdRenderer:
         if width > off_w or height > off_h:
             raise ValueError(
                 f"image {width}x{height} exceeds the model's offscreen framebuffer {off_w}x{off_h};"
-                f' add <visual><global offwidth="{width}" offheight="{height}"/></visual> to the MJCF')
+                f' add <visual><global offwidth="{width}" offheight="{height}"/></visual> to the MJCF'
+            )
         cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera_name)
         if cam_id < 0:
             raise ValueError(f"no camera named {camera_name!r} in the model")
@@ -102,8 +103,9 @@ class RgbdRenderer:
         if threading.get_ident() != self._thread:
             raise RuntimeError("render() must run in the thread that created the renderer")
         self._gl.make_current()
-        mujoco.mjv_updateScene(self._model, data, self._option, None, self._camera,
-                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        mujoco.mjv_updateScene(
+            self._model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
+        )
         mujoco.mjr_render(self._rect, self._scene, self._con)
         mujoco.mjr_readPixels(self._rgb, self._depth, self._rect, self._con)
 

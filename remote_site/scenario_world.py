@@ -29,8 +29,12 @@ import mujoco
 import numpy as np
 
 CLUTTER_LEVELS = ("easy", "medium", "hard")
-OBJECT_COLOURS = {"red": (0.9, 0.1, 0.1), "yellow": (0.95, 0.85, 0.05), "green": (0.1, 0.8, 0.15),
-                  "magenta": (0.85, 0.1, 0.75)}
+OBJECT_COLOURS = {
+    "red": (0.9, 0.1, 0.1),
+    "yellow": (0.95, 0.85, 0.05),
+    "green": (0.1, 0.8, 0.15),
+    "magenta": (0.85, 0.1, 0.75),
+}
 OBSTACLE_RGBA = (1.0, 0.45, 0.0, 1.0)
 BOX_RGBA = (0.15, 0.25, 0.75, 1.0)
 MARKER_RGBA = (0.0, 0.85, 0.85, 1.0)
@@ -48,8 +52,16 @@ HARD_PASSAGE_M = 0.7  # every gap in the hard walls
 HARD_WALL_X_M, HARD_WALL_HALF_M = (0.75, 1.85), (0.08, 0.12)
 HARD_CORRIDOR_M = HARD_WALL_X_M[1] - HARD_WALL_X_M[0] - 2 * HARD_WALL_HALF_M[1]  # the least: 0.86 m
 OVERHEAD_FOVY_DEG = 62.0
-_REMOVED_BODIES = ("table", "workpiece", "object_red", "object_yellow", "object_green",
-                   "obstacle_1", "obstacle_2", "obstacle_3")
+_REMOVED_BODIES = (
+    "table",
+    "workpiece",
+    "object_red",
+    "object_yellow",
+    "object_green",
+    "obstacle_1",
+    "obstacle_2",
+    "obstacle_3",
+)
 
 
 @dataclass(frozen=True)
@@ -102,8 +114,10 @@ def _task_site(rng: np.random.Generator, k: int) -> tuple[tuple[float, float, fl
         for _ in range(200):
             r, phi = rng.uniform(0.20, 0.27), math.radians(rng.uniform(15, 60)) * rng.choice((-1, 1))
             p = (ARM_AXIS_AHEAD_M + r * math.cos(phi), r * math.sin(phi))
-            clear_box = (abs(p[0] - BOX_AHEAD_M) > BOX_OUTER_HALF_M + BOTTLE_RADIUS_M + 0.02
-                         or abs(p[1]) > BOX_OUTER_HALF_M + BOTTLE_RADIUS_M + 0.02)
+            clear_box = (
+                abs(p[0] - BOX_AHEAD_M) > BOX_OUTER_HALF_M + BOTTLE_RADIUS_M + 0.02
+                or abs(p[1]) > BOX_OUTER_HALF_M + BOTTLE_RADIUS_M + 0.02
+            )
             # ahead of the base's front edge, with room for the map's growth
             if p[0] >= 0.35 and clear_box and all(math.dist(p, q) >= 0.065 for q in local):
                 local.append(p)
@@ -138,8 +152,13 @@ def _obstacles(rng: np.random.Generator, clutter: str) -> list[tuple[float, floa
     count, gap = {"easy": (3, 1.1), "medium": (5, 0.8)}[clutter]
     out: list[tuple[float, float, float, float, float]] = []
     for _ in range(5000):
-        cand = (float(rng.uniform(0.7, 2.0)), float(rng.uniform(-1.3, 1.3)), float(rng.uniform(0.1, 0.22)),
-                float(rng.uniform(0.1, 0.3)), float(rng.uniform(0.12, 0.3)))
+        cand = (
+            float(rng.uniform(0.7, 2.0)),
+            float(rng.uniform(-1.3, 1.3)),
+            float(rng.uniform(0.1, 0.22)),
+            float(rng.uniform(0.1, 0.3)),
+            float(rng.uniform(0.12, 0.3)),
+        )
         if all(_gap_ok(cand, o, gap) for o in out):
             out.append(cand)
             if len(out) == count:
@@ -165,8 +184,15 @@ def apply(spec: mujoco.MjSpec, world: WorldSpec) -> Layout:
     cam = spec.camera("overhead")
     cam.pos, cam.fovy = list(OVERHEAD_POS_M), OVERHEAD_FOVY_DEG
     for i, (x, y) in enumerate(FLOOR_MARKERS_XY_M):
-        wb.add_geom(name=f"floor_marker_{i}", type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=[x, y, 0.001],
-                    size=[MARKER_RADIUS_M, 0.001, 0], rgba=list(MARKER_RGBA), contype=0, conaffinity=0)
+        wb.add_geom(
+            name=f"floor_marker_{i}",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            pos=[x, y, 0.001],
+            size=[MARKER_RADIUS_M, 0.001, 0],
+            rgba=list(MARKER_RGBA),
+            contype=0,
+            conaffinity=0,
+        )
     for i, (x, y, hx, hy, hz) in enumerate(plan.obstacles):
         body = wb.add_body(name=f"obstacle_{i}", pos=[x, y, hz])
         body.add_geom(name=f"obstacle_{i}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, hz], rgba=list(OBSTACLE_RGBA))
@@ -174,15 +200,27 @@ def apply(spec: mujoco.MjSpec, world: WorldSpec) -> Layout:
     yaw = plan.stand_pose[2]
     box = wb.add_body(name="box", pos=[bx, by, 0.0], quat=[math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
     h, w, t = BOX_OUTER_HALF_M, BOX_HEIGHT_M / 2, BOX_WALL_M / 2
-    box.add_geom(name="obstacle_box_floor", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[0, 0, t], size=[h, h, t],
-                 rgba=list(BOX_RGBA))
+    box.add_geom(
+        name="obstacle_box_floor", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[0, 0, t], size=[h, h, t], rgba=list(BOX_RGBA)
+    )
     for k, (px, py, sx, sy) in enumerate(((h - t, 0, t, h), (-h + t, 0, t, h), (0, h - t, h, t), (0, -h + t, h, t))):
-        box.add_geom(name=f"obstacle_box_wall_{k}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[px, py, w],
-                     size=[sx, sy, w], rgba=list(BOX_RGBA))
+        box.add_geom(
+            name=f"obstacle_box_wall_{k}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[px, py, w],
+            size=[sx, sy, w],
+            rgba=list(BOX_RGBA),
+        )
     for (x, y), (colour, rgb) in zip(plan.objects_xy, OBJECT_COLOURS.items()):
         body = wb.add_body(name=f"object_{colour}", pos=[x, y, BOTTLE_HALF_HEIGHT_M + 0.0005])
         body.add_freejoint(name=f"object_{colour}_joint")
-        body.add_geom(name=f"object_{colour}", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                      size=[BOTTLE_RADIUS_M, BOTTLE_HALF_HEIGHT_M, 0], mass=0.03, friction=[1.5, 0.02, 0.001],
-                      condim=4, rgba=[*rgb, 1.0])
+        body.add_geom(
+            name=f"object_{colour}",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[BOTTLE_RADIUS_M, BOTTLE_HALF_HEIGHT_M, 0],
+            mass=0.03,
+            friction=[1.5, 0.02, 0.001],
+            condim=4,
+            rgba=[*rgb, 1.0],
+        )
     return plan

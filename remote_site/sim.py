@@ -46,17 +46,26 @@ class YoubotSim:
         self.camera_names = tuple(mujoco.mj_id2name(model, J.mjOBJ_CAMERA, i) for i in range(model.ncam))
         self.free_bodies = tuple(
             mujoco.mj_id2name(model, J.mjOBJ_BODY, model.jnt_bodyid[j])
-            for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
+            for j in range(model.njnt)
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
         )
         self._free_body_ids = _ids(model, J.mjOBJ_BODY, self.free_bodies) if self.free_bodies else np.zeros(0, int)
         robot_geoms = model.body_rootid[model.geom_bodyid] == self._robot_root
-        self._static_boxes = np.array([
-            g for g in range(model.ngeom)
-            if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX and not robot_geoms[g]
-            and model.body_dofnum[model.geom_bodyid[g]] == 0 and mujoco.mj_id2name(model, J.mjOBJ_GEOM, g)
-        ], dtype=int)
+        self._static_boxes = np.array(
+            [
+                g
+                for g in range(model.ngeom)
+                if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+                and not robot_geoms[g]
+                and model.body_dofnum[model.geom_bodyid[g]] == 0
+                and mujoco.mj_id2name(model, J.mjOBJ_GEOM, g)
+            ],
+            dtype=int,
+        )
         self.static_box_names = tuple(mujoco.mj_id2name(model, J.mjOBJ_GEOM, g) for g in self._static_boxes)
-        self._obstacle_geoms = {i for i in range(model.ngeom) if (mujoco.mj_id2name(model, J.mjOBJ_GEOM, i) or "").startswith("obstacle")}
+        self._obstacle_geoms = {
+            i for i in range(model.ngeom) if (mujoco.mj_id2name(model, J.mjOBJ_GEOM, i) or "").startswith("obstacle")
+        }
         self._hold_pose: np.ndarray | None = None
         self.arm_reference(self.arm_position)
         self.gripper_reference(GRIPPER_OPEN_M)
@@ -101,7 +110,9 @@ class YoubotSim:
         return pos_quat_from_pose(invert(planar_pose(x, y, yaw)) @ world_from_ee)
 
     def world_from_cameras(self) -> np.ndarray:
-        return np.array([world_from_camera_cv(self.data.cam_xpos[i], self.data.cam_xmat[i]) for i in range(self.model.ncam)]).reshape(-1, 4, 4)
+        return np.array(
+            [world_from_camera_cv(self.data.cam_xpos[i], self.data.cam_xmat[i]) for i in range(self.model.ncam)]
+        ).reshape(-1, 4, 4)
 
     def free_body_poses(self) -> tuple[np.ndarray, np.ndarray]:
         ids = self._free_body_ids
@@ -110,7 +121,9 @@ class YoubotSim:
     def static_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """World poses (K, 4, 4) and half sizes (K, 3) of the static box geoms of the world."""
         ids = self._static_boxes
-        poses = np.array([pose(self.data.geom_xmat[g].reshape(3, 3), self.data.geom_xpos[g]) for g in ids]).reshape(-1, 4, 4)
+        poses = np.array([pose(self.data.geom_xmat[g].reshape(3, 3), self.data.geom_xpos[g]) for g in ids]).reshape(
+            -1, 4, 4
+        )
         return poses, self.model.geom_size[ids].copy().reshape(-1, 3)
 
     def robot_obstacle_contacts(self) -> int:

@@ -23,7 +23,9 @@ from common.messages import StreamFeedback
 class StreamRateConfig:
     max_fps: float = 30.0
     min_fps: float = 1.0
-    target_queue_ms: float = 60.0  # queueing above this is congestion (a busy CPU can reach it too: the rate then eases off)
+    target_queue_ms: float = (
+        60.0  # queueing above this is congestion (a busy CPU can reach it too: the rate then eases off)
+    )
     max_loss: float = 0.2  # so is losing more than this share of the frames
     decrease: float = 0.8  # on congestion: this times the lesser of the sent and arrived rates
     increase_fps_per_s: float = 1.0  # while the link keeps up (plus ``increase_share_per_s`` of the rate)
@@ -32,8 +34,17 @@ class StreamRateConfig:
     hold_s: float = 1.0  # after a decrease, wait this long for its effect to show in the feedback
 
     def __post_init__(self) -> None:
-        values = (self.max_fps, self.min_fps, self.target_queue_ms, self.max_loss, self.decrease,
-                  self.increase_fps_per_s, self.increase_share_per_s, self.probe_above_arrived, self.hold_s)
+        values = (
+            self.max_fps,
+            self.min_fps,
+            self.target_queue_ms,
+            self.max_loss,
+            self.decrease,
+            self.increase_fps_per_s,
+            self.increase_share_per_s,
+            self.probe_above_arrived,
+            self.hold_s,
+        )
         if not all(math.isfinite(v) for v in values):
             raise ValueError("stream rate settings must be finite")
         if not 0 < self.min_fps <= self.max_fps:
@@ -134,7 +145,9 @@ class Bitrate:
 
     def increase(self, dt_s: float) -> None:
         cfg = self.config
-        self.kbps = min(cfg.max_kbps, self.kbps + (cfg.increase_kbps_per_s + cfg.increase_share_per_s * self.kbps) * dt_s)
+        self.kbps = min(
+            cfg.max_kbps, self.kbps + (cfg.increase_kbps_per_s + cfg.increase_share_per_s * self.kbps) * dt_s
+        )
 
 
 class ColorDepthRates:
@@ -168,7 +181,9 @@ class ColorDepthRates:
     def color_whole(self) -> bool:
         """The colour at its top rate and bitrate."""
         bitrate = self.bitrate
-        return self.color.fps >= self.color.config.max_fps and (bitrate is None or bitrate.kbps >= bitrate.config.max_kbps)
+        return self.color.fps >= self.color.config.max_fps and (
+            bitrate is None or bitrate.kbps >= bitrate.config.max_kbps
+        )
 
     def on_feedback(self, fb: StreamFeedback, now_s: float, *, sending: bool = True) -> None:
         """``fb.stream`` says which stream it measured; ``sending``: that stream was published

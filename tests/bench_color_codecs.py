@@ -58,7 +58,12 @@ def bench_jpeg(seq: list[np.ndarray], quality: int) -> dict[str, float]:
         t1 = time.perf_counter()
         out = decode_color_jpeg(data, rgb.shape[:2])
         t2 = time.perf_counter()
-        enc_ms.append((t1 - t0) * 1e3), dec_ms.append((t2 - t1) * 1e3), sizes.append(len(data)), psnr.append(psnr_db(rgb, out))
+        (
+            enc_ms.append((t1 - t0) * 1e3),
+            dec_ms.append((t2 - t1) * 1e3),
+            sizes.append(len(data)),
+            psnr.append(psnr_db(rgb, out)),
+        )
     return _row(enc_ms, dec_ms, sizes, sizes, psnr)
 
 
@@ -83,12 +88,18 @@ def bench_h264(seq: list[np.ndarray], bitrate_kbps: int) -> dict[str, float]:
     return _row(enc_ms, dec_ms, sizes, key_sizes, psnr)
 
 
-def _row(enc_ms: list[float], dec_ms: list[float], sizes: list[int], key_sizes: list[int],
-         psnr: list[float]) -> dict[str, float]:
-    return {"encode_ms": float(np.median(enc_ms)), "decode_ms": float(np.median(dec_ms)),
-            "kb_mean": float(np.mean(sizes)) / 1000, "kb_key": float(np.mean(key_sizes)) / 1000,
-            "mbit_s_30fps": float(np.mean(sizes)) * 8 * FPS / 1e6,
-            "psnr_mean_db": float(np.mean(psnr)), "psnr_min_db": float(np.min(psnr))}
+def _row(
+    enc_ms: list[float], dec_ms: list[float], sizes: list[int], key_sizes: list[int], psnr: list[float]
+) -> dict[str, float]:
+    return {
+        "encode_ms": float(np.median(enc_ms)),
+        "decode_ms": float(np.median(dec_ms)),
+        "kb_mean": float(np.mean(sizes)) / 1000,
+        "kb_key": float(np.mean(key_sizes)) / 1000,
+        "mbit_s_30fps": float(np.mean(sizes)) * 8 * FPS / 1e6,
+        "psnr_mean_db": float(np.mean(psnr)),
+        "psnr_min_db": float(np.min(psnr)),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,11 +114,15 @@ def main(argv: list[str] | None = None) -> int:
     rows.update({f"H.264 {k} kbit/s": bench_h264(seq, k) for k in args.bitrates})
     load_after = open("/proc/loadavg").read().split()[:3]
     print(f"{args.frames} pictures 640x480 of the main camera, arm moving; 30 fps assumed for Mbit/s\n")
-    print("| codec | encode ms | decode ms (to RGB) | KB mean | KB keyframe | Mbit/s at 30 fps | PSNR mean / worst dB |")
+    print(
+        "| codec | encode ms | decode ms (to RGB) | KB mean | KB keyframe | Mbit/s at 30 fps | PSNR mean / worst dB |"
+    )
     print("|---|---|---|---|---|---|---|")
     for name, r in rows.items():
-        print(f"| {name} | {r['encode_ms']:.2f} | {r['decode_ms']:.2f} | {r['kb_mean']:.1f} | {r['kb_key']:.1f} | "
-              f"{r['mbit_s_30fps']:.2f} | {r['psnr_mean_db']:.1f} / {r['psnr_min_db']:.1f} |")
+        print(
+            f"| {name} | {r['encode_ms']:.2f} | {r['decode_ms']:.2f} | {r['kb_mean']:.1f} | {r['kb_key']:.1f} | "
+            f"{r['mbit_s_30fps']:.2f} | {r['psnr_mean_db']:.1f} / {r['psnr_min_db']:.1f} |"
+        )
     print(f"\nload average before / after: {' '.join(load_before)} / {' '.join(load_after)}")
     return 0
 

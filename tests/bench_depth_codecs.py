@@ -38,19 +38,28 @@ def candidates() -> dict[str, Codec]:
         "PNG level 1, up filter (today)": (encode_depth_png, lambda b, hw: decode_depth_png(b)),
         "zstd 1, byte shuffle (blosc2)": (
             lambda d: ic.blosc2_encode(d, level=1, compressor="zstd", shuffle="shuffle", typesize=2, numthreads=1),
-            lambda b, hw: raw(hw, ic.blosc2_decode(b, numthreads=1))),
+            lambda b, hw: raw(hw, ic.blosc2_decode(b, numthreads=1)),
+        ),
         "zstd 1, delta + byte shuffle": (
             lambda d: ic.zstd_encode(ic.byteshuffle_encode(ic.delta_encode(d, axis=-1), axis=-1), level=1),
-            lambda b, hw: ic.delta_decode(ic.byteshuffle_decode(raw(hw, ic.zstd_decode(b)), axis=-1), axis=-1)),
+            lambda b, hw: ic.delta_decode(ic.byteshuffle_decode(raw(hw, ic.zstd_decode(b)), axis=-1), axis=-1),
+        ),
         "zstd 3, delta + byte shuffle": (
             lambda d: ic.zstd_encode(ic.byteshuffle_encode(ic.delta_encode(d, axis=-1), axis=-1), level=3),
-            lambda b, hw: ic.delta_decode(ic.byteshuffle_decode(raw(hw, ic.zstd_decode(b)), axis=-1), axis=-1)),
-        "JPEG XL lossless, effort 1": (lambda d: ic.jpegxl_encode(d, lossless=True, effort=1, numthreads=1),
-                                       lambda b, hw: ic.jpegxl_decode(b, numthreads=1)),
-        "JPEG XL lossless, effort 2": (lambda d: ic.jpegxl_encode(d, lossless=True, effort=2, numthreads=1),
-                                       lambda b, hw: ic.jpegxl_decode(b, numthreads=1)),
-        "LERC, max error 0.5 mm (lossless on integers)": (lambda d: ic.lerc_encode(d, level=0.5),
-                                                          lambda b, hw: ic.lerc_decode(b)),
+            lambda b, hw: ic.delta_decode(ic.byteshuffle_decode(raw(hw, ic.zstd_decode(b)), axis=-1), axis=-1),
+        ),
+        "JPEG XL lossless, effort 1": (
+            lambda d: ic.jpegxl_encode(d, lossless=True, effort=1, numthreads=1),
+            lambda b, hw: ic.jpegxl_decode(b, numthreads=1),
+        ),
+        "JPEG XL lossless, effort 2": (
+            lambda d: ic.jpegxl_encode(d, lossless=True, effort=2, numthreads=1),
+            lambda b, hw: ic.jpegxl_decode(b, numthreads=1),
+        ),
+        "LERC, max error 0.5 mm (lossless on integers)": (
+            lambda d: ic.lerc_encode(d, level=0.5),
+            lambda b, hw: ic.lerc_decode(b),
+        ),
     }
     try:
         import rvl
@@ -94,11 +103,15 @@ def main(argv: list[str] | None = None) -> int:
             blob = enc(depth)
             back = dec(blob, depth.shape)
             assert np.array_equal(np.asarray(back).reshape(depth.shape), depth), f"{codec_name} is not lossless"
-            rows.append(f"| {frame_name} | {codec_name} | {len(blob) / 1000:.1f} | "
-                        f"{median_ms(lambda: enc(depth), args.repeat):.2f} | "
-                        f"{median_ms(lambda: dec(blob, depth.shape), args.repeat):.2f} |")
+            rows.append(
+                f"| {frame_name} | {codec_name} | {len(blob) / 1000:.1f} | "
+                f"{median_ms(lambda: enc(depth), args.repeat):.2f} | "
+                f"{median_ms(lambda: dec(blob, depth.shape), args.repeat):.2f} |"
+            )
     print("\n".join(rows))
-    print(f"\nload average before / after: {' '.join(load_before)} / {' '.join(open('/proc/loadavg').read().split()[:3])}")
+    print(
+        f"\nload average before / after: {' '.join(load_before)} / {' '.join(open('/proc/loadavg').read().split()[:3])}"
+    )
     return 0
 
 

@@ -22,9 +22,11 @@ from common.messages import Message, decode, encode
 __all__ = ["WORDS", "floats", "strip_optional", "field_strategy", "typed", "over_the_wire"]
 
 WORDS = ["", "open", "close", "follow", "cancel", "x" * 64, "é☃"]
-floats = st.one_of(st.floats(-3.0, 3.0),  # often inside the limits, so commands are accepted and run
-                   st.floats(allow_nan=False, allow_infinity=False),
-                   st.sampled_from([0.0, -0.0, 1e-300, 1e300, -1e300, 5.0, -5.0, 60_000.0, 1e9]))
+floats = st.one_of(
+    st.floats(-3.0, 3.0),  # often inside the limits, so commands are accepted and run
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.sampled_from([0.0, -0.0, 1e-300, 1e300, -1e300, 5.0, -5.0, 60_000.0, 1e9]),
+)
 _integers = st.integers(-(2**63) + 1, 2**63 - 1)
 
 
@@ -60,7 +62,9 @@ def field_strategy(f: dataclasses.Field, hint: Any) -> st.SearchStrategy:
 def typed(cls: type[Message]) -> st.SearchStrategy[Message]:
     """Messages of ``cls`` with any well-typed values (ranges not respected)."""
     hints = typing.get_type_hints(cls)
-    fields = {f.name: field_strategy(f, hints[f.name]) for f in dataclasses.fields(cls) if f.name not in ("stamp_ns", "seq")}
+    fields = {
+        f.name: field_strategy(f, hints[f.name]) for f in dataclasses.fields(cls) if f.name not in ("stamp_ns", "seq")
+    }
     return st.builds(cls, **fields)
 
 

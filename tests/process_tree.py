@@ -86,8 +86,11 @@ def ports_still_open(ports: set[tuple[str, int]], mark: str) -> dict[tuple[str, 
         if entry.name.isdigit():
             for inode in _socket_inodes(int(entry.name)) & set(bound):
                 owners[inode] = int(entry.name)
-    return {where: (f"pid {owners[inode]}" if inode in owners else "no visible owner")
-            for inode, where in bound.items() if inode not in owners or owners[inode] in marked}
+    return {
+        where: (f"pid {owners[inode]}" if inode in owners else "no visible owner")
+        for inode, where in bound.items()
+        if inode not in owners or owners[inode] in marked
+    }
 
 
 @dataclass
@@ -135,8 +138,15 @@ def launch(command: Sequence[str], *, env: dict[str, str] | None = None) -> Laun
     test), marked; its stderr is gathered."""
     mark = uuid.uuid4().hex
     full_env = {**(env or os.environ), MARK_VAR: mark, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    proc = subprocess.Popen(list(command), env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, errors="replace", start_new_session=True)
+    proc = subprocess.Popen(
+        list(command),
+        env=full_env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        errors="replace",
+        start_new_session=True,
+    )
     launched = Launched(proc, mark)
 
     def gather() -> None:

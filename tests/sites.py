@@ -46,16 +46,18 @@ class Sites:
         return dict(h.rejected) if h else {}
 
 
-def start_sites(*, local: bool = True, local_args: tuple[str, ...] = (),
-                link: str | None = None) -> tuple[str, str, dict[str, subprocess.Popen]]:
+def start_sites(
+    *, local: bool = True, local_args: tuple[str, ...] = (), link: str | None = None
+) -> tuple[str, str, dict[str, subprocess.Popen]]:
     """The sites over ``link`` (tcp, udp; None: tcp), taking it as ``common.linked_sites`` passes it."""
     remote_ep, local_ep = link_endpoint(f"tcp/127.0.0.1:{free_port()}", link), f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     link_args = site_link_args(link=link, secure=None)
     procs = {"remote": subprocess.Popen(farside("remote", "--listen", remote_ep, *link_args), env=env)}
     if local:
-        procs["local"] = subprocess.Popen(farside("local", "--connect", remote_ep, "--listen", local_ep, *link_args,
-                                                  *local_args), env=env)
+        procs["local"] = subprocess.Popen(
+            farside("local", "--connect", remote_ep, "--listen", local_ep, *link_args, *local_args), env=env
+        )
     return remote_ep, local_ep, procs
 
 
@@ -67,14 +69,17 @@ def stop_process(p: subprocess.Popen, timeout_s: float = 15.0) -> int:
 
 
 @contextmanager
-def running_sites(*, local: bool = True, test_name: str = "test_client",
-                  local_args: tuple[str, ...] = (), link: str | None = None) -> Iterator[Sites]:
+def running_sites(
+    *, local: bool = True, test_name: str = "test_client", local_args: tuple[str, ...] = (), link: str | None = None
+) -> Iterator[Sites]:
     """Both sites (or only the remote one) and a client; ``local_args`` go to ``farside local``."""
     remote_ep, local_ep, procs = start_sites(local=local, local_args=local_args, link=link)
     connect = local_ep if local else remote_ep
     try:
-        with open_session(ZenohConfig(mode="client", connect=(connect,))) as session, \
-                Node(session, keys=Keys(), site="local", name=test_name) as node:
+        with (
+            open_session(ZenohConfig(mode="client", connect=(connect,))) as session,
+            Node(session, keys=Keys(), site="local", name=test_name) as node,
+        ):
             sites = Sites(remote_ep, local_ep, procs, node)
 
             def on_alive(key: str, up: bool) -> None:
@@ -86,7 +91,9 @@ def running_sites(*, local: bool = True, test_name: str = "test_client",
 
             node.watch_liveliness(node.keys.alive_pattern("*"), on_alive)
             node.subscribe(f"{node.keys.root}/health/**", ServiceHealth, on_health)
-            wanted = {f"remote/{s}" for s in REMOTE_SERVICES} | ({f"local/{s}" for s in LOCAL_SERVICES} if local else set())
+            wanted = {f"remote/{s}" for s in REMOTE_SERVICES} | (
+                {f"local/{s}" for s in LOCAL_SERVICES} if local else set()
+            )
             assert sites.wait_alive(wanted), f"services not up: {sorted(wanted - sites.alive)}"
             yield sites
     finally:

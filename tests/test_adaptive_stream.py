@@ -31,12 +31,13 @@ CAP = "to_local:rate=10mbit,latency=20ms;to_remote:latency=20ms"
 
 def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_up():
     with linked_sites(impairment=parse_profile(CAP)) as sites:
-        with open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session, \
-                Node(session, keys=Keys(), site="local", name="test_viewer") as node:
+        with (
+            open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session,
+            Node(session, keys=Keys(), site="local", name="test_viewer") as node,
+        ):
             arrivals = FeedbackMeter(node, "main")
             camera: dict[str, float] = {}
-            node.subscribe(node.keys.health("remote", "camera_main"), ServiceHealth,
-                           lambda h: camera.update(h.stats))
+            node.subscribe(node.keys.health("remote", "camera_main"), ServiceHealth, lambda h: camera.update(h.stats))
             client = RobotClient(node)
             assert wait_for(lambda: arrivals.feedback().frames > 0 and client.arm_state is not None, 90.0)
             time.sleep(8.0)  # the camera finds the link's rate
@@ -79,7 +80,9 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
     # Colour priority, in order: the depth gives way, then the H.264 bitrate, and only with
     # both at their floors the colour's rate. The colour (~1-2 Mbit/s) fits the 10 Mbit/s
     # beside the depth at a few fps, so on an idle host its rate is never cut here.
-    if camera["h264_bitrate_kbps"] > 300:  # the colour's rate comes back before its bitrate: above the floor, it is whole
+    if (
+        camera["h264_bitrate_kbps"] > 300
+    ):  # the colour's rate comes back before its bitrate: above the floor, it is whole
         assert camera["fps_target"] == 30, camera
     color_fps = np.mean([fb.frames / fb.window_s for fb in color_samples])
     assert color_fps > 1.5 * np.mean(arrived_fps), (color_fps, arrived_fps)

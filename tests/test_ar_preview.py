@@ -36,7 +36,10 @@ def test_overlay_covers_the_rendered_robot(q):
     data = mujoco.MjData(model)
     for name, value in zip(ARM_JOINTS, q):
         data.joint(name).qpos[0] = value
-    data.joint("base_x").qpos[0], data.joint("base_yaw").qpos[0] = -0.2, 0.2  # moved (clear of the table): poses are base-relative
+    data.joint("base_x").qpos[0], data.joint("base_yaw").qpos[0] = (
+        -0.2,
+        0.2,
+    )  # moved (clear of the table): poses are base-relative
     mujoco.mj_forward(model, data)
     with RgbdRenderer(model, camera_name="main", width=W, height=H) as r:
         rgb, _ = r.render(data)

@@ -431,7 +431,9 @@ actions = st.one_of(
 
 
 @given(
-    start=st.lists(st.floats(0.0, 1.0), min_size=DOF, max_size=DOF).map(lambda u: LOWER + np.array(u) * (UPPER - LOWER)),
+    start=st.lists(st.floats(0.0, 1.0), min_size=DOF, max_size=DOF).map(
+        lambda u: LOWER + np.array(u) * (UPPER - LOWER)
+    ),
     plan=st.lists(actions, min_size=1, max_size=8),
     dt=st.floats(1e-3, 0.05),
 )

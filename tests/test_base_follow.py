@@ -84,13 +84,16 @@ def test_corrects_a_start_off_the_route() -> None:
     assert np.linalg.norm(run["poses"][-1][:2] - pts[-1]) < 0.03
 
 
-@pytest.mark.parametrize("pts, headings, why", [
-    (np.zeros((1, 2)), np.zeros(0), "2 waypoints"),
-    (np.zeros((3, 2)), np.zeros(1), "segment headings"),
-    (np.array([[0.0, 0.0], [np.nan, 1.0]]), np.zeros(1), "finite"),
-    (np.array([[0.0, 0.0], [1e300, 1.0]]), np.zeros(1), "within 1000 m"),  # finite, but would overflow into NaN
-    (np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([1e9]), "headings within"),
-])
+@pytest.mark.parametrize(
+    "pts, headings, why",
+    [
+        (np.zeros((1, 2)), np.zeros(0), "2 waypoints"),
+        (np.zeros((3, 2)), np.zeros(1), "segment headings"),
+        (np.array([[0.0, 0.0], [np.nan, 1.0]]), np.zeros(1), "finite"),
+        (np.array([[0.0, 0.0], [1e300, 1.0]]), np.zeros(1), "within 1000 m"),  # finite, but would overflow into NaN
+        (np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([1e9]), "headings within"),
+    ],
+)
 def test_bad_routes_are_refused_with_the_reason(pts: np.ndarray, headings: np.ndarray, why: str) -> None:
     assert why in route_problem(pts, headings)
     with pytest.raises(ValueError, match=why):

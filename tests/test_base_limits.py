@@ -17,7 +17,12 @@ EPS = 1e-9
 
 
 def test_default_limits_are_the_youbot_ones() -> None:
-    assert (L.max_linear_m_s, L.max_linear_accel_m_s2, L.max_angular_rad_s, L.max_angular_accel_rad_s2) == (0.8, 0.5, 1.0, 1.0)
+    assert (L.max_linear_m_s, L.max_linear_accel_m_s2, L.max_angular_rad_s, L.max_angular_accel_rad_s2) == (
+        0.8,
+        0.5,
+        1.0,
+        1.0,
+    )
 
 
 # --- violation --------------------------------------------------------------------------
@@ -25,14 +30,26 @@ def test_default_limits_are_the_youbot_ones() -> None:
 
 @pytest.mark.parametrize(
     "twist",
-    [(0.0, 0.0, 0.0), (0.8, 0.0, 0.0), (-0.8, 0.0, 0.0), (0.0, 0.8, 0.0), (0.5, -0.6, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.56, 0.56, 0.99), (0.8005, 0.0, 1.0005)],
+    [
+        (0.0, 0.0, 0.0),
+        (0.8, 0.0, 0.0),
+        (-0.8, 0.0, 0.0),
+        (0.0, 0.8, 0.0),
+        (0.5, -0.6, 0.0),
+        (0.0, 0.0, 1.0),
+        (0.0, 0.0, -1.0),
+        (0.56, 0.56, 0.99),
+        (0.8005, 0.0, 1.0005),
+    ],
     ids=repr,
 )
 def test_twists_inside_the_limits_have_no_violation(twist: tuple[float, float, float]) -> None:
     assert L.violation(np.array(twist)) is None
 
 
-@pytest.mark.parametrize("twist", [(0.81, 0.0, 0.0), (-0.9, 0.0, 0.0), (0.0, -0.85, 0.0), (0.6, 0.6, 0.0), (2.0, 2.0, 0.5)], ids=repr)
+@pytest.mark.parametrize(
+    "twist", [(0.81, 0.0, 0.0), (-0.9, 0.0, 0.0), (0.0, -0.85, 0.0), (0.6, 0.6, 0.0), (2.0, 2.0, 0.5)], ids=repr
+)
 def test_over_speed_linear_is_a_violation(twist: tuple[float, float, float]) -> None:
     reason = L.violation(np.array(twist))
     assert reason is not None
@@ -75,7 +92,9 @@ def test_non_positive_limits_raise(kwargs: dict[str, float]) -> None:
         BaseLimits(**kwargs)
 
 
-@pytest.mark.parametrize("name", ["max_linear_m_s", "max_linear_accel_m_s2", "max_angular_rad_s", "max_angular_accel_rad_s2"])
+@pytest.mark.parametrize(
+    "name", ["max_linear_m_s", "max_linear_accel_m_s2", "max_angular_rad_s", "max_angular_accel_rad_s2"]
+)
 def test_nan_limits_raise(name: str) -> None:
     with pytest.raises(ValueError):
         BaseLimits(**{name: math.nan})

@@ -23,8 +23,13 @@ from common.messages import BasePose, Odometry, WheelState  # noqa: E402
 from common.node import Node  # noqa: E402
 from common.transforms import compose_planar, invert_planar, transform_points  # noqa: E402
 from common.zenoh_session import ZenohConfig, open_session  # noqa: E402
-from local_site.perception.base_pose import (BasePoseConfig, fit_base_pose, resolve_yaw,  # noqa: E402
-                                             update_world_from_odom, world_from_odom_of)
+from local_site.perception.base_pose import (
+    BasePoseConfig,
+    fit_base_pose,
+    resolve_yaw,  # noqa: E402
+    update_world_from_odom,
+    world_from_odom_of,
+)
 from local_site.perception.calibration import calibrate  # noqa: E402
 from local_site.perception.service import MARKER_HSV, MARKERS_XY_M  # noqa: E402
 from local_site.planning.pose_correction import PoseCorrection, route_in_odom  # noqa: E402
@@ -140,8 +145,9 @@ def test_the_correction_converges_and_ignores_jumps() -> None:
 
 
 def _odom(t: float, x: float, y: float = 0.0, yaw: float = 0.0) -> Odometry:
-    return Odometry(sim_time_s=t, x_m=x, y_m=y, yaw_rad=yaw, vx_m_s=0.5, vy_m_s=0.0, wz_rad_s=0.0,
-                    commanded=np.zeros(3))
+    return Odometry(
+        sim_time_s=t, x_m=x, y_m=y, yaw_rad=yaw, vx_m_s=0.5, vy_m_s=0.0, wz_rad_s=0.0, commanded=np.zeros(3)
+    )
 
 
 def test_fits_pair_with_the_odometry_at_their_frame_time() -> None:
@@ -166,7 +172,9 @@ def test_fits_that_agree_with_each_other_replace_a_wrong_correction() -> None:
     pc = PoseCorrection()
     for i in range(100):
         pc.on_odom(_odom(0.01 * i, 0.0))
-    offset = BasePose(camera="overhead", sim_time_s=0.5, ok=True, x_m=0.4, y_m=0.1, yaw_rad=0.3)  # odometry started elsewhere
+    offset = BasePose(
+        camera="overhead", sim_time_s=0.5, ok=True, x_m=0.4, y_m=0.1, yaw_rad=0.3
+    )  # odometry started elsewhere
     assert "gate" in pc.on_fit(offset) and "gate" in pc.on_fit(offset)  # one or two such fits are outliers
     assert np.array_equal(pc.world_from_odom, np.zeros(3))
     assert pc.on_fit(offset) == ""  # the third in a row that agrees: the correction was wrong
@@ -208,8 +216,10 @@ def test_odometry_drifts_with_the_configured_scale_error_and_not_by_default() ->
 
 
 def test_the_base_service_integrates_its_wheels_with_the_error() -> None:
-    with open_session(ZenohConfig(mode="peer")) as session, \
-            Node(session, keys=Keys("driftbot"), site="remote", name="drift") as node:
+    with (
+        open_session(ZenohConfig(mode="peer")) as session,
+        Node(session, keys=Keys("driftbot"), site="remote", name="drift") as node,
+    ):
         drifting = BaseService(node, BaseConfig(odometry_scale_error=0.03))
         wheels = drifting.config.geometry.wheel_speeds(0.5, 0.0, 0.0)
         for i in range(101):  # 1 s of encoder readings at 100 Hz

@@ -14,15 +14,34 @@ pytestmark = pytest.mark.integration
 
 def test_bench_over_a_delayed_link_reports_every_figure_on_both_links(tmp_path):
     report = tmp_path / "bench.json"
-    out = subprocess.run(farside("bench", "--impair", "latency=20ms", "--link", "tcp", "--link", "udp", "--duration", "5",
-                                 "--report", str(report)), capture_output=True, text=True, timeout=400)
+    out = subprocess.run(
+        farside(
+            "bench",
+            "--impair",
+            "latency=20ms",
+            "--link",
+            "tcp",
+            "--link",
+            "udp",
+            "--duration",
+            "5",
+            "--report",
+            str(report),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "latency=20ms" in out.stdout and "once" in out.stdout  # the table
     results = json.loads(report.read_text())
     assert [r["link"] for r in results] == ["tcp", "udp"]  # side by side
     for result in results:
         assert result["programs"]["submitted"] > 0
-        assert result["programs"]["executed"] == result["programs"]["submitted"] and result["programs"]["executed_twice"] == 0
+        assert (
+            result["programs"]["executed"] == result["programs"]["submitted"]
+            and result["programs"]["executed_twice"] == 0
+        )
         assert result["fps"] > 0 and result["camera_mbit_s"] > 1.0  # frames really cross the link
         assert result["command_rtt_ms"]["p50"] >= 38.0  # two crossings of a 20 ms link
         assert "safe_stop_error" not in result and result["safe_stop_attempts"] >= 1

@@ -23,10 +23,19 @@ def test_K_and_contains() -> None:
     assert not INTR.contains(639.5, 10) and not INTR.contains(10, -0.6)
 
 
-@pytest.mark.parametrize("kwargs", [
-    dict(width=0), dict(height=-1), dict(width=640.0), dict(fx=0.0), dict(fy=-1.0),
-    dict(cx=math.nan), dict(fx=math.inf), dict(cy="1"),
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(width=0),
+        dict(height=-1),
+        dict(width=640.0),
+        dict(fx=0.0),
+        dict(fy=-1.0),
+        dict(cx=math.nan),
+        dict(fx=math.inf),
+        dict(cy="1"),
+    ],
+)
 def test_intrinsics_validation(kwargs: dict) -> None:
     base = dict(width=640, height=480, fx=500.0, fy=500.0, cx=319.5, cy=239.5)
     with pytest.raises(ValueError):

@@ -40,8 +40,9 @@ def launched(*command: str) -> Iterator[Launched]:
         run.proc.wait(5.0)
 
 
-def stop_at(run: Launched, moment: str, signum: int, *, group: bool = False, timeout_s: float = 120.0,
-            after_s: float = 0.5) -> float:
+def stop_at(
+    run: Launched, moment: str, signum: int, *, group: bool = False, timeout_s: float = 120.0, after_s: float = 0.5
+) -> float:
     """``after_s`` after the first log line matching ``moment`` (on a busy host the process
     that logged it may need that long to move on), send ``signum`` (to the process group as
     Ctrl-C in a terminal does, or to the top process only); seconds until nothing is left."""
@@ -52,10 +53,14 @@ def stop_at(run: Launched, moment: str, signum: int, *, group: bool = False, tim
     assert pids and ports, f"nothing running at {moment!r}?"
     (os.killpg if group else os.kill)(run.proc.pid, signum)
     gone_s, left = run.wait_all_gone(KILL_BUDGET_S)
-    assert not left, f"{signal.Signals(signum).name} at {moment!r}: still running {KILL_BUDGET_S} s later: {left}\n{run.tail()}"
+    assert not left, (
+        f"{signal.Signals(signum).name} at {moment!r}: still running {KILL_BUDGET_S} s later: {left}\n{run.tail()}"
+    )
     assert not ports_still_open(ports, run.mark), ports
     run.proc.wait(1.0)  # a zombie until reaped here
-    print(f"{signal.Signals(signum).name} at {moment!r}: {len(pids)} processes, {len(ports)} ports, all gone in {gone_s:.2f} s")
+    print(
+        f"{signal.Signals(signum).name} at {moment!r}: {len(pids)} processes, {len(ports)} ports, all gone in {gone_s:.2f} s"
+    )
     return gone_s
 
 
@@ -131,12 +136,16 @@ def test_sigkill_of_the_scenario_then_of_the_demo(tmp_path: Path) -> None:
         stop_at(run, r"", signal.SIGKILL, after_s=0.0)
 
 
-@pytest.mark.parametrize("remote_signal", [signal.SIGINT, signal.SIGKILL], ids=["remote-int-local-kill", "remote-kill-local-int"])
+@pytest.mark.parametrize(
+    "remote_signal", [signal.SIGINT, signal.SIGKILL], ids=["remote-int-local-kill", "remote-kill-local-int"]
+)
 def test_sites_stop_on_either_signal(remote_signal: int) -> None:
     remote_ep, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     local_signal = signal.SIGKILL if remote_signal == signal.SIGINT else signal.SIGINT
-    with launched(*farside("remote", "--listen", remote_ep)) as remote, \
-            launched(*farside("local", "--connect", remote_ep, "--listen", local_ep)) as local:
+    with (
+        launched(*farside("remote", "--listen", remote_ep)) as remote,
+        launched(*farside("local", "--connect", remote_ep, "--listen", local_ep)) as local,
+    ):
         for run, sig in ((remote, remote_signal), (local, local_signal)):
             # Every service started (the supervisor logs each) and the operator seen.
             assert remote.wait_line(r"operator site: \S+ is up", 120.0), remote.tail()

@@ -26,7 +26,9 @@ SHAPES = [(0,), (1,), (7,), (0, 4), (3, 0), (2, 3), (2, 3, 4), (1, 2, 3, 2)]
 
 def _ext(dtype: object, shape: object, raw: object, *, code: int = 1) -> bytes:
     """A payload holding one hand-built array extension."""
-    return msgpack.packb(msgpack.ExtType(code, msgpack.packb([dtype, shape, raw], use_bin_type=True)), use_bin_type=True)
+    return msgpack.packb(
+        msgpack.ExtType(code, msgpack.packb([dtype, shape, raw], use_bin_type=True)), use_bin_type=True
+    )
 
 
 def _sample(dtype: np.dtype, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
@@ -201,7 +203,9 @@ class _Custom:
     pass
 
 
-@pytest.mark.parametrize("value", [{1, 2}, frozenset(), _Custom(), 1 + 2j, object(), range(3), np.dtype("f8")], ids=repr)
+@pytest.mark.parametrize(
+    "value", [{1, 2}, frozenset(), _Custom(), 1 + 2j, object(), range(3), np.dtype("f8")], ids=repr
+)
 def test_unsupported_python_types_raise_type_error(value: object) -> None:
     with pytest.raises(TypeError):
         pack(value)
@@ -270,7 +274,25 @@ def test_timestamp_extension_is_rejected_like_every_other_unknown_extension() ->
 
 @pytest.mark.parametrize(
     "dtype",
-    ["|O", "<c16", "<c8", "|V8", "<f2", ">f8", ">i4", "<U4", "|S4", "<M8[D]", "f8", "float64", "", 5, None, b"<f8", ["<f8"]],
+    [
+        "|O",
+        "<c16",
+        "<c8",
+        "|V8",
+        "<f2",
+        ">f8",
+        ">i4",
+        "<U4",
+        "|S4",
+        "<M8[D]",
+        "f8",
+        "float64",
+        "",
+        5,
+        None,
+        b"<f8",
+        ["<f8"],
+    ],
     ids=repr,
 )
 def test_forbidden_dtype_in_extension_is_a_dtype_wire_error(dtype: object) -> None:
@@ -411,8 +433,16 @@ def test_arbitrary_bytes_decode_or_raise_wire_error(data: bytes) -> None:
         st.binary(max_size=64),
         st.builds(
             lambda d, s, r: msgpack.packb([d, s, r], use_bin_type=True),
-            st.one_of(st.sampled_from(sorted(ALLOWED_DTYPES) + ["|O", "<c16", "|V8"]), st.text(max_size=5), st.integers(-(2**63), 2**64 - 1)),
-            st.one_of(st.lists(st.integers(min_value=-(2**63), max_value=2**64 - 1), max_size=6), st.integers(-(2**63), 2**64 - 1), st.none()),
+            st.one_of(
+                st.sampled_from(sorted(ALLOWED_DTYPES) + ["|O", "<c16", "|V8"]),
+                st.text(max_size=5),
+                st.integers(-(2**63), 2**64 - 1),
+            ),
+            st.one_of(
+                st.lists(st.integers(min_value=-(2**63), max_value=2**64 - 1), max_size=6),
+                st.integers(-(2**63), 2**64 - 1),
+                st.none(),
+            ),
             st.binary(max_size=64),
         ),
     )

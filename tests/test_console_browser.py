@@ -67,8 +67,10 @@ class Console:
         """Where on the page a person clicks to hit image pixel (u, v)."""
         self.page.locator("#overlay").scroll_into_view_if_needed()
         box = self.page.locator("#overlay").bounding_box()
-        return (box["x"] + (u + 0.5) * box["width"] / self.info.width,
-                box["y"] + (v + 0.5) * box["height"] / self.info.height)
+        return (
+            box["x"] + (u + 0.5) * box["width"] / self.info.width,
+            box["y"] + (v + 0.5) * box["height"] / self.info.height,
+        )
 
     def click_pixel(self, u: float, v: float) -> None:
         self.page.mouse.click(*self.pixel_to_page(u, v))
@@ -79,15 +81,17 @@ class Console:
         intr = PinholeIntrinsics(i.width, i.height, i.fx, i.fy, i.cx, i.cy)
         box, half = self.truth.box_in_base("workpiece")
         corners = box_top_corners(box, half)
-        return inset_polygon_px(project(intr, transform_points(invert(self.truth.base_from_camera("main")), corners)),
-                                inset_px)
+        return inset_polygon_px(
+            project(intr, transform_points(invert(self.truth.base_from_camera("main")), corners)), inset_px
+        )
 
     def points(self) -> int:
         return self.page.locator("#points tbody tr").count()
 
     def wait_points(self, n: int) -> None:
-        self.page.wait_for_function(f"document.querySelectorAll('#points tbody tr').length === {n}",
-                                    timeout=PAGE_WAIT_MS)
+        self.page.wait_for_function(
+            f"document.querySelectorAll('#points tbody tr').length === {n}", timeout=PAGE_WAIT_MS
+        )
 
     def wait_answer(self, kind: str, text: str) -> str:
         """The newest answer of ``kind`` shown in the page once it contains ``text``."""
@@ -117,8 +121,12 @@ def logged_in_console(here: Path, *local_args: str) -> Iterator[Console]:
     token_file = here / "console.token"
     token_file.write_text(token)
     token_file.chmod(0o600)
-    yield from _console(recording, port, token, ("--set", f"console.port={port}", "--set", f"console.token_file={token_file}",
-                                                 *local_args))
+    yield from _console(
+        recording,
+        port,
+        token,
+        ("--set", f"console.port={port}", "--set", f"console.token_file={token_file}", *local_args),
+    )
 
 
 def _console_pid(sites: Sites) -> int | None:
@@ -180,8 +188,10 @@ def _register_once(console: Console) -> tuple[str, str]:
     answer = page.locator(events).first.inner_text()
     if "refused" in answer:
         return answer, ""
-    page.wait_for_function(f"(window.farsideConsole.state.cameras.main.registration || {{}}).stamp_ms > {sent_ms}",
-                           timeout=REGISTRATION_WAIT_MS)
+    page.wait_for_function(
+        f"(window.farsideConsole.state.cameras.main.registration || {{}}).stamp_ms > {sent_ms}",
+        timeout=REGISTRATION_WAIT_MS,
+    )
     return answer, page.locator('#registration div[data-camera="main"]').inner_text()
 
 
@@ -192,8 +202,9 @@ def test_registration_starts_from_the_page_and_its_result_is_shown(console: Cons
         # Just after start-up the service may lack its first arm state (it refuses to start);
         # on an overloaded machine the operator heartbeat can lapse, and the driver then holds
         # the arm mid-run (the run is refused with that reason): both are asked again.
-        transient = ("refused" in answer and time.monotonic() < deadline) or \
-            ("operator silent" in result and attempts < 2)
+        transient = ("refused" in answer and time.monotonic() < deadline) or (
+            "operator silent" in result and attempts < 2
+        )
         if not transient:
             break
         attempts += "operator silent" in result
@@ -205,8 +216,9 @@ def test_registration_starts_from_the_page_and_its_result_is_shown(console: Cons
 def test_a_click_on_the_image_becomes_a_taught_point_in_the_list_and_the_overlay(console: Console) -> None:
     page = console.page
     page.select_option("#layer", "preview")  # the teaching service's AR preview: its drawing of the points
-    page.wait_for_function("window.farsideConsole.lastFrame && window.farsideConsole.lastFrame.layer === 'preview'",
-                           timeout=PAGE_WAIT_MS)
+    page.wait_for_function(
+        "window.farsideConsole.lastFrame && window.farsideConsole.lastFrame.layer === 'preview'", timeout=PAGE_WAIT_MS
+    )
     u, v = console.workpiece_pixels()[0]
     before = _red_pixels(page, u, v)
     console.click_pixel(u, v)
@@ -232,8 +244,11 @@ def test_dragging_a_point_moves_it(console: Console) -> None:
     page.mouse.move(*console.pixel_to_page(u1, v1), steps=8)
     page.mouse.up()
     assert "move point 0" in console.wait_answer("edit", "move")
-    assert wait_for(lambda: np.linalg.norm(np.subtract(console.state("path.points[0].xyz_mm"), start["xyz_mm"])) > 20.0,
-                    10.0, period_s=0.2)
+    assert wait_for(
+        lambda: np.linalg.norm(np.subtract(console.state("path.points[0].xyz_mm"), start["xyz_mm"])) > 20.0,
+        10.0,
+        period_s=0.2,
+    )
     assert console.points() == 1
     px = console.state("path.points[0].pixels.main")
     assert np.hypot(px[0] - u1, px[1] - v1) < 3.0
@@ -250,28 +265,37 @@ def test_a_click_outside_the_workspace_shows_the_services_error(console: Console
     assert console.points() == 1 and console.state("path.revision") == revision
 
 
-@pytest.mark.parametrize("raw, why", [
-    ('{"type": "edit", "op": "add", "u": ', "malformed JSON"),
-    ('["edit"]', "JSON object"),
-    ('{"type": "edit", "op": "add", "camera": "main", "u": "left", "v": 3}', "expected a number"),
-    ('{"type": "warp"}', "is not one of"),
-    ('{"type": "edit", "op": "add", "camera": "main", "u": -40.5, "v": 12}', "outside"),  # the teaching service says
-])
-def test_bad_input_from_the_browser_gets_a_clear_error_and_changes_nothing(console: Console, raw: str,
-                                                                           why: str) -> None:
+@pytest.mark.parametrize(
+    "raw, why",
+    [
+        ('{"type": "edit", "op": "add", "u": ', "malformed JSON"),
+        ('["edit"]', "JSON object"),
+        ('{"type": "edit", "op": "add", "camera": "main", "u": "left", "v": 3}', "expected a number"),
+        ('{"type": "warp"}', "is not one of"),
+        (
+            '{"type": "edit", "op": "add", "camera": "main", "u": -40.5, "v": 12}',
+            "outside",
+        ),  # the teaching service says
+    ],
+)
+def test_bad_input_from_the_browser_gets_a_clear_error_and_changes_nothing(
+    console: Console, raw: str, why: str
+) -> None:
     page = console.page
     revision = console.state("path.revision")
     page.evaluate("raw => window.farsideConsole.ws.send(raw)", raw)
-    page.wait_for_function("why => document.querySelector('#error').textContent.includes(why)", arg=why,
-                           timeout=PAGE_WAIT_MS)
+    page.wait_for_function(
+        "why => document.querySelector('#error').textContent.includes(why)", arg=why, timeout=PAGE_WAIT_MS
+    )
     assert _console_pid(console.sites) == console.process_id, "the console died and was restarted"
     assert page.locator("#connection").inner_text() == "connected"
     assert console.state("path.revision") == revision
 
 
 def test_the_console_counts_what_it_refused(console: Console) -> None:
-    assert wait_for(lambda: any(k.startswith("console/ws: json") for k in console.sites.rejected(CONSOLE)), 5.0), \
+    assert wait_for(lambda: any(k.startswith("console/ws: json") for k in console.sites.rejected(CONSOLE)), 5.0), (
         console.sites.rejected(CONSOLE)
+    )
 
 
 def test_speed_buttons_and_delete(console: Console) -> None:
@@ -326,13 +350,24 @@ class PickPlaceData:
         ids = list(range(1, len(names) + 1)) + [9]
         labels = [n.split("_", 1)[1] + " cube" for n in names] + ["box"]
         in_base = np.vstack([transform_points(base_from_world, world), plate_in_base])
-        self.objects = ObjectList(camera="main", ids=ids, labels=labels, positions_in_base_m=in_base,
-                                  positions_in_world_m=np.vstack([world, plate_in_world]),
-                                  hits=[10] * len(ids))
-        self.route = PlannedRoute(plan_id="plan-1", algorithm="astar",
-                                  waypoints_xy_m=np.array([[0.0, 0.0], [-0.5, 0.4], [-0.5, 1.0], [0.2, 1.2]]),
-                                  headings_rad=np.zeros(3), via_xy_m=np.array([[-0.5, 0.4], [-0.5, 1.0]]),
-                                  stand_xy_m=np.array([0.2, 1.2]), length_m=2.0, revision=1)
+        self.objects = ObjectList(
+            camera="main",
+            ids=ids,
+            labels=labels,
+            positions_in_base_m=in_base,
+            positions_in_world_m=np.vstack([world, plate_in_world]),
+            hits=[10] * len(ids),
+        )
+        self.route = PlannedRoute(
+            plan_id="plan-1",
+            algorithm="astar",
+            waypoints_xy_m=np.array([[0.0, 0.0], [-0.5, 0.4], [-0.5, 1.0], [0.2, 1.2]]),
+            headings_rad=np.zeros(3),
+            via_xy_m=np.array([[-0.5, 0.4], [-0.5, 1.0]]),
+            stand_xy_m=np.array([0.2, 1.2]),
+            length_m=2.0,
+            revision=1,
+        )
         self._objects_out = node.publisher(node.keys.perception_objects)
         self._route_out = node.publisher(node.keys.planning_route)
         self._stop = threading.Event()
@@ -360,8 +395,9 @@ def _last_sent(console: Console, kind: str) -> dict:
     return console.page.evaluate(f"() => window.farsideConsole.sent.filter(r => r.type === '{kind}').at(-1)")
 
 
-def test_objects_are_selected_in_the_image_and_sent_for_pick_and_place(console: Console,
-                                                                       pick_place: PickPlaceData) -> None:
+def test_objects_are_selected_in_the_image_and_sent_for_pick_and_place(
+    console: Console, pick_place: PickPlaceData
+) -> None:
     page = console.page
     page.click("#task-plan")  # nothing selected yet: the console refuses before anything is sent
     assert "select 1..16 objects" in console.wait_answer("invalid", "object_ids")
@@ -434,17 +470,22 @@ def test_the_taught_points_are_in_the_recording(console: Console) -> None:
             batch = chunk.to_record_batch()
             rows = batch.column("Points3D:positions").to_pylist()
             logged += [np.array(p, float).reshape(-1, 3) * 1000 for p in rows if p]
-    assert any(len(p) == 1 and np.allclose(p[0], console.first_point_mm, atol=0.5) for p in logged), \
+    assert any(len(p) == 1 and np.allclose(p[0], console.first_point_mm, atol=0.5) for p in logged), (
         f"the first click's point {console.first_point_mm} is not in the recording ({len(logged)} rows)"
-    assert any(len(p) == len(final_mm) and np.allclose(p, final_mm, atol=0.5) for p in logged), \
+    )
+    assert any(len(p) == len(final_mm) and np.allclose(p, final_mm, atol=0.5) for p in logged), (
         f"the final path {final_mm} is not in the recording"
+    )
 
 
 def _red_pixels(page: Page, u: float, v: float, radius_px: int = 9) -> int:
     """Strongly red pixels (the AR preview's taught-point ring) around (u, v) in the shown image."""
-    return page.evaluate("""([u, v, r]) => {
+    return page.evaluate(
+        """([u, v, r]) => {
         const c = document.getElementById('image');
         const d = c.getContext('2d').getImageData(Math.round(u) - r, Math.round(v) - r, 2 * r + 1, 2 * r + 1).data;
         let n = 0;
         for (let i = 0; i < d.length; i += 4) if (d[i] > 180 && d[i + 1] < 110 && d[i + 2] < 110) n++;
-        return n; }""", [u, v, radius_px])
+        return n; }""",
+        [u, v, radius_px],
+    )

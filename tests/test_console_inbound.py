@@ -12,7 +12,17 @@ from hypothesis import strategies as st
 
 from common.messages import ImuButtons, PathEdit, RegistrationRequest, Reply, StopRequest, TeachCommand, decode, encode
 from local_site.console.config import ConsoleConfig
-from local_site.console.inbound import TYPES, BadRequest, Control, Drive, FrameAck, Jog, ServiceRequest, ViewChange, parse
+from local_site.console.inbound import (
+    TYPES,
+    BadRequest,
+    Control,
+    Drive,
+    FrameAck,
+    Jog,
+    ServiceRequest,
+    ViewChange,
+    parse,
+)
 from tests.fuzzing import over_the_wire
 
 CAMERAS = ("main",)
@@ -22,15 +32,18 @@ def _parse(data: object) -> object:
     return parse(data if isinstance(data, str) else json.dumps(data), cameras=CAMERAS, max_bytes=4096)
 
 
-@pytest.mark.parametrize("request_, kind, msg_type", [
-    ({"type": "edit", "op": "add", "camera": "main", "u": 320.5, "v": 200}, "edit", PathEdit),
-    ({"type": "edit", "op": "move", "index": 2, "camera": "main", "u": 1, "v": 2}, "edit", PathEdit),
-    ({"type": "edit", "op": "reorder", "order": [1, 0]}, "edit", PathEdit),
-    ({"type": "teach", "command": "execute"}, "teach", TeachCommand),
-    ({"type": "button", "name": "faster"}, "button", ImuButtons),
-    ({"type": "stop"}, "stop", StopRequest),
-    ({"type": "register", "cameras": ["main"]}, "register", RegistrationRequest),
-])
+@pytest.mark.parametrize(
+    "request_, kind, msg_type",
+    [
+        ({"type": "edit", "op": "add", "camera": "main", "u": 320.5, "v": 200}, "edit", PathEdit),
+        ({"type": "edit", "op": "move", "index": 2, "camera": "main", "u": 1, "v": 2}, "edit", PathEdit),
+        ({"type": "edit", "op": "reorder", "order": [1, 0]}, "edit", PathEdit),
+        ({"type": "teach", "command": "execute"}, "teach", TeachCommand),
+        ({"type": "button", "name": "faster"}, "button", ImuButtons),
+        ({"type": "stop"}, "stop", StopRequest),
+        ({"type": "register", "cameras": ["main"]}, "register", RegistrationRequest),
+    ],
+)
 def test_valid_requests_become_messages_that_survive_the_wire(request_, kind, msg_type):
     request_ = {**request_, "id": "7"}
     parsed = _parse(request_)
@@ -48,25 +61,28 @@ def test_view_and_frame_ack():
     assert ack == FrameAck(12, 5, 1.5)
 
 
-@pytest.mark.parametrize("raw, cause, why", [
-    ('{"type": "edit", "op": ', "json", "malformed JSON"),
-    ("[1, 2]", "type", "JSON object"),
-    ('"edit"', "type", "JSON object"),
-    ({"type": "launch"}, "type", "is not one of"),
-    ({"type": "edit", "op": "explode"}, "range", "is not one of"),
-    ({"type": "edit", "op": "add", "camera": "main", "u": "12", "v": 3}, "type", "expected a number"),
-    ({"type": "edit", "op": "add", "camera": "main", "u": True, "v": 3}, "type", "expected a number"),
-    ('{"type": "edit", "op": "add", "camera": "main", "u": NaN, "v": 3}', "type", "not finite"),
-    ('{"type": "edit", "op": "add", "camera": "main", "u": Infinity, "v": 3}', "type", "not finite"),
-    ({"type": "edit", "op": "delete", "index": 1.5}, "type", "expected an integer"),
-    ({"type": "edit", "op": "reorder", "order": [0, "1"]}, "type", "list of integers"),
-    ({"type": "button", "name": "eject"}, "type", "is not one of"),
-    ({"type": "teach", "command": "rm -rf"}, "range", "is not one of"),
-    ({"type": "register", "cameras": ["side"]}, "range", "unknown cameras"),
-    ({"type": "view", "camera": "main", "layer": "xray"}, "type", "is not one of"),
-    ({"type": "stop", "id": {"a": 1}}, "type", "id must be"),
-    ({"type": "frame_ack", "frame_index": "x"}, "type", "expected an integer"),
-])
+@pytest.mark.parametrize(
+    "raw, cause, why",
+    [
+        ('{"type": "edit", "op": ', "json", "malformed JSON"),
+        ("[1, 2]", "type", "JSON object"),
+        ('"edit"', "type", "JSON object"),
+        ({"type": "launch"}, "type", "is not one of"),
+        ({"type": "edit", "op": "explode"}, "range", "is not one of"),
+        ({"type": "edit", "op": "add", "camera": "main", "u": "12", "v": 3}, "type", "expected a number"),
+        ({"type": "edit", "op": "add", "camera": "main", "u": True, "v": 3}, "type", "expected a number"),
+        ('{"type": "edit", "op": "add", "camera": "main", "u": NaN, "v": 3}', "type", "not finite"),
+        ('{"type": "edit", "op": "add", "camera": "main", "u": Infinity, "v": 3}', "type", "not finite"),
+        ({"type": "edit", "op": "delete", "index": 1.5}, "type", "expected an integer"),
+        ({"type": "edit", "op": "reorder", "order": [0, "1"]}, "type", "list of integers"),
+        ({"type": "button", "name": "eject"}, "type", "is not one of"),
+        ({"type": "teach", "command": "rm -rf"}, "range", "is not one of"),
+        ({"type": "register", "cameras": ["side"]}, "range", "unknown cameras"),
+        ({"type": "view", "camera": "main", "layer": "xray"}, "type", "is not one of"),
+        ({"type": "stop", "id": {"a": 1}}, "type", "id must be"),
+        ({"type": "frame_ack", "frame_index": "x"}, "type", "expected an integer"),
+    ],
+)
 def test_bad_requests_are_refused_with_the_reason(raw, cause, why):
     with pytest.raises(BadRequest) as info:
         _parse(raw)
@@ -97,26 +113,76 @@ def test_config_checks():
 # --- fuzzing: any JSON at all is parsed or refused with its reason, nothing else --------------
 
 MAX_BYTES = ConsoleConfig().max_request_bytes
-FIELDS = ("id", "type", "op", "camera", "u", "v", "index", "order", "command", "path", "name", "reason", "cameras",
-          "object_ids", "box_id", "algorithm", "plan_id", "edit_op", "xy_m", "layer", "frame_index", "capture_ns",
-          "shown_ms", "vx", "vy", "wz", "frame", "velocity", "sent_ms")
-_scalars = (st.none() | st.booleans() | st.integers() | st.sampled_from([2**63, -(2**63) - 1, 10**400, -(10**400)])
-            | st.floats() | st.text(max_size=20) | st.sampled_from(["main", "add", "plan", "x" * 5000, "", "é☃"]))
-_json = st.recursive(_scalars,
-                     lambda inner: (st.lists(inner, max_size=5)
-                                    | st.dictionaries(st.text(max_size=8), inner, max_size=5)),
-                     max_leaves=20)
+FIELDS = (
+    "id",
+    "type",
+    "op",
+    "camera",
+    "u",
+    "v",
+    "index",
+    "order",
+    "command",
+    "path",
+    "name",
+    "reason",
+    "cameras",
+    "object_ids",
+    "box_id",
+    "algorithm",
+    "plan_id",
+    "edit_op",
+    "xy_m",
+    "layer",
+    "frame_index",
+    "capture_ns",
+    "shown_ms",
+    "vx",
+    "vy",
+    "wz",
+    "frame",
+    "velocity",
+    "sent_ms",
+)
+_scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.sampled_from([2**63, -(2**63) - 1, 10**400, -(10**400)])
+    | st.floats()
+    | st.text(max_size=20)
+    | st.sampled_from(["main", "add", "plan", "x" * 5000, "", "é☃"])
+)
+_json = st.recursive(
+    _scalars,
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=5),
+    max_leaves=20,
+)
 _requests = st.dictionaries(st.sampled_from(FIELDS), _json, max_size=8).flatmap(
-    lambda d: st.sampled_from([*TYPES, "launch", 7, None]).map(lambda t: {**d, "type": t} if t != 7 else d))
-_raw = st.sampled_from(["[" * 3000 + "]" * 3000, '{"type": "stop", "id": ' + "1" * 5000 + "}", "{" * 2000,
-                        "NaN", "-Infinity",
-                        '{"type": "edit", "u": 1e999}', "\ud800", '{"type": "task", "xy_m": [1' + "0" * 400 + ", 0]}",
-                        json.dumps({"type": "register", "cameras": ["main"] * 1900}),
-                        json.dumps({"type": "edit", "op": "reorder", "order": [0] * 4000}),
-                        json.dumps({"type": "task", "op": "plan", "object_ids": [2**64, 1]})])
+    lambda d: st.sampled_from([*TYPES, "launch", 7, None]).map(lambda t: {**d, "type": t} if t != 7 else d)
+)
+_raw = st.sampled_from(
+    [
+        "[" * 3000 + "]" * 3000,
+        '{"type": "stop", "id": ' + "1" * 5000 + "}",
+        "{" * 2000,
+        "NaN",
+        "-Infinity",
+        '{"type": "edit", "u": 1e999}',
+        "\ud800",
+        '{"type": "task", "xy_m": [1' + "0" * 400 + ", 0]}",
+        json.dumps({"type": "register", "cameras": ["main"] * 1900}),
+        json.dumps({"type": "edit", "op": "reorder", "order": [0] * 4000}),
+        json.dumps({"type": "task", "op": "plan", "object_ids": [2**64, 1]}),
+    ]
+)
 console_requests = st.one_of(
     _requests.map(lambda d: json.dumps(d)),  # NaN and Infinity are written as the bare words JSON does not have
-    _json.map(lambda v: json.dumps(v)), _raw, st.text(max_size=200), st.binary(max_size=200))
+    _json.map(lambda v: json.dumps(v)),
+    _raw,
+    st.text(max_size=200),
+    st.binary(max_size=200),
+)
 
 
 def check_parse(text: Any) -> Reply:

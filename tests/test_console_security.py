@@ -40,8 +40,11 @@ from local_site.console.server import ACCESS_KEY, STATIC, Console
 from tests.sites import farside
 
 CHROMIUM = Path(os.environ.get("FARSIDE_CHROMIUM", "/usr/bin/chromium"))
-ATTACK = ('{"type": "stop", "reason": "attacker"}', '{"type": "button", "name": "faster"}',
-          '{"type": "task", "op": "confirm", "plan_id": "p1"}')
+ATTACK = (
+    '{"type": "stop", "reason": "attacker"}',
+    '{"type": "button", "name": "faster"}',
+    '{"type": "task", "op": "confirm", "plan_id": "p1"}',
+)
 QUIET_S = 1.0  # what got through would have reached the witness well within this
 
 
@@ -57,9 +60,11 @@ class Witness:
 
 @pytest.fixture(scope="module")
 def zenoh_nodes() -> Iterator[tuple[Node, Witness]]:
-    with open_session(ZenohConfig(mode="peer")) as session, \
-            Node(session, keys=Keys(), site="local", name="console") as console_node, \
-            Node(session, keys=Keys(), site="remote", name="witness") as witness_node:
+    with (
+        open_session(ZenohConfig(mode="peer")) as session,
+        Node(session, keys=Keys(), site="local", name="console") as console_node,
+        Node(session, keys=Keys(), site="remote", name="witness") as witness_node,
+    ):
         witness, keys = Witness(), witness_node.keys
 
         def on_stop(msg: StopRequest) -> Reply:
@@ -132,9 +137,12 @@ def ws_frame(text: str) -> bytes:
 def raw_upgrade(port: int, headers: dict[str, str], path: str = "/ws") -> bytes:
     """An upgrade with the attack's three requests written right behind it; what came back."""
     key = base64.b64encode(os.urandom(16)).decode()
-    head = (f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-            f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
-            + "".join(f"{k}: {v}\r\n" for k, v in headers.items()) + "\r\n")
+    head = (
+        f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+        + "".join(f"{k}: {v}\r\n" for k, v in headers.items())
+        + "\r\n"
+    )
     with socket.create_connection(("127.0.0.1", port), timeout=5.0) as s:
         s.sendall(head.encode() + b"".join(ws_frame(m) for m in ATTACK))
         s.settimeout(QUIET_S)
@@ -149,6 +157,7 @@ def raw_upgrade(port: int, headers: dict[str, str], path: str = "/ws") -> bytes:
 
 def log_in(c: Console) -> str:
     """The session cookie a browser gets for the printed login URL."""
+
     async def go() -> str:
         async with aiohttp.ClientSession() as http:
             async with http.get(f"{c.url}?token={c.access.token}", allow_redirects=False) as r:
@@ -156,20 +165,28 @@ def log_in(c: Console) -> str:
                 cookie = r.cookies[COOKIE]
                 assert cookie["httponly"] and cookie["samesite"] == "Strict" and cookie["path"] == "/"
                 return cookie.value
+
     return asyncio.run(go())
 
 
-@pytest.mark.parametrize("case, headers, cause", [
-    ("foreign origin", {"Origin": "http://evil.example"}, "foreign origin"),
-    ("foreign origin even with the token", {"Origin": "http://evil.example", "Authorization": "Bearer {token}"},
-     "foreign origin"),
-    ("another port of this host", {"Origin": "http://127.0.0.1:1"}, "foreign origin"),
-    ("no origin and no token", {}, "no token"),
-    ("own origin, no session", {"Origin": "{origin}"}, "no session"),
-    ("own origin, a forged session", {"Origin": "{origin}", "Cookie": f"{COOKIE}=forged"}, "no session"),
-])
-def test_an_upgrade_without_origin_and_session_is_refused_before_any_message(console: Console, witness: Witness,
-                                                                             case: str, headers: dict, cause: str):
+@pytest.mark.parametrize(
+    "case, headers, cause",
+    [
+        ("foreign origin", {"Origin": "http://evil.example"}, "foreign origin"),
+        (
+            "foreign origin even with the token",
+            {"Origin": "http://evil.example", "Authorization": "Bearer {token}"},
+            "foreign origin",
+        ),
+        ("another port of this host", {"Origin": "http://127.0.0.1:1"}, "foreign origin"),
+        ("no origin and no token", {}, "no token"),
+        ("own origin, no session", {"Origin": "{origin}"}, "no session"),
+        ("own origin, a forged session", {"Origin": "{origin}", "Cookie": f"{COOKIE}=forged"}, "no session"),
+    ],
+)
+def test_an_upgrade_without_origin_and_session_is_refused_before_any_message(
+    console: Console, witness: Witness, case: str, headers: dict, cause: str
+):
     headers = {k: v.format(token=console.access.token, origin=origin_of(console)) for k, v in headers.items()}
     before = refusals(console, cause)
     answer = raw_upgrade(port_of(console), headers)
@@ -186,8 +203,10 @@ def test_a_stale_token_and_a_stale_session_are_refused(zenoh_nodes: tuple[Node, 
         old_token, old_cookie = earlier.access.token, log_in(earlier)
     with running_console(node) as c:  # the console started again: a new token, no sessions
         assert c.access.token != old_token
-        for headers, cause in (({"Authorization": f"Bearer {old_token}"}, "bad token"),
-                               ({"Origin": origin_of(c), "Cookie": f"{COOKIE}={old_cookie}"}, "no session")):
+        for headers, cause in (
+            ({"Authorization": f"Bearer {old_token}"}, "bad token"),
+            ({"Origin": origin_of(c), "Cookie": f"{COOKIE}={old_cookie}"}, "no session"),
+        ):
             before = refusals(c, cause)  # counted on the node, which both consoles share
             answer = raw_upgrade(port_of(c), headers)
             assert answer.startswith(b"HTTP/1.1 403") and b"101 Switching" not in answer, answer[:200]
@@ -204,9 +223,13 @@ def test_the_logged_in_page_and_a_script_with_the_token_are_served(console: Cons
     async def go() -> tuple[list[str], list[tuple[str, str]]]:
         got = []
         async with aiohttp.ClientSession(cookies={COOKIE: cookie}) as page, aiohttp.ClientSession() as script:
-            async with page.ws_connect(f"{console.url}ws", headers={"Origin": origin_of(console)}) as ws1, \
-                    script.ws_connect(f"{console.url}ws",  # a script: no Origin, no cookie, the token
-                                      headers={"Authorization": f"Bearer {console.access.token}"}) as ws2:
+            async with (
+                page.ws_connect(f"{console.url}ws", headers={"Origin": origin_of(console)}) as ws1,
+                script.ws_connect(
+                    f"{console.url}ws",  # a script: no Origin, no cookie, the token
+                    headers={"Authorization": f"Bearer {console.access.token}"},
+                ) as ws2,
+            ):
                 got += [(await ws1.receive_json(timeout=5.0))["type"], (await ws2.receive_json(timeout=5.0))["type"]]
                 operators = sorted((p.operator.operator_id, p.operator.via) for p in list(console.pages))
                 await ws1.send_str('{"type": "button", "name": "faster", "id": "1"}')
@@ -234,11 +257,19 @@ def test_the_printed_login_url_logs_in_and_the_page_has_security_headers(console
                 login_status, login = r.status, await r.text()
             async with http.get(f"{console.url}?token={console.access.token}") as r:  # follows the 303
                 page_status, page, headers = r.status, await r.text(), dict(r.headers)
-            async with http.post(f"{console.url}login", data={"token": console.access.token},
-                                 headers={"Origin": "http://evil.example"}, allow_redirects=False) as r:
+            async with http.post(
+                f"{console.url}login",
+                data={"token": console.access.token},
+                headers={"Origin": "http://evil.example"},
+                allow_redirects=False,
+            ) as r:
                 forged = r.status
-            async with http.post(f"{console.url}login", data={"token": "guess-guess-guess"},
-                                 headers={"Origin": origin_of(console)}, allow_redirects=False) as r:
+            async with http.post(
+                f"{console.url}login",
+                data={"token": "guess-guess-guess"},
+                headers={"Origin": origin_of(console)},
+                allow_redirects=False,
+            ) as r:
                 guessed = r.status, await r.text()
         return login_status, login, page_status, page, headers, forged, guessed
 
@@ -261,11 +292,17 @@ def test_a_token_file_is_the_password_and_must_be_owner_only(zenoh_nodes: tuple[
         Console(zenoh_nodes[0], ConsoleConfig(token_file=str(token_file)), asyncio.new_event_loop())
     token_file.chmod(0o600)
     with running_console(zenoh_nodes[0], token_file=str(token_file)) as c:
+
         async def go() -> int:
             async with aiohttp.ClientSession() as http:
-                async with http.post(f"{c.url}login", data={"token": "correct horse battery staple"},
-                                     headers={"Origin": origin_of(c)}, allow_redirects=False) as r:
+                async with http.post(
+                    f"{c.url}login",
+                    data={"token": "correct horse battery staple"},
+                    headers={"Origin": origin_of(c)},
+                    allow_redirects=False,
+                ) as r:
                     return r.status
+
         assert asyncio.run(go()) == 303
 
 
@@ -284,8 +321,9 @@ def test_beyond_loopback_the_console_needs_https_and_serves_it(zenoh_nodes: tupl
                 url = f"https://127.0.0.1:{port}/"
                 async with http.get(f"{url}?token={c.access.token}", ssl=tls, allow_redirects=False) as r:
                     cookie = r.cookies[COOKIE]
-                async with http.ws_connect(f"wss://127.0.0.1:{port}/ws", ssl=tls,
-                                           headers={"Origin": f"https://127.0.0.1:{port}"}) as ws:
+                async with http.ws_connect(
+                    f"wss://127.0.0.1:{port}/ws", ssl=tls, headers={"Origin": f"https://127.0.0.1:{port}"}
+                ) as ws:
                     return cookie["secure"], (await ws.receive_json(timeout=5.0))["type"]
 
         secure, first = asyncio.run(go())
@@ -303,14 +341,19 @@ def test_a_router_listening_beyond_loopback_in_the_clear_is_refused(tmp_path: Pa
     site = tmp_path / "empty_remote.toml"
     site.write_text(EMPTY_SITE)
     port = free_port()
-    for cmd in (("remote", "--listen", f"tcp/0.0.0.0:{port}"),
-                ("local", "--connect", "tcp/127.0.0.1:1", "--listen", f"tcp/0.0.0.0:{port}")):
+    for cmd in (
+        ("remote", "--listen", f"tcp/0.0.0.0:{port}"),
+        ("local", "--connect", "tcp/127.0.0.1:1", "--listen", f"tcp/0.0.0.0:{port}"),
+    ):
         done = subprocess.run(farside(*cmd), capture_output=True, text=True, timeout=60)
         assert done.returncode == 2, done.stderr
         assert "beyond loopback" in done.stderr and "farside certs" in done.stderr and "--insecure" in done.stderr
     started = time.monotonic()
-    proc = subprocess.Popen(farside("remote", "--config", str(site), "--listen", f"tcp/0.0.0.0:{port}", "--insecure"),
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        farside("remote", "--config", str(site), "--listen", f"tcp/0.0.0.0:{port}", "--insecure"),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         warned = ""
         while time.monotonic() - started < 60 and "listening in the clear" not in warned:
@@ -366,6 +409,7 @@ def evil_site(console_port: int) -> Iterator[str]:
             while not stop.is_set():
                 await asyncio.sleep(0.05)
             await runner.cleanup()
+
         asyncio.run(main())
 
     thread = threading.Thread(target=serve, daemon=True)
@@ -378,8 +422,10 @@ def evil_site(console_port: int) -> Iterator[str]:
         thread.join(10.0)
 
 
-@pytest.mark.skipif(sync_playwright is None or not CHROMIUM.exists(),
-                    reason=f"needs playwright and Chromium at {CHROMIUM} (apt-get install chromium)")
+@pytest.mark.skipif(
+    sync_playwright is None or not CHROMIUM.exists(),
+    reason=f"needs playwright and Chromium at {CHROMIUM} (apt-get install chromium)",
+)
 def test_in_chromium_the_console_page_works_and_another_sites_page_is_refused(console: Console, witness: Witness):
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox"])

@@ -87,14 +87,20 @@ def local(tmp_path: Path) -> Iterator[tuple[Node, TeachingService, list[str]]]:
     stops: list[str] = []
     with open_session(ZenohConfig(mode="peer")) as session:
         keys = Keys(f"stop{time.time_ns() % 10**9}")
-        with Node(session, keys=keys, site="local", name="console") as console_node, \
-                Node(session, keys=keys, site="local", name="teaching") as teaching_node, \
-                Node(session, keys=keys, site="local", name="registration") as hung, \
-                Node(session, keys=keys, site="remote", name="driver") as driver, \
-                Node(session, keys=keys, site="remote", name="base") as base:
+        with (
+            Node(session, keys=keys, site="local", name="console") as console_node,
+            Node(session, keys=keys, site="local", name="teaching") as teaching_node,
+            Node(session, keys=keys, site="local", name="registration") as hung,
+            Node(session, keys=keys, site="remote", name="driver") as driver,
+            Node(session, keys=keys, site="remote", name="base") as base,
+        ):
             lane = ThreadPoolExecutor(max_workers=32)
-            hung.serve(keys.registration_run, RegistrationRequest,
-                       lambda _m: time.sleep(HUNG_S) or Reply(ok=False, reason="hung"), lane=lambda _m: lane)
+            hung.serve(
+                keys.registration_run,
+                RegistrationRequest,
+                lambda _m: time.sleep(HUNG_S) or Reply(ok=False, reason="hung"),
+                lane=lambda _m: lane,
+            )
             for node, answer in ((driver, "arm holding"), (base, "base stopping")):
                 node.serve(keys.stop, StopRequest, lambda m, a=answer: stops.append(a) or Reply(ok=True, reason=a))
             teaching = ready_teaching(teaching_node, files_dir=str(tmp_path / "files"))
@@ -106,6 +112,7 @@ def local(tmp_path: Path) -> Iterator[tuple[Node, TeachingService, list[str]]]:
 def test_stop_is_answered_at_once_while_every_console_worker_waits_on_a_hung_service(local) -> None:
     node, teaching, stops = local
     with running_console(node) as console:
+
         async def go() -> tuple[float, float, list[str], list[str], int]:
             async with aiohttp.ClientSession() as http:
                 busy = await open_pages(console.url, console.access.token, 3, http)
@@ -134,6 +141,7 @@ def test_a_flooding_page_is_throttled_alone_and_its_refusals_are_logged_once(loc
     with teaching._lock:
         teaching._accept(teaching.path.add(teaching.point_at_click("main", 350.0, 240.0)))
     with running_console(node) as console:
+
         async def go() -> tuple[list[dict], dict[str, int]]:
             async with aiohttp.ClientSession() as http:
                 flood, operator = await open_pages(console.url, console.access.token, 2, http)
@@ -170,11 +178,20 @@ def test_stop_from_the_page_holds_the_real_arm_and_stops_the_base_while_everythi
     token_file = tmp_path / "console.token"
     token_file.write_text(token)
     token_file.chmod(0o600)
-    program_io.save_json(files / "long.json", program_io.SavedPath(zigzag(MAX_POINTS), np.tile(TOOL_DOWN_WXYZ,
-                                                                                               (MAX_POINTS, 1))))
-    with running_sites(test_name="console_stop_test", local_args=(
-            "--set", f"console.port={port}", "--set", f"console.token_file={token_file}",
-            "--set", f"teaching.files_dir={files}")) as sites:
+    program_io.save_json(
+        files / "long.json", program_io.SavedPath(zigzag(MAX_POINTS), np.tile(TOOL_DOWN_WXYZ, (MAX_POINTS, 1)))
+    )
+    with running_sites(
+        test_name="console_stop_test",
+        local_args=(
+            "--set",
+            f"console.port={port}",
+            "--set",
+            f"console.token_file={token_file}",
+            "--set",
+            f"teaching.files_dir={files}",
+        ),
+    ) as sites:
         assert sites.wait_alive({"local/console", "local/teaching", "remote/driver", "remote/base"}, 90.0)
         robot = RobotClient(sites.node)
         assert robot.wait_arm_state(30.0) is not None
@@ -210,6 +227,7 @@ def test_stop_from_the_page_holds_the_real_arm_and_stops_the_base_while_everythi
 
 def _serves(url: str) -> bool:
     import urllib.request
+
     try:
         with urllib.request.urlopen(url, timeout=2.0) as r:
             return r.status == 200

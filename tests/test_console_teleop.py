@@ -33,16 +33,19 @@ def test_drive_jog_and_control_parse() -> None:
     assert isinstance(gripper, ServiceRequest) and gripper.message.command == "close"
 
 
-@pytest.mark.parametrize("request_, why", [
-    ({"type": "drive", "vx": "fast"}, "expected a number"),
-    ({"type": "drive", "vx": 1e400}, "not finite"),
-    ({"type": "jog", "frame": "tool", "velocity": [0, 0, 1]}, "not one of"),
-    ({"type": "jog", "frame": "joint", "velocity": [0, 0, 1]}, "expected 5 numbers"),
-    ({"type": "jog", "frame": "base", "velocity": [0, 2, 0]}, "in [-1, 1]"),
-    ({"type": "jog", "frame": "base", "velocity": [0, True, 0]}, "finite numbers"),
-    ({"type": "control", "op": "steal"}, "not one of"),
-    ({"type": "gripper", "command": "crush"}, "not one of"),
-])
+@pytest.mark.parametrize(
+    "request_, why",
+    [
+        ({"type": "drive", "vx": "fast"}, "expected a number"),
+        ({"type": "drive", "vx": 1e400}, "not finite"),
+        ({"type": "jog", "frame": "tool", "velocity": [0, 0, 1]}, "not one of"),
+        ({"type": "jog", "frame": "joint", "velocity": [0, 0, 1]}, "expected 5 numbers"),
+        ({"type": "jog", "frame": "base", "velocity": [0, 2, 0]}, "in [-1, 1]"),
+        ({"type": "jog", "frame": "base", "velocity": [0, True, 0]}, "finite numbers"),
+        ({"type": "control", "op": "steal"}, "not one of"),
+        ({"type": "gripper", "command": "crush"}, "not one of"),
+    ],
+)
 def test_bad_teleop_input_is_refused_with_the_reason(request_: dict, why: str) -> None:
     with pytest.raises(BadRequest, match=why.replace("[", r"\[")):
         parse(json.dumps(request_).replace("Infinity", "1e400"), cameras=("main",), max_bytes=16_384)

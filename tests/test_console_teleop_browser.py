@@ -82,8 +82,9 @@ def teleop(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Teleop]:
         node = console.sites.node
         node.subscribe(node.keys.base_cmd_vel, Twist, log.add)
         assert wait_for(lambda: console.robot.odom is not None, 30.0)
-        console.page.wait_for_function("window.farsideConsole.state && window.farsideConsole.teleop.limits",
-                                       timeout=PAGE_WAIT_MS)
+        console.page.wait_for_function(
+            "window.farsideConsole.state && window.farsideConsole.teleop.limits", timeout=PAGE_WAIT_MS
+        )
         yield Teleop(console, _page_for(console), log)
 
 
@@ -100,8 +101,11 @@ def _hold_until_moved(t: Teleop, page: Page, key: str, metres: float) -> np.ndar
     start = t.pose()
     _focus(page)
     page.keyboard.down(key)
-    assert wait_for(lambda: np.hypot(*(t.pose() - start)[:2]) > metres, 15.0, period_s=0.01), \
-        (start, t.pose(), page.locator("#teleop-answer").inner_text())
+    assert wait_for(lambda: np.hypot(*(t.pose() - start)[:2]) > metres, 15.0, period_s=0.01), (
+        start,
+        t.pose(),
+        page.locator("#teleop-answer").inner_text(),
+    )
     return start
 
 
@@ -172,8 +176,9 @@ def test_a_joint_jog_moves_the_arm_and_stops_at_the_limit_with_the_reason(teleop
     assert np.max(np.abs(others)) < 0.02  # only joint 2 moved
     assert wait_for(lambda: t.robot.arm_state.mode == "hold", 5.0)  # targets stopped: the driver holds
     # The console never sent a target past the limit (one expired on a loaded host is not a refusal).
-    assert not any(k.endswith("arm/target: refused") for k in t.console.sites.rejected("remote/driver")), \
+    assert not any(k.endswith("arm/target: refused") for k in t.console.sites.rejected("remote/driver")), (
         t.console.sites.rejected("remote/driver")
+    )
     # Back off the limit (the other direction is allowed), and the gripper from its buttons.
     back = page.locator('button[data-jog="joint:1:1"]')
     back.hover()
@@ -191,8 +196,9 @@ def test_a_second_page_watches_until_control_is_released_or_lapses(teleop: Teleo
     # starved its heartbeats for a second since (the console then logs the lapse).
     first.click("#take-control")
     first.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
-    second.wait_for_function("document.querySelector('#control-status').dataset.holder.startsWith('operator-1')",
-                             timeout=PAGE_WAIT_MS)
+    second.wait_for_function(
+        "document.querySelector('#control-status').dataset.holder.startsWith('operator-1')", timeout=PAGE_WAIT_MS
+    )
     # The watcher's keys and jogs are refused with who holds control; nothing moves.
     before, t0 = t.pose(), time.monotonic()
     _focus(second)
@@ -211,22 +217,24 @@ def test_a_second_page_watches_until_control_is_released_or_lapses(teleop: Teleo
     second.keyboard.up("d")
     _assert_stopped(t, released)
     second.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
-    first.wait_for_function("document.querySelector('#control-status').dataset.holder.startsWith('operator-2')",
-                            timeout=PAGE_WAIT_MS)
+    first.wait_for_function(
+        "document.querySelector('#control-status').dataset.holder.startsWith('operator-2')", timeout=PAGE_WAIT_MS
+    )
     # The holder goes silent (a hung page: its socket open, nothing sent): control lapses 1 s
     # after the last thing it sent, which was up to one heartbeat (250 ms) before this.
     try:
         second.evaluate("() => { window.farsideConsole.ws.send = () => {}; }")
         silent = time.monotonic()
-        first.wait_for_function("document.querySelector('#control-status').dataset.holder === ''",
-                                timeout=PAGE_WAIT_MS)
+        first.wait_for_function("document.querySelector('#control-status').dataset.holder === ''", timeout=PAGE_WAIT_MS)
         lapsed_s = time.monotonic() - silent
         assert LEASE_S - HEARTBEAT_S - 0.05 < lapsed_s < 5.0, lapsed_s
         _hold_until_moved(t, first, "a", 0.02)
         first.keyboard.up("a")
         first.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
-        print(f"\ncontrol lapsed {lapsed_s:.2f} s after the holder went silent (lease 1 s, checked every 0.1 s, "
-              "state shown at 5 Hz)")
+        print(
+            f"\ncontrol lapsed {lapsed_s:.2f} s after the holder went silent (lease 1 s, checked every 0.1 s, "
+            "state shown at 5 Hz)"
+        )
     finally:  # a fresh page of the second operator (one that sends again), for the STOP test
         second.reload()
         second.wait_for_function("window.farsideConsole.teleop.limits", timeout=PAGE_WAIT_MS)
@@ -244,7 +252,8 @@ def test_stop_works_from_either_page(teleop: Teleop, who: str) -> None:
     presser.click("#stop")
     answer = presser.wait_for_function(
         "() => { const li = document.querySelector('#events li[data-kind=\"stop\"]'); return li && li.textContent; }",
-        timeout=PAGE_WAIT_MS).json_value()
+        timeout=PAGE_WAIT_MS,
+    ).json_value()
     assert "stop: ok" in answer and "base stopping" in answer and "arm holding" in answer, answer
     stopped = _assert_stopped(t, pressed)
     if who == "watcher":  # the holder's key is still down: it must be pressed again to move
@@ -256,8 +265,10 @@ def test_stop_works_from_either_page(teleop: Teleop, who: str) -> None:
 
 def test_the_page_shows_the_video_delay_and_the_command_round_trip(teleop: Teleop) -> None:
     page = teleop.console.page
-    page.wait_for_function("window.farsideConsole.state.control.command_rtt_n > 0 && "
-                           "window.farsideConsole.teleop.wsRttMs !== null", timeout=PAGE_WAIT_MS)
+    page.wait_for_function(
+        "window.farsideConsole.state.control.command_rtt_n > 0 && window.farsideConsole.teleop.wsRttMs !== null",
+        timeout=PAGE_WAIT_MS,
+    )
     delay = page.locator("#delay").inner_text()
     print(f"\n{delay}")
     assert "video delay" in delay and "command round trip" in delay and "– / –" not in delay.split("command")[1], delay
@@ -282,16 +293,20 @@ def test_a_gamepad_drives_only_while_its_deadman_is_held(teleop: Teleop) -> None
     try:
         page.click("#take-control")
         page.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
-        page.wait_for_function("document.querySelector('#gamepad-status').textContent.includes('test pad')",
-                               timeout=PAGE_WAIT_MS)
+        page.wait_for_function(
+            "document.querySelector('#gamepad-status').textContent.includes('test pad')", timeout=PAGE_WAIT_MS
+        )
         before, t0 = t.pose(), time.monotonic()
         _pad(page, "p.axes[1] = 1")  # left stick pulled back: reverse (the table is in front)
         time.sleep(0.6)
         assert t.cmd_vel.moving_after(t0) == 0 and np.allclose(t.pose(), before, atol=1e-3)  # no deadman: nothing
         _pad(page, "p.buttons[4].pressed = true; p.buttons[4].value = 1")
         back = lambda: -(np.cos(before[2]) * (t.pose()[0] - before[0]) + np.sin(before[2]) * (t.pose()[1] - before[1]))  # noqa: E731
-        assert wait_for(lambda: back() > 0.03, 15.0, period_s=0.01), \
-            (before, t.pose(), page.locator("#teleop-answer").inner_text())
+        assert wait_for(lambda: back() > 0.03, 15.0, period_s=0.01), (
+            before,
+            t.pose(),
+            page.locator("#teleop-answer").inner_text(),
+        )
         moved = t.pose()[:2] - before[:2]
         lateral = -np.sin(before[2]) * moved[0] + np.cos(before[2]) * moved[1]  # in the base frame
         assert abs(lateral) < 0.02, (moved, before)  # straight back, no strafe

@@ -46,7 +46,9 @@ def test_named_holders_lapse_when_silent() -> None:
 def test_clamp_keeps_direction_and_says_why() -> None:
     limits = BaseLimits()
     twist, why = limits.clamp(np.array([1.6, 1.2, -3.0]))
-    assert np.isclose(np.hypot(twist[0], twist[1]), limits.max_linear_m_s) and np.isclose(twist[0] / twist[1], 1.6 / 1.2)
+    assert np.isclose(np.hypot(twist[0], twist[1]), limits.max_linear_m_s) and np.isclose(
+        twist[0] / twist[1], 1.6 / 1.2
+    )
     assert twist[2] == -limits.max_angular_rad_s and "exceeds" in why
     inside, none = limits.clamp(np.array([0.3, 0.0, 0.2]))
     assert none is None and np.allclose(inside, [0.3, 0.0, 0.2])
@@ -98,8 +100,13 @@ def test_only_the_holder_moves_the_robot(sites: Sites) -> None:
         q = b.arm_state.position_rad
         _pid, program = b.run_program(np.array([1.0]), (q + 0.1)[None, :])
         assert not program.ok and "script:a" in program.reason
-        assert wait_for(lambda: _count(sites, "remote/base", f"{keys.base_cmd_vel}: control") > 0
-                        and _count(sites, "remote/driver", f"{keys.arm_target}: control") > 0, 5.0), sites.rejected("remote/base")
+        assert wait_for(
+            lambda: (
+                _count(sites, "remote/base", f"{keys.base_cmd_vel}: control") > 0
+                and _count(sites, "remote/driver", f"{keys.arm_target}: control") > 0
+            ),
+            5.0,
+        ), sites.rejected("remote/base")
 
         # The holder: an over-limit cmd_vel is clamped to the limits and applied (it was refused
         # before, and the previous command stayed in force).
@@ -134,7 +141,9 @@ def test_only_the_holder_moves_the_robot(sites: Sites) -> None:
 def test_a_silent_holder_loses_control(sites: Sites) -> None:
     node = sites.node
     states = _state(sites)
-    assert wait_for(lambda: states and states[-1].holder == "", LEASE_TIMEOUT_S + 5.0)  # free (the last test's released)
+    assert wait_for(
+        lambda: states and states[-1].holder == "", LEASE_TIMEOUT_S + 5.0
+    )  # free (the last test's released)
     # A claim that nobody renews: the holder went silent.
     assert node.request(node.keys.control_lease, ControlRequest(op="claim", holder="script:silent")).ok
     claimed_s = time.monotonic()

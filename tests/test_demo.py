@@ -17,8 +17,12 @@ SEEDS = (0, 1)
 @pytest.mark.parametrize("seed", SEEDS)
 def test_demo_passes_its_scripted_check_and_reports(tmp_path, seed):
     report_path = tmp_path / "report.json"
-    out = subprocess.run(farside("demo", "--rerun", "off", "--duration", "20", "--seed", str(seed), "--report", str(report_path)),
-                         capture_output=True, text=True, timeout=240)
+    out = subprocess.run(
+        farside("demo", "--rerun", "off", "--duration", "20", "--seed", str(seed), "--report", str(report_path)),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     report = json.loads(report_path.read_text())
     failed = {k: v for k, v in report.get("steps", {}).items() if not v["ok"]}
     assert out.returncode == 0 and report["success"], (failed, out.stderr[-3000:])
@@ -35,8 +39,24 @@ def test_demo_passes_its_scripted_check_and_reports(tmp_path, seed):
 
 def test_weld_path_scenario_runs_the_teaching_workflow_and_scores_it(tmp_path):
     report_path = tmp_path / "weld.json"
-    out = subprocess.run(farside("demo", "--rerun", "off", "--scenario", "weld-path", "--duration", "5", "--seed", "3",
-                                 "--report", str(report_path)), capture_output=True, text=True, timeout=400)
+    out = subprocess.run(
+        farside(
+            "demo",
+            "--rerun",
+            "off",
+            "--scenario",
+            "weld-path",
+            "--duration",
+            "5",
+            "--seed",
+            "3",
+            "--report",
+            str(report_path),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=400,
+    )
     report = json.loads(report_path.read_text())
     assert out.returncode == 0 and report["success"], (report.get("steps"), out.stderr[-3000:])
     reg = report["registration"]["main"]
@@ -44,13 +64,33 @@ def test_weld_path_scenario_runs_the_teaching_workflow_and_scores_it(tmp_path):
     for key in ("point_error_mm", "plane_error_mm"):
         assert 0 <= report["teaching"][key]["mean"] <= report["teaching"][key]["max"]
     assert report["execution"]["path_deviation_mm"]["max"] < 10
-    assert set(report["durations_s"]) >= {"registration", "position_teaching", "attitude_teaching", "simulation", "execution"}
+    assert set(report["durations_s"]) >= {
+        "registration",
+        "position_teaching",
+        "attitude_teaching",
+        "simulation",
+        "execution",
+    }
 
 
 def test_demo_over_an_impaired_link_still_passes_and_reports_the_realised_impairment(tmp_path):
     report_path = tmp_path / "impaired.json"
-    out = subprocess.run(farside("demo", "--rerun", "off", "--duration", "20", "--impair", "latency=20ms,jitter=2ms",
-                                 "--report", str(report_path)), capture_output=True, text=True, timeout=240)
+    out = subprocess.run(
+        farside(
+            "demo",
+            "--rerun",
+            "off",
+            "--duration",
+            "20",
+            "--impair",
+            "latency=20ms,jitter=2ms",
+            "--report",
+            str(report_path),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     report = json.loads(report_path.read_text())
     failed = {k: v for k, v in report.get("steps", {}).items() if not v["ok"]}
     assert out.returncode == 0 and report["success"], (failed, out.stderr[-3000:])

@@ -64,11 +64,17 @@ def test_disabled_is_identity_and_input_untouched() -> None:
     assert np.array_equal(depth, original)
 
 
-@pytest.mark.parametrize("kwargs", [
-    dict(sigma_at_1m_m=-1.0), dict(quantisation_m=-0.1), dict(min_range_m=5.0, max_range_m=1.0),
-    dict(edge_dropout_threshold_m=0.0), dict(edge_dropout_probability=1.5),
-    dict(max_range_m=float("nan")),
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(sigma_at_1m_m=-1.0),
+        dict(quantisation_m=-0.1),
+        dict(min_range_m=5.0, max_range_m=1.0),
+        dict(edge_dropout_threshold_m=0.0),
+        dict(edge_dropout_probability=1.5),
+        dict(max_range_m=float("nan")),
+    ],
+)
 def test_config_validation(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         DepthNoiseConfig(**kwargs)

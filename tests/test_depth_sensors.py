@@ -7,8 +7,16 @@ import pytest
 
 from common import cli
 from common.messages import CameraInfo
-from remote_site.depth_sensors import (AZURE_KINECT_NFOV, KINECT_V1, REALSENSE_D435, SENSOR_NAMES, TimeOfFlightSensor,
-                                       TriangulationSensor, TriangulationSpec, make_depth_sensor)
+from remote_site.depth_sensors import (
+    AZURE_KINECT_NFOV,
+    KINECT_V1,
+    REALSENSE_D435,
+    SENSOR_NAMES,
+    TimeOfFlightSensor,
+    TriangulationSensor,
+    TriangulationSpec,
+    make_depth_sensor,
+)
 from remote_site.factory_calibration import FOCAL_ERROR_FRACTION, PRINCIPAL_POINT_ERROR_PX, factory_intrinsics
 
 FOCAL_PX = 580.0  # a render with the Kinect's own focal length: sensor and render pixels agree
@@ -55,7 +63,9 @@ def test_kinect_error_is_correlated_over_its_matching_window_not_per_pixel() -> 
 
     assert autocorrelation(1) > 0.7  # neighbours share most of their error
     assert abs(autocorrelation(2 * KINECT_V1.window_px)) < 0.2  # beyond the window they do not
-    white = kinect(disparity_sigma_px=0.5, window_px=1, distortion_at_1m_m=0.0, subpixel=1 / 64).apply(wall(2.0))[H // 2]
+    white = kinect(disparity_sigma_px=0.5, window_px=1, distortion_at_1m_m=0.0, subpixel=1 / 64).apply(wall(2.0))[
+        H // 2
+    ]
     assert abs(np.corrcoef(white[:-1] - 2.0, white[1:] - 2.0)[0, 1]) < 0.2  # the old per-pixel kind, for contrast
 
 
@@ -124,7 +134,7 @@ def test_time_of_flight_reads_long_in_concave_corners() -> None:
     corner = np.tile(2.0 - 0.004 * x, (H, 1))
     sensor = TimeOfFlightSensor(AZURE_KINECT_NFOV, seed=0)
     error = np.mean([sensor.apply(corner) - corner for _ in range(20)], axis=0) - sensor.offset_m
-    assert error[:, W // 2 - 2:W // 2 + 2].mean() > 0.0015  # multipath: the corner reads long (~2.3 mm here)
+    assert error[:, W // 2 - 2 : W // 2 + 2].mean() > 0.0015  # multipath: the corner reads long (~2.3 mm here)
     assert abs(error[:, 40:80].mean()) < 0.001  # a flat part does not
 
 
@@ -141,10 +151,14 @@ def test_every_named_sensor_is_made_and_ideal_changes_nothing() -> None:
 
 
 def test_a_factory_calibration_reports_intrinsics_off_by_its_error_the_same_for_a_seed() -> None:
-    truth = CameraInfo(camera="main", width=640, height=480, fx=554.0, fy=554.0, cx=319.5, cy=239.5, depth_scale_m=0.001)
+    truth = CameraInfo(
+        camera="main", width=640, height=480, fx=554.0, fy=554.0, cx=319.5, cy=239.5, depth_scale_m=0.001
+    )
     reported = [factory_intrinsics(truth, seed=s) for s in range(50)]
-    assert all(abs(r.fx / truth.fx - 1) <= FOCAL_ERROR_FRACTION and abs(r.cy - truth.cy) <= PRINCIPAL_POINT_ERROR_PX
-               for r in reported)
+    assert all(
+        abs(r.fx / truth.fx - 1) <= FOCAL_ERROR_FRACTION and abs(r.cy - truth.cy) <= PRINCIPAL_POINT_ERROR_PX
+        for r in reported
+    )
     assert max(abs(r.fx / truth.fx - 1) for r in reported) > FOCAL_ERROR_FRACTION / 2  # it is off, not nearly exact
     assert factory_intrinsics(truth, seed=7) == factory_intrinsics(truth, seed=7)
     assert factory_intrinsics(truth, seed=7) != factory_intrinsics(truth, seed=8)

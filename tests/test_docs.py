@@ -15,9 +15,13 @@ from common.keys import Keys
 ROOT = Path(__file__).resolve().parents[1]
 COMMON_README = ROOT / "common" / "README.md"
 _NOT_OURS = {"build", "dist", "node_modules"}  # a wheel build leaves copies in build/
-DOCS = sorted(p for p in ROOT.rglob("*.md")
-              if not any(part.startswith(".") or part in _NOT_OURS or part.endswith(".egg-info")
-                         for part in p.relative_to(ROOT).parts))
+DOCS = sorted(
+    p
+    for p in ROOT.rglob("*.md")
+    if not any(
+        part.startswith(".") or part in _NOT_OURS or part.endswith(".egg-info") for part in p.relative_to(ROOT).parts
+    )
+)
 
 
 def code_keys() -> set[str]:
@@ -32,8 +36,13 @@ def code_keys() -> set[str]:
             out.add(getattr(keys, name)("remote", "SERVICE").replace("/remote/", "/SITE/"))
         elif callable(member):
             out.add(getattr(keys, name)("CAM"))
-    return {k.replace("farside/ROBOT", "farside/<robot>").replace("CAM", "<cam>").replace("SITE", "<site>")
-            .replace("SERVICE", "<service>") for k in out}
+    return {
+        k.replace("farside/ROBOT", "farside/<robot>")
+        .replace("CAM", "<cam>")
+        .replace("SITE", "<site>")
+        .replace("SERVICE", "<service>")
+        for k in out
+    }
 
 
 def table_keys(text: str) -> set[str]:
@@ -60,8 +69,11 @@ def test_every_key_of_the_code_is_in_the_key_table_and_nothing_else() -> None:
 
 def test_every_message_type_is_named_in_the_message_list() -> None:
     text = COMMON_README.read_text().split("### Messages", 1)[1]
-    types = {name for name, cls in inspect.getmembers(messages, inspect.isclass)
-             if issubclass(cls, messages.Message) and cls is not messages.Message and cls.__module__ == messages.__name__}
+    types = {
+        name
+        for name, cls in inspect.getmembers(messages, inspect.isclass)
+        if issubclass(cls, messages.Message) and cls is not messages.Message and cls.__module__ == messages.__name__
+    }
     named = set(re.findall(r"`([A-Z][A-Za-z]+)`", text))
     assert types - named == set(), "message types missing from common/README.md's message list"
 

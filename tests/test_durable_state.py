@@ -36,8 +36,10 @@ DEVICE_WXYZ = np.array([np.cos(0.3), 0.0, 0.0, np.sin(0.3)])  # the device yawed
 
 @pytest.fixture
 def node() -> Iterator[Node]:
-    with open_session(ZenohConfig(mode="peer")) as session, \
-            Node(session, keys=Keys(f"durable{time.time_ns() % 10**9}"), site="local", name="teaching") as n:
+    with (
+        open_session(ZenohConfig(mode="peer")) as session,
+        Node(session, keys=Keys(f"durable{time.time_ns() % 10**9}"), site="local", name="teaching") as n,
+    ):
         yield n
 
 
@@ -66,8 +68,9 @@ def test_every_acknowledged_click_edit_and_the_calibration_come_back(node: Node,
     again.close(wait=True)
 
 
-def test_a_full_disk_is_said_in_the_reply_and_the_health_and_editing_goes_on(node: Node, tmp_path: Path,
-                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_full_disk_is_said_in_the_reply_and_the_health_and_editing_goes_on(
+    node: Node, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     svc = _teaching(node, tmp_path / "state", tmp_path / "files")
     first = svc.on_edit(PathEdit(op="add", camera="main", u=320.0, v=240.0))
     assert first.ok and "NOT kept" not in first.reason
@@ -132,12 +135,21 @@ def test_sigkill_after_a_burst_of_edits_loses_no_acknowledged_edit(tmp_path: Pat
     files.mkdir()
     positions = zigzag(30)
     program_io.save_json(files / "start.json", program_io.SavedPath(positions, np.tile(TOOL_DOWN_WXYZ, (30, 1))))
-    site = SiteSpec(site="local", robot=keys.robot, services=(ServiceSpec(
-        name="teaching", module="local_site.teaching.service", settings={"files_dir": str(files)}),))
-    supervisor = Supervisor(site, router_endpoint=ep, log_level="warning", extra_args=("--state-dir", str(tmp_path / "state")))
+    site = SiteSpec(
+        site="local",
+        robot=keys.robot,
+        services=(
+            ServiceSpec(name="teaching", module="local_site.teaching.service", settings={"files_dir": str(files)}),
+        ),
+    )
+    supervisor = Supervisor(
+        site, router_endpoint=ep, log_level="warning", extra_args=("--state-dir", str(tmp_path / "state"))
+    )
     stop = threading.Event()
-    with open_session(ZenohConfig(mode="router", listen=(ep,))) as session, \
-            Node(session, keys=keys, site="local", name="operator") as client:
+    with (
+        open_session(ZenohConfig(mode="router", listen=(ep,))) as session,
+        Node(session, keys=keys, site="local", name="operator") as client,
+    ):
         paths: list[TaughtPath] = []
         health: list[ServiceHealth] = []
         client.subscribe(keys.teach_path, TaughtPath, paths.append)
@@ -146,6 +158,7 @@ def test_sigkill_after_a_burst_of_edits_loses_no_acknowledged_edit(tmp_path: Pat
         running = threading.Thread(target=supervisor.run, args=(stop,), daemon=True)
         running.start()
         try:
+
             def edit(**kw: object) -> Reply:
                 return client.request(keys.teach_edit, PathEdit(**kw), timeout_s=5.0)
 
@@ -170,18 +183,25 @@ def test_sigkill_after_a_burst_of_edits_loses_no_acknowledged_edit(tmp_path: Pat
                 reply = edit(**msg)
                 if reply.ok:
                     acknowledged += 1
-                    expected = expected.reorder(msg["order"]) if msg["op"] == "reorder" else expected.delete(msg["index"])
+                    expected = (
+                        expected.reorder(msg["order"]) if msg["op"] == "reorder" else expected.delete(msg["index"])
+                    )
             victim = _teaching_pid(supervisor)
             os.kill(victim, signal.SIGKILL)  # right after the last acknowledgement
             assert acknowledged >= 20
             killed_at = len(paths)
             assert wait_for(lambda: (_teaching_pid(supervisor) or victim) != victim, 20.0), "not restarted"
-            assert wait_for(lambda: len(paths) > killed_at and paths[-1].revision == expected.revision, 60.0), \
+            assert wait_for(lambda: len(paths) > killed_at and paths[-1].revision == expected.revision, 60.0), (
                 f"after the restart: {[p.revision for p in paths[killed_at:]][-3:]}, expected {expected.revision}"
+            )
             back = paths[-1]
             assert np.allclose(back.positions_m, expected.positions_m), "a restored point differs"
-            assert wait_for(lambda: health and health[-1].stats.get("imu_calibrated") == 1.0
-                            and health[-1].notes.get("journal") == "ok", 20.0), health[-1:]
+            assert wait_for(
+                lambda: (
+                    health and health[-1].stats.get("imu_calibrated") == 1.0 and health[-1].notes.get("journal") == "ok"
+                ),
+                20.0,
+            ), health[-1:]
             assert calibrated.reason.endswith(f"{health[-1].stats['imu_yaw_offset_deg']:.1f} deg")  # the same offset
         finally:
             stop.set()

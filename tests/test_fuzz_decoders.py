@@ -37,8 +37,22 @@ from common.messages import Message, decode
 from common.video_codec import H264Decoder, H264Encoder
 from tests.fuzzing import strip_optional as _strip_optional
 
-KINDS = ("bytes", "truncated", "schema", "version", "envelope", "header", "missing", "extra",
-         "wrong_type", "nan", "long_text", "bad_array", "nested", "oversize")
+KINDS = (
+    "bytes",
+    "truncated",
+    "schema",
+    "version",
+    "envelope",
+    "header",
+    "missing",
+    "extra",
+    "wrong_type",
+    "nan",
+    "long_text",
+    "bad_array",
+    "nested",
+    "oversize",
+)
 
 
 def message_types() -> list[type[Message]]:
@@ -92,7 +106,15 @@ def malformed(cls: type[Message], rng: random.Random, kind: str | None = None) -
     if kind == "schema":
         env["schema"] = rng.choice([cls.SCHEMA + "x", "", "farside.Other", 7, None])
     elif kind == "version":
-        env["v"] = rng.choice([cls.VERSION + rng.randint(1, 5), cls.VERSION - rng.randint(1, 5), str(cls.VERSION), True, 1.0 * cls.VERSION])
+        env["v"] = rng.choice(
+            [
+                cls.VERSION + rng.randint(1, 5),
+                cls.VERSION - rng.randint(1, 5),
+                str(cls.VERSION),
+                True,
+                1.0 * cls.VERSION,
+            ]
+        )
         if env["v"] == cls.VERSION and type(env["v"]) is int:  # True == 1, 1.0 == 1: the decoder must not be fooled
             env["v"] = -1
     elif kind == "envelope":
@@ -120,17 +142,21 @@ def malformed(cls: type[Message], rng: random.Random, kind: str | None = None) -
         body[f.name] = "a" * (f.metadata.get("max_len", 256) + rng.randint(1, 300))
     elif kind == "bad_array" and any(h is np.ndarray for _f, h in fields):
         f = rng.choice([f for f, h in fields if h is np.ndarray])
-        body[f.name] = rng.choice([
-            msgpack.ExtType(1, msgpack.packb(["|O8", [1], b"\x00" * 8])),    # objects: never
-            msgpack.ExtType(1, msgpack.packb(["<f8", [3], b"\x00" * 7])),   # shape vs bytes
-            msgpack.ExtType(1, msgpack.packb(["<f8", [-1], b""])),          # negative shape
-            msgpack.ExtType(1, b"\xc1garbage"),                             # corrupt extension
-            msgpack.ExtType(9, b"\x00"),                                    # unknown extension
-            np.zeros((*body[f.name].shape, 1)),                             # one dimension too many
-        ])
+        body[f.name] = rng.choice(
+            [
+                msgpack.ExtType(1, msgpack.packb(["|O8", [1], b"\x00" * 8])),  # objects: never
+                msgpack.ExtType(1, msgpack.packb(["<f8", [3], b"\x00" * 7])),  # shape vs bytes
+                msgpack.ExtType(1, msgpack.packb(["<f8", [-1], b""])),  # negative shape
+                msgpack.ExtType(1, b"\xc1garbage"),  # corrupt extension
+                msgpack.ExtType(9, b"\x00"),  # unknown extension
+                np.zeros((*body[f.name].shape, 1)),  # one dimension too many
+            ]
+        )
     elif kind == "nested":
         target = pick[0].name if pick is not None else "b"
-        (body if pick is not None else env)[target] = _nested(rng.choice([10, 500, 1000, 1020]))  # msgpack packs <= 1024 deep
+        (body if pick is not None else env)[target] = _nested(
+            rng.choice([10, 500, 1000, 1020])
+        )  # msgpack packs <= 1024 deep
     elif kind == "oversize":
         return kind, b"\x00" * (cls.MAX_BYTES + 1 + rng.randint(0, 1024))
     else:  # the kind does not apply to this type (no such field): a wrong schema instead
@@ -191,7 +217,12 @@ def test_malformed_messages_are_refused(cls: type[Message], rng: random.Random) 
 
 
 _plain_data = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=20) | st.binary(max_size=20),
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=20)
+    | st.binary(max_size=20),
     lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=5),
     max_leaves=30,
 )
@@ -228,10 +259,14 @@ def _decode_image(codec: str, data: bytes) -> np.ndarray:
 
 
 @settings(max_examples=300, deadline=None)
-@given(codec=st.sampled_from(sorted(_IMAGES)), cut=st.integers(0, 10_000),
-       flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=8))
-def test_truncated_or_corrupt_images_are_refused_or_decode_to_the_right_size(codec: str, cut: int,
-                                                                          flips: list[tuple[int, int]]) -> None:
+@given(
+    codec=st.sampled_from(sorted(_IMAGES)),
+    cut=st.integers(0, 10_000),
+    flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=8),
+)
+def test_truncated_or_corrupt_images_are_refused_or_decode_to_the_right_size(
+    codec: str, cut: int, flips: list[tuple[int, int]]
+) -> None:
     """A corrupt image never crashes a decoder: it is refused with a cause (WireError), or,
     if the damage leaves a well-formed image (a flipped bit in compressed pixels may), it
     decodes to an image of the camera's size; never anything else."""
@@ -255,19 +290,25 @@ _H264_HW = (48, 64)
 def _h264_stream() -> list[bytes]:
     y, x = np.mgrid[0 : _H264_HW[0], 0 : _H264_HW[1]]
     encoder = H264Encoder(_H264_HW[1], _H264_HW[0], fps=30, bitrate_kbps=500, keyframe_interval_s=3600)
-    return [encoder.encode(np.dstack([(x * 4 + i * 8) % 256, (y * 5) % 256, (x + y) % 256]).astype(np.uint8)).data
-            for i in range(4)]
+    return [
+        encoder.encode(np.dstack([(x * 4 + i * 8) % 256, (y * 5) % 256, (x + y) % 256]).astype(np.uint8)).data
+        for i in range(4)
+    ]
 
 
 _H264 = _h264_stream()
 
 
 @settings(max_examples=300, deadline=None)
-@given(which=st.integers(0, 3), cut=st.integers(0, 10_000),
-       flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=8),
-       hostile=st.one_of(st.none(), st.binary(max_size=512)))
+@given(
+    which=st.integers(0, 3),
+    cut=st.integers(0, 10_000),
+    flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=8),
+    hostile=st.one_of(st.none(), st.binary(max_size=512)),
+)
 def test_truncated_corrupt_or_hostile_h264_is_refused_or_decodes_to_the_right_size(
-        which: int, cut: int, flips: list[tuple[int, int]], hostile: bytes | None) -> None:
+    which: int, cut: int, flips: list[tuple[int, int]], hostile: bytes | None
+) -> None:
     """One access unit of a keyframe + 3 P-frames stream is cut, has bytes flipped, or is
     replaced by arbitrary bytes (behind a start code): every message is refused with a
     cause (WireError) or decodes to a whole picture of the camera's size; nothing else.
@@ -276,7 +317,11 @@ def test_truncated_corrupt_or_hostile_h264_is_refused_or_decodes_to_the_right_si
     for seq, original in enumerate(_H264, start=1):
         data = bytearray(original)
         if seq - 1 == which:
-            data = bytearray(b"\x00\x00\x00\x01" + hostile) if hostile is not None else data[: max(0, len(data) - cut % (len(data) + 1))]
+            data = (
+                bytearray(b"\x00\x00\x00\x01" + hostile)
+                if hostile is not None
+                else data[: max(0, len(data) - cut % (len(data) + 1))]
+            )
             for at, xor in flips:
                 if data:
                     data[at % len(data)] ^= xor
@@ -309,10 +354,15 @@ def _hostile_zstd(base: bytes, header: bytes, at: int, flips: list[tuple[int, in
 
 
 @settings(max_examples=300, deadline=None)
-@given(zeros=st.booleans(), header=st.binary(min_size=1, max_size=32), at=st.integers(0, 31),
-       flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=4))
+@given(
+    zeros=st.booleans(),
+    header=st.binary(min_size=1, max_size=32),
+    at=st.integers(0, 31),
+    flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(1, 255)), max_size=4),
+)
 def test_hostile_zstd_depth_headers_are_refused_or_decode_to_the_right_size(
-        zeros: bool, header: bytes, at: int, flips: list[tuple[int, int]]) -> None:
+    zeros: bool, header: bytes, at: int, flips: list[tuple[int, int]]
+) -> None:
     data = _hostile_zstd(_ZSTD_ZEROS if zeros else _ZSTD, header, at, flips)
     try:
         image = decode_depth(data, "zstd", _HW)
@@ -324,7 +374,7 @@ def test_hostile_zstd_depth_headers_are_refused_or_decode_to_the_right_size(
 
 @pytest.mark.parametrize("special", [2, 3, 4, 5, 6, 7])
 def test_a_blosc2_special_chunk_other_than_zeros_is_refused(special: int) -> None:
-    """"uninit" (4) decodes, in Blosc2, to whatever memory the receiver had: never depth."""
+    """ "uninit" (4) decodes, in Blosc2, to whatever memory the receiver had: never depth."""
     data = bytearray(_ZSTD_ZEROS)
     data[31] = (data[31] & 0x8F) | (special << 4)
     with pytest.raises(WireError, match="special chunk|does not decode") as exc:
@@ -341,13 +391,14 @@ def test_a_zstd_header_that_lies_about_its_sizes_is_refused_before_decompression
     if claim == "typesize":
         data[3] = value
     else:
-        data[at:at + 4] = value.to_bytes(4, "little")
+        data[at : at + 4] = value.to_bytes(4, "little")
     with pytest.raises(WireError, match="header says") as exc:
         decode_depth(bytes(data), "zstd", _HW)
     assert exc.value.cause == "zstd"
 
 
 # --- hostile H.264: well-formed pieces in the wrong place --------------------------------
+
 
 def _h264_other_size() -> bytes:
     h, w = _H264_HW[0] + 16, _H264_HW[1] + 16
@@ -356,7 +407,7 @@ def _h264_other_size() -> bytes:
 
 def _parameter_sets_only(keyframe: bytes) -> bytes:
     """The SPS and PPS NAL units of a keyframe, without its slice (a picture of nothing)."""
-    starts = [i for i in range(len(keyframe) - 3) if keyframe[i:i + 3] == b"\x00\x00\x01"]
+    starts = [i for i in range(len(keyframe) - 3) if keyframe[i : i + 3] == b"\x00\x00\x01"]
     slice_at = next(i for i in starts if keyframe[i + 3] & 0x1F == 5)
     return keyframe[:slice_at]
 
@@ -433,8 +484,12 @@ def _images_long_run(per_type: int, rng: random.Random, report: dict[str, Any]) 
 
     def one(codec: str) -> str:
         if codec == "zstd hostile header":
-            data = _hostile_zstd(rng.choice([_ZSTD, _ZSTD_ZEROS]), rng.randbytes(rng.randint(1, 32)), rng.randrange(32),
-                                 [(rng.randrange(10_000), rng.randint(1, 255)) for _ in range(rng.randint(0, 4))])
+            data = _hostile_zstd(
+                rng.choice([_ZSTD, _ZSTD_ZEROS]),
+                rng.randbytes(rng.randint(1, 32)),
+                rng.randrange(32),
+                [(rng.randrange(10_000), rng.randint(1, 255)) for _ in range(rng.randint(0, 4))],
+            )
             image = decode_depth(data, "zstd", _HW)
             return "decoded" if image.shape == _HW else "WRONG SIZE"
         if codec == "h264":

@@ -27,8 +27,19 @@ import pytest
 import zenoh
 
 from common.keys import Keys
-from common.messages import (BaseRoute, GripperCommand, JointTarget, JointTrajectory, Message, OperatorHeartbeat,
-                             Reply, StopRequest, StreamFeedback, Twist, decode)
+from common.messages import (
+    BaseRoute,
+    GripperCommand,
+    JointTarget,
+    JointTrajectory,
+    Message,
+    OperatorHeartbeat,
+    Reply,
+    StopRequest,
+    StreamFeedback,
+    Twist,
+    decode,
+)
 from common.node import wait_for
 from local_site.robot_client import RobotClient
 from tests.sites import Sites, running_sites
@@ -63,7 +74,7 @@ def targets(keys: Keys) -> list[Target]:
 def counted(sites: Sites, service: str, key: str) -> Counter[str]:
     """The service's rejections on ``key`` by cause, from its latest health message."""
     prefix = f"{key}: "
-    return Counter({tag[len(prefix):]: n for tag, n in sites.rejected(service).items() if tag.startswith(prefix)})
+    return Counter({tag[len(prefix) :]: n for tag, n in sites.rejected(service).items() if tag.startswith(prefix)})
 
 
 def fuzz_key(sites: Sites, target: Target, n: int, rng: random.Random, *, strict: bool = True) -> dict[str, Any]:
@@ -86,8 +97,15 @@ def fuzz_key(sites: Sites, target: Target, n: int, rng: random.Random, *, strict
         if not target.query:  # BLOCK: none is dropped on the way, so each must be counted
             session.put(target.key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             continue
-        replies = list(session.get(target.key, payload=payload, timeout=10.0, target=zenoh.QueryTarget.ALL,
-                                   consolidation=zenoh.ConsolidationMode.NONE))
+        replies = list(
+            session.get(
+                target.key,
+                payload=payload,
+                timeout=10.0,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+        )
         answered = [r for r in replies if r.ok is not None]
         unanswered += len(target.receivers) - len(answered)
         for r in answered:
@@ -103,8 +121,14 @@ def fuzz_key(sites: Sites, target: Target, n: int, rng: random.Random, *, strict
     if strict:
         assert arrived, f"{target.key}: {n} sent, counted {by_service}"
         assert unanswered == 0, f"{target.key}: {unanswered} requests got no answer"
-    return {"sent": n, "kinds": dict(kinds), "counted": by_service, "replies": dict(reasons),
-            "unanswered": unanswered, "never_arrived": {s: n - sum(c.values()) for s, c in by_service.items()}}
+    return {
+        "sent": n,
+        "kinds": dict(kinds),
+        "counted": by_service,
+        "replies": dict(reasons),
+        "unanswered": unanswered,
+        "never_arrived": {s: n - sum(c.values()) for s, c in by_service.items()},
+    }
 
 
 def run_fuzz(sites: Sites, per_key: int, seed: int, *, strict: bool = True) -> dict[str, Any]:

@@ -57,8 +57,10 @@ class Robot:
 
 @pytest.fixture(scope="module")
 def robot() -> Iterator[Robot]:
-    with open_session(ZenohConfig(mode="peer")) as session, \
-            Node(session, keys=Keys("fuzzbot"), site="remote", name="fuzz") as node:
+    with (
+        open_session(ZenohConfig(mode="peer")) as session,
+        Node(session, keys=Keys("fuzzbot"), site="remote", name="fuzz") as node,
+    ):
         yield Robot(node)
 
 
@@ -68,28 +70,46 @@ def programs(draw: st.DrawFn) -> JointTrajectory:
     n = draw(st.integers(1, 12))
     steps = draw(hnp.arrays(np.float64, n, elements=st.floats(1e-6, 1e6)))
     positions = draw(hnp.arrays(np.float64, (n, 5), elements=floats))
-    return JointTrajectory(program_id=draw(st.text(min_size=1, max_size=128)), time_from_start_s=np.cumsum(steps),
-                           position_rad=positions, ttl_ms=draw(st.floats(0.0, 60_000.0)))
+    return JointTrajectory(
+        program_id=draw(st.text(min_size=1, max_size=128)),
+        time_from_start_s=np.cumsum(steps),
+        position_rad=positions,
+        ttl_ms=draw(st.floats(0.0, 60_000.0)),
+    )
 
 
 @st.composite
 def routes(draw: st.DrawFn) -> BaseRoute:
     n = draw(st.integers(2, 10))
-    return BaseRoute(route_id=draw(st.text(min_size=1, max_size=64)), op=draw(st.sampled_from(["follow", "cancel"])),
-                     waypoints_xy_m=draw(hnp.arrays(np.float64, (n, 2), elements=floats)),
-                     headings_rad=draw(hnp.arrays(np.float64, n - 1, elements=floats)),
-                     has_goal_yaw=draw(st.booleans()), goal_yaw_rad=draw(floats), ttl_ms=draw(st.floats(0.0, 60_000.0)))
+    return BaseRoute(
+        route_id=draw(st.text(min_size=1, max_size=64)),
+        op=draw(st.sampled_from(["follow", "cancel"])),
+        waypoints_xy_m=draw(hnp.arrays(np.float64, (n, 2), elements=floats)),
+        headings_rad=draw(hnp.arrays(np.float64, n - 1, elements=floats)),
+        has_goal_yaw=draw(st.booleans()),
+        goal_yaw_rad=draw(floats),
+        ttl_ms=draw(st.floats(0.0, 60_000.0)),
+    )
 
 
 HANDLED = (JointTarget, JointTrajectory, GripperCommand, StopRequest, Twist, BaseRoute)
-_action = st.one_of(*(typed(cls) for cls in HANDLED), programs(), routes(),
-                    st.builds(GripperCommand, command=st.sampled_from(["open", "close"]), ttl_ms=st.floats(0.0, 60_000.0)))
+_action = st.one_of(
+    *(typed(cls) for cls in HANDLED),
+    programs(),
+    routes(),
+    st.builds(GripperCommand, command=st.sampled_from(["open", "close"]), ttl_ms=st.floats(0.0, 60_000.0)),
+)
 
 
 def dispatch(robot: Robot, msg: Message) -> Reply | None:
     d, b = robot.driver, robot.base
-    handler = {JointTarget: d.on_target, JointTrajectory: d.on_program, GripperCommand: d.on_gripper,
-               Twist: b.on_cmd_vel, BaseRoute: b.on_route}.get(type(msg))
+    handler = {
+        JointTarget: d.on_target,
+        JointTrajectory: d.on_program,
+        GripperCommand: d.on_gripper,
+        Twist: b.on_cmd_vel,
+        BaseRoute: b.on_route,
+    }.get(type(msg))
     if isinstance(msg, StopRequest):
         replies = [d.on_stop(msg), b.on_stop(msg)]
         assert all(isinstance(r, Reply) and r.ok for r in replies)
@@ -97,7 +117,9 @@ def dispatch(robot: Robot, msg: Message) -> Reply | None:
     return handler(msg)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
+)
 @given(actions=st.lists(_action, min_size=1, max_size=6))
 def test_hostile_but_well_typed_commands_never_break_a_handler_or_a_limit(robot: Robot, actions: list[Message]) -> None:
     robot.references.clear()

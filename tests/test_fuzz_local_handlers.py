@@ -40,8 +40,21 @@ from hypothesis.extra import numpy as hnp
 
 from common.camera_model import intrinsics_from_fovy
 from common.keys import Keys
-from common.messages import (PATH_EDITS, ROUTE_EDIT_OPS, TASK_OPS, TEACH_COMMANDS, ArmState, ImuAttitude, Message,
-                             ObjectList, PathEdit, RegistrationRequest, Reply, TaskRequest, TeachCommand)
+from common.messages import (
+    PATH_EDITS,
+    ROUTE_EDIT_OPS,
+    TASK_OPS,
+    TEACH_COMMANDS,
+    ArmState,
+    ImuAttitude,
+    Message,
+    ObjectList,
+    PathEdit,
+    RegistrationRequest,
+    Reply,
+    TaskRequest,
+    TeachCommand,
+)
 from common.node import Node
 from common.robot_model import ARM_LIMITS_RAD
 from common.zenoh_session import ZenohConfig, open_session
@@ -53,9 +66,16 @@ from local_site.teaching.service import TeachingConfig, TeachingService
 from local_site.teaching.taught_path import TaughtPath, TaughtPoint
 from tests.fuzzing import floats, over_the_wire, typed
 
-SETTINGS = dict(deadline=None, database=None,
-                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
-                                       HealthCheck.data_too_large, HealthCheck.filter_too_much])
+SETTINGS = dict(
+    deadline=None,
+    database=None,
+    suppress_health_check=[
+        HealthCheck.function_scoped_fixture,
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.filter_too_much,
+    ],
+)
 # key -> outcome -> count: "sent", "decoder" (refused before the handler), "accepted", "refused"
 COUNTS: defaultdict[str, Counter[str]] = defaultdict(Counter)
 REASONS: defaultdict[str, Counter[str]] = defaultdict(Counter)
@@ -100,17 +120,35 @@ def table_frames(n: int) -> list[RgbdFrame]:
     frames = []
     for i in range(n):
         noisy = np.where(depth > 0, depth + np.random.default_rng(i).normal(0.0, 0.0005, depth.shape), 0.0)
-        frames.append(RgbdFrame("main", i, 0.1 * i, i, i, np.zeros((INTR.height, INTR.width, 3), np.uint8),
-                                noisy.astype(np.float32), INTR))
+        frames.append(
+            RgbdFrame(
+                "main",
+                i,
+                0.1 * i,
+                i,
+                i,
+                np.zeros((INTR.height, INTR.width, 3), np.uint8),
+                noisy.astype(np.float32),
+                INTR,
+            )
+        )
     return frames
 
 
 def arm_state(q: np.ndarray, mode: str = "hold") -> ArmState:
     q = np.asarray(q, float)
-    return ArmState(sim_time_s=0.0, position_rad=q, velocity_rad_s=np.zeros(5), target_rad=q, gripper_width_m=0.0,
-                    gripper_target_m=0.0, ee_position_in_base_m=np.zeros(3),
-                    ee_quat_in_base_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), mode=mode,
-                    program_id="p" if mode == "program" else "")
+    return ArmState(
+        sim_time_s=0.0,
+        position_rad=q,
+        velocity_rad_s=np.zeros(5),
+        target_rad=q,
+        gripper_width_m=0.0,
+        gripper_target_m=0.0,
+        ee_position_in_base_m=np.zeros(3),
+        ee_quat_in_base_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
+        mode=mode,
+        program_id="p" if mode == "program" else "",
+    )
 
 
 @dataclass
@@ -154,8 +192,10 @@ def local_services(root: Path) -> Iterator[Local]:
     with ExitStack() as stack:
         session = stack.enter_context(open_session(ZenohConfig(mode="peer")))
         keys = Keys(f"fuzzlocal{int(time.time() * 1000) % 10**8}")
-        nodes = {name: stack.enter_context(Node(session, keys=keys, site="local", name=name))
-                 for name in ("teaching", "planning", "registration")}
+        nodes = {
+            name: stack.enter_context(Node(session, keys=keys, site="local", name=name))
+            for name in ("teaching", "planning", "registration")
+        }
         files = root / "files"
         (files / "dir").mkdir(parents=True)
         teach = TeachingService(nodes["teaching"], TeachingConfig(files_dir=str(files)))
@@ -167,8 +207,9 @@ def local_services(root: Path) -> Iterator[Local]:
         teach.on_imu(ImuAttitude(quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]), stale=False, age_ms=5.0))
         pixels = ((350, 240), (200, 240), (320, 150), (450, 300), (250, 330))
         seeds = [teach.point_at_click("main", u, v) for u, v in pixels]
-        saved = program_io.SavedPath(np.array([p.position_m for p in seeds]), np.array([p.quat_wxyz for p in seeds]),
-                                     1.0)
+        saved = program_io.SavedPath(
+            np.array([p.position_m for p in seeds]), np.array([p.quat_wxyz for p in seeds]), 1.0
+        )
         program_io.save_json(files / "good.json", saved)
         program_io.export_xml(files / "good.xml", saved)
         (files / "bad.json").write_text('{"schema": "farside.taught_path", "points": [NaN]}')
@@ -177,12 +218,18 @@ def local_services(root: Path) -> Iterator[Local]:
         plan = PlanningService(nodes["planning"], PlanningConfig())
         scene = seen(sw.WorldSpec("easy", 3, 2))
         positions = np.vstack([scene["tops"], scene["box"][None]])
-        ids = [3, 5, 8][:len(scene["tops"])] + [11]
+        ids = [3, 5, 8][: len(scene["tops"])] + [11]
         plan.grid = scene["grid"]
-        labels = ["red", "yellow", "green"][:len(ids) - 1] + ["box"]
-        plan.objects = ObjectList(camera="overhead", ids=ids, labels=labels,
-                                  positions_in_world_m=positions, positions_in_base_m=positions, hits=[30] * len(ids),
-                                  yaws_rad=np.array([0.0] * (len(ids) - 1) + [scene["box_yaw"]]))
+        labels = ["red", "yellow", "green"][: len(ids) - 1] + ["box"]
+        plan.objects = ObjectList(
+            camera="overhead",
+            ids=ids,
+            labels=labels,
+            positions_in_world_m=positions,
+            positions_in_base_m=positions,
+            hits=[30] * len(ids),
+            yaws_rad=np.array([0.0] * (len(ids) - 1) + [scene["box_yaw"]]),
+        )
 
         reg = RegistrationService(nodes["registration"], RegistrationConfig())
         yield Local(Teaching(teach, files, seeds), Planning(plan, ids[:-1], ids[-1]), Registration(reg))
@@ -197,14 +244,38 @@ def local(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Local]:
 
 # --- teaching ------------------------------------------------------------------------------
 
-FILE_PATHS = ["good.json", "good.xml", "bad.json", "bad.xml", "new.json", "new.xml", "dir/new.json", "../x",
-              "../../x.json",
-              "/etc/passwd", "/tmp/x.json", "a" * 1000, "a" * 255 + ".json", "", "dir/", "dir", ".", "..", "a/../../b",
-              "good.json/..", "nul\x00.json", "~/x", "files/../../x.json", "\\..\\x", "é☃.json"]
-_pixel = st.one_of(st.floats(-50.0, 700.0),
-                   st.sampled_from([-0.5, -0.51, 0.0, 239.5, 319.5, 479.49, 479.5, 639.49, 639.5, 5e-324, 1e300,
-                                    -1e300]),
-                   floats)
+FILE_PATHS = [
+    "good.json",
+    "good.xml",
+    "bad.json",
+    "bad.xml",
+    "new.json",
+    "new.xml",
+    "dir/new.json",
+    "../x",
+    "../../x.json",
+    "/etc/passwd",
+    "/tmp/x.json",
+    "a" * 1000,
+    "a" * 255 + ".json",
+    "",
+    "dir/",
+    "dir",
+    ".",
+    "..",
+    "a/../../b",
+    "good.json/..",
+    "nul\x00.json",
+    "~/x",
+    "files/../../x.json",
+    "\\..\\x",
+    "é☃.json",
+]
+_pixel = st.one_of(
+    st.floats(-50.0, 700.0),
+    st.sampled_from([-0.5, -0.51, 0.0, 239.5, 319.5, 479.49, 479.5, 639.49, 639.5, 5e-324, 1e300, -1e300]),
+    floats,
+)
 _index = st.one_of(st.integers(-3, 10), st.sampled_from([-(2**63) + 1, 2**63 - 1, 200, 201]))
 
 
@@ -215,11 +286,20 @@ def _orders(draw: st.DrawFn) -> list[int]:
     return draw(st.lists(_index, max_size=10))
 
 
-path_edits = st.builds(PathEdit, op=st.sampled_from(PATH_EDITS),
-                       camera=st.sampled_from(["main", "main", "main", "side", "", "x" * 64]),
-                       u=_pixel, v=_pixel, index=_index, order=_orders())
-teach_commands = st.builds(TeachCommand, command=st.sampled_from(TEACH_COMMANDS),
-                           path=st.one_of(st.sampled_from(FILE_PATHS), st.text(max_size=1024)))
+path_edits = st.builds(
+    PathEdit,
+    op=st.sampled_from(PATH_EDITS),
+    camera=st.sampled_from(["main", "main", "main", "side", "", "x" * 64]),
+    u=_pixel,
+    v=_pixel,
+    index=_index,
+    order=_orders(),
+)
+teach_commands = st.builds(
+    TeachCommand,
+    command=st.sampled_from(TEACH_COMMANDS),
+    path=st.one_of(st.sampled_from(FILE_PATHS), st.text(max_size=1024)),
+)
 teaching_messages = st.one_of(typed(PathEdit), typed(TeachCommand), *[path_edits, teach_commands] * 3)
 
 
@@ -258,8 +338,9 @@ def teaching_property(t: Teaching, points: int, messages: list[Message]) -> None
 
 @settings(max_examples=200, **SETTINGS)
 @given(points=st.integers(0, 5), messages=st.lists(teaching_messages, min_size=1, max_size=6))
-def test_teaching_handlers_never_break_and_refusals_change_nothing(local: Local, points: int,
-                                                                   messages: list[Message]) -> None:
+def test_teaching_handlers_never_break_and_refusals_change_nothing(
+    local: Local, points: int, messages: list[Message]
+) -> None:
     teaching_property(local.teaching, points, messages)
 
 
@@ -286,16 +367,20 @@ def task_requests(draw: st.DrawFn, ids: list[int], box_id: int) -> TaskRequest:
     in_map = hnp.arrays(np.float64, 2, elements=st.floats(-0.8, 3.5))
     far = hnp.arrays(np.float64, 2, elements=st.sampled_from([-1e300, 1e300, -50.0, 50.0, 1e9, 0.0]))
     odd = hnp.arrays(np.float64, st.sampled_from([0, 1, 3]), elements=floats)
-    selection = st.one_of(st.lists(st.sampled_from(ids), min_size=1, max_size=len(ids), unique=True),  # often feasible
-                          st.lists(some_id, max_size=5, unique=draw(st.booleans())))
-    return TaskRequest(op=draw(st.sampled_from((*TASK_OPS, "plan", "edit"))), object_ids=draw(selection),
-                       box_id=draw(st.one_of(st.just(box_id), st.just(box_id), some_id)),
-                       algorithm=draw(st.sampled_from(["astar", "dijkstra"])),
-                       plan_id=draw(st.one_of(st.just(CURRENT), st.just(CURRENT),
-                                              st.sampled_from(["", "nope", "x" * 64]))),
-                       edit_op=draw(st.sampled_from((*ROUTE_EDIT_OPS * 3, "", "teleport"))),
-                       index=draw(st.one_of(st.integers(0, 2), _index)),
-                       xy_m=draw(st.one_of(in_map, in_map, in_map, far, odd)))
+    selection = st.one_of(
+        st.lists(st.sampled_from(ids), min_size=1, max_size=len(ids), unique=True),  # often feasible
+        st.lists(some_id, max_size=5, unique=draw(st.booleans())),
+    )
+    return TaskRequest(
+        op=draw(st.sampled_from((*TASK_OPS, "plan", "edit"))),
+        object_ids=draw(selection),
+        box_id=draw(st.one_of(st.just(box_id), st.just(box_id), some_id)),
+        algorithm=draw(st.sampled_from(["astar", "dijkstra"])),
+        plan_id=draw(st.one_of(st.just(CURRENT), st.just(CURRENT), st.sampled_from(["", "nope", "x" * 64]))),
+        edit_op=draw(st.sampled_from((*ROUTE_EDIT_OPS * 3, "", "teleport"))),
+        index=draw(st.one_of(st.integers(0, 2), _index)),
+        xy_m=draw(st.one_of(in_map, in_map, in_map, far, odd)),
+    )
 
 
 def check_planning(p: Planning, msg: TaskRequest, cancel_early: bool = False) -> None:
@@ -353,10 +438,13 @@ def test_a_confirmed_task_without_a_base_fails_with_the_reason(local: Local) -> 
 
 _limits = st.tuples(*(st.floats(lo - 0.02, hi + 0.02) for lo, hi in ARM_LIMITS_RAD))
 arm_states = st.one_of(
-    st.none(), typed(ArmState),
+    st.none(),
+    typed(ArmState),
     st.builds(arm_state, st.builds(np.array, _limits), st.sampled_from(["hold", "hold", "streaming", "program", ""])),
-    st.builds(arm_state, hnp.arrays(np.float64, 5,
-                                    elements=st.one_of(floats, st.sampled_from([1e3, 1e6, -1e6, 1e300])))))
+    st.builds(
+        arm_state, hnp.arrays(np.float64, 5, elements=st.one_of(floats, st.sampled_from([1e3, 1e6, -1e6, 1e300])))
+    ),
+)
 _cameras = st.lists(st.sampled_from(["main", "main", "side", "", "main "]), max_size=4)
 registration_requests = st.one_of(typed(RegistrationRequest), st.builds(RegistrationRequest, cameras=_cameras))
 
@@ -387,8 +475,9 @@ def check_registration(r: Registration, state: ArmState | None, msg: Registratio
 
 @settings(max_examples=200, **SETTINGS)
 @given(state=arm_states, msg=registration_requests, busy=st.booleans())
-def test_registration_handler_never_breaks_and_refusals_start_nothing(local: Local, state: ArmState | None,
-                                                                      msg: RegistrationRequest, busy: bool) -> None:
+def test_registration_handler_never_breaks_and_refusals_start_nothing(
+    local: Local, state: ArmState | None, msg: RegistrationRequest, busy: bool
+) -> None:
     check_registration(local.registration, state, msg, busy)
 
 
@@ -397,8 +486,9 @@ def test_an_arm_state_far_outside_the_joint_limits_is_refused_at_once(local: Loc
     (4 s from 1000 rad, hours from 1e6, a MemoryError from 1e300) on the Zenoh thread."""
     for q in ([0.0, 0.0, 0.0, 0.0, 1e6], [0.0, 0.0, 0.0, 0.0, 1e300], [1e3, 0.0, 0.0, 0.0, 0.0]):
         started = time.monotonic()
-        check_registration(local.registration, arm_state(np.array(q)), RegistrationRequest(cameras=["main"]),
-                           busy=False)
+        check_registration(
+            local.registration, arm_state(np.array(q)), RegistrationRequest(cameras=["main"]), busy=False
+        )
         assert time.monotonic() - started < 1.0
     svc = local.registration.svc
     svc.robot.arm_state = arm_state(np.array([0.0, 0.0, 0.0, 0.0, 1e6]))
@@ -413,6 +503,7 @@ def test_an_arm_state_far_outside_the_joint_limits_is_refused_at_once(local: Loc
 
 # --- the long run --------------------------------------------------------------------------
 
+
 def long_run(per_handler: int, seed: int, only: tuple[str, ...] = ()) -> dict[str, Any]:
     """Drive every property until each handler key has met ``per_handler`` messages
     (``only``: the services to fuzz, default all; Ctrl-C ends the run with what it has)."""
@@ -421,6 +512,7 @@ def long_run(per_handler: int, seed: int, only: tuple[str, ...] = ()) -> dict[st
     report: dict[str, Any] = {"per_handler": per_handler, "seed": seed, "failures": []}
     start = time.monotonic()
     with tempfile.TemporaryDirectory() as tmp, local_services(Path(tmp)) as services:
+
         def run(keys: tuple[str, ...], examples_per_round: int, prop: Any, **strategies: st.SearchStrategy) -> None:
             if only and keys[0].split(".")[0] not in only:
                 return
@@ -428,7 +520,8 @@ def long_run(per_handler: int, seed: int, only: tuple[str, ...] = ()) -> dict[st
             while min(COUNTS[k]["accepted"] + COUNTS[k]["refused"] for k in keys) < per_handler:  # past the decoder
                 rounds += 1
                 test = settings(max_examples=examples_per_round, phases=[Phase.generate, Phase.shrink], **SETTINGS)(
-                    given(**strategies)(prop))
+                    given(**strategies)(prop)
+                )
                 try:
                     hypothesis_seed(seed + rounds)(test)()
                 except Exception as exc:  # a failure of a property: reported, and the run fails
@@ -440,17 +533,32 @@ def long_run(per_handler: int, seed: int, only: tuple[str, ...] = ()) -> dict[st
             for k in keys:
                 COUNTS[k]["duration_s"] = round(time.monotonic() - began)
 
-        run(("teaching.on_edit", "teaching.on_command"), 1000,
+        run(
+            ("teaching.on_edit", "teaching.on_command"),
+            1000,
             lambda points, messages: teaching_property(services.teaching, points, messages),
-            points=st.integers(0, 5), messages=st.lists(teaching_messages, min_size=1, max_size=6))
-        run(("registration.on_request",), 2000,
+            points=st.integers(0, 5),
+            messages=st.lists(teaching_messages, min_size=1, max_size=6),
+        )
+        run(
+            ("registration.on_request",),
+            2000,
             lambda state, msg, busy: check_registration(services.registration, state, msg, busy),
-            state=arm_states, msg=registration_requests, busy=st.booleans())
+            state=arm_states,
+            msg=registration_requests,
+            busy=st.booleans(),
+        )
         run(("console.parse",), 5000, lambda text: _counted("console.parse", check_parse(text)), text=console_requests)
-        run(("planning.on_task",), 500, lambda messages: planning_property(services.planning, messages),
-            messages=planning_messages(services.planning))
-    report["handlers"] = {k: {**dict(v), "handled": v["accepted"] + v["refused"],
-                              "top_reasons": dict(REASONS[k].most_common(12))} for k, v in sorted(COUNTS.items())}
+        run(
+            ("planning.on_task",),
+            500,
+            lambda messages: planning_property(services.planning, messages),
+            messages=planning_messages(services.planning),
+        )
+    report["handlers"] = {
+        k: {**dict(v), "handled": v["accepted"] + v["refused"], "top_reasons": dict(REASONS[k].most_common(12))}
+        for k, v in sorted(COUNTS.items())
+    }
     report["duration_s"] = round(time.monotonic() - start, 1)
     return report
 

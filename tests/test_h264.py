@@ -26,7 +26,7 @@ def picture(i: int) -> np.ndarray:
     """A scene with edges and colour that moves 2 px a picture (so P-frames refer to the last)."""
     y, x = np.mgrid[0:H, 0:W]
     rgb = np.stack([(x * 2 + i * 4) % 256, (y * 2) % 256, ((x + y + 2 * i) % 64) * 4], axis=-1).astype(np.uint8)
-    rgb[30:60, 20 + 2 * i: 50 + 2 * i] = (0, 0, 255)
+    rgb[30:60, 20 + 2 * i : 50 + 2 * i] = (0, 0, 255)
     return rgb
 
 
@@ -68,7 +68,9 @@ def test_pictures_decode_in_order_and_match_the_source() -> None:
     pictures = encoded(10)
     decoder = H264Decoder((H, W))
     for i, (data, _key) in enumerate(pictures):
-        assert psnr_db(to_rgb(decoder.decode(data, seq=i + 1)), picture(i)) > 25  # the same picture (4:2:0 costs this synthetic one ~28 dB; another picture is < 15)
+        assert (
+            psnr_db(to_rgb(decoder.decode(data, seq=i + 1)), picture(i)) > 25
+        )  # the same picture (4:2:0 costs this synthetic one ~28 dB; another picture is < 15)
 
 
 def test_a_lost_picture_refuses_the_rest_until_a_keyframe_then_recovers() -> None:
@@ -83,7 +85,11 @@ def test_a_lost_picture_refuses_the_rest_until_a_keyframe_then_recovers() -> Non
 def test_a_receiver_that_joins_late_waits_for_a_keyframe() -> None:
     pictures = encoded(6, keyframe_at=(4,))
     assert outcomes(H264Decoder((H, W)), [(i + 1, d) for i, (d, _k) in enumerate(pictures)][2:]) == [
-        "keyframe", "keyframe", "ok", "ok"]
+        "keyframe",
+        "keyframe",
+        "ok",
+        "ok",
+    ]
 
 
 def _flip(data: bytes, at: list[int]) -> bytes:
@@ -93,12 +99,15 @@ def _flip(data: bytes, at: list[int]) -> bytes:
     return bytes(b)
 
 
-@pytest.mark.parametrize("damage, cause", [
-    (lambda p: p[1][: len(p[1]) // 2], ("corrupt",)),  # a truncated P-frame: FFmpeg conceals; we refuse
-    (lambda p: p[1] + p[2], ("h264",)),  # two access units in one message
-    (lambda p: b"\x00\x00\x00\x01" + bytes(range(256)) * 4, ("h264", "keyframe")),  # garbage
-    (lambda p: b"", ("h264",)),
-])
+@pytest.mark.parametrize(
+    "damage, cause",
+    [
+        (lambda p: p[1][: len(p[1]) // 2], ("corrupt",)),  # a truncated P-frame: FFmpeg conceals; we refuse
+        (lambda p: p[1] + p[2], ("h264",)),  # two access units in one message
+        (lambda p: b"\x00\x00\x00\x01" + bytes(range(256)) * 4, ("h264", "keyframe")),  # garbage
+        (lambda p: b"", ("h264",)),
+    ],
+)
 def test_damaged_pictures_are_refused_with_a_cause_and_never_shown(damage, cause: tuple[str, ...]) -> None:
     pictures = [d for d, _k in encoded(3)]
     decoder = H264Decoder((H, W))
@@ -128,7 +137,9 @@ def test_the_bitrate_can_be_lowered_between_pictures() -> None:
     enc = H264Encoder(W, H, fps=30, bitrate_kbps=2000, keyframe_interval_s=3600)
 
     def mean_bytes() -> float:  # noisy pictures use whatever bits they are given
-        return float(np.mean([len(enc.encode(rng.integers(0, 256, (H, W, 3), dtype=np.uint8)).data) for _ in range(30)]))
+        return float(
+            np.mean([len(enc.encode(rng.integers(0, 256, (H, W, 3), dtype=np.uint8)).data) for _ in range(30)])
+        )
 
     high = mean_bytes()
     assert enc.set_bitrate_kbps(200) == 200 and enc.set_bitrate_kbps(10_000) == 2000  # clamped to the top
@@ -143,11 +154,13 @@ def test_the_bitrate_can_be_lowered_between_pictures() -> None:
 @pytest.fixture()
 def nodes() -> Iterator[tuple[Node, Node]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_session(ZenohConfig(mode="router", listen=(endpoint,))), \
-            open_session(ZenohConfig(mode="client", connect=(endpoint,))) as a, \
-            open_session(ZenohConfig(mode="client", connect=(endpoint,))) as b, \
-            Node(a, keys=KEYS, site="remote", name="fake_camera") as camera, \
-            Node(b, keys=KEYS, site="local", name="receiver") as receiver:
+    with (
+        open_session(ZenohConfig(mode="router", listen=(endpoint,))),
+        open_session(ZenohConfig(mode="client", connect=(endpoint,))) as a,
+        open_session(ZenohConfig(mode="client", connect=(endpoint,))) as b,
+        Node(a, keys=KEYS, site="remote", name="fake_camera") as camera,
+        Node(b, keys=KEYS, site="local", name="receiver") as receiver,
+    ):
         yield camera, receiver
 
 
@@ -168,13 +181,23 @@ def test_a_receiver_asks_for_a_keyframe_when_it_joins_and_after_a_lost_picture(n
             enc.request_keyframe()
             requests.clear()
         p, seq = enc.encode(picture(i % 20)), seq + 1
-        msg = ColorFrame(camera="main", frame_index=seq, sim_time_s=seq / 30, capture_ns=seq, codec="h264",
-                         data=p.data, keyframe=p.keyframe, seq=seq)
+        msg = ColorFrame(
+            camera="main",
+            frame_index=seq,
+            sim_time_s=seq / 30,
+            capture_ns=seq,
+            codec="h264",
+            data=p.data,
+            keyframe=p.keyframe,
+            seq=seq,
+        )
         if not lost:
             color.put(encode(msg))
 
     try:
-        info.put(CameraInfo(camera="main", width=W, height=H, fx=100.0, fy=100.0, cx=63.5, cy=47.5, depth_scale_m=0.001))
+        info.put(
+            CameraInfo(camera="main", width=W, height=H, fx=100.0, fy=100.0, cx=63.5, cy=47.5, depth_scale_m=0.001)
+        )
         assert wait_for(lambda: stream.intrinsics is not None, 10.0)
         send(0, lost=True)  # the keyframe goes before the receiver saw anything: it joins a running stream
         for i in range(1, 6):
@@ -225,8 +248,20 @@ def test_a_stream_nobody_takes_from_stops_listening_and_rejoins_at_a_keyframe_qu
             enc.request_keyframe()
             requests.clear()
         p, seq = enc.encode(picture(seq % 20)), seq + 1
-        color.put(encode(ColorFrame(camera="main", frame_index=seq, sim_time_s=seq / 30, capture_ns=seq, codec="h264",
-                                    data=p.data, keyframe=p.keyframe, seq=seq)))
+        color.put(
+            encode(
+                ColorFrame(
+                    camera="main",
+                    frame_index=seq,
+                    sim_time_s=seq / 30,
+                    capture_ns=seq,
+                    codec="h264",
+                    data=p.data,
+                    keyframe=p.keyframe,
+                    seq=seq,
+                )
+            )
+        )
 
     def take_while_sending() -> bool:
         for _ in range(300):
@@ -237,7 +272,9 @@ def test_a_stream_nobody_takes_from_stops_listening_and_rejoins_at_a_keyframe_qu
 
     try:
         assert wait_for(lambda: color.matching_status.matching, 20.0)
-        info.put(CameraInfo(camera="main", width=W, height=H, fx=100.0, fy=100.0, cx=63.5, cy=47.5, depth_scale_m=0.001))
+        info.put(
+            CameraInfo(camera="main", width=W, height=H, fx=100.0, fy=100.0, cx=63.5, cy=47.5, depth_scale_m=0.001)
+        )
         assert wait_for(lambda: stream.intrinsics is not None, 10.0)
         assert take_while_sending()
         decoded = stream.h264.decoded
@@ -257,8 +294,12 @@ def test_a_stream_nobody_takes_from_stops_listening_and_rejoins_at_a_keyframe_qu
         # Joined mid-stream: it skipped the pictures before a keyframe and asked for one; or the
         # first picture it heard was a keyframe (x264 puts one at a scene cut, the test's
         # pictures cycle; or a late request of the first join was served) and it had no need.
-        assert stream.h264.keyframe_requests > asked or stream.h264.skipped_joining == skipped, \
-            (stream.h264.keyframe_requests, asked, stream.h264.skipped_joining, skipped)
+        assert stream.h264.keyframe_requests > asked or stream.h264.skipped_joining == skipped, (
+            stream.h264.keyframe_requests,
+            asked,
+            stream.h264.skipped_joining,
+            skipped,
+        )
         assert receiver.rejections.counts.get(f"{KEYS.camera_color('main')}: keyframe", 0) == 0
     finally:
         stream.close()

@@ -28,8 +28,10 @@ def test_least_over_keeps_the_least_within_its_history() -> None:
 def watched():
     with open_session(ZenohConfig(mode="peer")) as session:
         keys = Keys(f"hb{time.time_ns() % 10**9}")
-        with Node(session, keys=keys, site="remote", name="driver") as robot, \
-                Node(session, keys=keys, site="local", name="operator") as operator:
+        with (
+            Node(session, keys=keys, site="remote", name="driver") as robot,
+            Node(session, keys=keys, site="local", name="operator") as operator,
+        ):
             watch = OperatorWatch(robot)
             out = operator.publisher(keys.operator_heartbeat)
 

@@ -23,16 +23,22 @@ def through_relay(profile: str, **kwargs) -> Iterator[tuple[DatagramProxy, socke
     remote = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     remote.bind(("127.0.0.1", 0))
     local = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    with remote, local, DatagramProxy(listen=("127.0.0.1", 0), upstream=remote.getsockname(),
-                                      profile=parse_profile(profile), **kwargs) as relay:
+    with (
+        remote,
+        local,
+        DatagramProxy(
+            listen=("127.0.0.1", 0), upstream=remote.getsockname(), profile=parse_profile(profile), **kwargs
+        ) as relay,
+    ):
         local.connect(("127.0.0.1", relay.port))
         remote.settimeout(1.0)
         local.settimeout(1.0)
         yield relay, local, remote
 
 
-def send_and_collect(src: socket.socket, dst: socket.socket, *, count: int, size: int = 200,
-                     spacing_s: float = 0.0) -> dict[int, float]:
+def send_and_collect(
+    src: socket.socket, dst: socket.socket, *, count: int, size: int = 200, spacing_s: float = 0.0
+) -> dict[int, float]:
     """Send ``count`` stamped datagrams; the one-way delay (ms) of each that arrived, by number
     (received as they come, so no kernel buffer overflows and loses some by accident)."""
     arrived: dict[int, float] = {}
@@ -43,7 +49,7 @@ def send_and_collect(src: socket.socket, dst: socket.socket, *, count: int, size
                 data = dst.recv(65_535)
             except TimeoutError:
                 return
-            seq, sent_s = STAMP.unpack(data[:STAMP.size])
+            seq, sent_s = STAMP.unpack(data[: STAMP.size])
             arrived[seq] = (time.monotonic() - sent_s) * 1000.0
 
     receiver = threading.Thread(target=receive)

@@ -30,18 +30,30 @@ def test_inline_both_directions():
     assert p.to_remote.rate_bytes_per_s == 2.5e6
 
 
-@pytest.mark.parametrize(("text", "latency_ms"), [
-    ("latency=1.5s", 1500.0), ("latency=250us", 0.25), ("latency=.5ms", 0.5), ("LATENCY=20MS", 20.0),
-    ("latency = 7 ms", 7.0),
-])
+@pytest.mark.parametrize(
+    ("text", "latency_ms"),
+    [
+        ("latency=1.5s", 1500.0),
+        ("latency=250us", 0.25),
+        ("latency=.5ms", 0.5),
+        ("LATENCY=20MS", 20.0),
+        ("latency = 7 ms", 7.0),
+    ],
+)
 def test_duration_units(text, latency_ms):
     assert parse_profile(text).to_local.latency_ms == pytest.approx(latency_ms)
 
 
-@pytest.mark.parametrize(("text", "rate_mbit"), [
-    ("rate=500kbit", 0.5), ("rate=20mbit", 20.0), ("rate=1.5gbit", 1500.0), ("rate=5Mbit", 5.0),
-    ("rate=unlimited", None),
-])
+@pytest.mark.parametrize(
+    ("text", "rate_mbit"),
+    [
+        ("rate=500kbit", 0.5),
+        ("rate=20mbit", 20.0),
+        ("rate=1.5gbit", 1500.0),
+        ("rate=5Mbit", 5.0),
+        ("rate=unlimited", None),
+    ],
+)
 def test_rate_units(text, rate_mbit):
     assert parse_profile(text).to_remote.rate_mbit == (pytest.approx(rate_mbit) if rate_mbit else None)
 
@@ -69,34 +81,37 @@ def test_named_profile_with_overrides():
     assert both.to_remote.loss_pct == both.to_local.loss_pct == 2 and both.seed == 3
 
 
-@pytest.mark.parametrize(("text", "reason"), [
-    ("", "empty impairment profile"),
-    ("bogus", "unknown impairment profile 'bogus'; known: "),
-    ("latency=120", "needs a unit"),
-    ("latency=120mbit", "unit 'mbit' is not one of"),
-    ("loss=5", "needs a unit, one of ['%']"),
-    ("rate=20", "needs a unit, one of ['gbit', 'kbit', 'mbit']"),
-    ("rate=20mbps", "unit 'mbps' is not one of"),
-    ("latency=-3ms", "is not a non-negative number"),
-    ("latency=abc", "is not a non-negative number"),
-    ("latency=nanms", "is not a non-negative number"),
-    ("loss=100%", "loss_pct must be in [0, 100)"),
-    ("loss=150%", "loss_pct must be in [0, 100)"),
-    ("rate=0mbit", "rate_mbit must be at least"),
-    ("latency=61s", "latency_ms must be in [0, 60000]"),
-    ("latency", "unknown impairment profile 'latency'"),
-    ("latency,loss=1%", "expected KEY=VALUE, got 'latency'"),
-    ("latency=", "expected KEY=VALUE"),
-    ("delay=5ms", "unknown key 'delay'; known: latency"),
-    ("latency=1ms,latency=2ms", "'latency' given twice"),
-    ("to_moon:latency=1ms", "direction must be one of"),
-    ("to_local:latency=1ms;to_local:loss=1%", "direction 'to_local' given twice"),
-    ("to_local:latency=1ms;loss=1%", "only the first section may apply to both directions"),
-    ("latency=1ms;;loss=1%", "empty section"),
-    ("to_local:seed=3", "seed applies to the whole profile"),
-    ("seed=x", "seed must be an integer"),
-    ("jitter=1ms,jitter_dist=pareto", "jitter_dist must be one of"),
-])
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        ("", "empty impairment profile"),
+        ("bogus", "unknown impairment profile 'bogus'; known: "),
+        ("latency=120", "needs a unit"),
+        ("latency=120mbit", "unit 'mbit' is not one of"),
+        ("loss=5", "needs a unit, one of ['%']"),
+        ("rate=20", "needs a unit, one of ['gbit', 'kbit', 'mbit']"),
+        ("rate=20mbps", "unit 'mbps' is not one of"),
+        ("latency=-3ms", "is not a non-negative number"),
+        ("latency=abc", "is not a non-negative number"),
+        ("latency=nanms", "is not a non-negative number"),
+        ("loss=100%", "loss_pct must be in [0, 100)"),
+        ("loss=150%", "loss_pct must be in [0, 100)"),
+        ("rate=0mbit", "rate_mbit must be at least"),
+        ("latency=61s", "latency_ms must be in [0, 60000]"),
+        ("latency", "unknown impairment profile 'latency'"),
+        ("latency,loss=1%", "expected KEY=VALUE, got 'latency'"),
+        ("latency=", "expected KEY=VALUE"),
+        ("delay=5ms", "unknown key 'delay'; known: latency"),
+        ("latency=1ms,latency=2ms", "'latency' given twice"),
+        ("to_moon:latency=1ms", "direction must be one of"),
+        ("to_local:latency=1ms;to_local:loss=1%", "direction 'to_local' given twice"),
+        ("to_local:latency=1ms;loss=1%", "only the first section may apply to both directions"),
+        ("latency=1ms;;loss=1%", "empty section"),
+        ("to_local:seed=3", "seed applies to the whole profile"),
+        ("seed=x", "seed must be an integer"),
+        ("jitter=1ms,jitter_dist=pareto", "jitter_dist must be one of"),
+    ],
+)
 def test_bad_inline_profiles_say_why(text, reason):
     with pytest.raises(ValueError) as info:
         parse_profile(text)
@@ -116,15 +131,18 @@ def test_link_impairment_validation():
         ImpairmentProfile(name="x", to_remote=LinkImpairment(), to_local=LinkImpairment(), seed=1.5)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize(("toml", "reason"), [
-    ("[bad]\nlatency_ms = -1\n", "profile [bad].to_remote: latency_ms must be in [0, 60000], not -1"),
-    ("[bad]\nlatency = 5\n", "profile [bad]: unknown keys ['latency']"),
-    ("[bad]\n[bad.to_local]\nloss = 5\n", "profile [bad].to_local: expected a table with keys from"),
-    ("[bad]\nrate_mbit = \"fast\"\n", "rate_mbit must be a number, not 'fast'"),
-    ("[Bad]\n", "names are lower case"),
-    ("[bad]\nseed = \"x\"\n", "seed must be an integer"),
-    ("[bad\n", "impairment profiles file"),
-])
+@pytest.mark.parametrize(
+    ("toml", "reason"),
+    [
+        ("[bad]\nlatency_ms = -1\n", "profile [bad].to_remote: latency_ms must be in [0, 60000], not -1"),
+        ("[bad]\nlatency = 5\n", "profile [bad]: unknown keys ['latency']"),
+        ("[bad]\n[bad.to_local]\nloss = 5\n", "profile [bad].to_local: expected a table with keys from"),
+        ('[bad]\nrate_mbit = "fast"\n', "rate_mbit must be a number, not 'fast'"),
+        ("[Bad]\n", "names are lower case"),
+        ('[bad]\nseed = "x"\n', "seed must be an integer"),
+        ("[bad\n", "impairment profiles file"),
+    ],
+)
 def test_bad_profiles_file_says_where_and_why(tmp_path, toml, reason):
     path = tmp_path / "profiles.toml"
     path.write_text(toml)

@@ -28,9 +28,12 @@ FRAME = struct.Struct("<Qd48x")  # sequence number, send time (monotonic s); 64 
 @contextmanager
 def through_proxy(profile: str, **kwargs) -> Iterator[tuple[ImpairmentProxy, socket.socket, socket.socket]]:
     """(proxy, local end, remote end) of one TCP connection through a proxy."""
-    with socket.create_server(("127.0.0.1", 0)) as server, \
-            ImpairmentProxy(listen=("127.0.0.1", 0), upstream=server.getsockname(), profile=parse_profile(profile),
-                            **kwargs) as proxy:
+    with (
+        socket.create_server(("127.0.0.1", 0)) as server,
+        ImpairmentProxy(
+            listen=("127.0.0.1", 0), upstream=server.getsockname(), profile=parse_profile(profile), **kwargs
+        ) as proxy,
+    ):
         server.settimeout(5)
         local = socket.create_connection(("127.0.0.1", proxy.port), timeout=5)
         remote, _ = server.accept()
@@ -267,9 +270,26 @@ def test_command_line_proxy_forwards_reports_and_stops():
     with socket.create_server(("127.0.0.1", 0)) as server:
         server.settimeout(10)
         upstream = "%s:%d" % server.getsockname()
-        proc = subprocess.Popen([sys.executable, "-m", "common.impairment.proxy", "--listen", "127.0.0.1:0",
-                                 "--upstream", upstream, "--impair", "latency=5ms", "--seed", "9", "--stats-every", "0.2"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "common.impairment.proxy",
+                "--listen",
+                "127.0.0.1:0",
+                "--upstream",
+                upstream,
+                "--impair",
+                "latency=5ms",
+                "--seed",
+                "9",
+                "--stats-every",
+                "0.2",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
             hello = json.loads(proc.stdout.readline())
             port = int(hello["listening"].rsplit(":", 1)[1])
@@ -292,6 +312,20 @@ def test_command_line_proxy_forwards_reports_and_stops():
 
 
 def test_command_line_rejects_a_bad_profile():
-    done = subprocess.run([sys.executable, "-m", "common.impairment.proxy", "--listen", "127.0.0.1:0",
-                           "--upstream", "127.0.0.1:1", "--impair", "latency=5"], capture_output=True, text=True, timeout=20)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "common.impairment.proxy",
+            "--listen",
+            "127.0.0.1:0",
+            "--upstream",
+            "127.0.0.1:1",
+            "--impair",
+            "latency=5",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
     assert done.returncode == 2 and "latency='5' needs a unit" in done.stderr

@@ -39,12 +39,19 @@ def two_sites(profile: str) -> Iterator[Link]:
     local_ep = f"tcp/127.0.0.1:{free_port()}"
     with ExitStack() as stack:
         stack.enter_context(open_session(ZenohConfig(mode="router", listen=(remote_ep,))))
-        proxy = stack.enter_context(ImpairmentProxy(listen=("127.0.0.1", 0), upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
-                                                    profile=parse_profile(profile)))
+        proxy = stack.enter_context(
+            ImpairmentProxy(
+                listen=("127.0.0.1", 0),
+                upstream=("127.0.0.1", int(remote_ep.rsplit(":", 1)[1])),
+                profile=parse_profile(profile),
+            )
+        )
         stack.enter_context(open_session(ZenohConfig(mode="router", listen=(local_ep,), connect=(proxy.endpoint,))))
         remote = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(remote_ep,))))
         local = stack.enter_context(open_session(ZenohConfig(mode="client", connect=(local_ep,))))
-        assert proxy.wait_connections(len(PRIORITY_LINKS), timeout_s=5), "the local router did not connect through the proxy"
+        assert proxy.wait_connections(len(PRIORITY_LINKS), timeout_s=5), (
+            "the local router did not connect through the proxy"
+        )
         yield Link(proxy, local, remote)
 
 
@@ -71,7 +78,9 @@ def wait_until_routed(publisher: zenoh.Session, key: str, received: Received, ti
     received.delays_ms.clear()
 
 
-def one_way(publisher: zenoh.Session, subscriber: zenoh.Session, key: str, *, count: int, spacing_s: float) -> np.ndarray:
+def one_way(
+    publisher: zenoh.Session, subscriber: zenoh.Session, key: str, *, count: int, spacing_s: float
+) -> np.ndarray:
     received = Received()
     with subscriber.declare_subscriber(key, received):
         wait_until_routed(publisher, key, received)

@@ -130,9 +130,12 @@ def router() -> Iterator[str]:
 def running_bridge(router: str, config: ImuBridgeConfig) -> Iterator[Bridge]:
     client = ZenohConfig(mode="client", connect=(router,))
     stop = threading.Event()
-    with open_session(client) as test_session, open_session(client) as bridge_session, \
-            Node(test_session, keys=Keys(), site="local", name="imu_test") as test_node, \
-            Node(bridge_session, keys=Keys(), site="local", name="imu_bridge") as bridge_node:
+    with (
+        open_session(client) as test_session,
+        open_session(client) as bridge_session,
+        Node(test_session, keys=Keys(), site="local", name="imu_test") as test_node,
+        Node(bridge_session, keys=Keys(), site="local", name="imu_bridge") as bridge_node,
+    ):
         bridge = Bridge(bridge_node, config)
 
         def keep(items: list) -> Callable[[object], None]:
@@ -140,6 +143,7 @@ def running_bridge(router: str, config: ImuBridgeConfig) -> Iterator[Bridge]:
                 with bridge.cond:
                     items.append(msg)
                     bridge.cond.notify_all()
+
             return add
 
         test_node.subscribe(test_node.keys.imu_attitude, ImuAttitude, keep(bridge.attitudes))
@@ -156,8 +160,20 @@ def running_bridge(router: str, config: ImuBridgeConfig) -> Iterator[Bridge]:
 
 @contextmanager
 def sim_device(target: str, script: list[dict], *flags: str) -> Iterator[subprocess.Popen]:
-    cmd = [sys.executable, "-m", "local_site.devices.sim_imu", "--target", target, "--script", json.dumps(script),
-           "--rate-hz", "100", "--log-level", "warning", *flags]
+    cmd = [
+        sys.executable,
+        "-m",
+        "local_site.devices.sim_imu",
+        "--target",
+        target,
+        "--script",
+        json.dumps(script),
+        "--rate-hz",
+        "100",
+        "--log-level",
+        "warning",
+        *flags,
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO)
     try:
         yield proc
@@ -304,8 +320,11 @@ def test_a_second_device_is_refused_until_the_first_is_gone(router: str) -> None
     first's alone. The second is followed only after the first has been silent."""
     target, config = udp_config(relock_after_ms=1000.0)
     first = [{"t": 0.0, "rpy_deg": POSE_A, "buttons": []}]
-    second = [{"t": 0.0, "rpy_deg": POSE_B, "buttons": ["start", "faster"]}, {"t": 0.5, "buttons": ["slower"]},
-              {"t": 1.0, "buttons": ["start", "faster"]}]
+    second = [
+        {"t": 0.0, "rpy_deg": POSE_B, "buttons": ["start", "faster"]},
+        {"t": 0.5, "buttons": ["slower"]},
+        {"t": 1.0, "buttons": ["start", "faster"]},
+    ]
     comp = mavutil.mavlink.MAV_COMP_ID_IMU
     with running_bridge(router, config) as bridge, sim_device(target, first) as device_a:
         bridge.wait_attitude(fresh_near(POSE_A))
@@ -321,7 +340,8 @@ def test_a_second_device_is_refused_until_the_first_is_gone(router: str) -> None
             device_a.wait(5.0)
             taken = bridge.wait_attitude(fresh_near(POSE_B), 4.0)  # ...the second is followed
             assert bridge.node.stats.get("device_system_id") == 2 or bridge.wait(
-                lambda: bridge.node.stats.get("device_system_id") == 2, 1.0)
+                lambda: bridge.node.stats.get("device_system_id") == 2, 1.0
+            )
             assert bridge.wait(lambda: any(b.pressed for b in bridge.buttons), 3.0)
     assert taken is not None
 

@@ -47,11 +47,13 @@ def test_without_a_directory_nothing_is_kept_and_it_says_so() -> None:
 def test_a_damaged_record_is_kept_aside_reported_and_never_overwritten(tmp_path: Path, damage: str) -> None:
     file = tmp_path / "path.journal"
     good = encode_record("path", 1, {"revision": 3})
-    data = {"truncated": good[: len(good) // 2],
-            "flipped": good[:-3] + bytes([good[-3] ^ 0xFF]) + good[-2:],
-            "garbage": b"\x00not msgpack at all\xff" * 10,
-            "newer": encode_record("path", 2, {"revision": 3}),
-            "other_record": encode_record("imu_calibration", 1, {})}[damage]
+    data = {
+        "truncated": good[: len(good) // 2],
+        "flipped": good[:-3] + bytes([good[-3] ^ 0xFF]) + good[-2:],
+        "garbage": b"\x00not msgpack at all\xff" * 10,
+        "newer": encode_record("path", 2, {"revision": 3}),
+        "other_record": encode_record("imu_calibration", 1, {}),
+    }[damage]
     file.write_bytes(data)
     j = Journal(tmp_path)
     assert j.restore("path", version=1) is None
@@ -83,11 +85,13 @@ def test_decode_refuses_what_is_not_a_record() -> None:
 def _fail_with(code: int):
     def write_all(fd: int, data: bytes) -> None:
         raise OSError(code, os.strerror(code))
+
     return write_all
 
 
-def test_a_full_disk_at_the_write_is_reported_and_the_old_record_stays(tmp_path: Path,
-                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_full_disk_at_the_write_is_reported_and_the_old_record_stays(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     j = Journal(tmp_path)
     assert j.write("path", {"revision": 1}, version=1)
     monkeypatch.setattr(journal, "write_all", _fail_with(errno.ENOSPC))
@@ -116,8 +120,13 @@ def test_a_directory_that_cannot_be_made_is_reported(tmp_path: Path) -> None:
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
     mount = tmp_path / f"tmpfs-{uuid.uuid4().hex[:6]}"
     mount.mkdir()
-    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)],
-                                           capture_output=True).returncode != 0:
+    if (
+        os.geteuid() != 0
+        or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)], capture_output=True
+        ).returncode
+        != 0
+    ):
         pytest.skip("mounting a tmpfs needs root (CAP_SYS_ADMIN)")
     try:
         yield mount

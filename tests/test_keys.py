@@ -9,8 +9,15 @@ import pytest
 from common.keys import SITES, Keys, parse_alive_key
 
 K = Keys()
-CAMERA_BUILDERS = ("camera_color", "camera_depth", "camera_info", "camera_feedback", "camera_keyframe", "registration",
-                   "teach_preview")
+CAMERA_BUILDERS = (
+    "camera_color",
+    "camera_depth",
+    "camera_info",
+    "camera_feedback",
+    "camera_keyframe",
+    "registration",
+    "teach_preview",
+)
 
 BAD_NAMES = ["", "a/b", "/", "cam/", "*", "**", "cam*", "a b", " ", "cam ", "$*", "a?b", "a#b", "ü", "a.b", "a\tb"]
 
@@ -119,8 +126,14 @@ def test_documented_keys(key: str, expected: str) -> None:
 
 
 def test_every_public_builder_is_covered() -> None:
-    public = {n for n in dir(Keys) if not n.startswith("_")} - {"robot", "root", "alive_pattern", "camera_feedback_pattern",
-                                                                   "camera_keyframe_pattern", "command_keys"}
+    public = {n for n in dir(Keys) if not n.startswith("_")} - {
+        "robot",
+        "root",
+        "alive_pattern",
+        "camera_feedback_pattern",
+        "camera_keyframe_pattern",
+        "command_keys",
+    }
     covered = set(CAMERA_BUILDERS) | {"health", "alive"} | {n for n in _all_keys(K) if "(" not in n}
     assert public == covered
 

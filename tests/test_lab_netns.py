@@ -45,8 +45,12 @@ pytestmark = pytest.mark.skipif((reason := _unavailable()) is not None, reason=r
 def lab(tmp_path):
     fake = tmp_path / "fake_farside.py"  # stands in for `farside`: records its arguments, then waits
     fake.write_text("import sys, time\nopen(sys.argv[1], 'a').write(' '.join(sys.argv[2:]) + '\\n')\ntime.sleep(120)\n")
-    env = {**os.environ, "STATE_DIR": str(tmp_path / "state"), "PYTHON": sys.executable,
-           "FARSIDE": f"{sys.executable} {fake} {tmp_path / 'calls.txt'}"}
+    env = {
+        **os.environ,
+        "STATE_DIR": str(tmp_path / "state"),
+        "PYTHON": sys.executable,
+        "FARSIDE": f"{sys.executable} {fake} {tmp_path / 'calls.txt'}",
+    }
 
     def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
         done = subprocess.run([str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=30)
@@ -135,10 +139,12 @@ def test_bad_usage_says_why(lab):
     run, _ = lab
     assert "unknown command" in run("frobnicate", check=False).stderr
     assert "expected 'remote' or 'local'" in run("kill-router", "moon", check=False).stderr
-    assert "run 'deploy/lab/two_hosts.sh up' first" in run("run-remote", check=False).stderr.replace(str(SCRIPT), "deploy/lab/two_hosts.sh")
+    assert "run 'deploy/lab/two_hosts.sh up' first" in run("run-remote", check=False).stderr.replace(
+        str(SCRIPT), "deploy/lab/two_hosts.sh"
+    )
 
 
-PROBE = r'''
+PROBE = r"""
 import json, sys, threading, time
 import numpy as np
 from pathlib import Path
@@ -173,7 +179,7 @@ with open_session(ZenohConfig(mode="client", connect=(endpoint,), extra=extra)) 
         print(json.dumps({"t": time.time(), "count": robot.arm_state_count, "mode": robot.arm_state.mode,
                           "frames": frames[0], "ends": sorted(ends)}), flush=True)
         time.sleep(0.02)
-'''
+"""
 
 
 class Probe:
@@ -182,8 +188,12 @@ class Probe:
     def __init__(self, run_env: dict, tmp_path: Path, site: str, endpoint: str, action: str, *extra: str) -> None:
         script = tmp_path / "probe.py"
         script.write_text(PROBE)
-        self.proc = subprocess.Popen([str(SCRIPT), "exec", site, sys.executable, str(script), endpoint, site, action, *extra],
-                                     env=run_env, stdout=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [str(SCRIPT), "exec", site, sys.executable, str(script), endpoint, site, action, *extra],
+            env=run_env,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         self.lines: list[dict] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -216,8 +226,17 @@ def test_loss_drops_packets_on_the_veth_only(lab):
     run("up")
     run("loss", "100")
     assert not reachable(run, "local", timeout_s=0)
-    assert run("exec", "local", sys.executable, "-c", "import socket; socket.create_server(('127.0.0.1', 0)).close()",
-               check=False).returncode == 0  # loopback inside the namespace is untouched
+    assert (
+        run(
+            "exec",
+            "local",
+            sys.executable,
+            "-c",
+            "import socket; socket.create_server(('127.0.0.1', 0)).close()",
+            check=False,
+        ).returncode
+        == 0
+    )  # loopback inside the namespace is untouched
     run("loss", "off")
     assert reachable(run, "local")
     assert "integer percentage" in run("loss", "12.5", check=False).stderr
@@ -248,8 +267,13 @@ def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_p
     loss_pct = settings.pop("loss_pct")
     if loss_pct and shutil.which("nft") is None:
         pytest.skip("nftables (nft) is not installed: apt-get install nftables")
-    env = {**os.environ, "STATE_DIR": str(tmp_path / "state"), "PYTHON": sys.executable,
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **settings}
+    env = {
+        **os.environ,
+        "STATE_DIR": str(tmp_path / "state"),
+        "PYTHON": sys.executable,
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        **settings,
+    }
     certs = None
     if link == "tls":
         certs = make_certs(tmp_path / "certs", hosts=("10.77.0.1",))  # the name the local site dials
@@ -270,8 +294,11 @@ def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_p
         run("run-local", "-d")
         # Beside the robot: over the TLS listener as the read-only monitor (the site's own
         # plain listener is on a loopback port of its choosing), or the plain one.
-        robot = (Probe(env, tmp_path, "remote", "tls/10.77.0.1:7447", "watch", str(certs.path)) if certs else
-                 Probe(env, tmp_path, "remote", PLAIN_LISTEN[env["LAB_LINK"]], "watch"))
+        robot = (
+            Probe(env, tmp_path, "remote", "tls/10.77.0.1:7447", "watch", str(certs.path))
+            if certs
+            else Probe(env, tmp_path, "remote", PLAIN_LISTEN[env["LAB_LINK"]], "watch")
+        )
         operator = Probe(env, tmp_path, "local", "tcp/127.0.0.1:7448", "program")
         probes += [robot, operator]
         submitted = operator.first(lambda line: "program" in line, 150.0)
@@ -316,8 +343,13 @@ TOPOLOGIES = {"dial-out": {"relay": False}, "relay": {"relay": True}}
 def test_topologies_stream_and_command_end_to_end(tmp_path, topology):
     if shutil.which("nft") is None:
         pytest.skip("nftables (nft) is not installed: apt-get install nftables")
-    env = {**os.environ, "STATE_DIR": str(tmp_path / "state"), "PYTHON": sys.executable, "LAB_TOPOLOGY": topology,
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    env = {
+        **os.environ,
+        "STATE_DIR": str(tmp_path / "state"),
+        "PYTHON": sys.executable,
+        "LAB_TOPOLOGY": topology,
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+    }
     env.pop("FARSIDE", None)
     env.pop("LAB_LINK", None)
 
@@ -332,8 +364,14 @@ def test_topologies_stream_and_command_end_to_end(tmp_path, topology):
         run("up")
         run("outbound-only", "on")
         # Nothing reaches the robot's namespace unasked: a connection attempt is dropped, not refused.
-        dial_in = run("exec", "local", sys.executable, "-c", "import socket\ntry:\n socket.create_connection(('10.77.0.1', 7447), 1.0)\n"
-                      "except TimeoutError:\n print('dropped')\nexcept OSError as e:\n print(e)")
+        dial_in = run(
+            "exec",
+            "local",
+            sys.executable,
+            "-c",
+            "import socket\ntry:\n socket.create_connection(('10.77.0.1', 7447), 1.0)\n"
+            "except TimeoutError:\n print('dropped')\nexcept OSError as e:\n print(e)",
+        )
         assert dial_in.stdout.strip() == "dropped", dial_in.stdout
         if TOPOLOGIES[topology]["relay"]:
             run("cut")  # no direct path between the sites

@@ -27,10 +27,12 @@ def linked_sites():
     """remote site ← proxy ← local site, and a client on each side of the link."""
     # A slow camera: these tests are about the control path, not video over a bad link.
     with sites_linked(impairment=parse_profile("none"), remote_args=("--set", "camera_main.fps=5")) as sites:
-        with open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as ls, \
-                open_session(ZenohConfig(mode="client", connect=(sites.remote_endpoint,))) as rs, \
-                Node(ls, keys=Keys(), site="local", name="test_operator") as operator, \
-                Node(rs, keys=Keys(), site="remote", name="test_observer") as observer:
+        with (
+            open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as ls,
+            open_session(ZenohConfig(mode="client", connect=(sites.remote_endpoint,))) as rs,
+            Node(ls, keys=Keys(), site="local", name="test_operator") as operator,
+            Node(rs, keys=Keys(), site="remote", name="test_observer") as observer,
+        ):
             here, there = RobotClient(operator), RobotClient(observer)
             assert wait_for(lambda: here.arm_state is not None and there.arm_state is not None, 60.0)
             time.sleep(1.0)  # the operator's heartbeats reach the robot
@@ -42,8 +44,11 @@ def test_programs_over_a_lossy_link_run_exactly_once(linked_sites):
     proxy, here, there, _remote = linked_sites
     proxy.set_profile(parse_profile("loss=10%,latency=10ms"))
     ends: set[tuple[str, int]] = set()  # (id, stamp): the driver repeats an end with its stamp
-    there.node.subscribe(there.node.keys.arm_program_status, ProgramStatus,
-                         lambda s: ends.add((s.program_id, s.stamp_ns)) if s.state == "done" else None)
+    there.node.subscribe(
+        there.node.keys.arm_program_status,
+        ProgramStatus,
+        lambda s: ends.add((s.program_id, s.stamp_ns)) if s.state == "done" else None,
+    )
     start = here.arm_state.position_rad.copy()
     ids = []
     for k in range(4):
@@ -117,7 +122,9 @@ def test_a_killed_remote_service_is_noticed_at_the_local_site_by_name(linked_sit
     _proxy, here, _there, remote = linked_sites
     gone: list[str] = []
     here.node.watch_liveliness(here.node.keys.alive_pattern("remote"), lambda k, up: None if up else gone.append(k))
-    (base,) = [pid for pid in children_of(remote.pid) if b"remote_site.base" in open(f"/proc/{pid}/cmdline", "rb").read()]
+    (base,) = [
+        pid for pid in children_of(remote.pid) if b"remote_site.base" in open(f"/proc/{pid}/cmdline", "rb").read()
+    ]
     os.kill(base, signal.SIGKILL)
     killed = time.monotonic()
     assert wait_for(lambda: any(k.endswith("/remote/base") for k in gone), 1.0), gone

@@ -29,11 +29,11 @@ def test_wheel_speeds_and_twist_are_inverse(vx: float, vy: float, wz: float) -> 
     np.testing.assert_allclose(G.twist(wheels), [vx, vy, wz], atol=1e-9)
 
 
-@given(
-    st.floats(0.01, 0.2), st.floats(0.05, 0.5), st.floats(0.05, 0.5), speeds, speeds, speeds
-)
+@given(st.floats(0.01, 0.2), st.floats(0.05, 0.5), st.floats(0.05, 0.5), speeds, speeds, speeds)
 @settings(FUZZ, max_examples=100)
-def test_round_trip_holds_for_any_positive_geometry(r: float, lx: float, ly: float, vx: float, vy: float, wz: float) -> None:
+def test_round_trip_holds_for_any_positive_geometry(
+    r: float, lx: float, ly: float, vx: float, vy: float, wz: float
+) -> None:
     g = MecanumGeometry(r, lx, ly)
     np.testing.assert_allclose(g.twist(g.wheel_speeds(vx, vy, wz)), [vx, vy, wz], atol=1e-9)
 
@@ -120,7 +120,12 @@ def test_invalid_geometry_raises(kwargs: dict[str, float]) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"wheel_radius_m": math.nan}, {"half_wheelbase_m": math.nan}, {"half_track_m": math.nan}, {"wheel_radius_m": math.inf}],
+    [
+        {"wheel_radius_m": math.nan},
+        {"half_wheelbase_m": math.nan},
+        {"half_track_m": math.nan},
+        {"wheel_radius_m": math.inf},
+    ],
     ids=repr,
 )
 def test_non_finite_geometry_raises(kwargs: dict[str, float]) -> None:

@@ -79,7 +79,14 @@ def _twist() -> m.Twist:
 
 def _odometry() -> m.Odometry:
     return m.Odometry(
-        sim_time_s=3.0, x_m=1.0, y_m=-0.5, yaw_rad=0.3, vx_m_s=0.2, vy_m_s=0.0, wz_rad_s=-0.1, commanded=np.array([0.2, 0.0, -0.1])
+        sim_time_s=3.0,
+        x_m=1.0,
+        y_m=-0.5,
+        yaw_rad=0.3,
+        vx_m_s=0.2,
+        vy_m_s=0.0,
+        wz_rad_s=-0.1,
+        commanded=np.array([0.2, 0.0, -0.1]),
     )
 
 
@@ -92,16 +99,31 @@ def _wheel_state() -> m.WheelState:
 
 
 def _stream_feedback() -> m.StreamFeedback:
-    return m.StreamFeedback(camera="main", window_s=1.0, frames=28, frames_lost=2, bytes_received=6_500_000,
-                            latency_p50_ms=31.5, queue_delay_ms=3.0)
+    return m.StreamFeedback(
+        camera="main",
+        window_s=1.0,
+        frames=28,
+        frames_lost=2,
+        bytes_received=6_500_000,
+        latency_p50_ms=31.5,
+        queue_delay_ms=3.0,
+    )
 
 
 def _camera_info() -> m.CameraInfo:
-    return m.CameraInfo(camera="main", width=640, height=480, fx=525.0, fy=524.5, cx=319.5, cy=239.5, depth_scale_m=0.001)
+    return m.CameraInfo(
+        camera="main", width=640, height=480, fx=525.0, fy=524.5, cx=319.5, cy=239.5, depth_scale_m=0.001
+    )
 
 
 def _color_frame() -> m.ColorFrame:
-    return m.ColorFrame(camera="main", frame_index=42, sim_time_s=1.4, capture_ns=1_700_000_000_000_000_000, jpeg=b"\xff\xd8\xff\xe0fakejpeg\xff\xd9")
+    return m.ColorFrame(
+        camera="main",
+        frame_index=42,
+        sim_time_s=1.4,
+        capture_ns=1_700_000_000_000_000_000,
+        jpeg=b"\xff\xd8\xff\xe0fakejpeg\xff\xd9",
+    )
 
 
 def _keyframe_request() -> m.KeyframeRequest:
@@ -109,7 +131,9 @@ def _keyframe_request() -> m.KeyframeRequest:
 
 
 def _depth_frame() -> m.DepthFrame:
-    return m.DepthFrame(camera="wrist", frame_index=7, sim_time_s=0.2, capture_ns=123, codec="png", data=b"\x89PNG\r\n\x1a\nfake")
+    return m.DepthFrame(
+        camera="wrist", frame_index=7, sim_time_s=0.2, capture_ns=123, codec="png", data=b"\x89PNG\r\n\x1a\nfake"
+    )
 
 
 def _sim_world() -> m.SimWorld:
@@ -188,13 +212,22 @@ def _teach_command() -> m.TeachCommand:
 
 def _service_health() -> m.ServiceHealth:
     return m.ServiceHealth(
-        site="remote", service="driver", rejected={"farside/youbot/arm/target: shape": 3}, stats={"state_hz": 99.8, "lag_ms": 1.0}
+        site="remote",
+        service="driver",
+        rejected={"farside/youbot/arm/target: shape": 3},
+        stats={"state_hz": 99.8, "lag_ms": 1.0},
     )
 
 
 def _base_route() -> m.BaseRoute:
-    return m.BaseRoute(route_id="r-1", waypoints_xy_m=np.array([[0.0, 0.0], [1.0, 0.5]]), headings_rad=np.array([0.3]),
-                       has_goal_yaw=True, goal_yaw_rad=0.1, ttl_ms=2000.0)
+    return m.BaseRoute(
+        route_id="r-1",
+        waypoints_xy_m=np.array([[0.0, 0.0], [1.0, 0.5]]),
+        headings_rad=np.array([0.3]),
+        has_goal_yaw=True,
+        goal_yaw_rad=0.1,
+        ttl_ms=2000.0,
+    )
 
 
 def _route_status() -> m.RouteStatus:
@@ -202,15 +235,31 @@ def _route_status() -> m.RouteStatus:
 
 
 def _object_list() -> m.ObjectList:
-    return m.ObjectList(camera="overhead", frame_sim_time_s=1.5, ids=[1, 2], labels=["red", "box"],
-                        positions_in_world_m=np.array([[2.9, 0.1, 0.06], [3.0, 0.2, 0.01]]),
-                        positions_in_base_m=np.array([[0.4, 0.1, 0.06], [0.4, -0.1, 0.01]]), hits=[3, 4],
-                        yaws_rad=np.array([0.0, 1.2]), position_std_m=np.array([0.004, 0.002]))
+    return m.ObjectList(
+        camera="overhead",
+        frame_sim_time_s=1.5,
+        ids=[1, 2],
+        labels=["red", "box"],
+        positions_in_world_m=np.array([[2.9, 0.1, 0.06], [3.0, 0.2, 0.01]]),
+        positions_in_base_m=np.array([[0.4, 0.1, 0.06], [0.4, -0.1, 0.01]]),
+        hits=[3, 4],
+        yaws_rad=np.array([0.0, 1.2]),
+        position_std_m=np.array([0.004, 0.002]),
+    )
 
 
 def _base_pose() -> m.BasePose:
-    return m.BasePose(camera="overhead", sim_time_s=12.5, ok=True, x_m=1.2, y_m=-0.3, yaw_rad=0.4, length_m=0.58,
-                      width_m=0.38, fill=0.8)
+    return m.BasePose(
+        camera="overhead",
+        sim_time_s=12.5,
+        ok=True,
+        x_m=1.2,
+        y_m=-0.3,
+        yaw_rad=0.4,
+        length_m=0.58,
+        width_m=0.38,
+        fill=0.8,
+    )
 
 
 def _task_request() -> m.TaskRequest:
@@ -218,14 +267,31 @@ def _task_request() -> m.TaskRequest:
 
 
 def _planned_route() -> m.PlannedRoute:
-    return m.PlannedRoute(plan_id="p-1", algorithm="astar", waypoints_xy_m=np.array([[0.0, 0.0], [2.5, 0.3]]),
-                          headings_rad=np.array([0.1]), via_xy_m=np.array([[1.0, 0.5]]), stand_xy_m=np.array([2.5, 0.3]),
-                          stand_yaw_rad=0.2, length_m=2.52, min_clearance_m=0.2, revision=1)
+    return m.PlannedRoute(
+        plan_id="p-1",
+        algorithm="astar",
+        waypoints_xy_m=np.array([[0.0, 0.0], [2.5, 0.3]]),
+        headings_rad=np.array([0.1]),
+        via_xy_m=np.array([[1.0, 0.5]]),
+        stand_xy_m=np.array([2.5, 0.3]),
+        stand_yaw_rad=0.2,
+        length_m=2.52,
+        min_clearance_m=0.2,
+        revision=1,
+    )
 
 
 def _task_status() -> m.TaskStatus:
-    return m.TaskStatus(plan_id="p-1", state="picking", objects_total=3, objects_placed=1, grasp_retries=0, replans=1,
-                        path_length_m=2.5, reason="")
+    return m.TaskStatus(
+        plan_id="p-1",
+        state="picking",
+        objects_total=3,
+        objects_placed=1,
+        grasp_retries=0,
+        replans=1,
+        path_length_m=2.5,
+        reason="",
+    )
 
 
 def _control_request() -> m.ControlRequest:
@@ -296,10 +362,19 @@ ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray)
 FLOAT_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dtype"].kind == "f")
 BOOL_ARRAY_FIELDS = _fields_of(lambda h, f: h is np.ndarray and f.metadata["dtype"].kind == "b")
 # str fields whose value check() restricts to a fixed set
-ENUM_STR_FIELDS = {(m.GripperCommand, "command"), (m.PathEdit, "op"), (m.TeachCommand, "command"),
-                   (m.BaseRoute, "op"), (m.TaskRequest, "op"), (m.TaskRequest, "algorithm"), (m.TaskRequest, "edit_op"),
-                   (m.StreamFeedback, "stream"), (m.DepthFrame, "codec"),
-                   (m.ColorFrame, "codec"), (m.ControlRequest, "op")}
+ENUM_STR_FIELDS = {
+    (m.GripperCommand, "command"),
+    (m.PathEdit, "op"),
+    (m.TeachCommand, "command"),
+    (m.BaseRoute, "op"),
+    (m.TaskRequest, "op"),
+    (m.TaskRequest, "algorithm"),
+    (m.TaskRequest, "edit_op"),
+    (m.StreamFeedback, "stream"),
+    (m.DepthFrame, "codec"),
+    (m.ColorFrame, "codec"),
+    (m.ControlRequest, "op"),
+}
 LIST_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is list)
 DICT_FIELDS = _fields_of(lambda h, f: typing.get_origin(h) is dict)
 
@@ -351,9 +426,7 @@ def _body_cause(cls: type[m.Message], **changes: Any) -> str:
 
 
 def test_every_message_class_has_a_factory_and_a_unique_schema() -> None:
-    defined = {
-        c for c in vars(m).values() if inspect.isclass(c) and issubclass(c, m.Message) and c is not m.Message
-    }
+    defined = {c for c in vars(m).values() if inspect.isclass(c) and issubclass(c, m.Message) and c is not m.Message}
     assert defined == set(FACTORIES)
     schemas = [c.SCHEMA for c in CLASSES]
     assert len(set(schemas)) == len(schemas)
@@ -398,8 +471,13 @@ def test_envelope_layout() -> None:
     msg = _twist()
     msg.stamp_ns, msg.seq = 10, 3
     env = _envelope(msg)
-    assert env == {"schema": "farside.Twist", "v": 3, "t": 10, "n": 3,
-                   "b": {"vx_m_s": 0.3, "vy_m_s": -0.1, "wz_rad_s": 0.2, "ttl_ms": 0.0, "holder": ""}}
+    assert env == {
+        "schema": "farside.Twist",
+        "v": 3,
+        "t": 10,
+        "n": 3,
+        "b": {"vx_m_s": 0.3, "vy_m_s": -0.1, "wz_rad_s": 0.2, "ttl_ms": 0.0, "holder": ""},
+    }
 
 
 def test_integer_arrays_are_accepted_as_float_arrays() -> None:
@@ -626,7 +704,11 @@ def test_wrong_array_shapes_are_shape_errors(target: tuple[type, str]) -> None:
     cls, name = target
     declared = _field(cls, name).metadata["shape"]
     good = getattr(FACTORIES[cls](), name)
-    wrong = [good[..., None], good.reshape(-1) if good.ndim > 1 else good.reshape(1, -1), np.zeros((1, 1, 1, 1), good.dtype)]
+    wrong = [
+        good[..., None],
+        good.reshape(-1) if good.ndim > 1 else good.reshape(1, -1),
+        np.zeros((1, 1, 1, 1), good.dtype),
+    ]
     for axis, size in enumerate(declared):
         if size is not None:  # one element too many / too few along a fixed axis
             for n in (size - 1, size + 1):
@@ -634,9 +716,9 @@ def test_wrong_array_shapes_are_shape_errors(target: tuple[type, str]) -> None:
                 shape[axis] = n
                 wrong.append(np.zeros(shape, good.dtype))
     for bad in wrong:
-        assert bad.ndim != len(declared) or any(
-            s is not None and s != n for s, n in zip(declared, bad.shape)
-        ), bad.shape  # the cases really are wrong
+        assert bad.ndim != len(declared) or any(s is not None and s != n for s, n in zip(declared, bad.shape)), (
+            bad.shape
+        )  # the cases really are wrong
         assert _body_cause(cls, **{name: bad}) == "shape", bad.shape
 
 
@@ -670,7 +752,9 @@ def test_oversized_list_items_and_dict_keys_are_size_errors() -> None:
     ("cls", "name", "shape"),
     [(m.JointTrajectory, "time_from_start_s", (10_001,)), (m.SimWorld, "qpos", (10_001,))],
 )
-def test_arrays_over_their_element_limit_are_size_errors(cls: type[m.Message], name: str, shape: tuple[int, ...]) -> None:
+def test_arrays_over_their_element_limit_are_size_errors(
+    cls: type[m.Message], name: str, shape: tuple[int, ...]
+) -> None:
     assert _body_cause(cls, **{name: np.zeros(shape)}) == "size"
 
 
@@ -732,8 +816,18 @@ def test_camera_info_ranges(changes: dict[str, Any]) -> None:
     assert _body_cause(m.CameraInfo, **changes) == "range"
 
 
-@pytest.mark.parametrize("changes", [{"window_s": 0.0}, {"window_s": 61.0}, {"frames": -1}, {"frames_lost": -3},
-                                     {"bytes_received": -1}, {"queue_delay_ms": -0.5}], ids=repr)
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"window_s": 0.0},
+        {"window_s": 61.0},
+        {"frames": -1},
+        {"frames_lost": -3},
+        {"bytes_received": -1},
+        {"queue_delay_ms": -0.5},
+    ],
+    ids=repr,
+)
 def test_stream_feedback_ranges(changes: dict[str, Any]) -> None:
     assert _body_cause(m.StreamFeedback, **changes) == "range"
 
@@ -823,9 +917,7 @@ def test_mutated_valid_messages_decode_or_raise_wire_error(cls: type[m.Message],
     _check_decoded(result, cls)
 
 
-_ints = st.one_of(
-    st.integers(-(2**63), 2**64 - 1), st.sampled_from([2**64 - 1, 2**63, 2**63 - 1, -(2**63), -1, 0, 1])
-)
+_ints = st.one_of(st.integers(-(2**63), 2**64 - 1), st.sampled_from([2**64 - 1, 2**63, 2**63 - 1, -(2**63), -1, 0, 1]))
 _leaves = st.one_of(
     st.none(),
     st.booleans(),
@@ -840,7 +932,9 @@ _leaves = st.one_of(
 )
 JUNK = st.recursive(
     _leaves,
-    lambda children: st.one_of(st.lists(children, max_size=4), st.dictionaries(st.text(max_size=4), children, max_size=4)),
+    lambda children: st.one_of(
+        st.lists(children, max_size=4), st.dictionaries(st.text(max_size=4), children, max_size=4)
+    ),
     max_leaves=12,
 )
 
@@ -900,8 +994,9 @@ def test_junk_envelope_values_raise_wire_error(key: str, junk: object) -> None:
 
 def test_raw_msgpack_with_duplicate_keys_is_still_validated() -> None:
     # A hand-written map with "b" twice: msgpack keeps the last one, which must still be validated.
-    parts = list(_envelope(_twist()).items()) + [("b", {"vx_m_s": "fast", "vy_m_s": 0.0, "wz_rad_s": 0.0, "ttl_ms": 0.0,
-                                                                    "holder": ""})]
+    parts = list(_envelope(_twist()).items()) + [
+        ("b", {"vx_m_s": "fast", "vy_m_s": 0.0, "wz_rad_s": 0.0, "ttl_ms": 0.0, "holder": ""})
+    ]
     raw = bytes([0x80 | len(parts)]) + b"".join(pack(k) + pack(v) for k, v in parts)
     assert unpack(raw)["b"]["vx_m_s"] == "fast"
     assert _cause(lambda: m.decode(raw, m.Twist)) == "type"

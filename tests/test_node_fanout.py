@@ -30,7 +30,9 @@ def frame(index: int) -> ColorFrame:
     return ColorFrame(camera="main", frame_index=index, sim_time_s=0.0, capture_ns=1, jpeg=b"\xff\xd8x\xff\xd9")
 
 
-def test_handlers_of_one_key_share_one_subscription_and_one_decode(router: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_handlers_of_one_key_share_one_subscription_and_one_decode(
+    router: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     decodes: list[type] = []
     real_decode = node_module.decode
     monkeypatch.setattr(node_module, "decode", lambda data, cls: decodes.append(cls) or real_decode(data, cls))
@@ -71,8 +73,9 @@ def test_a_bad_sample_is_counted_once_however_many_handlers(router: str) -> None
 def test_a_flood_takes_one_token_per_sample_for_all_handlers(router: str) -> None:
     key = KEYS.camera_feedback("main")
     burst = rate_limits(KEYS)[KEYS.camera_feedback_pattern].burst
-    fb = StreamFeedback(camera="main", window_s=1.0, frames=1, frames_lost=0, bytes_received=0,
-                        latency_p50_ms=1.0, queue_delay_ms=0.0)
+    fb = StreamFeedback(
+        camera="main", window_s=1.0, frames=1, frames_lost=0, bytes_received=0, latency_p50_ms=1.0, queue_delay_ms=0.0
+    )
     with client(router) as rx, client(router) as tx, Node(rx, keys=KEYS, site="remote", name="rx") as node:
         a: list[StreamFeedback] = []
         b: list[StreamFeedback] = []
@@ -107,8 +110,12 @@ def test_the_last_handler_gone_removes_the_subscription(router: str) -> None:
 
 
 def test_health_carries_the_process_cpu_percent(router: str) -> None:
-    with client(router) as rx, client(router) as tx, Node(tx, keys=KEYS, site="local", name="busy"), \
-            Node(rx, keys=KEYS, site="local", name="watcher") as watcher:
+    with (
+        client(router) as rx,
+        client(router) as tx,
+        Node(tx, keys=KEYS, site="local", name="busy"),
+        Node(rx, keys=KEYS, site="local", name="watcher") as watcher,
+    ):
         seen: list[ServiceHealth] = []
         watcher.subscribe(KEYS.health("local", "busy"), ServiceHealth, seen.append)
         deadline = time.monotonic() + 2.5

@@ -22,11 +22,15 @@ def test_killing_the_local_site_makes_the_arm_hold_and_the_base_stop():
     remote_ep, _local_ep, procs = start_sites(local=True)
     try:
         # Watch from the robot's side: this client sits on the remote router.
-        with open_session(ZenohConfig(mode="client", connect=(remote_ep,))) as session, \
-                Node(session, keys=Keys(), site="remote", name="test_watch") as node:
+        with (
+            open_session(ZenohConfig(mode="client", connect=(remote_ep,))) as session,
+            Node(session, keys=Keys(), site="remote", name="test_watch") as node,
+        ):
             robot = RobotClient(node)
             alive: set[str] = set()
-            node.watch_liveliness(node.keys.alive_pattern("local"), lambda k, up: (alive.add if up else alive.discard)(k))
+            node.watch_liveliness(
+                node.keys.alive_pattern("local"), lambda k, up: (alive.add if up else alive.discard)(k)
+            )
             driver: dict[str, float] = {}
             node.subscribe(node.keys.health("remote", "driver"), ServiceHealth, lambda h: driver.update(h.stats))
             assert wait_for(lambda: robot.arm_state is not None and robot.odom is not None and alive, 60.0)

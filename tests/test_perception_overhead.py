@@ -91,8 +91,11 @@ def test_floor_map_from_depth_covers_every_obstacle_and_leaves_the_start_free(fr
     grid = floor_grid(frame["rgb"], frame["depth"], frame["intr"], cal, (0.0, 0.0), cfg)
     boxes = [(str(i), (x, y), (hx, hy), 0.0) for i, (x, y, hx, hy, _) in enumerate(frame["layout"].obstacles)]
     # every cell whose centre is inside an obstacle is occupied
-    inner = OccupancyGrid.from_boxes([(n, c, (h[0] - cfg.resolution_m, h[1] - cfg.resolution_m), y) for n, c, h, y in boxes],
-                                     cfg.extent_m, cfg.resolution_m)
+    inner = OccupancyGrid.from_boxes(
+        [(n, c, (h[0] - cfg.resolution_m, h[1] - cfg.resolution_m), y) for n, c, h, y in boxes],
+        cfg.extent_m,
+        cfg.resolution_m,
+    )
     assert not np.any(inner.cells & ~grid.cells)
     # and the floor is not: outside obstacles (grown by two cells) and the task site, nothing
     outer = OccupancyGrid.from_boxes(boxes, cfg.extent_m, cfg.resolution_m).inflate(2 * cfg.resolution_m)
@@ -115,10 +118,14 @@ def det(label: str, x: float, y: float) -> Detection:
 
 def test_tracker_keeps_ids_across_frames_and_shuffled_detections() -> None:
     t = Tracker(gate_m=0.08)
-    first = {tr.label + str(round(tr.position_in_world_m[0], 1)): tr.id for tr in
-             t.update([det("red", 1.0, 0.0), det("red", 1.2, 0.0), det("green", 1.1, 0.3)])}
+    first = {
+        tr.label + str(round(tr.position_in_world_m[0], 1)): tr.id
+        for tr in t.update([det("red", 1.0, 0.0), det("red", 1.2, 0.0), det("green", 1.1, 0.3)])
+    }
     for k in range(5):  # noisy, in another order, the reds near each other
-        tracks = t.update([det("green", 1.1 + 0.01 * k, 0.3), det("red", 1.2 - 0.005 * k, 0.01), det("red", 1.0 + 0.005 * k, -0.01)])
+        tracks = t.update(
+            [det("green", 1.1 + 0.01 * k, 0.3), det("red", 1.2 - 0.005 * k, 0.01), det("red", 1.0 + 0.005 * k, -0.01)]
+        )
     by_id = {tr.id: tr for tr in tracks}
     assert len(by_id) == 3
     assert by_id[first["red1.0"]].position_in_world_m[0] < by_id[first["red1.2"]].position_in_world_m[0]

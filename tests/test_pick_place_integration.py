@@ -17,9 +17,28 @@ pytestmark = pytest.mark.integration
 @pytest.mark.parametrize("objects, seed", [(2, 2)])
 def test_pick_place_easy_drives_through_the_clutter_and_fills_the_box(tmp_path, objects: int, seed: int) -> None:
     report_path = tmp_path / "pick_place.json"
-    out = subprocess.run(farside("demo", "--scenario", "pick-place", "--clutter", "easy", "--objects", str(objects),
-                                 "--seed", str(seed), "--duration", "1", "--rerun", "off", "--report", str(report_path)),
-                         capture_output=True, text=True, timeout=600)
+    out = subprocess.run(
+        farside(
+            "demo",
+            "--scenario",
+            "pick-place",
+            "--clutter",
+            "easy",
+            "--objects",
+            str(objects),
+            "--seed",
+            str(seed),
+            "--duration",
+            "1",
+            "--rerun",
+            "off",
+            "--report",
+            str(report_path),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     report = json.loads(report_path.read_text())
     assert out.returncode == 0 and report["success"], (report.get("steps"), out.stderr[-3000:])
     assert report["objects_total"] == objects and report["objects_placed"] == objects

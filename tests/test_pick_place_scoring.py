@@ -20,7 +20,11 @@ def _fit(t: float, x: float, y: float, yaw: float = 0.0) -> BasePose:
 def test_each_fit_is_scored_against_the_truth_at_its_own_time_and_stale_ones_are_left_out() -> None:
     t = np.arange(0.0, 10.0, 0.01)
     truth = np.stack((t, 0.1 * t, np.zeros_like(t), np.zeros_like(t)), axis=1)  # driving along x at 0.1 m/s
-    fits = [_fit(2.0, 0.203, 0.0), _fit(5.0, 0.5, 0.004, math.radians(1.0)), _fit(30.0, 0.0, 0.0)]  # the last: no truth then
+    fits = [
+        _fit(2.0, 0.203, 0.0),
+        _fit(5.0, 0.5, 0.004, math.radians(1.0)),
+        _fit(30.0, 0.0, 0.0),
+    ]  # the last: no truth then
     out = camera_pose_errors(fits, truth[::-1])  # order of arrival does not matter
     assert out["camera_pose_fits"] == 3 and out["camera_pose_fits_scored"] == 2
     assert math.isclose(out["camera_pose_error_max_m"], 0.004, abs_tol=1e-6)
@@ -37,8 +41,18 @@ def test_clearance_is_the_least_footprint_to_obstacle_distance_along_the_path() 
 
 
 def test_the_sweep_summary_counts_successes_and_names_each_failure_with_its_stage() -> None:
-    ok = {"success": True, "seed": 0, "objects_total": 3, "objects_placed": 3, "collisions": 0, "min_clearance_m": 0.2,
-          "task_time_s": 50.0, "path_length_m": 2.5, "replans": 1, "grasp_retries": 0}
+    ok = {
+        "success": True,
+        "seed": 0,
+        "objects_total": 3,
+        "objects_placed": 3,
+        "collisions": 0,
+        "min_clearance_m": 0.2,
+        "task_time_s": 50.0,
+        "path_length_m": 2.5,
+        "replans": 1,
+        "grasp_retries": 0,
+    }
     failed = {"success": False, "seed": 1, "objects_total": 3, "objects_placed": 0, "steps": {"failed_stage": "plan"}}
     lost = {"success": False, "seed": 2, "error": "no report after 900 s"}
     s = summarise([ok, failed, lost])

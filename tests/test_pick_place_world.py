@@ -26,7 +26,9 @@ def test_the_world_has_the_objects_the_box_the_obstacles_and_the_markers() -> No
     assert sim.free_bodies == ("object_red", "object_yellow", "object_green")
     names = sim.static_box_names
     assert sum(n.startswith("obstacle_box") for n in names) == 5  # floor and four walls
-    assert sum(n.startswith("obstacle_") and not n.startswith("obstacle_box") for n in names) == len(sw.layout(spec).obstacles)
+    assert sum(n.startswith("obstacle_") and not n.startswith("obstacle_box") for n in names) == len(
+        sw.layout(spec).obstacles
+    )
     for _ in range(300):  # everything rests where it was put, the robot touches nothing
         sim.step()
     positions, _ = sim.free_body_poses()
@@ -72,10 +74,15 @@ def test_objects_are_within_reach_of_the_nominal_stand_pose_and_apart() -> None:
         assert min(math.dist(a, b) for a, b in itertools.combinations(lay.objects_xy, 2)) >= 0.065
 
 
-@pytest.mark.parametrize("text, why", [
-    ("pick-place:easy:3", "expected pick-place"), ("pick-place:extreme:3:1", "clutter must be one of"),
-    ("pick-place:easy:9:1", "objects must be 1..4"), ("pick-place:easy:x:1", "invalid literal"),
-])
+@pytest.mark.parametrize(
+    "text, why",
+    [
+        ("pick-place:easy:3", "expected pick-place"),
+        ("pick-place:extreme:3:1", "clutter must be one of"),
+        ("pick-place:easy:9:1", "objects must be 1..4"),
+        ("pick-place:easy:x:1", "invalid literal"),
+    ],
+)
 def test_bad_world_specs_are_refused_with_the_reason(text: str, why: str) -> None:
     with pytest.raises(ValueError, match=why):
         load_scene(world=text)

@@ -75,14 +75,16 @@ def test_merge_is_logical_or_and_refuses_other_geometry() -> None:
 
 
 def test_floor_points_in_the_height_band_are_obstacles() -> None:
-    points = np.array([
-        [0.52, 0.52, 0.00],  # floor
-        [0.52, 0.52, 0.01],  # floor noise, below the band
-        [1.02, 0.52, 0.20],  # obstacle
-        [1.52, 0.52, 1.80],  # above the robot (a table top, a lamp)
-        [0.25, 0.75, np.nan],
-        [5.00, 0.50, 0.20],  # outside the grid
-    ])
+    points = np.array(
+        [
+            [0.52, 0.52, 0.00],  # floor
+            [0.52, 0.52, 0.01],  # floor noise, below the band
+            [1.02, 0.52, 0.20],  # obstacle
+            [1.52, 0.52, 1.80],  # above the robot (a table top, a lamp)
+            [0.25, 0.75, np.nan],
+            [5.00, 0.50, 0.20],  # outside the grid
+        ]
+    )
     grid = OccupancyGrid.from_floor_points(points, EXTENT, 0.05, min_height_m=0.03, max_height_m=1.0)
     assert grid.cells.sum() == 1 and grid.occupied_at(np.array([1.02, 0.52]))[0]
     dense = OccupancyGrid.from_floor_points(np.repeat(points[2:3], 3, axis=0), EXTENT, 0.05, min_points_per_cell=4)
@@ -112,13 +114,16 @@ def test_homography_from_four_points_matches_the_pinhole_camera() -> None:
     np.testing.assert_allclose(floor_homography(pixels_of(more), more), h, atol=1e-6)
 
 
-@pytest.mark.parametrize("floor, match", [
-    ([[0, 0], [1, 0], [2, 0], [0, 1]], "collinear"),
-    ([[0, 0], [1, 0], [1, 0], [0, 1]], "collinear"),  # a repeated point
-    ([[0, 0], [1, 0], [0, 1], [1, 1]], "order"),  # two corners swapped: the quad folds
-    ([[0, 0], [1, 0], [1, np.nan], [0, 1]], "NaN"),
-    ([[0, 0], [1, 0], [1, 1]], "N>=4"),
-])
+@pytest.mark.parametrize(
+    "floor, match",
+    [
+        ([[0, 0], [1, 0], [2, 0], [0, 1]], "collinear"),
+        ([[0, 0], [1, 0], [1, 0], [0, 1]], "collinear"),  # a repeated point
+        ([[0, 0], [1, 0], [0, 1], [1, 1]], "order"),  # two corners swapped: the quad folds
+        ([[0, 0], [1, 0], [1, np.nan], [0, 1]], "NaN"),
+        ([[0, 0], [1, 0], [1, 1]], "N>=4"),
+    ],
+)
 def test_homography_refuses_degenerate_correspondences(floor: list, match: str) -> None:
     image = np.array([[100, 100], [500, 100], [500, 400], [100, 400]], float)[: len(floor)]
     with pytest.raises(ValueError, match=match):

@@ -13,9 +13,17 @@ from local_site.planning.pick_fsm import Gripper, PickAction, PickConfig, PickOb
 PICK = np.array([0.45, 0.05, 0.03])
 PLACE = np.array([0.30, -0.30, 0.12])
 OPEN_M, BOTTLE_M = 0.048, 0.022  # finger gap fully open; what a held bottle leaves
-HAPPY = [PickState.MOVE_ABOVE_PICK, PickState.DESCEND, PickState.GRASP, PickState.ASCEND,
-         PickState.MOVE_ABOVE_PLACE, PickState.DESCEND_PLACE, PickState.RELEASE, PickState.ASCEND_PLACE,
-         PickState.DONE]
+HAPPY = [
+    PickState.MOVE_ABOVE_PICK,
+    PickState.DESCEND,
+    PickState.GRASP,
+    PickState.ASCEND,
+    PickState.MOVE_ABOVE_PLACE,
+    PickState.DESCEND_PLACE,
+    PickState.RELEASE,
+    PickState.ASCEND_PLACE,
+    PickState.DONE,
+]
 
 
 class ScriptedExecutor:

@@ -38,9 +38,12 @@ def segments_free(grid: OccupancyGrid, waypoints: np.ndarray, step_m: float) -> 
 
 def test_empty_grid_cost_is_the_octile_distance_for_both_algorithms() -> None:
     grid = OccupancyGrid.empty((0.0, 0.0, 10.0, 10.0), 1.0)
-    routes = [plan_route(grid, (0.5, 0.5), (9.5, 5.5), algorithm=a, robot_radius_m=0.0, clearance_weight=0.0,
-                         footprint_m=None)
-              for a in ("astar", "dijkstra")]
+    routes = [
+        plan_route(
+            grid, (0.5, 0.5), (9.5, 5.5), algorithm=a, robot_radius_m=0.0, clearance_weight=0.0, footprint_m=None
+        )
+        for a in ("astar", "dijkstra")
+    ]
     for route in routes:
         assert route.cost == pytest.approx(5 * math.sqrt(2) + 4)
         assert route.length_m == pytest.approx(math.hypot(9, 5))  # simplified to one straight segment
@@ -54,8 +57,13 @@ def test_astar_and_dijkstra_find_equal_cost_routes_on_random_grids(seed: int) ->
     cells = rng.random((30, 40)) < 0.25
     cells[0, 0] = cells[-1, -1] = False
     grid = OccupancyGrid((0.0, 0.0), 0.1, cells)
-    kwargs = {"robot_radius_m": 0.0, "clearance_weight": 3.0, "clearance_falloff_m": 0.3, "simplify": False,
-              "footprint_m": None}
+    kwargs = {
+        "robot_radius_m": 0.0,
+        "clearance_weight": 3.0,
+        "clearance_falloff_m": 0.3,
+        "simplify": False,
+        "footprint_m": None,
+    }
     try:
         astar = plan_route(grid, (0.05, 0.05), (3.95, 2.95), algorithm="astar", **kwargs)
     except RouteError as err:
@@ -75,9 +83,11 @@ def test_refusals_say_what_is_wrong() -> None:
         plan_route(wall, (0.5, 1.5), (3.5, 1.5))
     assert err.value.cause == "no_path"
     post = OccupancyGrid.from_boxes([("post", (1.0, 1.0), (0.1, 0.1), 0.0)], ROOM, 0.05)
-    for start, goal, cause in [((1.0, 1.25), (3.0, 2.0), "start_blocked"),  # 0.15 m from the post
-                               ((3.0, 2.0), (1.2, 1.0), "goal_blocked"),
-                               ((5.0, 1.0), (3.0, 2.0), "outside_grid")]:
+    for start, goal, cause in [
+        ((1.0, 1.25), (3.0, 2.0), "start_blocked"),  # 0.15 m from the post
+        ((3.0, 2.0), (1.2, 1.0), "goal_blocked"),
+        ((5.0, 1.0), (3.0, 2.0), "outside_grid"),
+    ]:
         with pytest.raises(RouteError) as err:
             plan_route(post, start, goal)
         assert err.value.cause == cause and "(" in err.value.reason
@@ -130,8 +140,12 @@ def test_youbot_passes_between_obstacles_0_7_m_apart() -> None:
     assert len(in_gap) and np.all(np.abs(in_gap[:, 1] - 1.5) < 0.35 - YOUBOT_ROUTE_RADIUS_M + 0.03)
     # The heading plan keeps the real 0.58 x 0.38 m rectangle 5 cm clear, turns included.
     assert route.headings_rad is not None and len(route.headings_rad) == len(route.waypoints_xy) - 1
-    assert footprint_collision(grid, route.waypoints_xy, route.headings_rad, margin_m=0.05,
-                               start_yaw_rad=np.pi / 2, goal_yaw_rad=0.0) is None
+    assert (
+        footprint_collision(
+            grid, route.waypoints_xy, route.headings_rad, margin_m=0.05, start_yaw_rad=np.pi / 2, goal_yaw_rad=0.0
+        )
+        is None
+    )
     # The circumscribed radius (0.35 m) + margin would close the gap: why the inscribed one is used.
     with pytest.raises(RouteError, match="no path"):
         plan_route(grid, (0.6, 0.5), (3.4, 2.5), robot_radius_m=math.hypot(0.29, 0.19) + 0.05)
@@ -186,10 +200,15 @@ def test_route_edits_then_replan() -> None:
     assert via == [(1.0, 2.0)]
     route = replan_through(two_obstacles_0_7_m_apart(), (0.6, 0.5), (3.4, 2.5), via)
     np.testing.assert_allclose(route.waypoints_xy[route.via_indices[0]], (1.0, 2.0))
-    for bad in (lambda: move_waypoint(via, 1, (0, 0)), lambda: delete_waypoint([], 0),
-                lambda: insert_waypoint(via, 3, (0, 0)), lambda: insert_waypoint(via, 0, (np.nan, 0)),
-                lambda: RouteEdit("move", 0).apply(via), lambda: RouteEdit("rotate", 0).apply(via),
-                lambda: move_waypoint(via, True, (0, 0))):
+    for bad in (
+        lambda: move_waypoint(via, 1, (0, 0)),
+        lambda: delete_waypoint([], 0),
+        lambda: insert_waypoint(via, 3, (0, 0)),
+        lambda: insert_waypoint(via, 0, (np.nan, 0)),
+        lambda: RouteEdit("move", 0).apply(via),
+        lambda: RouteEdit("rotate", 0).apply(via),
+        lambda: move_waypoint(via, True, (0, 0)),
+    ):
         with pytest.raises(RouteEditError):
             bad()
 

@@ -26,8 +26,16 @@ from local_site.planning.occupancy import OccupancyGrid, footprint_free  # noqa:
 from local_site.planning.route import RouteEdit, RouteError, footprint_collision  # noqa: E402
 from local_site.planning.service import rose_with_gripper  # noqa: E402
 from local_site.planning.stand_point import StandPointError  # noqa: E402
-from local_site.planning.task_plan import (TaskPlanConfig, blocked_ahead, clutter_grid, items_hit,  # noqa: E402
-                                           items_of, plan_task, replan_from, route_to)
+from local_site.planning.task_plan import (
+    TaskPlanConfig,
+    blocked_ahead,
+    clutter_grid,
+    items_hit,  # noqa: E402
+    items_of,
+    plan_task,
+    replan_from,
+    route_to,
+)
 from local_site.teaching.ik import ArmIk  # noqa: E402
 from remote_site import scenario_world as sw  # noqa: E402
 from remote_site.depth_noise import DepthNoise, DepthNoiseConfig  # noqa: E402
@@ -49,11 +57,15 @@ def seen(world: sw.WorldSpec) -> dict:
     intr = PinholeIntrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
     cal = calibrate(rgb, intr, MARKERS_XY_M, MARKER_HSV)
     found = ColourDepthDetector({n: [tuple(map(tuple, x)) for x in v] for n, v in DEFAULT_CLASSES.items()}).detect(
-        rgb, depth, intr, cal.world_from_camera)
-    return {"grid": floor_grid(rgb, depth, intr, cal, (0.0, 0.0), FloorMapConfig()),
-            "tops": np.array([d.position_in_world_m for d in found if d.label != "box"]),
-            "box": next(d.position_in_world_m for d in found if d.label == "box"), "layout": sw.layout(world),
-            "box_yaw": next(d.yaw_rad for d in found if d.label == "box")}
+        rgb, depth, intr, cal.world_from_camera
+    )
+    return {
+        "grid": floor_grid(rgb, depth, intr, cal, (0.0, 0.0), FloorMapConfig()),
+        "tops": np.array([d.position_in_world_m for d in found if d.label != "box"]),
+        "box": next(d.position_in_world_m for d in found if d.label == "box"),
+        "layout": sw.layout(world),
+        "box_yaw": next(d.yaw_rad for d in found if d.label == "box"),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -72,10 +84,21 @@ def easy_scene() -> dict:
 
 
 @pytest.mark.parametrize("algorithm", ["astar", "dijkstra"])
-def test_plan_reaches_a_stand_point_from_which_the_arm_reaches_everything(scene: dict, ik: ArmIk, algorithm: str) -> None:
+def test_plan_reaches_a_stand_point_from_which_the_arm_reaches_everything(
+    scene: dict, ik: ArmIk, algorithm: str
+) -> None:
     start = np.zeros(3)
-    stand, route = plan_task(scene["grid"], scene["tops"], scene["box"], start, algorithm=algorithm, config=PLAN, arm=ARM, ik=ik,
-                             box_yaw_rad=scene["box_yaw"])
+    stand, route = plan_task(
+        scene["grid"],
+        scene["tops"],
+        scene["box"],
+        start,
+        algorithm=algorithm,
+        config=PLAN,
+        arm=ARM,
+        ik=ik,
+        box_yaw_rad=scene["box_yaw"],
+    )
     assert np.allclose(route.waypoints_xy[0], start[:2]) and np.allclose(route.waypoints_xy[-1], stand.xy_m)
     base_from_world = invert(planar_pose(stand.xy_m[0], stand.xy_m[1], stand.heading_rad))
     tops = transform_points(base_from_world, scene["tops"])
@@ -84,17 +107,47 @@ def test_plan_reaches_a_stand_point_from_which_the_arm_reaches_everything(scene:
     assert np.all(np.linalg.norm(tops[:, :2], axis=1) >= PLAN.min_distance_m - 1e-6)
     # against the true obstacles (not the map): the route keeps its footprint clear
     lay = scene["layout"]
-    truth = OccupancyGrid.from_boxes([(str(i), (x, y), (hx, hy), 0.0) for i, (x, y, hx, hy, _) in enumerate(lay.obstacles)],
-                                     FloorMapConfig().extent_m, 0.02)
-    assert footprint_collision(truth, route.waypoints_xy, route.headings_rad, margin_m=0.03, start_yaw_rad=0.0,
-                               goal_yaw_rad=stand.heading_rad) is None
+    truth = OccupancyGrid.from_boxes(
+        [(str(i), (x, y), (hx, hy), 0.0) for i, (x, y, hx, hy, _) in enumerate(lay.obstacles)],
+        FloorMapConfig().extent_m,
+        0.02,
+    )
+    assert (
+        footprint_collision(
+            truth,
+            route.waypoints_xy,
+            route.headings_rad,
+            margin_m=0.03,
+            start_yaw_rad=0.0,
+            goal_yaw_rad=stand.heading_rad,
+        )
+        is None
+    )
 
 
 def test_astar_and_dijkstra_agree_on_the_cost(scene: dict, ik: ArmIk) -> None:
-    a = plan_task(scene["grid"], scene["tops"], scene["box"], np.zeros(3), algorithm="astar", config=PLAN, arm=ARM, ik=ik,
-                 box_yaw_rad=scene["box_yaw"])
-    d = plan_task(scene["grid"], scene["tops"], scene["box"], np.zeros(3), algorithm="dijkstra", config=PLAN, arm=ARM, ik=ik,
-                 box_yaw_rad=scene["box_yaw"])
+    a = plan_task(
+        scene["grid"],
+        scene["tops"],
+        scene["box"],
+        np.zeros(3),
+        algorithm="astar",
+        config=PLAN,
+        arm=ARM,
+        ik=ik,
+        box_yaw_rad=scene["box_yaw"],
+    )
+    d = plan_task(
+        scene["grid"],
+        scene["tops"],
+        scene["box"],
+        np.zeros(3),
+        algorithm="dijkstra",
+        config=PLAN,
+        arm=ARM,
+        ik=ik,
+        box_yaw_rad=scene["box_yaw"],
+    )
     assert np.allclose(a[0].xy_m, d[0].xy_m)
     assert a[1].cost == pytest.approx(d[1].cost, rel=1e-9)
     assert a[1].expanded < d[1].expanded  # the heuristic saves work
@@ -113,13 +166,31 @@ def test_a_selection_inside_an_obstacle_is_refused(scene: dict, ik: ArmIk) -> No
     x, y, hx, hy, _ = scene["layout"].obstacles[0]
     tops = np.array([[x, y, 0.06], [x + 0.05, y, 0.06]])
     with pytest.raises((StandPointError, RouteError)):
-        plan_task(scene["grid"], tops, np.array([x, y + 0.1, 0.02]), np.zeros(3), algorithm="astar", config=PLAN, arm=ARM, ik=ik)
+        plan_task(
+            scene["grid"],
+            tops,
+            np.array([x, y + 0.1, 0.02]),
+            np.zeros(3),
+            algorithm="astar",
+            config=PLAN,
+            arm=ARM,
+            ik=ik,
+        )
 
 
 def test_route_edits_replan_through_the_via_point_and_a_blocked_one_is_refused(easy_scene: dict, ik: ArmIk) -> None:
     scene = easy_scene
-    stand, route = plan_task(scene["grid"], scene["tops"], scene["box"], np.zeros(3), algorithm="astar", config=PLAN,
-                             arm=ARM, ik=ik, box_yaw_rad=scene["box_yaw"])
+    stand, route = plan_task(
+        scene["grid"],
+        scene["tops"],
+        scene["box"],
+        np.zeros(3),
+        algorithm="astar",
+        config=PLAN,
+        arm=ARM,
+        ik=ik,
+        box_yaw_rad=scene["box_yaw"],
+    )
     grid = clutter_grid(scene["grid"], items_of(scene["tops"], scene["box"], ARM, scene["box_yaw"]), PLAN)
     via_xy = (0.3, 0.9 if route.waypoints_xy[1][1] < 0 else -0.9)  # a detour to the other side
     via = RouteEdit("insert", 0, via_xy).apply([])
@@ -128,22 +199,35 @@ def test_route_edits_replan_through_the_via_point_and_a_blocked_one_is_refused(e
     assert edited.length_m > route.length_m
     x, y, *_ = scene["layout"].obstacles[0]
     with pytest.raises(RouteError) as err:
-        route_to(grid, np.zeros(3), stand.xy_m, stand.heading_rad, RouteEdit("move", 0, (x, y)).apply(via), "astar", PLAN)
+        route_to(
+            grid, np.zeros(3), stand.xy_m, stand.heading_rad, RouteEdit("move", 0, (x, y)).apply(via), "astar", PLAN
+        )
     assert err.value.cause == "via_blocked"
 
 
 def test_a_new_obstacle_on_the_route_is_seen_as_blocking(easy_scene: dict, ik: ArmIk) -> None:
     scene = easy_scene
-    stand, route = plan_task(scene["grid"], scene["tops"], scene["box"], np.zeros(3), algorithm="astar", config=PLAN,
-                             arm=ARM, ik=ik, box_yaw_rad=scene["box_yaw"])
+    stand, route = plan_task(
+        scene["grid"],
+        scene["tops"],
+        scene["box"],
+        np.zeros(3),
+        algorithm="astar",
+        config=PLAN,
+        arm=ARM,
+        ik=ik,
+        box_yaw_rad=scene["box_yaw"],
+    )
     grid = clutter_grid(scene["grid"], items_of(scene["tops"], scene["box"], ARM, scene["box_yaw"]), PLAN)
     assert blocked_ahead(grid, route, 0, np.zeros(3), stand.heading_rad, PLAN) is None
-    assert blocked_ahead(grid, route, len(route.headings_rad), np.append(stand.xy_m, 0.0), stand.heading_rad, PLAN) is None
+    assert (
+        blocked_ahead(grid, route, len(route.headings_rad), np.append(stand.xy_m, 0.0), stand.heading_rad, PLAN) is None
+    )
     a, b = route.waypoints_xy[0], route.waypoints_xy[1]
     mid = a + 0.6 * (b - a)
     cells = grid.cells.copy()
     rc = grid.cell_of(mid[None])[0]
-    cells[rc[0] - 3:rc[0] + 4, rc[1] - 3:rc[1] + 4] = True  # a 0.28 m obstacle dropped on the first leg
+    cells[rc[0] - 3 : rc[0] + 4, rc[1] - 3 : rc[1] + 4] = True  # a 0.28 m obstacle dropped on the first leg
     blocked = grid.with_cells(cells)
     assert blocked_ahead(blocked, route, 0, np.zeros(3), stand.heading_rad, PLAN) is not None
     detour = route_to(blocked, np.zeros(3), stand.xy_m, stand.heading_rad, [], "astar", PLAN)
@@ -175,16 +259,25 @@ def test_the_generated_stand_pose_is_clear_of_everything(ik: ArmIk) -> None:
     for clutter in ("easy", "medium", "hard"):
         for seed in range(10):
             lay = sw.layout(sw.WorldSpec(clutter, 3, seed))
-            grid = OccupancyGrid.from_boxes([(str(i), (x, y), (hx, hy), 0.0) for i, (x, y, hx, hy, _) in enumerate(lay.obstacles)],
-                                            FloorMapConfig().extent_m, 0.04)
+            grid = OccupancyGrid.from_boxes(
+                [(str(i), (x, y), (hx, hy), 0.0) for i, (x, y, hx, hy, _) in enumerate(lay.obstacles)],
+                FloorMapConfig().extent_m,
+                0.04,
+            )
             x, y, yaw = lay.stand_pose
             assert footprint_free(grid, (x, y), yaw, length_m=0.58, width_m=0.38, margin_m=0.1), (clutter, seed)
             assert footprint_free(grid, (0.0, 0.0), 0.0, length_m=0.58, width_m=0.38, margin_m=0.1)
 
 
 def _objects(top: list[float], hits: int) -> ObjectList:
-    return ObjectList(camera="overhead", ids=[7], labels=["red"], positions_in_world_m=np.array([top]),
-                      positions_in_base_m=np.array([top]), hits=[hits])
+    return ObjectList(
+        camera="overhead",
+        ids=[7],
+        labels=["red"],
+        positions_in_world_m=np.array([top]),
+        positions_in_base_m=np.array([top]),
+        hits=[hits],
+    )
 
 
 def test_a_grasp_is_confirmed_lifted_only_by_a_track_seen_to_rise_and_refuted_by_one_seen_still_standing() -> None:
@@ -195,4 +288,6 @@ def test_a_grasp_is_confirmed_lifted_only_by_a_track_seen_to_rise_and_refuted_by
     assert judge(_objects([2.701, 0.1, 0.063], hits=11)) is False  # seen again where it stood: not lifted
     assert judge(_objects([2.701, 0.1, 0.061], hits=10)) is None  # only the track's last position: cannot tell
     assert judge(_objects([2.9, 0.1, 0.06], hits=11)) is None  # knocked away, not lifted and not standing there
-    assert rose_with_gripper(_objects([2.7, 0.1, 0.06], 11), 8, planned, hits_before=0, rise_m=0.015, gate_m=0.04) is None
+    assert (
+        rose_with_gripper(_objects([2.7, 0.1, 0.06], 11), 8, planned, hits_before=0, rise_m=0.015, gate_m=0.04) is None
+    )

@@ -30,8 +30,9 @@ def assert_valid(point, objects: np.ndarray, grid: OccupancyGrid, config: StandP
     facing = np.array([np.cos(point.heading_rad), np.sin(point.heading_rad)])
     mount = point.xy_m + config.arm_mount_forward_m * facing
     assert np.all(np.linalg.norm(objects - mount, axis=1) <= config.arm_reach_m + 1e-9)
-    assert footprint_free(grid, point.xy_m, point.heading_rad, length_m=0.58, width_m=0.38,
-                          margin_m=config.footprint_margin_m)
+    assert footprint_free(
+        grid, point.xy_m, point.heading_rad, length_m=0.58, width_m=0.38, margin_m=config.footprint_margin_m
+    )
 
 
 def test_reach_limits_come_from_the_robot() -> None:
@@ -121,8 +122,12 @@ def test_no_room_for_the_footprint_is_blocked() -> None:
 
 
 def test_walled_in_objects_are_unreachable_and_blocked_starts_refused() -> None:
-    walls = [("s", (2.0, 0.45), (1.1, 0.05), 0.0), ("n", (2.0, 2.55), (1.1, 0.05), 0.0),
-             ("w", (0.95, 1.5), (0.05, 1.1), 0.0), ("e", (3.05, 1.5), (0.05, 1.1), 0.0)]
+    walls = [
+        ("s", (2.0, 0.45), (1.1, 0.05), 0.0),
+        ("n", (2.0, 2.55), (1.1, 0.05), 0.0),
+        ("w", (0.95, 1.5), (0.05, 1.1), 0.0),
+        ("e", (3.05, 1.5), (0.05, 1.1), 0.0),
+    ]
     grid = OccupancyGrid.from_boxes(walls, (-1.0, -1.0, 5.0, 4.0), 0.05)
     with pytest.raises(StandPointError, match="none is reachable from the start") as err:
         find_stand_point(np.array([[2.0, 1.5]]), (-0.3, -0.3), grid)
@@ -142,8 +147,17 @@ def test_route_to_the_stand_point_ends_facing_the_objects() -> None:
     point = find_stand_point(objects, (0.5, 1.5), grid)
     route = plan_route(grid, (0.5, 1.5), point.xy_m, start_yaw_rad=0.0, goal_yaw_rad=point.heading_rad)
     np.testing.assert_allclose(route.waypoints_xy[-1], point.xy_m)
-    assert footprint_collision(grid, route.waypoints_xy, route.headings_rad, margin_m=0.05, start_yaw_rad=0.0,
-                               goal_yaw_rad=point.heading_rad) is None
+    assert (
+        footprint_collision(
+            grid,
+            route.waypoints_xy,
+            route.headings_rad,
+            margin_m=0.05,
+            start_yaw_rad=0.0,
+            goal_yaw_rad=point.heading_rad,
+        )
+        is None
+    )
 
 
 def test_a_callers_check_can_refuse_candidates() -> None:

@@ -65,7 +65,9 @@ def test_items_grow_by_their_measured_uncertainty() -> None:
 
 
 @pytest.mark.parametrize("seed", [2, 3, 7])
-def test_the_generated_stand_pose_is_clear_exactly_but_not_on_the_grid_and_the_search_finds_one(seed: int, ik: ArmIk) -> None:
+def test_the_generated_stand_pose_is_clear_exactly_but_not_on_the_grid_and_the_search_finds_one(
+    seed: int, ik: ArmIk
+) -> None:
     """The hard seeds the old search refused: the generator's own pose touches the items'
     3 cm cells, but not the items; the search over all candidates finds a stand point the arm
     serves, clear of the items, and a route that drives straight in."""
@@ -73,13 +75,16 @@ def test_the_generated_stand_pose_is_clear_exactly_but_not_on_the_grid_and_the_s
     items = items_of(tops, box, ARM, yaw)
     least, _ = clearance_to([lay.stand_pose], item_prisms(items), (0.58, 0.38))
     assert least > 0.02  # the generator keeps the bottles ahead of the front edge
-    stand, route = plan_task(grid, tops, box, np.zeros(3), algorithm="astar", config=PLAN, arm=ARM, ik=ik,
-                             box_yaw_rad=yaw)
+    stand, route = plan_task(
+        grid, tops, box, np.zeros(3), algorithm="astar", config=PLAN, arm=ARM, ik=ik, box_yaw_rad=yaw
+    )
     here = [(stand.xy_m[0], stand.xy_m[1], stand.heading_rad)]
     assert clearance_to(here, item_prisms(items), (0.58, 0.38))[0] >= PLAN.stand_item_margin_m
     assert items_hit(items, route, 0.0, stand.heading_rad, PLAN.item_margin_m) is None
     base_from_world = invert(planar_pose(stand.xy_m[0], stand.xy_m[1], stand.heading_rad))
-    targets = task_targets(list(transform_points(base_from_world, tops)), transform_points(base_from_world, box[None])[0], ARM)
+    targets = task_targets(
+        list(transform_points(base_from_world, tops)), transform_points(base_from_world, box[None])[0], ARM
+    )
     assert unreachable(ik, targets) is None
     np.testing.assert_allclose(route.waypoints_xy[-1], stand.xy_m)
 
@@ -166,13 +171,23 @@ def test_the_camera_confirms_only_what_stands_inside_the_box() -> None:
     inside = box[:2] + np.array([c * 0.03 - s * 0.03, s * 0.03 + c * 0.03])  # a slot, in the box's frame
     on_wall = box[:2] + np.array([c * 0.05, s * 0.05])  # over the wall along the box's x
     leaning = box[:2] + np.array([-s * 0.03, c * 0.03])  # inside the outline, but its top too high: leaning over
-    objects = ObjectList(camera="overhead", ids=[1, 2, 3, 4, 5], labels=["red", "yellow", "green", "box", "magenta"],
-                         positions_in_world_m=np.array([[*inside, 0.068], [*on_wall, 0.068], [1.2, 0.0, 0.03],
-                                                        box, [*leaning, 0.09]]),
-                         positions_in_base_m=np.zeros((5, 3)), hits=[5, 5, 5, 5, 5])
+    objects = ObjectList(
+        camera="overhead",
+        ids=[1, 2, 3, 4, 5],
+        labels=["red", "yellow", "green", "box", "magenta"],
+        positions_in_world_m=np.array([[*inside, 0.068], [*on_wall, 0.068], [1.2, 0.0, 0.03], box, [*leaning, 0.09]]),
+        positions_in_base_m=np.zeros((5, 3)),
+        hits=[5, 5, 5, 5, 5],
+    )
     assert seen_in_box(objects, ["red", "yellow", "green", "magenta"], box, yaw, inner) == [True, False, False, False]
-    high = ObjectList(camera="overhead", ids=[1], labels=["red"], positions_in_world_m=np.array([[*inside, 0.15]]),
-                      positions_in_base_m=np.zeros((1, 3)), hits=[5])
+    high = ObjectList(
+        camera="overhead",
+        ids=[1],
+        labels=["red"],
+        positions_in_world_m=np.array([[*inside, 0.15]]),
+        positions_in_base_m=np.zeros((1, 3)),
+        hits=[5],
+    )
     assert seen_in_box(high, ["red"], box, yaw, inner) == [False]  # still in the gripper above the box
 
 
@@ -197,7 +212,9 @@ def test_one_plan_at_a_time_a_second_and_a_confirm_are_refused_and_cancel_never_
     service._confirm = lambda msg: Reply(ok=True, reason="confirmed")
     service._cancel = lambda msg: Reply(ok=True, reason="cancelled")
     answers: list[Reply] = []
-    first = threading.Thread(target=lambda: answers.append(service.on_task(TaskRequest(op="plan", object_ids=[1], box_id=2))))
+    first = threading.Thread(
+        target=lambda: answers.append(service.on_task(TaskRequest(op="plan", object_ids=[1], box_id=2)))
+    )
     first.start()
     assert started.wait(5.0)
     second = service.on_task(TaskRequest(op="plan", object_ids=[1], box_id=2))
@@ -215,7 +232,7 @@ def test_a_refusal_names_the_object_no_stand_point_serves(ik: ArmIk) -> None:
     grid = OccupancyGrid.empty(EXTENT, 0.03)
     cells = grid.cells.copy()
     rc = grid.cell_of(np.array([[1.0, 1.0]]))[0]
-    cells[rc[0] - 12:rc[0] + 13, rc[1] - 12:rc[1] + 13] = True  # a 0.75 m block around the second bottle
+    cells[rc[0] - 12 : rc[0] + 13, rc[1] - 12 : rc[1] + 13] = True  # a 0.75 m block around the second bottle
     grid = grid.with_cells(cells)
     tops = np.array([[2.0, -0.25, 0.06], [1.0, 1.0, 0.06]])
     with pytest.raises((StandPointError, RouteError), match="selected object 2 cannot be served on its own"):
@@ -225,7 +242,9 @@ def test_a_refusal_names_the_object_no_stand_point_serves(ik: ArmIk) -> None:
 def test_only_a_silent_robot_before_the_grasp_is_tried_again() -> None:
     from local_site.planning.service import starved_before_grasp
 
-    assert starved_before_grasp("move_above_pick: gripper open refused: no answer: Timeout on farside/youbot/arm/gripper")
+    assert starved_before_grasp(
+        "move_above_pick: gripper open refused: no answer: Timeout on farside/youbot/arm/gripper"
+    )
     assert starved_before_grasp("move_above_pick: program 5f55e3aa ended as running: ")
     assert not starved_before_grasp("ascend: no answer: Timeout on farside/youbot/arm/program")  # holding it: no
     assert not starved_before_grasp("move_above_pick: (0.700, 0.000, 0.130) has no IK solution")  # not the host's fault

@@ -36,7 +36,11 @@ def _register(node, since) -> RegistrationResult:
     while True:  # the queryable or the first arm state may lag the liveliness token
         sent_ns = time.time_ns()
         reply = node.request(node.keys.registration_run, RegistrationRequest(cameras=["main"]), timeout_s=5.0)
-        if reply.ok or not reply.reason.startswith(("no answer", "no arm state", "busy")) or time.monotonic() > deadline:
+        if (
+            reply.ok
+            or not reply.reason.startswith(("no answer", "no arm state", "busy"))
+            or time.monotonic() > deadline
+        ):
             break
         time.sleep(0.5)
     assert reply.ok, reply.reason
@@ -72,8 +76,9 @@ def test_a_killed_registration_comes_back_marked_and_is_trusted_only_after_its_r
         victim = _service_pid(sites.processes["local"].pid, "local_site.registration.service")
         os.kill(victim, signal.SIGKILL)
         killed_ns = time.time_ns()
-        assert wait_for(lambda: any(r.reason.startswith("restored") for r in since(killed_ns)), 60.0), \
+        assert wait_for(lambda: any(r.reason.startswith("restored") for r in since(killed_ns)), 60.0), (
             "the restarted service did not restore the registration"
+        )
         restored = next(r for r in since(killed_ns) if r.reason.startswith("restored"))
         assert not restored.ok and "not yet re-checked" in restored.reason and "journaled" in restored.reason
         assert f"restored {registered.reason}" in restored.reason
@@ -85,8 +90,7 @@ def test_a_killed_registration_comes_back_marked_and_is_trusted_only_after_its_r
         assert moved.ok, moved.reason
         status = robot.wait_program(pid, 20.0)
         assert status is not None and status.state == "done", status
-        assert wait_for(lambda: any(r.ok for r in since(killed_ns)), 30.0), \
-            [r.reason for r in since(killed_ns)][-2:]
+        assert wait_for(lambda: any(r.ok for r in since(killed_ns)), 30.0), [r.reason for r in since(killed_ns)][-2:]
         trusted = next(r for r in since(killed_ns) if r.ok)
         print(f"\nrestored: {restored.reason}\ntrusted: {trusted.reason}")
         assert "re-checked against the arm" in trusted.reason and "journaled" in trusted.reason

@@ -41,9 +41,21 @@ def test_registration_recovers_the_camera_pose_and_returns_the_arm() -> None:
         service = None
         # deploy/local_site.toml may already run the service; never run two (both would drive the arm).
         if not sites.wait_alive({"local/registration"}, timeout_s=SITE_SERVICE_WAIT_S):
-            service = subprocess.Popen([sys.executable, "-m", "local_site.registration.service", "--connect",
-                                        sites.local_endpoint, "--site", "local", "--name", "registration",
-                                        "--log-level", "warning"])
+            service = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "local_site.registration.service",
+                    "--connect",
+                    sites.local_endpoint,
+                    "--site",
+                    "local",
+                    "--name",
+                    "registration",
+                    "--log-level",
+                    "warning",
+                ]
+            )
         try:
             node, keys = sites.node, sites.node.keys
             robot = RobotClient(node)
@@ -86,9 +98,11 @@ def test_registration_recovers_the_camera_pose_and_returns_the_arm() -> None:
             true_pose = _true_base_from_camera(truth, "main")
             translation_mm = 1000 * float(np.linalg.norm(result.base_from_camera[:3, 3] - true_pose[:3, 3]))
             rotation_deg = math.degrees(rotation_angle_rad(result.base_from_camera, true_pose))
-            print(f"\nregistration: translation error {translation_mm:.2f} mm, rotation error {rotation_deg:.3f} deg, "
-                  f"rms {result.rms_mm:.2f} mm, {int(result.inliers.sum())}/{len(result.inliers)} inliers, "
-                  f"{time.monotonic() - t_start:.1f} s since start")
+            print(
+                f"\nregistration: translation error {translation_mm:.2f} mm, rotation error {rotation_deg:.3f} deg, "
+                f"rms {result.rms_mm:.2f} mm, {int(result.inliers.sum())}/{len(result.inliers)} inliers, "
+                f"{time.monotonic() - t_start:.1f} s since start"
+            )
             assert len(result.marker_in_base_m) >= 8 and result.inliers.sum() >= 8
             assert translation_mm < TRANSLATION_TOLERANCE_MM
             assert rotation_deg < ROTATION_TOLERANCE_DEG

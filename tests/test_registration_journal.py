@@ -28,15 +28,26 @@ MARKER_IN_CAMERA_M = np.array([0.02, -0.01, 0.5])
 
 @pytest.fixture
 def node() -> Iterator[Node]:
-    with open_session(ZenohConfig(mode="peer")) as session, \
-            Node(session, keys=Keys(f"regjournal{time.time_ns() % 10**9}"), site="local", name="registration") as n:
+    with (
+        open_session(ZenohConfig(mode="peer")) as session,
+        Node(session, keys=Keys(f"regjournal{time.time_ns() % 10**9}"), site="local", name="registration") as n,
+    ):
         yield n
 
 
 def _ok_result(pose: np.ndarray) -> RegistrationResult:
-    return RegistrationResult(camera="main", ok=True, reason="run r1: marker seen at 8 of 8 stops, rms 0.80 mm",
-                              base_from_camera=pose, marker_in_base_m=np.zeros((8, 3)), marker_in_camera_m=np.zeros((8, 3)),
-                              residuals_mm=np.full(8, 0.8), inliers=np.ones(8, bool), rms_mm=0.8, sim_time_s=3.0)
+    return RegistrationResult(
+        camera="main",
+        ok=True,
+        reason="run r1: marker seen at 8 of 8 stops, rms 0.80 mm",
+        base_from_camera=pose,
+        marker_in_base_m=np.zeros((8, 3)),
+        marker_in_camera_m=np.zeros((8, 3)),
+        residuals_mm=np.full(8, 0.8),
+        inliers=np.ones(8, bool),
+        rms_mm=0.8,
+        sim_time_s=3.0,
+    )
 
 
 def _service(node: Node, state: Path) -> RegistrationService:
@@ -48,6 +59,7 @@ def _service(node: Node, state: Path) -> RegistrationService:
 def _seen_at(monkeypatch: pytest.MonkeyPatch, marker_in_base_m: np.ndarray) -> None:
     def capture(index, q_rad, **_kw) -> StopCapture:
         return StopCapture(index, q_rad, in_base_m={"main": marker_in_base_m}, in_camera_m={"main": MARKER_IN_CAMERA_M})
+
     monkeypatch.setattr(registration, "capture_stop", capture)
 
 
@@ -55,8 +67,9 @@ def _where(pose: np.ndarray) -> np.ndarray:
     return pose[:3, :3] @ MARKER_IN_CAMERA_M + pose[:3, 3]
 
 
-def test_an_ok_result_comes_back_unused_marked_then_trusted_after_its_recheck(node: Node, tmp_path: Path,
-                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+def test_an_ok_result_comes_back_unused_marked_then_trusted_after_its_recheck(
+    node: Node, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     pose = camera_above_table()
     first = _service(node, tmp_path)
     first._publish("main", _ok_result(pose), keep=True)
@@ -84,14 +97,18 @@ def test_a_camera_that_moved_fails_its_recheck(node: Node, tmp_path: Path, monke
     assert not result.ok and "failed its re-check" in result.reason and "30.0 mm" in result.reason
 
 
-def test_no_recheck_while_the_arm_moves_or_the_marker_is_out_of_view(node: Node, tmp_path: Path,
-                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_no_recheck_while_the_arm_moves_or_the_marker_is_out_of_view(
+    node: Node, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     pose = camera_above_table()
     _service(node, tmp_path)._publish("main", _ok_result(pose), keep=True)
     again = _service(node, tmp_path)
     looked: list[int] = []
-    monkeypatch.setattr(registration, "capture_stop",
-                        lambda index, q_rad, **_kw: looked.append(index) or StopCapture(index, q_rad, failures={"main": "not seen"}))
+    monkeypatch.setattr(
+        registration,
+        "capture_stop",
+        lambda index, q_rad, **_kw: looked.append(index) or StopCapture(index, q_rad, failures={"main": "not seen"}),
+    )
     moving = arm_state(Q0)
     moving.velocity_rad_s = np.full(5, 0.1)
     again.arm_history.append(moving)

@@ -23,10 +23,11 @@ RADIUS_M = 0.02
 BLUE = np.array([25.0, 51.0, 230.0])
 
 
-def render_sphere(centre_m: np.ndarray, intr: PinholeIntrinsics = INTR, *, background_depth_m: float = 2.0,
-                  highlight: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def render_sphere(
+    centre_m: np.ndarray, intr: PinholeIntrinsics = INTR, *, background_depth_m: float = 2.0, highlight: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact perspective ray casting of a shaded blue sphere in front of a grey wall."""
-    v, u = np.mgrid[0:intr.height, 0:intr.width].astype(float)
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width].astype(float)
     rays = np.stack(((u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)), axis=-1)  # z = 1
     c = np.asarray(centre_m, dtype=float)
     b = rays @ c
@@ -76,8 +77,9 @@ def test_noisy_depth_and_jpeg_stay_within_a_millimetre(seed: int) -> None:
     c = np.array([0.1, -0.12, 1.2])
     rgb, depth = render_sphere(c, highlight=True)
     rgb = decode_color_jpeg(encode_color_jpeg(rgb, 85), rgb.shape[:2])
-    errors = [np.linalg.norm(find_marker(rgb, _noisy(depth, 10 * seed + i), INTR).centre_in_camera_m - c)
-              for i in range(4)]
+    errors = [
+        np.linalg.norm(find_marker(rgb, _noisy(depth, 10 * seed + i), INTR).centre_in_camera_m - c) for i in range(4)
+    ]
     assert np.mean(errors) < 0.0006
     assert max(errors) < 0.0015
 
@@ -174,8 +176,10 @@ def test_marker_in_a_scene_render_matches_the_true_site(scene_renders) -> None:
 def test_marker_in_a_scene_render_through_the_wire_formats(scene_renders) -> None:
     for i, (rgb, depth, truth, intr) in enumerate(scene_renders):
         jpeg_rgb = decode_color_jpeg(encode_color_jpeg(rgb, 85), rgb.shape[:2])
-        errors = [np.linalg.norm(find_marker(jpeg_rgb, _noisy(depth, 100 * i + k), intr).centre_in_camera_m - truth)
-                  for k in range(4)]
+        errors = [
+            np.linalg.norm(find_marker(jpeg_rgb, _noisy(depth, 100 * i + k), intr).centre_in_camera_m - truth)
+            for k in range(4)
+        ]
         assert np.mean(errors) < 0.0015, [round(1000 * e, 2) for e in errors]
         assert max(errors) < 0.003
     assert math.isfinite(errors[0])

@@ -41,20 +41,24 @@ class ScriptedDriver:
 
 @pytest.fixture
 def service() -> Iterator[RegistrationService]:
-    with open_session(ZenohConfig(mode="peer")) as session, \
-            Node(session, keys=Keys(f"regmoves{time.time_ns() % 10**9}"), site="local", name="registration") as node:
+    with (
+        open_session(ZenohConfig(mode="peer")) as session,
+        Node(session, keys=Keys(f"regmoves{time.time_ns() % 10**9}"), site="local", name="registration") as node,
+    ):
         yield RegistrationService(node, RegistrationConfig(min_move_s=0.2, move_timeout_s=0.5))
 
 
 def test_a_paused_move_is_waited_out_and_goes_on_when_it_resumes(service: RegistrationService) -> None:
     # 0.2 s move + 0.5 s timeout: a 1.5 s pause outlasts the deadline unless the pause moves it.
-    service.robot = ScriptedDriver([(0.0, "running", ""), (0.1, "paused", "operator silent: holding"),
-                                    (1.6, "running", ""), (1.8, "done", "")])
+    service.robot = ScriptedDriver(
+        [(0.0, "running", ""), (0.1, "paused", "operator silent: holding"), (1.6, "running", ""), (1.8, "done", "")]
+    )
     service._move(Q0, threading.Event())  # no RunFailed
 
 
 def test_a_move_the_driver_aborts_after_its_grace_fails_with_the_reason(service: RegistrationService) -> None:
-    service.robot = ScriptedDriver([(0.0, "running", ""), (0.1, "paused", "operator silent: holding"),
-                                    (0.8, "aborted", "operator gone > 3000 ms")])
+    service.robot = ScriptedDriver(
+        [(0.0, "running", ""), (0.1, "paused", "operator silent: holding"), (0.8, "aborted", "operator gone > 3000 ms")]
+    )
     with pytest.raises(RunFailed, match="aborted: operator gone"):
         service._move(Q0, threading.Event())

@@ -81,9 +81,17 @@ class ScriptedArm:
     def state(self, t_s: float) -> ArmState:
         moving = t_s < self.settle_s
         q = STOP_Q + (0.05 * (self.settle_s - t_s) if moving else 0.0)
-        return ArmState(sim_time_s=t_s, position_rad=q, velocity_rad_s=np.full(5, 0.05 if moving else 0.0),
-                        target_rad=STOP_Q, gripper_width_m=0.0, gripper_target_m=0.0,
-                        ee_position_in_base_m=np.zeros(3), ee_quat_in_base_wxyz=np.array([1.0, 0, 0, 0]), mode="hold")
+        return ArmState(
+            sim_time_s=t_s,
+            position_rad=q,
+            velocity_rad_s=np.full(5, 0.05 if moving else 0.0),
+            target_rad=STOP_Q,
+            gripper_width_m=0.0,
+            gripper_target_m=0.0,
+            ee_position_in_base_m=np.zeros(3),
+            ee_quat_in_base_wxyz=np.array([1.0, 0, 0, 0]),
+            mode="hold",
+        )
 
     def _run(self) -> None:
         while not self._stop.wait(0.002):
@@ -119,8 +127,9 @@ def test_capture_waits_for_stillness_and_pairs_frames_with_fk(kin: ArmKinematics
     cfg = RegistrationConfig(frames_per_stop=3, min_frames_per_stop=2)
     with ScriptedArm(settle_s=0.3) as arm:
         camera = ScriptedCamera(arm)
-        capture = capture_stop(0, STOP_Q, sources={"main": camera}, kin=kin, arm_history=arm.history,
-                               config=cfg, stop=threading.Event())
+        capture = capture_stop(
+            0, STOP_Q, sources={"main": camera}, kin=kin, arm_history=arm.history, config=cfg, stop=threading.Event()
+        )
     assert capture.failures == {}
     np.testing.assert_allclose(capture.in_camera_m["main"], CENTRE_IN_CAMERA_M, atol=1e-4)
     np.testing.assert_allclose(capture.in_base_m["main"], kin.marker_in_base(STOP_Q), atol=1e-9)
@@ -131,8 +140,15 @@ def test_capture_waits_for_stillness_and_pairs_frames_with_fk(kin: ArmKinematics
 def test_capture_reports_why_the_marker_was_missed(kin: ArmKinematics) -> None:
     cfg = RegistrationConfig(frames_per_stop=3, min_frames_per_stop=2)
     with ScriptedArm(settle_s=0.05) as arm:
-        capture = capture_stop(3, STOP_Q, sources={"main": ScriptedCamera(arm, visible=False)}, kin=kin,
-                               arm_history=arm.history, config=cfg, stop=threading.Event())
+        capture = capture_stop(
+            3,
+            STOP_Q,
+            sources={"main": ScriptedCamera(arm, visible=False)},
+            kin=kin,
+            arm_history=arm.history,
+            config=cfg,
+            stop=threading.Event(),
+        )
     assert "main" not in capture.in_camera_m
     assert "not_found" in capture.failures["main"] and "0 of 3 frames" in capture.failures["main"]
 

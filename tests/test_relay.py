@@ -25,7 +25,9 @@ def test_the_relay_refuses_what_it_cannot_be():
         RelayConfig(listen=())
     with pytest.raises(ValueError, match="no TLS identity"):
         RelayConfig(listen=("tcp/127.0.0.1:7447",), link="quic")
-    assert RelayConfig(listen=("tcp/127.0.0.1:7447",), link="udp").zenoh().listen == (f"udp/127.0.0.1:7447?{UDP_LINK_OPTIONS}",)
+    assert RelayConfig(listen=("tcp/127.0.0.1:7447",), link="udp").zenoh().listen == (
+        f"udp/127.0.0.1:7447?{UDP_LINK_OPTIONS}",
+    )
 
 
 @pytest.mark.parametrize("link", ["tcp", "udp"])
@@ -35,8 +37,14 @@ def test_two_site_routers_that_both_dial_the_relay_reach_each_other(link):
     relay = threading.Thread(target=run_relay, args=(RelayConfig(listen=(relay_ep,)), stop), daemon=True)
     relay.start()
     try:
-        with open_session(ZenohConfig(mode="router", connect=(relay_ep,), listen=(f"tcp/127.0.0.1:{free_port()}",))) as robot, \
-                open_session(ZenohConfig(mode="router", connect=(relay_ep,), listen=(f"tcp/127.0.0.1:{free_port()}",))) as operator:
+        with (
+            open_session(
+                ZenohConfig(mode="router", connect=(relay_ep,), listen=(f"tcp/127.0.0.1:{free_port()}",))
+            ) as robot,
+            open_session(
+                ZenohConfig(mode="router", connect=(relay_ep,), listen=(f"tcp/127.0.0.1:{free_port()}",))
+            ) as operator,
+        ):
             got: list[bytes] = []
             robot.declare_subscriber("farside/relay_test", lambda s: got.append(s.payload.to_bytes()))
             assert wait_for(lambda: (operator.put("farside/relay_test", b"hello"), bool(got))[1], 15.0, period_s=0.2)

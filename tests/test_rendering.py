@@ -25,7 +25,7 @@ XML = f"""
     <light pos="0 0 4" dir="0 0 -1"/>
     <geom type="plane" size="3 3 0.1" rgba="0.3 0.3 0.3 1"/>
     <geom name="box" type="box" material="flat" rgba="1 0 0 1"
-          pos="{' '.join(map(str, BOX_CENTRE))}" size="{' '.join(map(str, BOX_HALF))}"/>
+          pos="{" ".join(map(str, BOX_CENTRE))}" size="{" ".join(map(str, BOX_HALF))}"/>
     <camera name="front" pos="0 0 1" xyaxes="0 -1 0 0 0 1" fovy="45"/>
     <!-- Looks from up and to the left at the box centre. -->
     <camera name="oblique" pos="0.3 0.8 1.4" xyaxes="-0.8 -1.7 0 0.68 -0.32 3.53" fovy="60"/>

@@ -31,8 +31,12 @@ def test_demo_saves_one_recording_with_both_sites_data_and_the_blueprint(tmp_pat
     from rerun.chunk import RrdReader
 
     recording, report_path = tmp_path / "demo.rrd", tmp_path / "report.json"
-    out = subprocess.run(farside("demo", "--duration", "20", "--rerun", "save", str(recording), "--report", str(report_path)),
-                         capture_output=True, text=True, timeout=600)
+    out = subprocess.run(
+        farside("demo", "--duration", "20", "--rerun", "save", str(recording), "--report", str(report_path)),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     report = json.loads(report_path.read_text())
     # The check itself may miss a tracking bound on a loaded machine (test_demo judges it); here: the recording.
     assert out.returncode in (0, 1) and "rerun" in report, out.stderr[-3000:]

@@ -89,33 +89,74 @@ def test_every_kind_of_item_logs_in_strict_mode(tmp_path):
     path = tmp_path / "all.rrd"
     jpeg = encode_color_jpeg(np.zeros((48, 64, 3), np.uint8))
     intr = PinholeIntrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
-    arm = dict(velocity_rad_s=np.zeros(5), target_rad=np.zeros(5), gripper_width_m=0.01, gripper_target_m=0.0,
-               ee_quat_in_base_wxyz=np.array([1.0, 0, 0, 0]), mode="program", program_id="p1")
+    arm = dict(
+        velocity_rad_s=np.zeros(5),
+        target_rad=np.zeros(5),
+        gripper_width_m=0.01,
+        gripper_target_m=0.0,
+        ee_quat_in_base_wxyz=np.array([1.0, 0, 0, 0]),
+        mode="program",
+        program_id="p1",
+    )
     log = RerunLog(RerunSpec("save", str(path), "rid-all"), strict=True)
     log.blueprint(("main",))
-    log.camera_info(CameraInfo(camera="main", width=64, height=48, fx=50.0, fy=50.0, cx=31.5, cy=23.5, depth_scale_m=0.001))
+    log.camera_info(
+        CameraInfo(camera="main", width=64, height=48, fx=50.0, fy=50.0, cx=31.5, cy=23.5, depth_scale_m=0.001)
+    )
     log.camera_frame("main", jpeg, np.full((48, 64), 900, np.uint16), sim_time_s=1.0, capture_ns=time.time_ns())
     for k in range(3):  # three states of one program: an executed path
         log._next_s.clear()
-        log.arm_state(ArmState(sim_time_s=1.0 + k, position_rad=np.full(5, 0.1 * k), ee_position_in_base_m=np.full(3, 0.1 * k), **arm))
-    log.odometry(Odometry(sim_time_s=1.0, x_m=0.1, y_m=0.2, yaw_rad=0.3, vx_m_s=0, vy_m_s=0, wz_rad_s=0, commanded=np.zeros(3)))
-    log.registration(RegistrationResult(camera="main", ok=True, reason="ok", base_from_camera=np.eye(4),
-                                        marker_in_base_m=np.random.rand(8, 3), marker_in_camera_m=np.random.rand(8, 3),
-                                        residuals_mm=np.random.rand(8), inliers=np.ones(8, bool), rms_mm=1.0, sim_time_s=1.0))
+        log.arm_state(
+            ArmState(
+                sim_time_s=1.0 + k, position_rad=np.full(5, 0.1 * k), ee_position_in_base_m=np.full(3, 0.1 * k), **arm
+            )
+        )
+    log.odometry(
+        Odometry(sim_time_s=1.0, x_m=0.1, y_m=0.2, yaw_rad=0.3, vx_m_s=0, vy_m_s=0, wz_rad_s=0, commanded=np.zeros(3))
+    )
+    log.registration(
+        RegistrationResult(
+            camera="main",
+            ok=True,
+            reason="ok",
+            base_from_camera=np.eye(4),
+            marker_in_base_m=np.random.rand(8, 3),
+            marker_in_camera_m=np.random.rand(8, 3),
+            residuals_mm=np.random.rand(8),
+            inliers=np.ones(8, bool),
+            rms_mm=1.0,
+            sim_time_s=1.0,
+        )
+    )
     log.taught_path(np.random.rand(3, 3), np.random.rand(10, 3))
     log.preview("main", jpeg, sim_time_s=1.0, capture_ns=time.time_ns())
-    log.point_cloud("main", np.full((48, 64), 1.0, np.float32), intr, np.eye(4), sim_time_s=1.0, capture_ns=time.time_ns())
+    log.point_cloud(
+        "main", np.full((48, 64), 1.0, np.float32), intr, np.eye(4), sim_time_s=1.0, capture_ns=time.time_ns()
+    )
     log.occupancy_grid(np.eye(10, dtype=bool), resolution_m=0.05, origin_m=(-0.25, -0.25))
     log.stand_point(0.3, 0.1, 0.5)
     log.base_route(np.random.rand(5, 2))
     log.close(drain_s=60.0)
     assert log.errors == 0 and log.dropped == 0
     entities = _entities(path)
-    for expected in ("/world/camera/main", "/world/camera/main/color", "/world/camera/main/depth", "/world/base",
-                     "/world/base/robot/arm/capsule", "/world/base/teach/executed", "/world/base/teach/taught",
-                     "/world/base/teach/planned", "/world/base/points/main", "/world/base/registration/main/from_kinematics",
-                     "/stats/registration/main/residual_mm", "/preview/main", "/world/map/occupancy",
-                     "/world/map/stand_point", "/world/map/route", "/stats/arm/position_rad"):
+    for expected in (
+        "/world/camera/main",
+        "/world/camera/main/color",
+        "/world/camera/main/depth",
+        "/world/base",
+        "/world/base/robot/arm/capsule",
+        "/world/base/teach/executed",
+        "/world/base/teach/taught",
+        "/world/base/teach/planned",
+        "/world/base/points/main",
+        "/world/base/registration/main/from_kinematics",
+        "/stats/registration/main/residual_mm",
+        "/preview/main",
+        "/world/map/occupancy",
+        "/world/map/stand_point",
+        "/world/map/route",
+        "/stats/arm/position_rad",
+    ):
         assert expected in entities, expected
     from rerun.chunk import RrdReader
 
@@ -144,8 +185,12 @@ def test_flags_parse_into_specs_and_bad_ones_are_refused_with_why():
     assert parse_rerun(None) == RerunSpec()
     assert parse_rerun(["save", "x.rrd"], "id1").args() == ["--rerun", "save", "x.rrd", "--rerun-id", "id1"]
     assert parse_rerun(["connect"]).target.startswith("rerun+http://")
-    for bad, why in ((["save"], "needs a PATH"), (["spawn", "x"], "only save PATH"), (["bogus"], "mode must be"),
-                     (["connect", "http://x"], "needs a URL")):
+    for bad, why in (
+        (["save"], "needs a PATH"),
+        (["spawn", "x"], "only save PATH"),
+        (["bogus"], "mode must be"),
+        (["connect", "http://x"], "needs a URL"),
+    ):
         with pytest.raises(ValueError, match=why):
             parse_rerun(bad)
     assert RerunSpec("save", "x.rrd").with_id().recording_id  # the launcher hands out an id
@@ -203,10 +248,15 @@ def test_stopping_is_bounded_what_is_left_is_dropped_and_counted(tmp_path):
     assert log.logged + log.dropped == 1000 and log.dropped > 0
 
 
-@pytest.mark.parametrize("flags, why", [(["remote", "--listen", "tcp/127.0.0.1:7999", "--rerun", "bogus"], "mode must be one of"),
-                                        (["demo", "--rerun", "save"], "needs a PATH"),
-                                        (["bench", "--rerun", "connect", "http://x"], "needs a URL"),
-                                        (["teach", "show", "--rerun", "save"], "needs a PATH")])
+@pytest.mark.parametrize(
+    "flags, why",
+    [
+        (["remote", "--listen", "tcp/127.0.0.1:7999", "--rerun", "bogus"], "mode must be one of"),
+        (["demo", "--rerun", "save"], "needs a PATH"),
+        (["bench", "--rerun", "connect", "http://x"], "needs a URL"),
+        (["teach", "show", "--rerun", "save"], "needs a PATH"),
+    ],
+)
 def test_bad_rerun_flags_are_refused_with_why_before_anything_starts(flags, why):
     from tests.sites import farside
 

@@ -46,8 +46,12 @@ def _recordings(path) -> list[str]:
 
 def _viewer(*args: str) -> subprocess.Popen:
     """The rerun CLI, headless (`python -m rerun` runs the viewer binary as its child): its own group."""
-    return subprocess.Popen([sys.executable, "-m", "rerun", *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "rerun", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
 
 
 def _stop(viewer: subprocess.Popen) -> None:
@@ -63,7 +67,9 @@ def _stop(viewer: subprocess.Popen) -> None:
 
 
 def _log_from(processes: tuple[str, ...], url: str, recording_id: str) -> None:
-    procs = [subprocess.Popen([sys.executable, "-c", LOG_FROM_A_PROCESS, url, recording_id, name]) for name in processes]
+    procs = [
+        subprocess.Popen([sys.executable, "-c", LOG_FROM_A_PROCESS, url, recording_id, name]) for name in processes
+    ]
     assert all(p.wait(240) == 0 for p in procs)
 
 
@@ -88,8 +94,15 @@ def test_serve_hosts_the_recording_and_its_blueprint_for_viewers_that_join(tmp_p
         pulled = tmp_path / "pulled.rrd"  # a viewer joining later: it gets what the server buffered
         viewer = _viewer("--save", str(pulled), launcher.url)
         try:
-            assert wait_for(lambda: pulled.exists() and {"/stats/remote/value", "/stats/local/value"} <= _entities(pulled)
-                            and _blueprints(pulled) >= 1, 120.0, period_s=0.5)
+            assert wait_for(
+                lambda: (
+                    pulled.exists()
+                    and {"/stats/remote/value", "/stats/local/value"} <= _entities(pulled)
+                    and _blueprints(pulled) >= 1
+                ),
+                120.0,
+                period_s=0.5,
+            )
         finally:
             _stop(viewer)
     from rerun.chunk import RrdReader

@@ -136,7 +136,9 @@ def test_joint_names_and_order(robot_model: mujoco.MjModel) -> None:
     assert names == [*BASE_JOINTS, *ARM_JOINTS, *GRIPPER_JOINTS]
     actuators = [robot_model.actuator(i).name for i in range(robot_model.nu)]
     assert actuators == [
-        "base_x_vel", "base_y_vel", "base_yaw_vel",
+        "base_x_vel",
+        "base_y_vel",
+        "base_yaw_vel",
         *(n + "_pos" for n in ARM_JOINTS),
         *(n + "_pos" for n in GRIPPER_JOINTS),
     ]
@@ -153,7 +155,9 @@ def test_mjcf_arm_ranges_equal_model_limits(robot_model: mujoco.MjModel, kin: Ar
     np.testing.assert_allclose(kin.model.lowerPositionLimit[idx], ARM_LIMITS_RAD[:, 0], atol=1e-9)
     np.testing.assert_allclose(kin.model.upperPositionLimit[idx], ARM_LIMITS_RAD[:, 1], atol=1e-9)
     for name in GRIPPER_JOINTS:
-        np.testing.assert_allclose(robot_model.jnt_range[robot_model.joint(name).id], [GRIPPER_CLOSED_M, GRIPPER_OPEN_M])
+        np.testing.assert_allclose(
+            robot_model.jnt_range[robot_model.joint(name).id], [GRIPPER_CLOSED_M, GRIPPER_OPEN_M]
+        )
     assert ARM_VELOCITY_LIMIT_RAD_S.shape == (5,) and np.all(ARM_VELOCITY_LIMIT_RAD_S > 0)
 
 
@@ -283,9 +287,7 @@ def test_collision_bits(scene_model: mujoco.MjModel) -> None:
         ga, gb = m.geom(a).id, m.geom(b).id
         return bool(m.geom_contype[ga] & m.geom_conaffinity[gb] or m.geom_contype[gb] & m.geom_conaffinity[ga])
 
-    robot_bodies = {m.body("base_link").id} | {
-        b for b in range(m.nbody) if m.body_rootid[b] == m.body("base_link").id
-    }
+    robot_bodies = {m.body("base_link").id} | {b for b in range(m.nbody) if m.body_rootid[b] == m.body("base_link").id}
     robot_geoms = [m.geom(i).name for i in range(m.ngeom) if m.geom_bodyid[i] in robot_bodies]
     for i, a in enumerate(robot_geoms):
         for b in robot_geoms[i + 1 :]:

@@ -67,8 +67,10 @@ def sites():
 
 def test_remote_router_restart_the_local_site_reconnects_and_streams_resume(sites):
     remote_ep, local_ep, restart = sites
-    with open_session(ZenohConfig(mode="client", connect=(local_ep,))) as session, \
-            Node(session, keys=Keys(), site="local", name="test_operator") as node:
+    with (
+        open_session(ZenohConfig(mode="client", connect=(local_ep,))) as session,
+        Node(session, keys=Keys(), site="local", name="test_operator") as node,
+    ):
         here = RobotClient(node)
         probes: list[float] = []
         node.session.declare_subscriber("farside/test/probe", lambda _s: probes.append(time.monotonic()))
@@ -90,17 +92,23 @@ def test_remote_router_restart_the_local_site_reconnects_and_streams_resume(site
 
 def test_local_router_restart_the_robot_waits_for_its_operator_and_runs_nothing_twice(sites):
     remote_ep, local_ep, restart = sites
-    with open_session(ZenohConfig(mode="client", connect=(remote_ep,))) as session, \
-            Node(session, keys=Keys(), site="remote", name="test_robot_side") as node:
+    with (
+        open_session(ZenohConfig(mode="client", connect=(remote_ep,))) as session,
+        Node(session, keys=Keys(), site="remote", name="test_robot_side") as node,
+    ):
         robot = RobotClient(node)
         ends: set[tuple[str, int, str]] = set()  # (id, stamp, state): the driver repeats an end with its stamp
-        node.subscribe(node.keys.arm_program_status, ProgramStatus,
-                       lambda s: ends.add((s.program_id, s.stamp_ns, s.state)) if s.state in ("done", "aborted") else None)
+        node.subscribe(
+            node.keys.arm_program_status,
+            ProgramStatus,
+            lambda s: ends.add((s.program_id, s.stamp_ns, s.state)) if s.state in ("done", "aborted") else None,
+        )
         heartbeats: list[float] = []
         node.subscribe(node.keys.operator_heartbeat, OperatorHeartbeat, lambda _h: heartbeats.append(time.monotonic()))
         local_alive: set[str] = set()
-        node.watch_liveliness(node.keys.alive_pattern("local"),
-                              lambda k, up: (local_alive.add if up else local_alive.discard)(k))
+        node.watch_liveliness(
+            node.keys.alive_pattern("local"), lambda k, up: (local_alive.add if up else local_alive.discard)(k)
+        )
         assert wait_for(lambda: robot.arm_state is not None and local_alive, 90.0)
         time.sleep(1.0)  # the operator's heartbeats are flowing
         goal = robot.arm_state.position_rad + np.array([0.6, 0, 0, 0, 0])
@@ -117,8 +125,10 @@ def test_local_router_restart_the_robot_waits_for_its_operator_and_runs_nothing_
         first = robot.wait_program(pid, 10.0)
         assert first is not None and first.state in ("done", "aborted"), first
         # A new program from the new operator's side runs, once.
-        with open_session(ZenohConfig(mode="client", connect=(local_ep,))) as local_session, \
-                Node(local_session, keys=Keys(), site="local", name="test_operator") as operator:
+        with (
+            open_session(ZenohConfig(mode="client", connect=(local_ep,))) as local_session,
+            Node(local_session, keys=Keys(), site="local", name="test_operator") as operator,
+        ):
             here = RobotClient(operator)
             assert wait_for(lambda: here.arm_state is not None, 30.0)
             back = here.arm_state.position_rad - np.array([0.3, 0, 0, 0, 0])

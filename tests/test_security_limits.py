@@ -84,8 +84,22 @@ def test_a_feedback_flood_is_cut_to_the_rate_limit_before_decoding(router: str) 
         n = 4 * limit.burst
         start = time.monotonic()
         for i in range(n):
-            pub.put(encode(StreamFeedback(camera="main", window_s=0.2, frames=i, frames_lost=0, bytes_received=0, latency_p50_ms=1.0, queue_delay_ms=0.0)))
-        assert wait_for(lambda: len(got) + node.rejections.counts.get(f"{key}: rate", 0) == n, 20.0), node.rejections.counts
+            pub.put(
+                encode(
+                    StreamFeedback(
+                        camera="main",
+                        window_s=0.2,
+                        frames=i,
+                        frames_lost=0,
+                        bytes_received=0,
+                        latency_p50_ms=1.0,
+                        queue_delay_ms=0.0,
+                    )
+                )
+            )
+        assert wait_for(lambda: len(got) + node.rejections.counts.get(f"{key}: rate", 0) == n, 20.0), (
+            node.rejections.counts
+        )
         elapsed = time.monotonic() - start
         assert limit.burst <= len(got) <= limit.burst + limit.rate_hz * elapsed + 1
         assert node.rejections.counts[f"{key}: rate"] == n - len(got) > 0
@@ -123,8 +137,12 @@ def test_a_payload_over_its_type_limit_is_refused_before_decoding(router: str) -
 
 def test_a_request_flood_is_refused_beyond_the_rate_limit_and_never_reaches_the_handler(router: str) -> None:
     limit = rate_limits(KEYS)[KEYS.arm_gripper]
-    with client(router) as server, client(router) as tx, Node(server, keys=KEYS, site="remote", name="srv") as srv, \
-            Node(tx, keys=KEYS, site="local", name="tx") as sender:
+    with (
+        client(router) as server,
+        client(router) as tx,
+        Node(server, keys=KEYS, site="remote", name="srv") as srv,
+        Node(tx, keys=KEYS, site="local", name="tx") as sender,
+    ):
         handled: list[GripperCommand] = []
 
         def handler(msg: GripperCommand) -> Reply:

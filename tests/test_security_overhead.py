@@ -49,16 +49,23 @@ def measure(certs: CertDir | None, *, requests: int, seconds: float) -> dict[str
     in_site, local_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     remote_extra = router_settings("remote", certs, KEYS) if certs else {}
     local_extra = router_settings("local", certs, KEYS) if certs else {}
-    with open_session(ZenohConfig(mode="router", listen=(link, in_site), extra=remote_extra)), \
-            open_session(ZenohConfig(mode="client", connect=(in_site,))) as robot, \
-            open_session(ZenohConfig(mode="router", listen=(local_ep,), connect=(link,), extra=local_extra)), \
-            open_session(ZenohConfig(mode="client", connect=(local_ep,))) as operator:
-        robot.declare_queryable(KEYS.arm_program, lambda q: q.reply(q.key_expr, encode(Reply(ok=True, reason="accepted"))))
+    with (
+        open_session(ZenohConfig(mode="router", listen=(link, in_site), extra=remote_extra)),
+        open_session(ZenohConfig(mode="client", connect=(in_site,))) as robot,
+        open_session(ZenohConfig(mode="router", listen=(local_ep,), connect=(link,), extra=local_extra)),
+        open_session(ZenohConfig(mode="client", connect=(local_ep,))) as operator,
+    ):
+        robot.declare_queryable(
+            KEYS.arm_program, lambda q: q.reply(q.key_expr, encode(Reply(ok=True, reason="accepted")))
+        )
         latencies: list[float] = []
-        operator.declare_subscriber(KEYS.camera_color("main"), lambda s: latencies.append(
-            (time.time_ns() - decode(s.payload.to_bytes(), ColorFrame).capture_ns) / 1e6))
-        program = encode(JointTrajectory(program_id="bench", time_from_start_s=np.arange(1.0, 11.0),
-                                         position_rad=np.zeros((10, 5))))
+        operator.declare_subscriber(
+            KEYS.camera_color("main"),
+            lambda s: latencies.append((time.time_ns() - decode(s.payload.to_bytes(), ColorFrame).capture_ns) / 1e6),
+        )
+        program = encode(
+            JointTrajectory(program_id="bench", time_from_start_s=np.arange(1.0, 11.0), position_rad=np.zeros((10, 5)))
+        )
         deadline = time.monotonic() + 10.0
         while not list(operator.get(KEYS.arm_program, payload=program, timeout=1.0)) and time.monotonic() < deadline:
             time.sleep(0.05)  # the routers are still exchanging declarations
@@ -76,7 +83,11 @@ def measure(certs: CertDir | None, *, requests: int, seconds: float) -> dict[str
             i = 0
             while not stop.wait(1.0 / FRAME_HZ):
                 i += 1
-                publisher.put(encode(ColorFrame(camera="main", frame_index=i, sim_time_s=0.0, capture_ns=time.time_ns(), jpeg=jpeg)))
+                publisher.put(
+                    encode(
+                        ColorFrame(camera="main", frame_index=i, sim_time_s=0.0, capture_ns=time.time_ns(), jpeg=jpeg)
+                    )
+                )
 
         sender = threading.Thread(target=frames, daemon=True)
         sender.start()
@@ -85,8 +96,13 @@ def measure(certs: CertDir | None, *, requests: int, seconds: float) -> dict[str
         sender.join()
         time.sleep(0.2)
         publisher.undeclare()
-    return {"link": link.split("/")[0], "round_trip_ms": _percentiles(rtts), "frame_latency_ms": _percentiles(latencies),
-            "frames_sent_hz": FRAME_HZ, "frame_bytes": FRAME_BYTES}
+    return {
+        "link": link.split("/")[0],
+        "round_trip_ms": _percentiles(rtts),
+        "frame_latency_ms": _percentiles(latencies),
+        "frames_sent_hz": FRAME_HZ,
+        "frame_bytes": FRAME_BYTES,
+    }
 
 
 def test_tls_and_plain_links_both_carry_requests_and_frames(tmp_path: Path) -> None:
@@ -105,8 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         certs = make_certs(Path(tmp))
-        runs = [measure(c, requests=args.requests, seconds=args.seconds)
-                for _ in range(args.rounds) for c in (None, certs)]  # alternating: load drifts hit both alike
+        runs = [
+            measure(c, requests=args.requests, seconds=args.seconds) for _ in range(args.rounds) for c in (None, certs)
+        ]  # alternating: load drifts hit both alike
     print(json.dumps(runs, indent=2))
     return 0
 

@@ -62,14 +62,22 @@ class SecureSites:
 def sites(certs: CertDir) -> Iterator[SecureSites]:
     tls_ep, local_ep = f"tls/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    procs = [subprocess.Popen(farside("remote", "--secure", str(certs.path), "--listen", tls_ep,
-                                      "--set", "camera_main.fps=5"), env=env)]
-    procs.append(subprocess.Popen(farside("local", "--secure", str(certs.path), "--connect", tls_ep,
-                                          "--listen", local_ep), env=env))
+    procs = [
+        subprocess.Popen(
+            farside("remote", "--secure", str(certs.path), "--listen", tls_ep, "--set", "camera_main.fps=5"), env=env
+        )
+    ]
+    procs.append(
+        subprocess.Popen(
+            farside("local", "--secure", str(certs.path), "--connect", tls_ep, "--listen", local_ep), env=env
+        )
+    )
     try:
         # The test is a local-site program: a client of the local router, as any script is.
-        with open_session(ZenohConfig(mode="client", connect=(local_ep,))) as session, \
-                Node(session, keys=KEYS, site="local", name="test_secure") as node:
+        with (
+            open_session(ZenohConfig(mode="client", connect=(local_ep,))) as session,
+            Node(session, keys=KEYS, site="local", name="test_secure") as node,
+        ):
             s = SecureSites(tls_ep, node)
             node.watch_liveliness(KEYS.alive_pattern("*"), s.on_alive)
             wanted = {"remote/driver", "remote/base", "local/monitor"}
@@ -105,10 +113,14 @@ def attack(session: zenoh.Session, arm_now: np.ndarray, program_id: str) -> list
         session.put(KEYS.base_cmd_vel, encode(Twist(vx_m_s=0.3, vy_m_s=0.0, wz_rad_s=0.0)))
         time.sleep(0.02)
     replies = []
-    for key, msg in ((KEYS.arm_program, JointTrajectory(program_id=program_id, time_from_start_s=np.array([1.0]),
-                                                        position_rad=goal[None, :])),
-                     (KEYS.arm_gripper, GripperCommand(command="close")),
-                     (KEYS.stop, StopRequest(reason="intruder"))):
+    for key, msg in (
+        (
+            KEYS.arm_program,
+            JointTrajectory(program_id=program_id, time_from_start_s=np.array([1.0]), position_rad=goal[None, :]),
+        ),
+        (KEYS.arm_gripper, GripperCommand(command="close")),
+        (KEYS.stop, StopRequest(reason="intruder")),
+    ):
         replies += list(session.get(key, payload=encode(msg), timeout=2.0, target=zenoh.QueryTarget.ALL))
     return replies
 
@@ -157,8 +169,9 @@ def test_monitor_identity_reads_state_but_cannot_command(sites: SecureSites, cer
 
 
 @pytest.mark.parametrize("who", ["no certificate", "another authority"])
-def test_peers_without_a_valid_certificate_cannot_connect_or_move_anything(sites: SecureSites, certs: CertDir,
-                                                                          other_ca: CertDir, who: str) -> None:
+def test_peers_without_a_valid_certificate_cannot_connect_or_move_anything(
+    sites: SecureSites, certs: CertDir, other_ca: CertDir, who: str
+) -> None:
     arm_before, base_before = still(sites)
     if who == "no certificate":  # trusts the server, shows no client certificate
         extra = {"transport/link/tls": {"root_ca_certificate": str(certs.ca_certificate)}}
@@ -185,8 +198,12 @@ def test_plain_tcp_to_the_tls_endpoint_is_refused(sites: SecureSites) -> None:
 
 def test_certs_command_writes_identities_and_refuses_to_overwrite(tmp_path: Path) -> None:
     out = tmp_path / "c"
-    made = subprocess.run(farside("certs", str(out), "--host", "robot.example", "--host", "10.1.2.3"),
-                          capture_output=True, text=True, timeout=60)
+    made = subprocess.run(
+        farside("certs", str(out), "--host", "robot.example", "--host", "10.1.2.3"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert made.returncode == 0, made.stderr
     certs = CertDir(out)  # every file there
     assert (out / "remote_router.json5").is_file() and (out / "local_router.json5").is_file()
@@ -215,6 +232,10 @@ def test_a_missing_certificate_is_a_clear_error(tmp_path: Path) -> None:
 
 def test_secure_local_site_refuses_to_listen_beyond_loopback(certs: CertDir) -> None:
     """Whatever reaches the local router goes on to the robot as the local site: loopback only."""
-    result = subprocess.run(farside("local", "--secure", str(certs.path), "--connect", "tls/127.0.0.1:1",
-                                    "--listen", "tcp/0.0.0.0:7448"), capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        farside("local", "--secure", str(certs.path), "--connect", "tls/127.0.0.1:1", "--listen", "tcp/0.0.0.0:7448"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert result.returncode == 2 and "loopback only" in result.stderr

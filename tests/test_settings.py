@@ -138,7 +138,12 @@ def test_non_table_values_for_dataclass_fields_are_rejected(value: object) -> No
 def test_the_base_service_config() -> None:
     cfg = from_settings(
         BaseConfig,
-        {"rate_hz": 50, "cmd_vel_timeout_ms": 300, "limits": {"max_linear_m_s": 0.5}, "geometry": {"wheel_radius_m": 0.05}},
+        {
+            "rate_hz": 50,
+            "cmd_vel_timeout_ms": 300,
+            "limits": {"max_linear_m_s": 0.5},
+            "geometry": {"wheel_radius_m": 0.05},
+        },
     )
     assert cfg.rate_hz == 50.0 and type(cfg.rate_hz) is float
     assert cfg.limits == BaseLimits(max_linear_m_s=0.5)

@@ -30,11 +30,14 @@ LINKS = {"tcp": ("tcp", ImpairmentProxy), "udp": ("udp", DatagramProxy), "quic":
 def test_sites_stream_and_command_over_each_link(tmp_path, link):
     scheme, proxy_kind = LINKS[link]
     secure = make_certs(tmp_path / "certs", hosts=("127.0.0.1",)) if link == "quic" else None
-    with linked_sites(impairment=parse_profile("none"), link=link, secure=secure,
-                      remote_args=("--set", "camera_main.fps=5")) as sites:
+    with linked_sites(
+        impairment=parse_profile("none"), link=link, secure=secure, remote_args=("--set", "camera_main.fps=5")
+    ) as sites:
         assert sites.remote_endpoint.startswith(f"{scheme}/") and isinstance(sites.proxy, proxy_kind)
-        with open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session, \
-                Node(session, keys=Keys(), site="local", name="link_test") as node:
+        with (
+            open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session,
+            Node(session, keys=Keys(), site="local", name="link_test") as node,
+        ):
             robot = RobotClient(node)
             colour = node.latest(node.keys.camera_color("main"), ColorFrame)
             assert robot.wait_arm_state(90.0) is not None, "no arm state came over the link"

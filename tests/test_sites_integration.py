@@ -55,7 +55,10 @@ def test_arm_state_streams_at_100_hz_or_more(sites, robot):
 
 def test_rgbd_frames_arrive_decode_and_match_camera_info(sites):
     keys, node = sites.node.keys, sites.node
-    color, depth = node.latest(keys.camera_color("main"), ColorFrame), node.latest(keys.camera_depth("main"), DepthFrame)
+    color, depth = (
+        node.latest(keys.camera_color("main"), ColorFrame),
+        node.latest(keys.camera_depth("main"), DepthFrame),
+    )
     infos: list[CameraInfo] = []
     node.subscribe(keys.camera_info("main"), CameraInfo, infos.append)
     assert wait_for(lambda: infos, 5.0), "no camera info"
@@ -83,8 +86,13 @@ def test_h264_colour_reaches_the_local_site_decoded(sites):
         assert rgbd is not None and rgbd.rgb.shape == (480, 640, 3) and rgbd.depth_m.shape == (480, 640)
     finally:
         stream.close()
-    assert wait_for(lambda: sites.health.get("local/monitor") is not None
-                    and sites.health["local/monitor"].stats.get("camera/main/color/frames", 0) > 0, 10.0)
+    assert wait_for(
+        lambda: (
+            sites.health.get("local/monitor") is not None
+            and sites.health["local/monitor"].stats.get("camera/main/color/frames", 0) > 0
+        ),
+        10.0,
+    )
 
 
 def test_program_runs_and_reports_done(robot):
@@ -183,8 +191,13 @@ def test_over_limit_cmd_vel_is_clamped_to_the_limits_and_counted(sites, robot):
         fastest = max(fastest, abs(robot.odom.vx_m_s))
         time.sleep(0.03)
     assert robot.odom.vx_m_s < -0.1 and fastest <= 0.8 + 1e-3, (robot.odom.vx_m_s, fastest)
-    assert wait_for(lambda: sites.health.get("remote/base") is not None
-                    and sites.health["remote/base"].stats.get("cmd_vel_clamped", 0) > 0, 3.0)
+    assert wait_for(
+        lambda: (
+            sites.health.get("remote/base") is not None
+            and sites.health["remote/base"].stats.get("cmd_vel_clamped", 0) > 0
+        ),
+        3.0,
+    )
     assert not any("cmd_vel" in k for k in sites.rejected("remote/base"))  # not refused
     robot.cmd_vel(0.0, 0.0, 0.0)
     assert wait_for(lambda: abs(robot.odom.vx_m_s) < 0.01, 5.0)
@@ -211,7 +224,9 @@ def _garbage() -> list[bytes]:
         b"not msgpack at all",
         ok_target[: len(ok_target) // 2],
         encode(Twist(vx_m_s=0.0, vy_m_s=0.0, wz_rad_s=0.0)),  # a valid message of the wrong schema
-        encode(JointTrajectory(program_id="x", time_from_start_s=np.array([1.0]), position_rad=np.full((1, 5), np.inf))),
+        encode(
+            JointTrajectory(program_id="x", time_from_start_s=np.array([1.0]), position_rad=np.full((1, 5), np.inf))
+        ),
         encode(GripperCommand(command="explode")),
         encode(StopRequest(reason="x" * 10_000)),
         bytes(range(256)) * 100,
@@ -276,10 +291,13 @@ def test_commands_older_than_their_ttl_are_discarded_and_requests_told_why(sites
     late.stamp_ns = time.time_ns() - 1_000_000_000  # sent a second ago: queued behind a dead link
     sites.node.session.put(sites.node.keys.arm_target, encode(late))
     assert wait_for(lambda: any("arm/target: expired" in k for k in sites.rejected("remote/driver")), 3.0)
-    old_program = JointTrajectory(program_id="late-1", time_from_start_s=np.array([1.0]),
-                                  position_rad=before[None, :] + 0.1, ttl_ms=500.0)
+    old_program = JointTrajectory(
+        program_id="late-1", time_from_start_s=np.array([1.0]), position_rad=before[None, :] + 0.1, ttl_ms=500.0
+    )
     old_program.stamp_ns = time.time_ns() - 2_000_000_000
-    (reply,) = [r for r in sites.node.session.get(sites.node.keys.arm_program, payload=encode(old_program), timeout=2.0)]
+    (reply,) = [
+        r for r in sites.node.session.get(sites.node.keys.arm_program, payload=encode(old_program), timeout=2.0)
+    ]
     assert "time to live" in reply.ok.payload.to_bytes().decode(errors="replace")
     time.sleep(0.3)
     assert np.max(np.abs(robot.arm_state.position_rad - before)) < 1e-3

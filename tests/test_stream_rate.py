@@ -9,8 +9,15 @@ from remote_site.stream_rate import BitrateConfig, ColorDepthRates, StreamRate, 
 
 
 def feedback(*, frames: int, lost: int = 0, queue_ms: float = 0.0, window_s: float = 1.0) -> StreamFeedback:
-    return StreamFeedback(camera="main", window_s=window_s, frames=frames, frames_lost=lost,
-                          bytes_received=frames * 200_000, latency_p50_ms=30.0 + queue_ms, queue_delay_ms=queue_ms)
+    return StreamFeedback(
+        camera="main",
+        window_s=window_s,
+        frames=frames,
+        frames_lost=lost,
+        bytes_received=frames * 200_000,
+        latency_p50_ms=30.0 + queue_ms,
+        queue_delay_ms=queue_ms,
+    )
 
 
 def test_starts_at_the_configured_rate_and_stays_there_while_the_link_keeps_up():
@@ -75,16 +82,32 @@ def test_the_probe_stays_near_what_arrives():
     assert rate.fps <= 1.25 * 4 + 1.0
 
 
-@pytest.mark.parametrize("kwargs", [dict(min_fps=0), dict(min_fps=40, max_fps=30), dict(decrease=1.0),
-                                    dict(max_loss=1.0), dict(target_queue_ms=float("nan"))])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(min_fps=0),
+        dict(min_fps=40, max_fps=30),
+        dict(decrease=1.0),
+        dict(max_loss=1.0),
+        dict(target_queue_ms=float("nan")),
+    ],
+)
 def test_bad_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         StreamRateConfig(**kwargs)
 
 
 def stream_feedback(stream: str, *, frames: int, queue_ms: float = 0.0) -> StreamFeedback:
-    return StreamFeedback(camera="main", stream=stream, window_s=1.0, frames=frames, frames_lost=0,
-                          bytes_received=frames * 20_000, latency_p50_ms=30.0 + queue_ms, queue_delay_ms=queue_ms)
+    return StreamFeedback(
+        camera="main",
+        stream=stream,
+        window_s=1.0,
+        frames=frames,
+        frames_lost=0,
+        bytes_received=frames * 20_000,
+        latency_p50_ms=30.0 + queue_ms,
+        queue_delay_ms=queue_ms,
+    )
 
 
 def test_on_a_thin_link_the_depth_slows_first_and_the_colour_keeps_its_rate():
@@ -99,7 +122,9 @@ def test_on_a_thin_link_the_depth_slows_first_and_the_colour_keeps_its_rate():
 
 
 def test_the_colour_gives_way_only_once_the_depth_is_at_its_floor_and_recovers_first():
-    rates = ColorDepthRates(StreamRateConfig(max_fps=30, hold_s=1.0), StreamRateConfig(max_fps=30, min_fps=0.5, hold_s=1.0))
+    rates = ColorDepthRates(
+        StreamRateConfig(max_fps=30, hold_s=1.0), StreamRateConfig(max_fps=30, min_fps=0.5, hold_s=1.0)
+    )
     t = 0.0
     while rates.depth.fps > 0.5:  # still congested with the depth at its floor
         t += 1.0
@@ -118,15 +143,22 @@ def test_the_colour_gives_way_only_once_the_depth_is_at_its_floor_and_recovers_f
 
 
 def test_on_a_thin_link_the_h264_bitrate_gives_way_after_the_depth_and_before_the_colour_rate():
-    rates = ColorDepthRates(StreamRateConfig(max_fps=30, hold_s=1.0), StreamRateConfig(max_fps=30, min_fps=0.5, hold_s=1.0),
-                            BitrateConfig(max_kbps=2000, min_kbps=300))
+    rates = ColorDepthRates(
+        StreamRateConfig(max_fps=30, hold_s=1.0),
+        StreamRateConfig(max_fps=30, min_fps=0.5, hold_s=1.0),
+        BitrateConfig(max_kbps=2000, min_kbps=300),
+    )
     t, order = 0.0, []
     while rates.color.fps == 30:  # congested whatever is cut (the worst case): who gives way, in order
         t += 1.0
         before = (rates.depth.fps, rates.bitrate.kbps)
         rates.on_feedback(stream_feedback("color", frames=30, queue_ms=300), now_s=t)
-        order.append("depth" if rates.depth.fps < before[0] else "bitrate" if rates.bitrate.kbps < before[1] else "colour")
-    assert order == sorted(order, key=["depth", "bitrate", "colour"].index), order  # each only once the one before is at its floor
+        order.append(
+            "depth" if rates.depth.fps < before[0] else "bitrate" if rates.bitrate.kbps < before[1] else "colour"
+        )
+    assert order == sorted(order, key=["depth", "bitrate", "colour"].index), (
+        order
+    )  # each only once the one before is at its floor
     assert rates.depth.fps == 0.5 and rates.bitrate.kbps == 300 and rates.bitrate.decreases >= 5
     for _ in range(400):  # the link keeps up: the colour's rate, then its bitrate, then the depth
         t += 0.2
@@ -141,18 +173,25 @@ def test_on_a_thin_link_the_h264_bitrate_gives_way_after_the_depth_and_before_th
 
 def test_a_still_scene_does_not_hold_the_bitrate_down():
     """x264 spends what the scene needs: few bytes arriving is no ceiling for the bitrate."""
-    rates = ColorDepthRates(StreamRateConfig(max_fps=30), StreamRateConfig(max_fps=30, min_fps=30),
-                            BitrateConfig(max_kbps=2000, min_kbps=300))
+    rates = ColorDepthRates(
+        StreamRateConfig(max_fps=30),
+        StreamRateConfig(max_fps=30, min_fps=30),
+        BitrateConfig(max_kbps=2000, min_kbps=300),
+    )
     rates.on_feedback(stream_feedback("color", frames=30, queue_ms=300), now_s=0.0)
     assert rates.bitrate.kbps == pytest.approx(1600) and rates.color.fps == 30
     t = 0.0
     while t < 60:
         t += 0.2
-        rates.on_feedback(stream_feedback("color", frames=30, queue_ms=0), now_s=t)  # 20 KB pictures, ~5 Mbit/s... or less
+        rates.on_feedback(
+            stream_feedback("color", frames=30, queue_ms=0), now_s=t
+        )  # 20 KB pictures, ~5 Mbit/s... or less
     assert rates.bitrate.kbps == 2000
 
 
-@pytest.mark.parametrize("kwargs", [dict(min_kbps=0), dict(min_kbps=3000), dict(decrease=1.0), dict(max_kbps=float("inf"))])
+@pytest.mark.parametrize(
+    "kwargs", [dict(min_kbps=0), dict(min_kbps=3000), dict(decrease=1.0), dict(max_kbps=float("inf"))]
+)
 def test_bad_bitrate_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         BitrateConfig(**{"max_kbps": 2000, "min_kbps": 300, **kwargs})
@@ -160,8 +199,11 @@ def test_bad_bitrate_settings_are_refused(kwargs):
 
 def depth_at_its_floor() -> tuple[ColorDepthRates, float]:
     """A controller whose depth a queueing link has cut to its 0.5 fps floor; and the time then."""
-    rates = ColorDepthRates(StreamRateConfig(max_fps=30), StreamRateConfig(max_fps=30, min_fps=0.5),
-                            BitrateConfig(max_kbps=2000, min_kbps=300))
+    rates = ColorDepthRates(
+        StreamRateConfig(max_fps=30),
+        StreamRateConfig(max_fps=30, min_fps=0.5),
+        BitrateConfig(max_kbps=2000, min_kbps=300),
+    )
     t = 0.0
     while rates.depth.fps > 0.5:
         t += 1.0
@@ -190,8 +232,16 @@ def test_a_depth_at_its_floor_that_is_lost_still_makes_the_colour_give_way():
     """The colour must not starve the depth: lost or missing depth frames are not a queue."""
     rates, t = depth_at_its_floor()
     t += 1.0
-    lost = StreamFeedback(camera="main", stream="depth", window_s=2.0, frames=1, frames_lost=3, bytes_received=1_000_000,
-                          latency_p50_ms=500.0, queue_delay_ms=0.0)
+    lost = StreamFeedback(
+        camera="main",
+        stream="depth",
+        window_s=2.0,
+        frames=1,
+        frames_lost=3,
+        bytes_received=1_000_000,
+        latency_p50_ms=500.0,
+        queue_delay_ms=0.0,
+    )
     rates.on_feedback(lost, now_s=t)
     assert rates.bitrate.kbps == pytest.approx(1600)
     t += 1.0

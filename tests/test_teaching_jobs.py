@@ -45,7 +45,9 @@ class Served:
 
     def set_path(self, positions_m: np.ndarray) -> None:
         with self.svc._lock:
-            self.svc._accept(PathValue(tuple(TaughtPoint(position_m=p) for p in positions_m), self.svc.path.revision + 1))
+            self.svc._accept(
+                PathValue(tuple(TaughtPoint(position_m=p) for p in positions_m), self.svc.path.revision + 1)
+            )
 
 
 def zigzag(n: int) -> np.ndarray:
@@ -69,8 +71,10 @@ def served(tmp_path: Path) -> Iterator[Served]:
     files = tmp_path / "files"
     with open_session(ZenohConfig(mode="peer")) as session:
         keys = Keys(f"jobs{time.time_ns() % 10**9}")
-        with Node(session, keys=keys, site="local", name="teaching") as node, \
-                Node(session, keys=keys, site="local", name="operator") as client:
+        with (
+            Node(session, keys=keys, site="local", name="teaching") as node,
+            Node(session, keys=keys, site="local", name="operator") as client,
+        ):
             svc = ready_teaching(node, files_dir=str(files), plan_budget_s=BUDGET_S)
             published: list[TaughtPath] = []
             client.subscribe(keys.teach_path, TaughtPath, published.append)
@@ -160,8 +164,10 @@ def test_save_never_replaces_a_foreign_file_and_names_are_json_or_xml(served: Se
 def test_the_default_files_directory_is_the_users_data_dir_not_the_launch_dir(monkeypatch, tmp_path: Path) -> None:
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
     monkeypatch.chdir(tmp_path)
-    with open_session(ZenohConfig(mode="peer")) as session, \
-            Node(session, keys=Keys(f"jobsdir{time.time_ns() % 10**9}"), site="local", name="teaching") as node:
+    with (
+        open_session(ZenohConfig(mode="peer")) as session,
+        Node(session, keys=Keys(f"jobsdir{time.time_ns() % 10**9}"), site="local", name="teaching") as node,
+    ):
         svc = TeachingService(node, TeachingConfig())
         assert svc.files_dir == (tmp_path / "data" / "farside" / "teaching").resolve()
         assert svc.files_dir.is_dir()
@@ -170,16 +176,20 @@ def test_the_default_files_directory_is_the_users_data_dir_not_the_launch_dir(mo
 
 @pytest.mark.parametrize("encoding", ["utf-8", "utf-16", "utf-16-be", "utf-32"])
 def test_the_xml_import_refuses_a_dtd_in_any_encoding(served: Served, encoding: str) -> None:
-    bomb = (f'<?xml version="1.0" encoding="{encoding.upper()}"?>'
-            '<!DOCTYPE t [<!ENTITY a "aaaaaaaaaa"><!ENTITY b "&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;">]>'
-            '<trajectory>&b;</trajectory>')
+    bomb = (
+        f'<?xml version="1.0" encoding="{encoding.upper()}"?>'
+        '<!DOCTYPE t [<!ENTITY a "aaaaaaaaaa"><!ENTITY b "&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;">]>'
+        "<trajectory>&b;</trajectory>"
+    )
     served.files.joinpath("bomb.xml").write_bytes(bomb.encode(encoding))
     before = served.svc.path
     reply = served.command("import_xml", path="bomb.xml")
     # Refused for its DTD; or before expat reads any of it: UTF-16-BE declared without a
     # byte-order mark, or UTF-32, which expat does not read at all.
-    assert not reply.ok and any(why in reply.reason for why in (
-        "DOCTYPE / ENTITY declarations are not allowed", "encoding this reader refuses", "not well-formed")), reply.reason
+    assert not reply.ok and any(
+        why in reply.reason
+        for why in ("DOCTYPE / ENTITY declarations are not allowed", "encoding this reader refuses", "not well-formed")
+    ), reply.reason
     if encoding in ("utf-8", "utf-16"):
         assert "DOCTYPE / ENTITY declarations are not allowed" in reply.reason
     assert served.svc.path is before
@@ -189,8 +199,9 @@ def test_the_handheld_stop_button_stops_a_running_program(served: Served) -> Non
     """The device's stop press pauses attitude teaching and, while a program of ours runs,
     sends the robot's STOP (answered here by a queryable standing for the driver)."""
     stops: list[StopRequest] = []
-    served.client.serve(served.client.keys.stop, StopRequest,
-                        lambda m: stops.append(m) or Reply(ok=True, reason="arm holding"))
+    served.client.serve(
+        served.client.keys.stop, StopRequest, lambda m: stops.append(m) or Reply(ok=True, reason="arm holding")
+    )
     buttons = served.client.publisher(served.client.keys.imu_buttons, drop=False)
     buttons.put(ImuButtons(held=[], pressed=["stop"]))
     assert wait_for(lambda: served.svc._paused.is_set(), 3.0)

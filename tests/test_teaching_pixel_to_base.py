@@ -41,7 +41,7 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def render_depth(intr: PinholeIntrinsics, base_from_camera: np.ndarray, *, box: bool = True) -> np.ndarray:
     """Exact depth of the table plane and the box top (ray/plane intersection per pixel)."""
-    v, u = np.mgrid[0: intr.height, 0: intr.width]
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width]
     rays_cam = back_project_many(intr, np.stack([u.ravel(), v.ravel()], axis=1), np.ones(u.size))
     rot, eye = base_from_camera[:3, :3], base_from_camera[:3, 3]
     rays = rays_cam @ rot.T
@@ -90,8 +90,9 @@ def test_separate_depth_camera_with_its_own_intrinsics_and_baseline(camera) -> N
     depth = render_depth(depth_intr, base_from_color @ color_from_depth)
     point = np.array([0.42, 0.1, TABLE_Z_M])
     u, v = pixel_of(base_from_color, point)
-    click = point_from_click(depth, INTR, base_from_color, u, v, depth_intrinsics=depth_intr,
-                             color_from_depth=color_from_depth)
+    click = point_from_click(
+        depth, INTR, base_from_color, u, v, depth_intrinsics=depth_intr, color_from_depth=color_from_depth
+    )
     assert np.linalg.norm(click.point_in_base_m - point) < 1e-5
     # the answer lies on the clicked colour ray whatever the depth camera's offset
     np.testing.assert_allclose(pixel_of(base_from_color, click.point_in_base_m), [u, v], atol=1e-6)
@@ -169,8 +170,9 @@ def test_fusing_n_frames_reduces_the_error_by_about_sqrt_n() -> None:
         single.append(clicks[0].point_in_base_m - reference)
         fused.append(fuse_points(clicks).point_in_base_m - reference)
         stacked.append(point_from_frames(frames, SMALL, base_from_camera, u, v).point_in_base_m - reference)
-        averaged.append(point_from_frames(frames, SMALL, base_from_camera, u, v, combine="mean").point_in_base_m
-                        - reference)
+        averaged.append(
+            point_from_frames(frames, SMALL, base_from_camera, u, v, combine="mean").point_in_base_m - reference
+        )
     ratio = rms(fused) / rms(single)
     assert 0.7 / np.sqrt(n) < ratio < 1.4 / np.sqrt(n), ratio
     assert rms(averaged) < 1.4 * rms(single) / np.sqrt(n)
@@ -187,7 +189,7 @@ def test_frames_with_dropouts_combine_per_pixel(camera) -> None:
     point = np.array([0.42, 0.1, TABLE_Z_M])
     u, v = pixel_of(base_from_camera, point)
     frames = [depth.copy() for _ in range(3)]
-    frames[0][int(v) - 3: int(v) + 4, int(u) - 3: int(u) + 4] = 0.0  # one frame lost the whole window
+    frames[0][int(v) - 3 : int(v) + 4, int(u) - 3 : int(u) + 4] = 0.0  # one frame lost the whole window
     frames[1][int(v), int(u)] = np.nan
     for combine in ("median", "mean"):
         click = point_from_frames(frames, INTR, base_from_camera, u, v, combine=combine)
@@ -195,8 +197,15 @@ def test_frames_with_dropouts_combine_per_pixel(camera) -> None:
     depth_intr = PinholeIntrinsics(320, 240, 260.0, 260.0, 159.5, 119.5)
     color_from_depth = pose(None, np.array([-0.051, 0.0, 0.0]))
     separate = render_depth(depth_intr, base_from_camera @ color_from_depth)
-    click = point_from_frames([separate, separate], INTR, base_from_camera, u, v, depth_intrinsics=depth_intr,
-                              color_from_depth=color_from_depth)
+    click = point_from_frames(
+        [separate, separate],
+        INTR,
+        base_from_camera,
+        u,
+        v,
+        depth_intrinsics=depth_intr,
+        color_from_depth=color_from_depth,
+    )
     assert np.linalg.norm(click.point_in_base_m - point) < 1e-6
     with pytest.raises(ValueError):
         point_from_frames([], INTR, base_from_camera, u, v)
@@ -211,10 +220,12 @@ def test_fusing_two_cameras_beats_either() -> None:
     precise = ClickConfig(pixel_sigma_px=0.05)  # the test clicks are exact: only depth is noisy
     errors: dict[str, list] = {"a": [], "b": [], "fused": []}
     for _ in range(100):
-        a = point_from_click(noisy(depth_a, rng, 0.008), SMALL, base_a, *pixel_of(base_a, point, SMALL),
-                             camera="a", config=precise)
-        b = point_from_click(noisy(depth_b, rng, 0.008), SMALL, base_b, *pixel_of(base_b, point, SMALL),
-                             camera="b", config=precise)
+        a = point_from_click(
+            noisy(depth_a, rng, 0.008), SMALL, base_a, *pixel_of(base_a, point, SMALL), camera="a", config=precise
+        )
+        b = point_from_click(
+            noisy(depth_b, rng, 0.008), SMALL, base_b, *pixel_of(base_b, point, SMALL), camera="b", config=precise
+        )
         fused = fuse_points([a, b])
         assert fused.cameras == ("a", "b")
         for key, p in (("a", a.point_in_base_m), ("b", b.point_in_base_m), ("fused", fused.point_in_base_m)):

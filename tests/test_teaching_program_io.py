@@ -42,8 +42,12 @@ PAPER_XML = f'<?xml version="1.0" encoding="UTF-8"?>\n<trajectory>{PAPER_POINT}\
 def sample_path(n: int = 5, seed: int = 0) -> SavedPath:
     rng = np.random.default_rng(seed)
     quats = rng.normal(size=(n, 4))
-    return SavedPath(rng.uniform(-0.5, 0.5, (n, 3)), quats / np.linalg.norm(quats, axis=1, keepdims=True),
-                     speed_scale=1.5, metadata={"operator": "ada", "cameras": 3, "fused": True})
+    return SavedPath(
+        rng.uniform(-0.5, 0.5, (n, 3)),
+        quats / np.linalg.norm(quats, axis=1, keepdims=True),
+        speed_scale=1.5,
+        metadata={"operator": "ada", "cameras": 3, "fused": True},
+    )
 
 
 def test_json_round_trip_is_exact(tmp_path: Path) -> None:
@@ -74,8 +78,11 @@ def test_the_papers_file_reads_and_our_output_has_its_shape() -> None:
 
 def test_the_papers_truncated_second_point_is_refused() -> None:
     # Fig. 11's second point shows only <qw>: a file like that is missing fields
-    truncated = PAPER_XML.replace("</trajectory>", """<point><position><x>0.777504</x><y>-0.0243896</y>
-        <z>0.155479</z></position><orientation><qw>0.0173936</qw></orientation></point></trajectory>""")
+    truncated = PAPER_XML.replace(
+        "</trajectory>",
+        """<point><position><x>0.777504</x><y>-0.0243896</y>
+        <z>0.155479</z></position><orientation><qw>0.0173936</qw></orientation></point></trajectory>""",
+    )
     with pytest.raises(ProgramFileError, match=r"point 1 <orientation>.*qx"):
         loads_xml(truncated)
 
@@ -94,12 +101,12 @@ BAD_XML = {
     "no points": '<?xml version="1.0"?><trajectory></trajectory>',
     "not unit": PAPER_XML.replace("<qw>-0.012652", "<qw>0.5"),
     "doctype": '<?xml version="1.0"?><!DOCTYPE trajectory [<!ENTITY a "aaaa">]>'
-               + PAPER_XML.split("?>", 1)[1].replace("0.626423", "&a;"),
+    + PAPER_XML.split("?>", 1)[1].replace("0.626423", "&a;"),
     "billion laughs": '<?xml version="1.0"?><!DOCTYPE lolz [<!ENTITY lol "lol">'
-                      '<!ENTITY lol2 "&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;">]>'
-                      '<trajectory>&lol2;</trajectory>',
+    '<!ENTITY lol2 "&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;">]>'
+    "<trajectory>&lol2;</trajectory>",
     "external entity": '<?xml version="1.0"?><!DOCTYPE t [<!ENTITY x SYSTEM "file:///etc/passwd">]>'
-                       '<trajectory>&x;</trajectory>',
+    "<trajectory>&x;</trajectory>",
     "entity without doctype": PAPER_XML.replace("0.626423", "&unknown;"),
 }
 

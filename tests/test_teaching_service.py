@@ -43,9 +43,19 @@ class Teacher:
         """Stand-in for a registration run (tested on its own): the true camera pose."""
         pub = self.node.publisher(self.node.keys.registration("main"), drop=False)
         pose = self.truth.base_from_camera("main")
-        pub.put(RegistrationResult(camera="main", ok=True, base_from_camera=pose, marker_in_base_m=np.zeros((0, 3)),
-                                   marker_in_camera_m=np.zeros((0, 3)), residuals_mm=np.zeros(0),
-                                   inliers=np.zeros(0, bool), rms_mm=0.0, sim_time_s=0.0))
+        pub.put(
+            RegistrationResult(
+                camera="main",
+                ok=True,
+                base_from_camera=pose,
+                marker_in_base_m=np.zeros((0, 3)),
+                marker_in_camera_m=np.zeros((0, 3)),
+                residuals_mm=np.zeros(0),
+                inliers=np.zeros(0, bool),
+                rms_mm=0.0,
+                sim_time_s=0.0,
+            )
+        )
 
     def workpiece_pixels(self) -> np.ndarray:
         """The workpiece's top corners in the image, moved 4 px towards the face centre."""
@@ -101,14 +111,17 @@ def test_clicks_become_points_and_edits_apply(teacher):
     assert wait_for(lambda: len(teacher.path.positions_m) == 3, 3.0)
 
 
-@pytest.mark.parametrize("edit, why", [
-    (dict(op="add", camera="main", u=-5.0, v=10.0), "outside"),
-    (dict(op="add", camera="main", u=320.0, v=5.0), "depth"),  # the sky: no depth reading
-    (dict(op="add", camera="side", u=10.0, v=10.0), "unknown camera"),
-    (dict(op="delete", index=99), "out of range"),
-    (dict(op="move", index=-1, camera="main", u=1.0, v=1.0), "out of range"),
-    (dict(op="reorder", order=[0, 0, 1]), "permutation"),
-])
+@pytest.mark.parametrize(
+    "edit, why",
+    [
+        (dict(op="add", camera="main", u=-5.0, v=10.0), "outside"),
+        (dict(op="add", camera="main", u=320.0, v=5.0), "depth"),  # the sky: no depth reading
+        (dict(op="add", camera="side", u=10.0, v=10.0), "unknown camera"),
+        (dict(op="delete", index=99), "out of range"),
+        (dict(op="move", index=-1, camera="main", u=1.0, v=1.0), "out of range"),
+        (dict(op="reorder", order=[0, 0, 1]), "permutation"),
+    ],
+)
 def test_bad_edits_are_refused_and_change_nothing(teacher, edit, why):
     teacher.register_with_truth()
     _unchanged_after(teacher, teacher.edit(**edit), why)
@@ -167,24 +180,38 @@ def test_the_teach_cli_shows_the_path_and_reports_refusals(teacher, tmp_path):
     from tests.sites import farside
 
     connect, recording = teacher.local_endpoint, tmp_path / "cli.rrd"
-    shown = subprocess.run(farside("teach", "show", "--connect", connect, "--rerun", "save", str(recording)),
-                           capture_output=True, text=True, timeout=60)
+    shown = subprocess.run(
+        farside("teach", "show", "--connect", connect, "--rerun", "save", str(recording)),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert shown.returncode == 0 and "revision" in shown.stdout, shown.stderr
     logged = {chunk.entity_path for chunk in RrdReader(str(recording)).store().stream()}
     assert "/" + TAUGHT.lstrip("/") in logged, logged  # what it showed is in the recording too
-    refused = subprocess.run(farside("teach", "delete", "--index", "999", "--connect", connect),
-                             capture_output=True, text=True, timeout=60)
+    refused = subprocess.run(
+        farside("teach", "delete", "--index", "999", "--connect", connect), capture_output=True, text=True, timeout=60
+    )
     assert refused.returncode == 1 and "refused" in refused.stdout
 
 
 def test_a_path_file_through_the_table_is_refused_at_load_and_nothing_moves(teacher, files_dir):
     """A file gets the checks a click gets: the point under the table top is named, the path stays."""
     file = files_dir / "through_table.json"
-    file.write_text(json.dumps({
-        "schema": "farside.taught_path", "version": 1, "speed_scale": 1.0, "metadata": {},
-        "points": [{"position_m": [0.45, -0.05, 0.15], "quat_wxyz": [0.0, 0.70710678, 0.70710678, 0.0]},
-                   {"position_m": [0.45, 0.05, 0.05], "quat_wxyz": [0.0, 0.70710678, 0.70710678, 0.0]}],
-    }))
+    file.write_text(
+        json.dumps(
+            {
+                "schema": "farside.taught_path",
+                "version": 1,
+                "speed_scale": 1.0,
+                "metadata": {},
+                "points": [
+                    {"position_m": [0.45, -0.05, 0.15], "quat_wxyz": [0.0, 0.70710678, 0.70710678, 0.0]},
+                    {"position_m": [0.45, 0.05, 0.05], "quat_wxyz": [0.0, 0.70710678, 0.70710678, 0.0]},
+                ],
+            }
+        )
+    )
     held = teacher.robot.arm_state.position_rad.copy()
     _unchanged_after(teacher, teacher.command("load", str(file)), "point 1 at (450, 50, 50) mm is out of reach")
     assert not wait_for(lambda: np.max(np.abs(teacher.robot.arm_state.position_rad - held)) > 0.01, 1.0)

@@ -34,7 +34,9 @@ def kin() -> ArmKinematics:
 
 @pytest.fixture(scope="module")
 def planner(kin: ArmKinematics) -> TrajectoryPlanner:
-    return TrajectoryPlanner(kinematics=kin, ik=ArmIk(kin), collisions=CollisionChecker(kin, scene_obstacles(SCENE_MJCF)))
+    return TrajectoryPlanner(
+        kinematics=kin, ik=ArmIk(kin), collisions=CollisionChecker(kin, scene_obstacles(SCENE_MJCF))
+    )
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +51,9 @@ def test_a_feasible_path_has_no_problems_and_the_driver_accepts_it(square) -> No
     trajectory = square.to_joint_trajectory("square")
     assert trajectory.time_from_start_s[0] > 0
     trajectory.check()
-    controller = ArmController(ArmLimits(ARM_LIMITS_RAD[:, 0].copy(), ARM_LIMITS_RAD[:, 1].copy(),
-                                         ARM_VELOCITY_LIMIT_RAD_S.copy()))
+    controller = ArmController(
+        ArmLimits(ARM_LIMITS_RAD[:, 0].copy(), ARM_LIMITS_RAD[:, 1].copy(), ARM_VELOCITY_LIMIT_RAD_S.copy())
+    )
     controller.reset(CANDLE)
     assert controller.start_program("square", trajectory.time_from_start_s, trajectory.position_rad, 0.0) is None
 
@@ -98,16 +101,14 @@ def test_the_program_slows_to_a_stop_at_every_taught_pose(planner: TrajectoryPla
 
 
 def test_a_path_through_the_table_is_reported(planner: TrajectoryPlanner) -> None:
-    program = planner.plan(np.array([[0.40, 0.0, 0.18], [0.40, 0.0, 0.06]]), [TILTED_WXYZ] * 2,
-                           start_q_rad=CANDLE)
+    program = planner.plan(np.array([[0.40, 0.0, 0.18], [0.40, 0.0, 0.06]]), [TILTED_WXYZ] * 2, start_q_rad=CANDLE)
     assert any("collision on the segment 1->2" in p and "table_top" in p for p in program.problems), program.problems
     with pytest.raises(PlanError):
         program.to_joint_trajectory("through-table")
 
 
 def test_an_unreachable_point_is_reported(planner: TrajectoryPlanner) -> None:
-    program = planner.plan(np.array([[0.40, 0.0, 0.18], [0.85, 0.0, 0.18]]), [TILTED_WXYZ] * 2,
-                           start_q_rad=CANDLE)
+    program = planner.plan(np.array([[0.40, 0.0, 0.18], [0.85, 0.0, 0.18]]), [TILTED_WXYZ] * 2, start_q_rad=CANDLE)
     assert any(p.startswith("taught point 2:") and "from the shoulder" in p for p in program.problems)
     assert not program.ok
 
@@ -129,8 +130,9 @@ def test_the_lead_in_starts_where_the_arm_is(planner: TrajectoryPlanner) -> None
 
 def test_start_angles_outside_the_limits_are_a_problem(planner: TrajectoryPlanner) -> None:
     start = ARM_LIMITS_RAD[:, 1] + 0.1
-    assert any("outside the joint limits" in p for p in planner.plan(SQUARE_M[:1], [TILTED_WXYZ],
-                                                                     start_q_rad=start).problems)
+    assert any(
+        "outside the joint limits" in p for p in planner.plan(SQUARE_M[:1], [TILTED_WXYZ], start_q_rad=start).problems
+    )
 
 
 @pytest.mark.parametrize("kwargs", [{"speed_scale": 0.0}, {"speed_scale": 10.0}])

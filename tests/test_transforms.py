@@ -120,7 +120,9 @@ def test_transform_points_known_case_and_round_trip() -> None:
     base_from_cam = pose(rotation_z(math.pi / 2), np.array([1.0, 2.0, 3.0]))
     np.testing.assert_allclose(transform_points(base_from_cam, [1.0, 0.0, 0.0]), [1.0, 3.0, 3.0], atol=1e-15)
     pts = np.random.default_rng(3).normal(size=(5, 3))
-    np.testing.assert_allclose(transform_points(invert(base_from_cam), transform_points(base_from_cam, pts)), pts, atol=1e-12)
+    np.testing.assert_allclose(
+        transform_points(invert(base_from_cam), transform_points(base_from_cam, pts)), pts, atol=1e-12
+    )
 
 
 def test_transform_points_accepts_lists() -> None:

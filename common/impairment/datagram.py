@@ -47,8 +47,14 @@ def _datagram_socket() -> socket.socket:
 class DatagramProxy(ImpairedLink):
     """Relay UDP from ``listen`` to ``upstream``, impairing each direction per ``profile``."""
 
-    def __init__(self, *, listen: tuple[str, int], upstream: tuple[str, int], profile: ImpairmentProfile,
-                 queue_limit_ms: float = 100.0) -> None:
+    def __init__(
+        self,
+        *,
+        listen: tuple[str, int],
+        upstream: tuple[str, int],
+        profile: ImpairmentProfile,
+        queue_limit_ms: float = 100.0,
+    ) -> None:
         super().__init__(profile, queue_limit_ms)
         self.listen, self.upstream = listen, upstream
         self._socket: socket.socket | None = None
@@ -73,11 +79,15 @@ class DatagramProxy(ImpairedLink):
         self._selector.register(self._socket, selectors.EVENT_READ, None)
         self._stopping.clear()
         self._state = "up"
-        self._threads = [threading.Thread(target=self._read_loop, name="udp-proxy-read", daemon=True),
-                         threading.Thread(target=self._release_loop, name="udp-proxy-release", daemon=True)]
+        self._threads = [
+            threading.Thread(target=self._read_loop, name="udp-proxy-read", daemon=True),
+            threading.Thread(target=self._release_loop, name="udp-proxy-release", daemon=True),
+        ]
         for thread in self._threads:
             thread.start()
-        log.info("datagram proxy udp %s:%d -> %s:%d (%s)", self.listen[0], self.port, *self.upstream, self._profile.name)
+        log.info(
+            "datagram proxy udp %s:%d -> %s:%d (%s)", self.listen[0], self.port, *self.upstream, self._profile.name
+        )
         return self
 
     def stop(self) -> None:
@@ -135,9 +145,13 @@ class DatagramProxy(ImpairedLink):
 
     def stats(self) -> dict[str, Any]:
         now = time.monotonic()
-        return {"profile": self._profile.name, "state": self._state, "flows": len(self._flows),
-                "dropped_while_cut": self.dropped_while_cut,
-                **{name: d.stats(now) for name, d in self._directions.items()}}
+        return {
+            "profile": self._profile.name,
+            "state": self._state,
+            "flows": len(self._flows),
+            "dropped_while_cut": self.dropped_while_cut,
+            **{name: d.stats(now) for name, d in self._directions.items()},
+        }
 
     def reset_stats(self) -> None:
         for direction in self._directions.values():

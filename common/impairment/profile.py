@@ -84,8 +84,12 @@ class LinkImpairment:
         return self.latency_ms == 0 and self.jitter_ms == 0 and self.loss_pct == 0 and self.rate_mbit is None
 
     def describe(self) -> str:
-        parts = [f"latency={self.latency_ms:g}ms", f"jitter={self.jitter_ms:g}ms", f"loss={self.loss_pct:g}%",
-                 "rate=unlimited" if self.rate_mbit is None else f"rate={self.rate_mbit:g}mbit"]
+        parts = [
+            f"latency={self.latency_ms:g}ms",
+            f"jitter={self.jitter_ms:g}ms",
+            f"loss={self.loss_pct:g}%",
+            "rate=unlimited" if self.rate_mbit is None else f"rate={self.rate_mbit:g}mbit",
+        ]
         if self.jitter_dist != "normal":
             parts.append(f"jitter_dist={self.jitter_dist}")
         return ",".join(parts)
@@ -119,8 +123,7 @@ class ImpairmentProfile:
         return f"seed={self.seed};to_remote:{self.to_remote.describe()};to_local:{self.to_local.describe()}"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "seed": self.seed,
-                **{d: dataclasses.asdict(self.direction(d)) for d in DIRECTIONS}}
+        return {"name": self.name, "seed": self.seed, **{d: dataclasses.asdict(self.direction(d)) for d in DIRECTIONS}}
 
 
 def no_impairment(name: str = "none") -> ImpairmentProfile:
@@ -153,14 +156,16 @@ def parse_profile(text: str, profiles_file: Path | str = DEFAULT_PROFILES_FILE) 
         if direction and direction not in DIRECTIONS:
             raise ValueError(f"{where}: direction must be one of {DIRECTIONS}, not {direction!r}")
         if not direction and index > 0:
-            raise ValueError(f"{where}: only the first section may apply to both directions; prefix it with to_remote: or to_local:")
+            raise ValueError(
+                f"{where}: only the first section may apply to both directions; prefix it with to_remote: or to_local:"
+            )
         if direction in seen:
             raise ValueError(f"{where}: direction {direction!r} given twice")
         seen.add(direction)
         fields, section_seed = _parse_params(body, where=where, allow_seed=not direction and index == 0)
         if section_seed is not None:
             seed = section_seed
-        for d in (DIRECTIONS if not direction else (direction,)):
+        for d in DIRECTIONS if not direction else (direction,):
             base[d] = {**base[d], **fields}
     try:
         links = {d: LinkImpairment(**base[d]) for d in DIRECTIONS}
@@ -188,13 +193,17 @@ def load_profiles(profiles_file: Path | str = DEFAULT_PROFILES_FILE) -> dict[str
             raise ValueError(f"{where}: expected a table, got {table!r}")
         extra = set(table) - _FILE_KEYS - set(DIRECTIONS) - {"description", "seed"}
         if extra:
-            raise ValueError(f"{where}: unknown keys {sorted(extra)}; known: {sorted(_FILE_KEYS | {'description', 'seed', *DIRECTIONS})}")
+            raise ValueError(
+                f"{where}: unknown keys {sorted(extra)}; known: {sorted(_FILE_KEYS | {'description', 'seed', *DIRECTIONS})}"
+            )
         both = {k: v for k, v in table.items() if k in _FILE_KEYS}
         links = {}
         for direction in DIRECTIONS:
             override = table.get(direction, {})
             if not isinstance(override, dict) or set(override) - _FILE_KEYS:
-                raise ValueError(f"{where}.{direction}: expected a table with keys from {sorted(_FILE_KEYS)}, got {override!r}")
+                raise ValueError(
+                    f"{where}.{direction}: expected a table with keys from {sorted(_FILE_KEYS)}, got {override!r}"
+                )
             fields = {**both, **override}
             if isinstance(fields.get("rate_mbit"), str) and fields["rate_mbit"] == "unlimited":
                 fields["rate_mbit"] = None
@@ -216,15 +225,23 @@ def _parse_params(body: str, *, where: str, allow_seed: bool) -> tuple[dict[str,
         key, eq, value = (s.strip().lower() for s in item.partition("="))
         if not eq or not key or not value:
             raise ValueError(f"{where}: expected KEY=VALUE, got {item!r}")
-        target = {"latency": "latency_ms", "jitter": "jitter_ms", "loss": "loss_pct", "rate": "rate_mbit",
-                  "jitter_dist": "jitter_dist", "seed": "seed"}.get(key)
+        target = {
+            "latency": "latency_ms",
+            "jitter": "jitter_ms",
+            "loss": "loss_pct",
+            "rate": "rate_mbit",
+            "jitter_dist": "jitter_dist",
+            "seed": "seed",
+        }.get(key)
         if target is None:
             raise ValueError(f"{where}: unknown key {key!r}; known: latency, jitter, jitter_dist, loss, rate, seed")
         if target in fields or (target == "seed" and seed is not None):
             raise ValueError(f"{where}: {key!r} given twice")
         if target == "seed":
             if not allow_seed:
-                raise ValueError(f"{where}: seed applies to the whole profile; give it in the first, undirected section")
+                raise ValueError(
+                    f"{where}: seed applies to the whole profile; give it in the first, undirected section"
+                )
             if not re.fullmatch(r"-?[0-9]+", value):
                 raise ValueError(f"{where}: seed must be an integer, not {value!r}")
             seed = int(value)

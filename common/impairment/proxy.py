@@ -54,7 +54,13 @@ from typing import Any
 
 import numpy as np
 
-from common.impairment.profile import DEFAULT_PROFILES_FILE, DIRECTIONS, ImpairmentProfile, LinkImpairment, parse_profile
+from common.impairment.profile import (
+    DEFAULT_PROFILES_FILE,
+    DIRECTIONS,
+    ImpairmentProfile,
+    LinkImpairment,
+    parse_profile,
+)
 
 log = logging.getLogger("farside.impairment")
 
@@ -255,9 +261,15 @@ def _summary(values: np.ndarray) -> dict[str, float | int]:
     if values.size == 0:
         return {"n": 0}
     p50, p95, p99 = np.percentile(values, (50, 95, 99))
-    return {"n": int(values.size), "p50": round(float(p50), 3), "p95": round(float(p95), 3),
-            "p99": round(float(p99), 3), "mean": round(float(values.mean()), 3),
-            "min": round(float(values.min()), 3), "max": round(float(values.max()), 3)}
+    return {
+        "n": int(values.size),
+        "p50": round(float(p50), 3),
+        "p95": round(float(p95), 3),
+        "p99": round(float(p99), 3),
+        "mean": round(float(values.mean()), 3),
+        "min": round(float(values.min()), 3),
+        "max": round(float(values.max()), 3),
+    }
 
 
 class _Pipe:
@@ -354,8 +366,10 @@ class _Connection:
         self._lock = threading.Lock()
         self._threads_left = 4
         self._half_closed = 0
-        self.pipes = (_Pipe(self, client, upstream, proxy._directions["to_remote"]),
-                      _Pipe(self, upstream, client, proxy._directions["to_local"]))
+        self.pipes = (
+            _Pipe(self, client, upstream, proxy._directions["to_remote"]),
+            _Pipe(self, upstream, client, proxy._directions["to_local"]),
+        )
 
     def start(self) -> None:
         for pipe in self.pipes:
@@ -421,8 +435,16 @@ class ImpairedLink:
 class ImpairmentProxy(ImpairedLink):
     """Forward TCP from ``listen`` to ``upstream``, impairing each direction per ``profile``."""
 
-    def __init__(self, *, listen: tuple[str, int], upstream: tuple[str, int], profile: ImpairmentProfile,
-                 queue_limit_ms: float = 100.0, window_bytes: int = WINDOW_BYTES, connect_timeout_s: float = 3.0) -> None:
+    def __init__(
+        self,
+        *,
+        listen: tuple[str, int],
+        upstream: tuple[str, int],
+        profile: ImpairmentProfile,
+        queue_limit_ms: float = 100.0,
+        window_bytes: int = WINDOW_BYTES,
+        connect_timeout_s: float = 3.0,
+    ) -> None:
         super().__init__(profile, queue_limit_ms)
         if window_bytes < READ_BYTES:
             raise ValueError(f"window_bytes must be at least {READ_BYTES}, not {window_bytes!r}")
@@ -565,15 +587,19 @@ class ImpairmentProxy(ImpairedLink):
             "profile": self._profile.to_dict(),
             "state": self._state,
             "elapsed_s": round(now_s - self._started_s, 3),
-            "connections": {"active": self.active_connections, "accepted": self.accepted,
-                            "upstream_failures": self.upstream_failures},
+            "connections": {
+                "active": self.active_connections,
+                "accepted": self.accepted,
+                "upstream_failures": self.upstream_failures,
+            },
             **{name: d.stats(now_s) for name, d in self._directions.items()},
         }
 
     # sockets
     def _open_listener(self) -> None:
-        family, kind, proto, _, address = socket.getaddrinfo(self.listen[0] or None, self._port,
-                                                            type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+        family, kind, proto, _, address = socket.getaddrinfo(
+            self.listen[0] or None, self._port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )[0]
         listener = socket.socket(family, kind, proto)
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         listener.bind(address)
@@ -644,8 +670,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stats-every", type=float, default=0.0, metavar="S", help="print stats JSON every S seconds")
     parser.add_argument("--log-level", default="info")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, args.log_level.upper(), logging.INFO),
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
     try:
         profile = parse_profile(args.impair, args.profiles)
         if args.seed is not None:
@@ -661,8 +690,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGUSR1, lambda *_: proxy.cut())
     signal.signal(signal.SIGUSR2, lambda *_: proxy.restore())
     with proxy:
-        print(json.dumps({"listening": f"{listen[0]}:{proxy.port}", "upstream": args.upstream,
-                          "profile": profile.describe()}), flush=True)
+        print(
+            json.dumps(
+                {"listening": f"{listen[0]}:{proxy.port}", "upstream": args.upstream, "profile": profile.describe()}
+            ),
+            flush=True,
+        )
         while not stop.wait(args.stats_every or 3600):
             if args.stats_every:
                 print(json.dumps(proxy.stats()), flush=True)

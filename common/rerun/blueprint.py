@@ -14,10 +14,14 @@ from common.rerun import entities as ent
 
 
 def farside_blueprint(cameras: tuple[str, ...]) -> rrb.Blueprint:
-    images = [rrb.Horizontal(rrb.Spatial2DView(origin=ent.camera_color(cam), name=f"{cam}: colour"),
-                             rrb.Spatial2DView(origin=ent.camera_depth(cam), name=f"{cam}: depth"),
-                             rrb.Spatial2DView(origin=ent.preview(cam), name=f"{cam}: AR preview"))
-              for cam in cameras]
+    images = [
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin=ent.camera_color(cam), name=f"{cam}: colour"),
+            rrb.Spatial2DView(origin=ent.camera_depth(cam), name=f"{cam}: depth"),
+            rrb.Spatial2DView(origin=ent.preview(cam), name=f"{cam}: AR preview"),
+        )
+        for cam in cameras
+    ]
     health = rrb.Tabs(
         rrb.TimeSeriesView(origin=ent.stat("camera"), name="frames: latency, fps, loss"),
         rrb.TimeSeriesView(origin=ent.stat("link"), name="link: state, impairment"),
@@ -25,8 +29,10 @@ def farside_blueprint(cameras: tuple[str, ...]) -> rrb.Blueprint:
         name="health",
     )
     details = rrb.Tabs(
-        *[rrb.BarChartView(origin=ent.stat("registration", cam, "residual_mm"), name=f"{cam}: registration residuals")
-          for cam in cameras],
+        *[
+            rrb.BarChartView(origin=ent.stat("registration", cam, "residual_mm"), name=f"{cam}: registration residuals")
+            for cam in cameras
+        ],
         rrb.TimeSeriesView(origin=ent.stat("registration"), name="registration rms"),
         rrb.TimeSeriesView(origin=ent.stat("arm"), name="arm joints"),
         rrb.TimeSeriesView(origin=ent.stat("base"), name="base pose"),

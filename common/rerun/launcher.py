@@ -36,8 +36,15 @@ VIEWER_START_TIMEOUT_S = 10.0
 class RerunLauncher:
     """Use as ``with RerunLauncher(spec, ...) as rerun:`` and give children ``rerun.child.args()``."""
 
-    def __init__(self, spec: RerunSpec, *, cameras: tuple[str, ...], name: str, send_blueprint: bool = True,
-                 web_port: int = DEFAULT_WEB_PORT) -> None:
+    def __init__(
+        self,
+        spec: RerunSpec,
+        *,
+        cameras: tuple[str, ...],
+        name: str,
+        send_blueprint: bool = True,
+        web_port: int = DEFAULT_WEB_PORT,
+    ) -> None:
         self.spec, self.web_port = spec.with_id(), web_port
         self.cameras, self.name, self.send_blueprint = cameras, name, send_blueprint
         self.child = RerunSpec()  # what every child process gets
@@ -81,8 +88,10 @@ class RerunLauncher:
         """The native viewer as a child that dies with this launcher (``rr.spawn`` detaches
         it, and a viewer left behind keeps its port); its gRPC URL once it listens."""
         port = free_port()
-        self._viewer = start_child([shutil.which("rerun") or "rerun", "--port", str(port), "--memory-limit", "75%"],
-                                   env={**os.environ, "RERUN_APP_ONLY": "true"})
+        self._viewer = start_child(
+            [shutil.which("rerun") or "rerun", "--port", str(port), "--memory-limit", "75%"],
+            env={**os.environ, "RERUN_APP_ONLY": "true"},
+        )
         deadline = time.monotonic() + VIEWER_START_TIMEOUT_S
         while self._viewer.poll() is None and time.monotonic() < deadline:
             with socket.socket() as s:
@@ -97,17 +106,28 @@ class RerunLauncher:
 
     def describe(self) -> str:
         s = self.spec
-        return {"off": "off", "save": f"saving to {s.target}", "connect": f"logging to {s.target}",
-                "spawn": f"viewer spawned at {self.url}", "serve": f"serving at {self.url}"}[s.mode]
+        return {
+            "off": "off",
+            "save": f"saving to {s.target}",
+            "connect": f"logging to {s.target}",
+            "spawn": f"viewer spawned at {self.url}",
+            "serve": f"serving at {self.url}",
+        }[s.mode]
 
     def link_stats(self, stats: dict[str, Any], *, group: str = "link/impairment") -> None:
         """The realised impairment of a proxy (``ImpairmentProxy.stats()``) as time series."""
         for direction in ("to_remote", "to_local"):
             d = stats.get(direction)
             if d:
-                self.log.scalars(f"{group}/{direction}", {
-                    "delay_p50_ms": d["delay_ms"].get("p50", float("nan")), "loss_rate": d["loss"]["rate"],
-                    "throughput_mbit": d["throughput_mbit"], "queue_bytes": float(d["queue_bytes"])})
+                self.log.scalars(
+                    f"{group}/{direction}",
+                    {
+                        "delay_p50_ms": d["delay_ms"].get("p50", float("nan")),
+                        "loss_rate": d["loss"]["rate"],
+                        "throughput_mbit": d["throughput_mbit"],
+                        "queue_bytes": float(d["queue_bytes"]),
+                    },
+                )
 
     def __exit__(self, *_exc: object) -> None:
         self.log.close()

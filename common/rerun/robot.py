@@ -47,8 +47,12 @@ class ShapeBatch:
         """Only the instance poses: a partial update (building whole archetypes cost ~1 ms each)."""
         centres = np.array([transform_points(p, o) for p, o in zip(base_from_geoms, self.offsets)])
         xyzw = np.array([np.roll(quat_from_matrix(p[:3, :3]), -1) for p in base_from_geoms])
-        archetype = {"Box": rr.Boxes3D, "Sphere": rr.Ellipsoids3D, "Cylinder": rr.Cylinders3D,
-                     "Capsule": rr.Capsules3D}[self.kind]
+        archetype = {
+            "Box": rr.Boxes3D,
+            "Sphere": rr.Ellipsoids3D,
+            "Cylinder": rr.Cylinders3D,
+            "Capsule": rr.Capsules3D,
+        }[self.kind]
         if self.kind == "Capsule":
             return archetype.from_fields(translations=centres, quaternions=xyzw)
         return archetype.from_fields(centers=centres, quaternions=xyzw)
@@ -101,7 +105,9 @@ class RobotShapes:
         pin.framesForwardKinematics(self.model, self.data, q)
         pin.updateGeometryPlacements(self.model, self.data, self.visual, self.visual_data)
         base_from_world = self.data.oMf[self._base_frame].inverse()
-        return {i: (base_from_world * self.visual_data.oMg[i]).homogeneous for i in range(len(self.visual.geometryObjects))}
+        return {
+            i: (base_from_world * self.visual_data.oMg[i]).homogeneous for i in range(len(self.visual.geometryObjects))
+        }
 
     def shapes(self) -> dict[str, object]:
         """Entity path -> static shape, for every batch."""

@@ -74,11 +74,18 @@ class Scene:
         # Colour at full resolution; depth on the grid it is logged at (every stride-th pixel).
         for path, s in ((ent.camera_color(info.camera), 1), (ent.camera_depth(info.camera), stride)):
             # Cast to float: a numpy focal length is dropped by non-strict Rerun (LIBRARY-FACTS).
-            self.rec.log(path, rr.Pinhole(
-                focal_length=[float(info.fx) / s, float(info.fy) / s],
-                principal_point=[float(info.cx) / s, float(info.cy) / s],
-                width=-(-int(info.width) // s), height=-(-int(info.height) // s), camera_xyz=rr.ViewCoordinates.RDF,
-                image_plane_distance=0.3), static=True)
+            self.rec.log(
+                path,
+                rr.Pinhole(
+                    focal_length=[float(info.fx) / s, float(info.fy) / s],
+                    principal_point=[float(info.cx) / s, float(info.cy) / s],
+                    width=-(-int(info.width) // s),
+                    height=-(-int(info.height) // s),
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                    image_plane_distance=0.3,
+                ),
+                static=True,
+            )
 
     def camera_frame(self, camera: str, jpeg: bytes | None, depth_mm: np.ndarray | None, stride: int) -> None:
         if jpeg is not None:
@@ -98,8 +105,9 @@ class Scene:
     def preview(self, camera: str, jpeg: bytes) -> None:
         self.rec.log(ent.preview(camera), rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
 
-    def point_cloud(self, camera: str, depth_m: np.ndarray, intrinsics: PinholeIntrinsics,
-                    base_from_camera: np.ndarray, stride: int) -> None:
+    def point_cloud(
+        self, camera: str, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, base_from_camera: np.ndarray, stride: int
+    ) -> None:
         points = transform_points(base_from_camera, depth_to_points(intrinsics, depth_m, stride=stride))
         z = points[:, 2] if len(points) else np.zeros(0)
         shade = np.clip((z - z.min()) / max(float(np.ptp(z)), 1e-6), 0, 1) if len(z) else z
@@ -133,8 +141,15 @@ class Scene:
         self._executed.append(np.asarray(msg.ee_position_in_base_m, dtype=float))
         self._executed = self._executed[-EXECUTED_MAX_POINTS:]
         if len(self._executed) > 1:
-            self.rec.log(ent.EXECUTED, rr.LineStrips3D([np.array(self._executed)], colors=[_rgb(0x33DD55)], radii=0.002,
-                                                       labels=[f"executed {msg.program_id}"]))
+            self.rec.log(
+                ent.EXECUTED,
+                rr.LineStrips3D(
+                    [np.array(self._executed)],
+                    colors=[_rgb(0x33DD55)],
+                    radii=0.002,
+                    labels=[f"executed {msg.program_id}"],
+                ),
+            )
 
     def odometry(self, msg: Odometry) -> None:
         world_from_base = planar_pose(msg.x_m, msg.y_m, msg.yaw_rad)
@@ -152,26 +167,40 @@ class Scene:
         rec, cam = self.rec, result.camera
         if result.ok:
             world_from_camera = (np.eye(4) if world_from_base is None else world_from_base) @ result.base_from_camera
-            rec.log(ent.camera(cam), rr.Transform3D(translation=world_from_camera[:3, 3], mat3x3=world_from_camera[:3, :3]))
+            rec.log(
+                ent.camera(cam), rr.Transform3D(translation=world_from_camera[:3, 3], mat3x3=world_from_camera[:3, :3])
+            )
         inliers = np.asarray(result.inliers, dtype=bool)
         colors = [_rgb(0x2277FF) if ok else _rgb(0xFF3333) for ok in inliers] if len(inliers) else None
         labels = [str(i) for i in range(len(result.marker_in_base_m))]
-        rec.log(f"{ent.markers(cam)}/from_kinematics",
-                rr.Points3D(result.marker_in_base_m, radii=0.006, colors=colors, labels=labels))
+        rec.log(
+            f"{ent.markers(cam)}/from_kinematics",
+            rr.Points3D(result.marker_in_base_m, radii=0.006, colors=colors, labels=labels),
+        )
         if result.ok and len(result.marker_in_camera_m):  # where the camera saw them, through the fitted pose
             seen = transform_points(result.base_from_camera, result.marker_in_camera_m)
-            rec.log(f"{ent.markers(cam)}/from_camera", rr.Points3D(seen, radii=0.004, colors=[_rgb(0xFFAA00)] * len(seen)))
-            rec.log(f"{ent.markers(cam)}/residuals", rr.LineStrips3D(np.stack([result.marker_in_base_m, seen], axis=1),
-                                                                     colors=[_rgb(0xFF3333)]))
+            rec.log(
+                f"{ent.markers(cam)}/from_camera", rr.Points3D(seen, radii=0.004, colors=[_rgb(0xFFAA00)] * len(seen))
+            )
+            rec.log(
+                f"{ent.markers(cam)}/residuals",
+                rr.LineStrips3D(np.stack([result.marker_in_base_m, seen], axis=1), colors=[_rgb(0xFF3333)]),
+            )
         if len(result.residuals_mm):
-            rec.log(ent.stat("registration", cam, "residual_mm"), rr.BarChart(np.asarray(result.residuals_mm, dtype=float)))
+            rec.log(
+                ent.stat("registration", cam, "residual_mm"), rr.BarChart(np.asarray(result.residuals_mm, dtype=float))
+            )
         rec.log(ent.stat("registration", cam, "rms_mm"), rr.Scalars(float(result.rms_mm)))
         rec.log(f"log/registration/{cam}", rr.TextLog(result.reason, level="INFO" if result.ok else "WARN"))
 
     def taught_path(self, taught: np.ndarray, planned: np.ndarray | None) -> None:
         taught = taught.reshape(-1, 3)
-        self.rec.log(ent.TAUGHT, rr.Points3D(taught, radii=0.005, colors=[_rgb(0xFF3C3C)] * len(taught),
-                                             labels=[str(i) for i in range(len(taught))]))
+        self.rec.log(
+            ent.TAUGHT,
+            rr.Points3D(
+                taught, radii=0.005, colors=[_rgb(0xFF3C3C)] * len(taught), labels=[str(i) for i in range(len(taught))]
+            ),
+        )
         if len(taught) > 1:
             self.rec.log(f"{ent.TAUGHT}/polyline", rr.LineStrips3D([taught], colors=[_rgb(0xFF3C3C)], radii=0.001))
         if planned is not None and len(planned) > 1:
@@ -181,16 +210,35 @@ class Scene:
 
     def occupancy_grid(self, occupied: np.ndarray, resolution_m: float, origin_m: tuple[float, float]) -> None:
         rows, cols = np.nonzero(occupied)
-        centres = np.column_stack([origin_m[0] + (cols + 0.5) * resolution_m, origin_m[1] + (rows + 0.5) * resolution_m,
-                                   np.full(len(rows), 0.005)])
+        centres = np.column_stack(
+            [
+                origin_m[0] + (cols + 0.5) * resolution_m,
+                origin_m[1] + (rows + 0.5) * resolution_m,
+                np.full(len(rows), 0.005),
+            ]
+        )
         half = [resolution_m / 2, resolution_m / 2, 0.005]
-        self.rec.log(ent.OCCUPANCY, rr.Boxes3D(centers=centres, half_sizes=[half] * len(centres),
-                                               colors=[[90, 90, 90]] * len(centres), fill_mode="solid"))
+        self.rec.log(
+            ent.OCCUPANCY,
+            rr.Boxes3D(
+                centers=centres,
+                half_sizes=[half] * len(centres),
+                colors=[[90, 90, 90]] * len(centres),
+                fill_mode="solid",
+            ),
+        )
 
     def stand_point(self, x_m: float, y_m: float, yaw_rad: float) -> None:
         tip = [x_m + 0.15 * math.cos(yaw_rad), y_m + 0.15 * math.sin(yaw_rad), 0.01]
-        self.rec.log(ent.STAND_POINT, rr.Arrows3D(origins=[[x_m, y_m, 0.01]], vectors=[np.subtract(tip, [x_m, y_m, 0.01])],
-                                                  colors=[_rgb(0xAA44FF)], labels=["stand point"]))
+        self.rec.log(
+            ent.STAND_POINT,
+            rr.Arrows3D(
+                origins=[[x_m, y_m, 0.01]],
+                vectors=[np.subtract(tip, [x_m, y_m, 0.01])],
+                colors=[_rgb(0xAA44FF)],
+                labels=["stand point"],
+            ),
+        )
 
     def base_route(self, waypoints: np.ndarray) -> None:
         xy = waypoints.reshape(len(waypoints), -1)[:, :2]

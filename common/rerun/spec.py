@@ -69,10 +69,15 @@ def parse_rerun(values: list[str] | None, recording_id: str | None = None, *, de
 
 
 def add_rerun_flags(parser: argparse.ArgumentParser, *, default_help: str = "off") -> None:
-    parser.add_argument("--rerun", nargs="+", metavar="MODE",
-                        help="log to Rerun: spawn | save PATH.rrd | connect URL | serve | off "
-                             f"(default {default_help})")
-    parser.add_argument("--rerun-id", help="the shared recording id (a launcher hands it out; give both sites the same)")
+    parser.add_argument(
+        "--rerun",
+        nargs="+",
+        metavar="MODE",
+        help=f"log to Rerun: spawn | save PATH.rrd | connect URL | serve | off (default {default_help})",
+    )
+    parser.add_argument(
+        "--rerun-id", help="the shared recording id (a launcher hands it out; give both sites the same)"
+    )
 
 
 def display_available() -> bool:
@@ -91,8 +96,12 @@ def merge_parts(out: str | Path, parts: list[Path]) -> Path:
     if not parts:
         raise FileNotFoundError(f"no Rerun parts to merge into {out}")
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    done = run_child([sys.executable, "-m", "rerun", "rrd", "merge", "--continue-on-error", *map(str, parts),
-                      "-o", str(out)], capture_output=True, text=True, timeout_s=300)
+    done = run_child(
+        [sys.executable, "-m", "rerun", "rrd", "merge", "--continue-on-error", *map(str, parts), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout_s=300,
+    )
     if done.returncode != 0:
         raise RuntimeError(f"rerun rrd merge failed: {done.stderr.strip()[-500:]}")
     return Path(out)

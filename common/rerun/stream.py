@@ -54,8 +54,16 @@ class _Item:
 class RerunLog:
     """Non-blocking, bounded logging into the shared recording. Close it (or ``with``) to flush."""
 
-    def __init__(self, spec: RerunSpec, *, process: str = "", queue_size: int = 512, rates: RerunRates = RerunRates(),
-                 strict: bool = False, start: bool = True) -> None:
+    def __init__(
+        self,
+        spec: RerunSpec,
+        *,
+        process: str = "",
+        queue_size: int = 512,
+        rates: RerunRates = RerunRates(),
+        strict: bool = False,
+        start: bool = True,
+    ) -> None:
         self.spec, self.process, self.rates, self.strict = spec, process, rates, strict
         self.enabled = spec.enabled
         self._queue: collections.deque[_Item] = collections.deque(maxlen=max(1, queue_size))
@@ -84,8 +92,9 @@ class RerunLog:
         if self._due(f"info/{info.camera}", 0.0, once=True):
             self._put(_Item("camera_info", (info, self.rates.depth_stride), None, None))
 
-    def camera_frame(self, camera: str, jpeg: bytes | None, depth_mm: np.ndarray | None, *, sim_time_s: float,
-                     capture_ns: int) -> None:
+    def camera_frame(
+        self, camera: str, jpeg: bytes | None, depth_mm: np.ndarray | None, *, sim_time_s: float, capture_ns: int
+    ) -> None:
         """Colour as the JPEG we already have (None: the colour goes as video, ``camera_video``);
         depth downsampled (16-bit mm), None when the frame went without depth (the depth runs
         at its own, lower rate)."""
@@ -108,8 +117,9 @@ class RerunLog:
         if self._due("odom", self.rates.state_hz):
             self._put(_Item("odometry", (msg,), msg.sim_time_s, msg.stamp_ns or time.time_ns()))
 
-    def scalars(self, group: str, values: dict[str, float], *, sim_time_s: float | None = None,
-                stamp_ns: int | None = None) -> None:
+    def scalars(
+        self, group: str, values: dict[str, float], *, sim_time_s: float | None = None, stamp_ns: int | None = None
+    ) -> None:
         """Time series ``stats/<group>/<name>`` (latency, fps, loss, round trip, link...)."""
         if self.enabled:
             self._put(_Item("scalars", (group, dict(values)), sim_time_s, stamp_ns or time.time_ns()))
@@ -117,11 +127,22 @@ class RerunLog:
     def registration(self, result: RegistrationResult, *, world_from_base: np.ndarray | None = None) -> None:
         """The camera's pose (once registered), the marker pairs and their residuals."""
         if self.enabled:
-            self._put(_Item("registration", (result, world_from_base), result.sim_time_s or None,
-                            result.stamp_ns or time.time_ns()))
+            self._put(
+                _Item(
+                    "registration",
+                    (result, world_from_base),
+                    result.sim_time_s or None,
+                    result.stamp_ns or time.time_ns(),
+                )
+            )
 
-    def taught_path(self, taught_in_base_m: np.ndarray, planned_in_base_m: np.ndarray | None = None, *,
-                    sim_time_s: float | None = None) -> None:
+    def taught_path(
+        self,
+        taught_in_base_m: np.ndarray,
+        planned_in_base_m: np.ndarray | None = None,
+        *,
+        sim_time_s: float | None = None,
+    ) -> None:
         if self.enabled:
             planned = None if planned_in_base_m is None else np.array(planned_in_base_m)
             self._put(_Item("taught_path", (np.array(taught_in_base_m), planned), sim_time_s, time.time_ns()))
@@ -131,16 +152,30 @@ class RerunLog:
         if self._due(f"preview/{camera}", self.rates.image_hz):
             self._put(_Item("preview", (camera, jpeg), sim_time_s, capture_ns))
 
-    def point_cloud(self, camera: str, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, base_from_camera: np.ndarray,
-                    *, sim_time_s: float, capture_ns: int) -> None:
+    def point_cloud(
+        self,
+        camera: str,
+        depth_m: np.ndarray,
+        intrinsics: PinholeIntrinsics,
+        base_from_camera: np.ndarray,
+        *,
+        sim_time_s: float,
+        capture_ns: int,
+    ) -> None:
         """The depth as points in the base frame (computed on the worker)."""
         if self._due(f"cloud/{camera}", self.rates.cloud_hz):
             args = (camera, depth_m, intrinsics, np.array(base_from_camera), self.rates.depth_stride)
             self._put(_Item("point_cloud", args, sim_time_s, capture_ns))
 
     # For the mobile-manipulation work: the map and the base's plan, in the odometry frame.
-    def occupancy_grid(self, occupied: np.ndarray, *, resolution_m: float, origin_m: tuple[float, float],
-                       sim_time_s: float | None = None) -> None:
+    def occupancy_grid(
+        self,
+        occupied: np.ndarray,
+        *,
+        resolution_m: float,
+        origin_m: tuple[float, float],
+        sim_time_s: float | None = None,
+    ) -> None:
         """(H, W) bool/uint8 grid, row = y, column = x, cell (0, 0) at ``origin_m``."""
         if self.enabled:
             args = (np.array(occupied), float(resolution_m), tuple(origin_m))
@@ -165,8 +200,12 @@ class RerunLog:
     def stats(self) -> dict[str, float]:
         if not self.enabled:
             return {}
-        return {"rerun_dropped": float(self.dropped), "rerun_logged": float(self.logged),
-                "rerun_queued": float(len(self._queue)), "rerun_errors": float(self.errors)}
+        return {
+            "rerun_dropped": float(self.dropped),
+            "rerun_logged": float(self.logged),
+            "rerun_queued": float(len(self._queue)),
+            "rerun_errors": float(self.errors),
+        }
 
     # --- the buffer ----------------------------------------------------------------------
 
@@ -269,4 +308,3 @@ class RerunLog:
 def rerun_log_for(spec: RerunSpec, *, site: str, name: str, **kwargs: Any) -> RerunLog:
     """A service's RerunLog; its part file (save mode) is named after the process."""
     return RerunLog(spec, process=f"{site}-{name}-{os.getpid()}", **kwargs)
-

@@ -12,8 +12,17 @@ from __future__ import annotations
 from common.keys import Keys
 from common.security.certs import IDENTITIES
 
-ALL_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
-                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+ALL_MESSAGES = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "declare_queryable",
+    "query",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+]
 # What a reader must be able to send to the router to receive data: its declarations.
 READ_MESSAGES = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
 IN_SITE_PROTOCOL = "tcp"  # the remote router's only plain-TCP listener is on 127.0.0.1
@@ -21,8 +30,13 @@ IN_SITE_PROTOCOL = "tcp"  # the remote router's only plain-TCP listener is on 12
 
 def command_puts(keys: Keys) -> list[str]:
     """Streams only the operator's site may publish to the robot side."""
-    return [keys.arm_target, keys.base_cmd_vel, keys.operator_heartbeat, f"{keys.root}/camera/*/feedback",
-            keys.camera_keyframe_pattern]
+    return [
+        keys.arm_target,
+        keys.base_cmd_vel,
+        keys.operator_heartbeat,
+        f"{keys.root}/camera/*/feedback",
+        keys.camera_keyframe_pattern,
+    ]
 
 
 def command_queries(keys: Keys) -> list[str]:
@@ -32,8 +46,14 @@ def command_queries(keys: Keys) -> list[str]:
 
 def monitor_reads(keys: Keys) -> list[str]:
     """What the monitoring identity may read: robot state, frames, status, presence, health."""
-    return [keys.arm_state, keys.arm_program_status, keys.base_odom, f"{keys.root}/camera/**",
-            f"{keys.root}/health/**", f"{keys.root}/alive/**"]
+    return [
+        keys.arm_state,
+        keys.arm_program_status,
+        keys.base_odom,
+        f"{keys.root}/camera/**",
+        f"{keys.root}/health/**",
+        f"{keys.root}/alive/**",
+    ]
 
 
 def remote_acl(keys: Keys) -> dict[str, object]:
@@ -58,8 +78,11 @@ def remote_acl(keys: Keys) -> dict[str, object]:
     ]
     policies = [
         {"id": "in_site", "rules": ["in_site_all"], "subjects": ["in_site"]},
-        {"id": "local_site", "subjects": ["local_site"],
-         "rules": ["local_commands", "local_requests", "local_reads", "local_presence", "local_out"]},
+        {
+            "id": "local_site",
+            "subjects": ["local_site"],
+            "rules": ["local_commands", "local_requests", "local_reads", "local_presence", "local_out"],
+        },
         {"id": "monitor", "subjects": ["monitor"], "rules": ["monitor_reads", "monitor_out"]},
     ]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

@@ -20,8 +20,12 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 # identity name -> certificate common name
-IDENTITIES = {"remote": "farside-remote", "local": "farside-local", "monitor": "farside-monitor",
-              "console": "farside-console"}  # the console's HTTPS server certificate; no Zenoh rights
+IDENTITIES = {
+    "remote": "farside-remote",
+    "local": "farside-local",
+    "monitor": "farside-monitor",
+    "console": "farside-console",
+}  # the console's HTTPS server certificate; no Zenoh rights
 CA_NAME = "farside-ca"
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")  # the remote router's names for one-host runs
 VALID_DAYS = 365
@@ -65,13 +69,16 @@ class CertDir:
 
 def _require_file(path: Path, directory: Path) -> None:
     if not path.is_file():
-        raise ValueError(f"{path} is missing: make the certificates with `farside certs {directory}` "
-                         "and copy the CA certificate and this host's identity there")
+        raise ValueError(
+            f"{path} is missing: make the certificates with `farside certs {directory}` "
+            "and copy the CA certificate and this host's identity there"
+        )
 
 
 def _name(common_name: str) -> x509.Name:
-    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "farside"),
-                      x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    return x509.Name(
+        [x509.NameAttribute(NameOID.ORGANIZATION_NAME, "farside"), x509.NameAttribute(NameOID.COMMON_NAME, common_name)]
+    )
 
 
 def _san(hosts: tuple[str, ...]) -> x509.SubjectAlternativeName:
@@ -85,39 +92,66 @@ def _san(hosts: tuple[str, ...]) -> x509.SubjectAlternativeName:
 
 
 def _write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
-    data = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    data = key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)  # private keys: owner only
     with os.fdopen(fd, "wb") as f:
         f.write(data)
 
 
-def _sign(subject: x509.Name, public_key: ec.EllipticCurvePublicKey, issuer: x509.Name,
-          issuer_key: ec.EllipticCurvePrivateKey, *, ca: bool, hosts: tuple[str, ...] = (),
-          server_only: bool = False) -> x509.Certificate:
+def _sign(
+    subject: x509.Name,
+    public_key: ec.EllipticCurvePublicKey,
+    issuer: x509.Name,
+    issuer_key: ec.EllipticCurvePrivateKey,
+    *,
+    ca: bool,
+    hosts: tuple[str, ...] = (),
+    server_only: bool = False,
+) -> x509.Certificate:
     now = datetime.datetime.now(datetime.timezone.utc)
     builder = (
         x509.CertificateBuilder()
-        .subject_name(subject).issuer_name(issuer).public_key(public_key)
+        .subject_name(subject)
+        .issuer_name(issuer)
+        .public_key(public_key)
         .serial_number(x509.random_serial_number())
         .not_valid_before(now - datetime.timedelta(minutes=5))  # tolerate small clock skew between hosts
         .not_valid_after(now + datetime.timedelta(days=VALID_DAYS))
         .add_extension(x509.BasicConstraints(ca=ca, path_length=0 if ca else None), critical=True)
     )
     if ca:
-        builder = builder.add_extension(x509.KeyUsage(
-            digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False, key_encipherment=False,
-            data_encipherment=False, key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+        builder = builder.add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                key_cert_sign=True,
+                crl_sign=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )
     else:
         # Every site is a TLS server or client depending on which side connects: allow both.
         # The console only ever serves browsers: it cannot log in to a router as a client.
-        usages = [ExtendedKeyUsageOID.SERVER_AUTH] if server_only else [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+        usages = (
+            [ExtendedKeyUsageOID.SERVER_AUTH]
+            if server_only
+            else [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+        )
         builder = builder.add_extension(x509.ExtendedKeyUsage(usages), critical=False)
         builder = builder.add_extension(_san(hosts), critical=False)
     return builder.sign(issuer_key, hashes.SHA256())
 
 
-def make_certs(directory: Path, *, hosts: tuple[str, ...] = (), console_hosts: tuple[str, ...] = (),
-               ca_name: str = CA_NAME) -> CertDir:
+def make_certs(
+    directory: Path, *, hosts: tuple[str, ...] = (), console_hosts: tuple[str, ...] = (), ca_name: str = CA_NAME
+) -> CertDir:
     """Write a new CA and a certificate + key per identity into ``directory``.
 
     ``hosts`` are the names or addresses the local site uses to reach the remote router
@@ -133,8 +167,15 @@ def make_certs(directory: Path, *, hosts: tuple[str, ...] = (), console_hosts: t
     console = tuple(dict.fromkeys((*DEFAULT_HOSTS, *console_hosts)))
     for name, common_name in IDENTITIES.items():
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = _sign(_name(common_name), key.public_key(), ca_cert.subject, ca_key, ca=False,
-                     hosts=console if name == "console" else all_hosts, server_only=name == "console")
+        cert = _sign(
+            _name(common_name),
+            key.public_key(),
+            ca_cert.subject,
+            ca_key,
+            ca=False,
+            hosts=console if name == "console" else all_hosts,
+            server_only=name == "console",
+        )
         (directory / f"{name}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
         _write_key(directory / f"{name}.key", key)
     return CertDir(directory)

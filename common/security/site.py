@@ -30,8 +30,10 @@ def require_loopback(endpoints: tuple[str, ...]) -> tuple[str, ...]:
     for endpoint in endpoints:
         host = host_port(endpoint).rsplit(":", 1)[0]
         if host not in LOOPBACK_HOSTS:
-            raise ValueError(f"--secure: the local site's router may listen on loopback only, not {endpoint!r} "
-                             "(anything connecting there could command the robot as the local site)")
+            raise ValueError(
+                f"--secure: the local site's router may listen on loopback only, not {endpoint!r} "
+                "(anything connecting there could command the robot as the local site)"
+            )
     return endpoints
 
 
@@ -61,12 +63,19 @@ def router_settings(site: str, certs: CertDir, keys: Keys) -> dict[str, object]:
     return remote_router_settings(certs, keys) if site == "remote" else local_router_settings(certs)
 
 
-def make_secure_dir(directory: Path, *, keys: Keys, hosts: tuple[str, ...] = (), console_hosts: tuple[str, ...] = (),
-                    force: bool = False) -> list[Path]:
+def make_secure_dir(
+    directory: Path,
+    *,
+    keys: Keys,
+    hosts: tuple[str, ...] = (),
+    console_hosts: tuple[str, ...] = (),
+    force: bool = False,
+) -> list[Path]:
     """``farside certs DIR``: the CA, the identities and the Zenoh config fragments; the files written."""
     if (directory / "ca.pem").exists() and not force:
-        raise ValueError(f"{directory} already holds certificates; use --force to replace them "
-                         "(every site then needs the new ones)")
+        raise ValueError(
+            f"{directory} already holds certificates; use --force to replace them (every site then needs the new ones)"
+        )
     certs = make_certs(directory, hosts=hosts, console_hosts=console_hosts)
     written = [certs.ca_certificate, directory / "ca.key"]
     for name in IDENTITIES:

@@ -51,12 +51,17 @@ def client_settings(certs: CertDir, identity: str) -> dict[str, object]:
 def write_configs(certs: CertDir, keys: Keys) -> list[Path]:
     """Write Zenoh JSON5 fragments next to the certificates, for zenohd or other clients."""
     out = []
-    for name, settings in (("remote_router", remote_router_settings(certs, keys)),
-                           ("local_router", local_router_settings(certs)),
-                           ("monitor_client", client_settings(certs, "monitor"))):
+    for name, settings in (
+        ("remote_router", remote_router_settings(certs, keys)),
+        ("local_router", local_router_settings(certs)),
+        ("monitor_client", client_settings(certs, "monitor")),
+    ):
         path = certs.path / f"{name}.json5"
-        path.write_text(f"// farside {name.replace('_', ' ')}: TLS with mutual authentication\n"
-                        + json.dumps(_nest(settings), indent=2) + "\n")
+        path.write_text(
+            f"// farside {name.replace('_', ' ')}: TLS with mutual authentication\n"
+            + json.dumps(_nest(settings), indent=2)
+            + "\n"
+        )
         out.append(path)
     return out
 

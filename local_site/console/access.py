@@ -32,8 +32,10 @@ from aiohttp import web
 COOKIE = "farside_session"
 TOKEN_BYTES = 32  # 256 bits: not guessable, even at many tries a second
 # The page: only its own scripts, styles, images and websocket; never framed (clickjacking).
-CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
-       "connect-src 'self'; form-action 'self'; base-uri 'none'; frame-ancestors 'none'")
+CSP = (
+    "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
+    "connect-src 'self'; form-action 'self'; base-uri 'none'; frame-ancestors 'none'"
+)
 SECURITY_HEADERS = {
     "Content-Security-Policy": CSP,
     "X-Frame-Options": "DENY",
@@ -111,8 +113,11 @@ class Access:
         if origin is None:
             return False
         if origin not in self.origins:
-            raise Refused(f"origin {origin} is not this console's (it accepts {', '.join(sorted(self.origins))}); "
-                          "add it to the console's origins setting if it is yours", cause="foreign origin")
+            raise Refused(
+                f"origin {origin} is not this console's (it accepts {', '.join(sorted(self.origins))}); "
+                "add it to the console's origins setting if it is yours",
+                cause="foreign origin",
+            )
         return True
 
     def authorize(self, request: web.Request) -> Operator:
@@ -121,16 +126,25 @@ class Access:
         offered = request.query.get("token") or _bearer(request)
         if offered is not None:
             if not self.token_ok(offered):
-                raise Refused("the token is wrong or stale (a new one is made at every start: use the URL "
-                              "the console printed last)", cause="bad token")
+                raise Refused(
+                    "the token is wrong or stale (a new one is made at every start: use the URL "
+                    "the console printed last)",
+                    cause="bad token",
+                )
             return self._new_operator("token")
         if not has_origin:
-            raise Refused("a request without an Origin header (not from a browser) needs the console's token: "
-                          "?token=... or 'Authorization: Bearer ...'", cause="no token")
+            raise Refused(
+                "a request without an Origin header (not from a browser) needs the console's token: "
+                "?token=... or 'Authorization: Bearer ...'",
+                cause="no token",
+            )
         operator = self.session_of(request)
         if operator is None:
-            raise Refused("not logged in, or the session is from an earlier start of the console: open the "
-                          "login URL the console printed", cause="no session")
+            raise Refused(
+                "not logged in, or the session is from an earlier start of the console: open the "
+                "login URL the console printed",
+                cause="no session",
+            )
         return operator
 
     def session_of(self, request: web.Request) -> Operator | None:
@@ -162,4 +176,3 @@ def _bearer(request: web.Request) -> str | None:
 
 def url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host  # IPv6 literals are bracketed in URLs
-

@@ -52,10 +52,23 @@ class ConsoleConfig:
             raise ValueError(f"port must be in [0, 65535], got {self.port}")
         if not self.cameras:
             raise ValueError("at least one camera is required")
-        for name in ("state_rate_hz", "edit_timeout_s", "command_timeout_s", "request_timeout_s", "stop_timeout_s",
-                     "bind_retry_s", "frame_ack_timeout_s", "health_stale_s", "control_timeout_s",
-                     "drive_max_linear_m_s", "drive_max_angular_rad_s", "jog_joint_rad_s", "jog_tool_m_s",
-                     "jog_restart_s", "teleop_max_hz"):
+        for name in (
+            "state_rate_hz",
+            "edit_timeout_s",
+            "command_timeout_s",
+            "request_timeout_s",
+            "stop_timeout_s",
+            "bind_retry_s",
+            "frame_ack_timeout_s",
+            "health_stale_s",
+            "control_timeout_s",
+            "drive_max_linear_m_s",
+            "drive_max_angular_rad_s",
+            "jog_joint_rad_s",
+            "jog_tool_m_s",
+            "jog_restart_s",
+            "teleop_max_hz",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")
         if min(self.request_workers, self.stop_workers, self.page_max_in_flight) < 1:
@@ -65,10 +78,12 @@ class ConsoleConfig:
         if self.max_sessions < 1:
             raise ValueError("max_sessions must be at least 1")
         if self.host not in LOOPBACK_HOSTS and not self.tls_dir:
-            raise ValueError(f"host {self.host!r} serves other machines: the console then needs HTTPS, so the login and "
-                             "the robot's commands cannot be read or forged on the way; set tls_dir to a "
-                             "`farside certs` directory (see local_site/console/README.md), or keep host = \"127.0.0.1\"")
+            raise ValueError(
+                f"host {self.host!r} serves other machines: the console then needs HTTPS, so the login and "
+                "the robot's commands cannot be read or forged on the way; set tls_dir to a "
+                '`farside certs` directory (see local_site/console/README.md), or keep host = "127.0.0.1"'
+            )
         for origin in self.origins:
             scheme, sep, rest = origin.partition("://")
             if scheme not in ("http", "https") or not sep or not rest or "/" in rest:
-                raise ValueError(f"origins: {origin!r} is not an origin like \"https://host:port\" (no path)")
+                raise ValueError(f'origins: {origin!r} is not an origin like "https://host:port" (no path)')

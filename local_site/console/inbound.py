@@ -136,8 +136,9 @@ def parse(text: str | bytes, *, cameras: tuple[str, ...], max_bytes: int) -> Inb
         raise BadRequest(f"type {str(kind)[:32]!r} is not one of {TYPES}", cause="type", request_id=request_id)
     fields = _Fields(raw, request_id)
     if kind == "frame_ack":
-        return FrameAck(fields.integer("frame_index", 0), fields.integer("capture_ns", 0),
-                        fields.number("shown_ms", 0.0))
+        return FrameAck(
+            fields.integer("frame_index", 0), fields.integer("capture_ns", 0), fields.number("shown_ms", 0.0)
+        )
     if kind == "view":
         return ViewChange(request_id, fields.choice("camera", cameras), fields.choice("layer", LAYERS))
     if kind == "drive":
@@ -147,8 +148,11 @@ def parse(text: str | bytes, *, cameras: tuple[str, ...], max_bytes: int) -> Inb
         n = JOG_FRAMES[frame]
         velocity = fields.numbers("velocity", max_len=n)
         if len(velocity) != n or max(abs(v) for v in velocity) > 1.0:
-            raise BadRequest(f"jog.velocity: expected {n} numbers in [-1, 1] for frame {frame!r}, got {velocity}",
-                             cause="range", request_id=request_id)
+            raise BadRequest(
+                f"jog.velocity: expected {n} numbers in [-1, 1] for frame {frame!r}, got {velocity}",
+                cause="range",
+                request_id=request_id,
+            )
         return Jog(request_id, frame, tuple(velocity))
     if kind == "control":
         return Control(request_id, fields.choice("op", CONTROL_OPS), fields.number("sent_ms", 0.0))
@@ -162,11 +166,18 @@ def parse(text: str | bytes, *, cameras: tuple[str, ...], max_bytes: int) -> Inb
 
 def _service_message(kind: str, f: _Fields, cameras: tuple[str, ...]) -> Message:
     if kind == "edit":
-        return PathEdit(op=f.text("op", ""), camera=f.text("camera", ""), u=f.number("u", 0.0), v=f.number("v", 0.0),
-                        index=f.integer("index", -1), order=f.integers("order"))
+        return PathEdit(
+            op=f.text("op", ""),
+            camera=f.text("camera", ""),
+            u=f.number("u", 0.0),
+            v=f.number("v", 0.0),
+            index=f.integer("index", -1),
+            order=f.integers("order"),
+        )
     if kind == "teach":
-        return TeachCommand(command=f.text("command", ""), path=f.text("path", "", max_len=1024),
-                            revision=f.integer("revision", -1))
+        return TeachCommand(
+            command=f.text("command", ""), path=f.text("path", "", max_len=1024), revision=f.integer("revision", -1)
+        )
     if kind == "button":
         return ImuButtons(held=[], pressed=[f.choice("name", IMU_BUTTONS)])
     if kind == "stop":
@@ -174,10 +185,16 @@ def _service_message(kind: str, f: _Fields, cameras: tuple[str, ...]) -> Message
     if kind == "gripper":
         return GripperCommand(command=f.choice("command", GRIPPER_COMMANDS))
     if kind == "task":
-        return TaskRequest(op=f.text("op", ""), object_ids=f.integers("object_ids"), box_id=f.integer("box_id", -1),
-                           algorithm=f.text("algorithm", "astar"), plan_id=f.text("plan_id", ""),
-                           edit_op=f.text("edit_op", ""), index=f.integer("index", 0),
-                           xy_m=np.array(f.numbers("xy_m", max_len=2), float))
+        return TaskRequest(
+            op=f.text("op", ""),
+            object_ids=f.integers("object_ids"),
+            box_id=f.integer("box_id", -1),
+            algorithm=f.text("algorithm", "astar"),
+            plan_id=f.text("plan_id", ""),
+            edit_op=f.text("edit_op", ""),
+            index=f.integer("index", 0),
+            xy_m=np.array(f.numbers("xy_m", max_len=2), float),
+        )
     cams = f.texts("cameras")
     unknown = sorted(set(cams) - set(cameras))
     if unknown:

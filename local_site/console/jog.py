@@ -36,10 +36,16 @@ class ArmJog:
         """Each joint moved at its velocity for ``dt_s``, stopped at its limit."""
         wanted = np.asarray(q_rad, float) + np.asarray(velocity_rad_s, float) * dt_s
         q = np.clip(wanted, LOWER_RAD, UPPER_RAD)
-        stopped = [j for j in range(len(q)) if velocity_rad_s[j] > 0 and q[j] >= UPPER_RAD[j]
-                   or velocity_rad_s[j] < 0 and q[j] <= LOWER_RAD[j]]
-        reason = "; ".join(f"joint {j + 1} at its {'upper' if velocity_rad_s[j] > 0 else 'lower'} limit "
-                           f"({(UPPER_RAD if velocity_rad_s[j] > 0 else LOWER_RAD)[j]:.3f} rad)" for j in stopped)
+        stopped = [
+            j
+            for j in range(len(q))
+            if velocity_rad_s[j] > 0 and q[j] >= UPPER_RAD[j] or velocity_rad_s[j] < 0 and q[j] <= LOWER_RAD[j]
+        ]
+        reason = "; ".join(
+            f"joint {j + 1} at its {'upper' if velocity_rad_s[j] > 0 else 'lower'} limit "
+            f"({(UPPER_RAD if velocity_rad_s[j] > 0 else LOWER_RAD)[j]:.3f} rad)"
+            for j in stopped
+        )
         return JogStep(q, reason)
 
     def tool(self, q_rad: np.ndarray, velocity_m_s: np.ndarray, dt_s: float) -> JogStep:
@@ -57,6 +63,9 @@ class ArmJog:
         too_fast = [j for j in range(len(q)) if speed[j] > ARM_VELOCITY_LIMIT_RAD_S[j]]
         if too_fast:
             j = too_fast[0]
-            return JogStep(q, f"tool jog stopped: joint {j + 1} would need {speed[j]:.2f} rad/s "
-                              f"(limit {ARM_VELOCITY_LIMIT_RAD_S[j]:.2f}): near a singularity; jog a joint instead")
+            return JogStep(
+                q,
+                f"tool jog stopped: joint {j + 1} would need {speed[j]:.2f} rad/s "
+                f"(limit {ARM_VELOCITY_LIMIT_RAD_S[j]:.2f}): near a singularity; jog a joint instead",
+            )
         return JogStep(result.q_rad)

@@ -33,5 +33,9 @@ class ControlLease(_Lease[Holder]):
     def status(self, who: Holder) -> dict[str, object]:
         """What a page shows: who holds control, whether it is this page."""
         holder = self.current()
-        return {"holder": holder.label if holder else None, "mine": holder == who,
-                "held_s": round(self.held_s(), 1) if holder else None, "timeout_s": self.timeout_s}
+        return {
+            "holder": holder.label if holder else None,
+            "mine": holder == who,
+            "held_s": round(self.held_s(), 1) if holder else None,
+            "timeout_s": self.timeout_s,
+        }

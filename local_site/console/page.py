@@ -25,8 +25,16 @@ FPS_WINDOW = 60  # frames over which the shown rate is taken
 
 
 class PageSession:
-    def __init__(self, ws: web.WebSocketResponse, *, ack_timeout_s: float, budget: TokenBucket,
-                 teleop_budget: TokenBucket, operator: Operator, page_id: int) -> None:
+    def __init__(
+        self,
+        ws: web.WebSocketResponse,
+        *,
+        ack_timeout_s: float,
+        budget: TokenBucket,
+        teleop_budget: TokenBucket,
+        operator: Operator,
+        page_id: int,
+    ) -> None:
         self.ws, self.ack_timeout_s = ws, ack_timeout_s
         self.operator = operator  # the logged-in session this page belongs to
         self.holder = Holder(operator.operator_id, page_id)  # what the control lease binds to
@@ -99,8 +107,15 @@ class PageSession:
             if taken is None:
                 continue
             frame, arrival_ns = taken
-            header = json.dumps({"camera": view[0], "layer": view[1], "frame_index": frame.frame_index,
-                                 "capture_ns": frame.capture_ns, "sim_time_s": frame.sim_time_s}).encode()
+            header = json.dumps(
+                {
+                    "camera": view[0],
+                    "layer": view[1],
+                    "frame_index": frame.frame_index,
+                    "capture_ns": frame.capture_ns,
+                    "sim_time_s": frame.sim_time_s,
+                }
+            ).encode()
             self._in_flight = {frame.frame_index: (frame.capture_ns, arrival_ns)}
             self._acked.clear()
             try:

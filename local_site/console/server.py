@@ -111,8 +111,12 @@ class Console:
 
     def _log_in(self, request: web.Request, token: str) -> web.StreamResponse:
         if not self.access.token_ok(token):
-            return self._refused(request, Refused("wrong or stale token: use the login URL the console printed "
-                                                  "at its last start", cause="bad token"))
+            return self._refused(
+                request,
+                Refused(
+                    "wrong or stale token: use the login URL the console printed at its last start", cause="bad token"
+                ),
+            )
         response = web.Response(status=303, headers={"Location": "/"})  # the token leaves the address bar
         operator = self.access.login(response, secure=self.tls is not None)
         self.node.log.info("%s logged in from %s", operator.operator_id, request.remote)
@@ -120,8 +124,9 @@ class Console:
 
     def _refused(self, request: web.Request, exc: Refused) -> web.Response:
         """Refused before anything else is read: counted, logged once per cause, answered with why."""
-        self.node.rejections.add(ACCESS_KEY, f"{exc} (from {request.remote}, {request.method} {request.path})",
-                                 cause=exc.cause)
+        self.node.rejections.add(
+            ACCESS_KEY, f"{exc} (from {request.remote}, {request.method} {request.path})", cause=exc.cause
+        )
         response = web.Response(status=exc.status, text=f"farside console refused the request: {exc}\n")
         response.force_close()  # nothing more is read from a refused connection (e.g. frames sent behind it)
         return response
@@ -134,15 +139,26 @@ class Console:
         ws = web.WebSocketResponse(max_msg_size=self.config.max_request_bytes, heartbeat=10.0)
         await ws.prepare(request)
         self.node.log.info("page of %s connected (%s)", operator.operator_id, operator.via)
-        page = PageSession(ws, ack_timeout_s=self.config.frame_ack_timeout_s,
-                           budget=TokenBucket(self.config.page_rate_limit),
-                           teleop_budget=TokenBucket(self.config.teleop_rate_limit), operator=operator,
-                           page_id=next(self._page_ids))
+        page = PageSession(
+            ws,
+            ack_timeout_s=self.config.frame_ack_timeout_s,
+            budget=TokenBucket(self.config.page_rate_limit),
+            teleop_budget=TokenBucket(self.config.teleop_rate_limit),
+            operator=operator,
+            page_id=next(self._page_ids),
+        )
         self.pages.add(page)
         sender = asyncio.create_task(page.send_frames())
         try:
-            await page.send_json({"type": "hello", "cameras": list(self.config.cameras), "layers": list(LAYERS),
-                                  "page": page.holder.label, "teleop": self._teleop_settings()})
+            await page.send_json(
+                {
+                    "type": "hello",
+                    "cameras": list(self.config.cameras),
+                    "layers": list(LAYERS),
+                    "page": page.holder.label,
+                    "teleop": self._teleop_settings(),
+                }
+            )
             await page.send_json(self.view.snapshot())
             async for msg in ws:
                 if msg.type == WSMsgType.TEXT:
@@ -169,8 +185,15 @@ class Console:
             page.on_ack(request)
         elif isinstance(request, ViewChange):
             page.watch((request.camera, request.layer), self.feeds[(request.camera, request.layer)])
-            await page.send_json({"type": "reply", "id": request.request_id, "kind": "view", "ok": True,
-                                  "replies": [{"ok": True, "reason": f"watching {request.camera} {request.layer}"}]})
+            await page.send_json(
+                {
+                    "type": "reply",
+                    "id": request.request_id,
+                    "kind": "view",
+                    "ok": True,
+                    "replies": [{"ok": True, "reason": f"watching {request.camera} {request.layer}"}],
+                }
+            )
         elif isinstance(request, TeleopInput):  # streamed while held: never queued, newest wins
             await self._on_teleop(page, request)
         elif request.kind == "stop":  # never refused for the page's budget, never queued behind other work
@@ -179,12 +202,18 @@ class Console:
         elif request.kind == "gripper" and (reason := self.teleop.claim(page.holder)):
             await self._refuse(page, BadRequest(reason, cause="control", request_id=request.request_id))
         elif not page.budget.take():
-            await self._refuse(page, BadRequest(page.budget.reason("this page"), cause="rate",
-                                                request_id=request.request_id))
+            await self._refuse(
+                page, BadRequest(page.budget.reason("this page"), cause="rate", request_id=request.request_id)
+            )
         elif page.in_flight >= self.config.page_max_in_flight:
-            await self._refuse(page, BadRequest(
-                f"{page.in_flight} requests of this page are still waiting for their answers; try again when one ends",
-                cause="busy", request_id=request.request_id))
+            await self._refuse(
+                page,
+                BadRequest(
+                    f"{page.in_flight} requests of this page are still waiting for their answers; try again when one ends",
+                    cause="busy",
+                    request_id=request.request_id,
+                ),
+            )
         else:
             self._start(page, request, self._pool)
 
@@ -202,14 +231,25 @@ class Console:
         said = (kind, outcome.ok, outcome.reason)
         if isinstance(request, Control) or said != page.teleop_said:  # a stream's answer is said when it changes
             page.teleop_said = said
-            await page.send_json({"type": "reply", "id": request.request_id, "kind": kind, "ok": outcome.ok,
-                                  "replies": [{"ok": outcome.ok, "reason": outcome.reason}]})
+            await page.send_json(
+                {
+                    "type": "reply",
+                    "id": request.request_id,
+                    "kind": kind,
+                    "ok": outcome.ok,
+                    "replies": [{"ok": outcome.ok, "reason": outcome.reason}],
+                }
+            )
 
     def _teleop_settings(self) -> dict[str, float]:
         c = self.config
-        return {"max_linear_m_s": c.drive_max_linear_m_s, "max_angular_rad_s": c.drive_max_angular_rad_s,
-                "jog_joint_rad_s": c.jog_joint_rad_s, "jog_tool_m_s": c.jog_tool_m_s,
-                "control_timeout_s": c.control_timeout_s}
+        return {
+            "max_linear_m_s": c.drive_max_linear_m_s,
+            "max_angular_rad_s": c.drive_max_angular_rad_s,
+            "jog_joint_rad_s": c.jog_joint_rad_s,
+            "jog_tool_m_s": c.jog_tool_m_s,
+            "control_timeout_s": c.control_timeout_s,
+        }
 
     def _start(self, page: PageSession, request: ServiceRequest, pool: ThreadPoolExecutor) -> None:
         task = asyncio.create_task(self._forward(page, request, pool))  # the page may send more while this one waits
@@ -228,15 +268,27 @@ class Console:
         for r in replies:
             if not r.ok:  # counted, logged once per cause (the service that refused logs its own first one)
                 self.node.rejections.add(WS_KEY, r.reason, cause=f"{request.kind} refused")
-        await page.send_json({"type": "reply", "id": request.request_id, "kind": request.kind,
-                              "ok": all(r.ok for r in replies),
-                              "replies": [{"ok": r.ok, "reason": r.reason, "request_id": r.request_id}
-                                          for r in replies]})
+        await page.send_json(
+            {
+                "type": "reply",
+                "id": request.request_id,
+                "kind": request.kind,
+                "ok": all(r.ok for r in replies),
+                "replies": [{"ok": r.ok, "reason": r.reason, "request_id": r.request_id} for r in replies],
+            }
+        )
 
     async def _refuse(self, page: PageSession, exc: BadRequest) -> None:
         self.node.rejections.add(WS_KEY, str(exc), cause=exc.cause)
-        await page.send_json({"type": "reply", "id": exc.request_id, "kind": "invalid", "ok": False,
-                              "replies": [{"ok": False, "reason": f"console refused the request: {exc}"}]})
+        await page.send_json(
+            {
+                "type": "reply",
+                "id": exc.request_id,
+                "kind": "invalid",
+                "ok": False,
+                "replies": [{"ok": False, "reason": f"console refused the request: {exc}"}],
+            }
+        )
 
     async def _close_pages(self, _app: web.Application) -> None:
         for page in list(self.pages):
@@ -251,9 +303,16 @@ class Console:
             if page.frames_shown and page.view:
                 lat50, lat99 = page.latency_ms.percentiles(50, 99)
                 behind50, behind99 = page.behind_raw_ms.percentiles(50, 99)
-                out.update({"shown_fps": page.fps, "shown_latency_p50_ms": lat50, "shown_latency_p99_ms": lat99,
-                            "behind_raw_p50_ms": behind50, "behind_raw_p99_ms": behind99,
-                            "frames_shown": float(page.frames_shown)})
+                out.update(
+                    {
+                        "shown_fps": page.fps,
+                        "shown_latency_p50_ms": lat50,
+                        "shown_latency_p99_ms": lat99,
+                        "behind_raw_p50_ms": behind50,
+                        "behind_raw_p99_ms": behind99,
+                        "frames_shown": float(page.frames_shown),
+                    }
+                )
                 arrival50, arrival99 = self.feeds[page.view].arrival_latency_ms.percentiles(50, 99)
                 out.update({"raw_latency_p50_ms": arrival50, "raw_latency_p99_ms": arrival99})
         return out
@@ -266,8 +325,9 @@ class Console:
             self.node.stats.update(figures)
             if self.pages:
                 state = {**self.view.snapshot(), "console": {k: round(v, 2) for k, v in figures.items()}}
-                await asyncio.gather(*(p.send_json({**state, "control": self.teleop.status(p.holder)})
-                                       for p in list(self.pages)))
+                await asyncio.gather(
+                    *(p.send_json({**state, "control": self.teleop.status(p.holder)}) for p in list(self.pages))
+                )
 
     async def _watch_lease(self, stop: threading.Event) -> None:
         """A silent holder loses control within a tenth of the lease timeout."""
@@ -301,8 +361,13 @@ class Console:
                 await web.TCPSite(runner, self.config.host, self.config.port, ssl_context=self.tls).start()
             except OSError as exc:
                 if not said:
-                    self.node.log.warning("cannot listen on %s:%d (%s); retrying every %.0f s", self.config.host,
-                                        self.config.port, exc, self.config.bind_retry_s)
+                    self.node.log.warning(
+                        "cannot listen on %s:%d (%s); retrying every %.0f s",
+                        self.config.host,
+                        self.config.port,
+                        exc,
+                        self.config.bind_retry_s,
+                    )
                     said = True
                 self.node.stats["http_listening"] = 0.0
                 await asyncio.sleep(self.config.bind_retry_s)
@@ -315,8 +380,11 @@ class Console:
             self.node.stats["http_port"] = float(port)
             self.node.log.info("console at %s, accepting pages of %s", self.url, ", ".join(sorted(self.access.origins)))
             # The operator's link, on the site's terminal only (never in the log): it logs in.
-            login = (f"{self.url} (log in with the token in {self.config.token_file})" if self.config.token_file
-                     else f"{self.url}?token={self.access.token}")
+            login = (
+                f"{self.url} (log in with the token in {self.config.token_file})"
+                if self.config.token_file
+                else f"{self.url}?token={self.access.token}"
+            )
             print(f"farside console: {login}", flush=True)
             return
 

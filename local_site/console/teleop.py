@@ -100,8 +100,11 @@ class Teleop:
         control.want(who.robot_holder)  # at once: nothing is sent until the thread's claim is answered
         if not control.granted:
             holder = control.robot_holder
-            return (f"the robot has not granted control yet: {control.reason}" if not holder or holder == who.robot_holder
-                    else f"the robot is controlled by {holder!r}: {control.reason}")
+            return (
+                f"the robot has not granted control yet: {control.reason}"
+                if not holder or holder == who.robot_holder
+                else f"the robot is controlled by {holder!r}: {control.reason}"
+            )
         return None
 
     def _control(self, who: Holder, request: Control) -> Outcome:
@@ -127,8 +130,12 @@ class Teleop:
         c = self.config
         linear = math.hypot(d.vx_m_s, d.vy_m_s)
         if linear > c.drive_max_linear_m_s * 1.001 or abs(d.wz_rad_s) > c.drive_max_angular_rad_s * 1.001:
-            return Outcome(False, f"drive ({linear:.3f} m/s, {abs(d.wz_rad_s):.3f} rad/s) exceeds the limits "
-                                  f"({c.drive_max_linear_m_s} m/s, {c.drive_max_angular_rad_s} rad/s)", "range")
+            return Outcome(
+                False,
+                f"drive ({linear:.3f} m/s, {abs(d.wz_rad_s):.3f} rad/s) exceeds the limits "
+                f"({c.drive_max_linear_m_s} m/s, {c.drive_max_angular_rad_s} rad/s)",
+                "range",
+            )
         wait_s = self._drive_sent_s + self._min_interval_s - time.monotonic()
         if wait_s <= 0:
             self._send_drive(d.vx_m_s, d.vy_m_s, d.wz_rad_s)
@@ -172,8 +179,11 @@ class Teleop:
             dt_s = min(now - self._jog_at_s, c.jog_restart_s)  # real time, not message count, sets the distance
         self._jog_frame, self._jog_at_s = j.frame, now
         velocity = np.asarray(j.velocity, float)
-        step = (self.jogger.joint(self._jog_ref, velocity * c.jog_joint_rad_s, dt_s) if j.frame == "joint"
-                else self.jogger.tool(self._jog_ref, velocity * c.jog_tool_m_s, dt_s))
+        step = (
+            self.jogger.joint(self._jog_ref, velocity * c.jog_joint_rad_s, dt_s)
+            if j.frame == "joint"
+            else self.jogger.tool(self._jog_ref, velocity * c.jog_tool_m_s, dt_s)
+        )
         self._jog_ref = step.q_rad
         if now - self._target_sent_s >= self._min_interval_s:  # the next message carries the newer target
             self._send_target(self._jog_ref, now)
@@ -221,10 +231,15 @@ class Teleop:
     def status(self, who: Holder) -> dict[str, object]:
         rtt50, rtt99 = self.command_rtt_ms.percentiles(50, 99)
         control = self.robot.control
-        return {**self.lease.status(who), "halted": self.halted, "robot_holder": control.robot_holder or None,
-                "robot_granted": control.granted and self.lease.holder == who,
-                "command_rtt_p50_ms": _rounded(rtt50), "command_rtt_p99_ms": _rounded(rtt99),
-                "command_rtt_n": self.command_rtt_ms.count}
+        return {
+            **self.lease.status(who),
+            "halted": self.halted,
+            "robot_holder": control.robot_holder or None,
+            "robot_granted": control.granted and self.lease.holder == who,
+            "command_rtt_p50_ms": _rounded(rtt50),
+            "command_rtt_p99_ms": _rounded(rtt99),
+            "command_rtt_n": self.command_rtt_ms.count,
+        }
 
     # --- the remote's answers (Zenoh threads) ----------------------------------------------
 

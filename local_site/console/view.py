@@ -104,23 +104,41 @@ class ConsoleView:
     def _camera(cam: str, intr: PinholeIntrinsics | None, result: RegistrationResult | None) -> dict[str, Any]:
         out: dict[str, Any] = {"width": intr.width if intr else None, "height": intr.height if intr else None}
         if result is not None:
-            out["registration"] = {"ok": result.ok, "reason": result.reason, "rms_mm": _finite(result.rms_mm),
-                                   "stamp_ms": result.stamp_ns / 1e6,
-                                   "translation_m": np.round(result.base_from_camera[:3, 3], 4).tolist()}
+            out["registration"] = {
+                "ok": result.ok,
+                "reason": result.reason,
+                "rms_mm": _finite(result.rms_mm),
+                "stamp_ms": result.stamp_ns / 1e6,
+                "translation_m": np.round(result.base_from_camera[:3, 3], 4).tolist(),
+            }
         return out
 
-    def _path(self, path: TaughtPath | None, intrinsics: dict[str, PinholeIntrinsics],
-              registration: dict[str, RegistrationResult]) -> dict[str, Any] | None:
+    def _path(
+        self,
+        path: TaughtPath | None,
+        intrinsics: dict[str, PinholeIntrinsics],
+        registration: dict[str, RegistrationResult],
+    ) -> dict[str, Any] | None:
         if path is None:
             return None
         pixels = self._pixels(path.positions_m, intrinsics, registration)
-        points = [{"index": i, "xyz_mm": np.round(1000 * p, 1).tolist(), "residual_deg": _finite(r),
-                   "pixels": {cam: px[i] for cam, px in pixels.items()}}
-                  for i, (p, r) in enumerate(zip(path.positions_m, path.attitude_residual_deg))]
+        points = [
+            {
+                "index": i,
+                "xyz_mm": np.round(1000 * p, 1).tolist(),
+                "residual_deg": _finite(r),
+                "pixels": {cam: px[i] for cam, px in pixels.items()},
+            }
+            for i, (p, r) in enumerate(zip(path.positions_m, path.attitude_residual_deg))
+        ]
         return {"revision": path.revision, "status": path.status, "speed_scale": path.speed_scale, "points": points}
 
-    def _pixels(self, points_in_base_m: np.ndarray, intrinsics: dict[str, PinholeIntrinsics],
-                registration: dict[str, RegistrationResult]) -> dict[str, list]:
+    def _pixels(
+        self,
+        points_in_base_m: np.ndarray,
+        intrinsics: dict[str, PinholeIntrinsics],
+        registration: dict[str, RegistrationResult],
+    ) -> dict[str, list]:
         """Where base-frame points are in each registered camera's image (None: behind it)."""
         pixels: dict[str, list] = {}
         for cam in self.cameras:
@@ -128,33 +146,56 @@ class ConsoleView:
             if intr is None or pose is None or not len(points_in_base_m):
                 continue
             uv = project(intr, transform_points(invert(pose), points_in_base_m))
-            pixels[cam] = [None if not np.all(np.isfinite(p)) else [round(float(p[0]), 2), round(float(p[1]), 2)]
-                           for p in uv]
+            pixels[cam] = [
+                None if not np.all(np.isfinite(p)) else [round(float(p[0]), 2), round(float(p[1]), 2)] for p in uv
+            ]
         return pixels
 
-    def _task(self, intrinsics: dict[str, PinholeIntrinsics],
-              registration: dict[str, RegistrationResult]) -> dict[str, Any]:
+    def _task(
+        self, intrinsics: dict[str, PinholeIntrinsics], registration: dict[str, RegistrationResult]
+    ) -> dict[str, Any]:
         """The tracked objects (in the image and on the floor), the planned route, the task's progress."""
         objects, route, task, odom = self.objects, self.route, self.task, self.robot.odom
-        out: dict[str, Any] = {"objects": [], "route": None, "status": None,
-                               "base": None if odom is None else [round(odom.x_m, 4), round(odom.y_m, 4),
-                                                                 round(odom.yaw_rad, 4)]}
+        out: dict[str, Any] = {
+            "objects": [],
+            "route": None,
+            "status": None,
+            "base": None if odom is None else [round(odom.x_m, 4), round(odom.y_m, 4), round(odom.yaw_rad, 4)],
+        }
         if objects is not None:
             pixels = self._pixels(objects.positions_in_base_m, intrinsics, registration)
-            out["objects"] = [{"id": i, "label": label, "hits": hits,
-                               "world_xy_m": np.round(objects.positions_in_world_m[k, :2], 4).tolist(),
-                               "base_xyz_mm": np.round(1000 * objects.positions_in_base_m[k], 1).tolist(),
-                               "pixels": {cam: px[k] for cam, px in pixels.items()}}
-                              for k, (i, label, hits) in enumerate(zip(objects.ids, objects.labels, objects.hits))]
+            out["objects"] = [
+                {
+                    "id": i,
+                    "label": label,
+                    "hits": hits,
+                    "world_xy_m": np.round(objects.positions_in_world_m[k, :2], 4).tolist(),
+                    "base_xyz_mm": np.round(1000 * objects.positions_in_base_m[k], 1).tolist(),
+                    "pixels": {cam: px[k] for cam, px in pixels.items()},
+                }
+                for k, (i, label, hits) in enumerate(zip(objects.ids, objects.labels, objects.hits))
+            ]
         if route is not None:
-            out["route"] = {"plan_id": route.plan_id, "algorithm": route.algorithm, "revision": route.revision,
-                            "waypoints_xy_m": np.round(route.waypoints_xy_m, 4).tolist(),
-                            "via_xy_m": np.round(route.via_xy_m, 4).tolist(),
-                            "stand_xy_m": np.round(route.stand_xy_m, 4).tolist(), "stand_yaw_rad": route.stand_yaw_rad,
-                            "length_m": round(route.length_m, 3), "min_clearance_m": round(route.min_clearance_m, 3)}
+            out["route"] = {
+                "plan_id": route.plan_id,
+                "algorithm": route.algorithm,
+                "revision": route.revision,
+                "waypoints_xy_m": np.round(route.waypoints_xy_m, 4).tolist(),
+                "via_xy_m": np.round(route.via_xy_m, 4).tolist(),
+                "stand_xy_m": np.round(route.stand_xy_m, 4).tolist(),
+                "stand_yaw_rad": route.stand_yaw_rad,
+                "length_m": round(route.length_m, 3),
+                "min_clearance_m": round(route.min_clearance_m, 3),
+            }
         if task is not None:
-            out["status"] = {"plan_id": task.plan_id, "state": task.state, "objects_total": task.objects_total,
-                             "objects_placed": task.objects_placed, "replans": task.replans, "reason": task.reason}
+            out["status"] = {
+                "plan_id": task.plan_id,
+                "state": task.state,
+                "objects_total": task.objects_total,
+                "objects_placed": task.objects_placed,
+                "replans": task.replans,
+                "reason": task.reason,
+            }
         return out
 
     def _services(self, health: dict[str, tuple[ServiceHealth, float]], alive: list[str]) -> list[dict[str, Any]]:
@@ -162,10 +203,15 @@ class ConsoleView:
         out = []
         for name in sorted(set(health) | set(alive)):
             msg, at = health.get(name, (None, None))
-            out.append({"name": name, "alive": name in alive,
-                        "health_age_s": None if at is None else round(now - at, 1),
-                        "stale": at is None or now - at > self.health_stale_s,
-                        "rejected": dict(msg.rejected) if msg else {}})
+            out.append(
+                {
+                    "name": name,
+                    "alive": name in alive,
+                    "health_age_s": None if at is None else round(now - at, 1),
+                    "stale": at is None or now - at > self.health_stale_s,
+                    "rejected": dict(msg.rejected) if msg else {},
+                }
+            )
         return out
 
     def _link(self, health: dict[str, tuple[ServiceHealth, float]]) -> dict[str, Any]:
@@ -175,24 +221,34 @@ class ConsoleView:
         cams = {}
         for cam in self.cameras:
             prefix = f"camera/{cam}/"
-            cams[cam] = {k[len(prefix):]: round(v, 2) for k, v in stats.items() if k.startswith(prefix)}
-        return {"cameras": cams, "arm_state_hz": round(stats.get("arm_state_hz", 0.0), 1),
-                "monitor": MONITOR if monitor else None}
+            cams[cam] = {k[len(prefix) :]: round(v, 2) for k, v in stats.items() if k.startswith(prefix)}
+        return {
+            "cameras": cams,
+            "arm_state_hz": round(stats.get("arm_state_hz", 0.0), 1),
+            "monitor": MONITOR if monitor else None,
+        }
 
     def _arm(self) -> dict[str, Any]:
         state = self.robot.arm_state
         status = sorted(list(self.robot.program_status.values()), key=lambda s: s.stamp_ns)[-1:]  # copied at once
         out: dict[str, Any] = {"mode": None}
         if state is not None:
-            out = {"mode": state.mode, "program_id": state.program_id,
-                   "age_ms": round((time.time_ns() - state.stamp_ns) / 1e6, 1),
-                   "speed_rad_s": round(float(np.max(np.abs(state.velocity_rad_s))), 4),
-                   "position_rad": np.round(state.position_rad, 3).tolist(),
-                   "gripper_width_m": round(state.gripper_width_m, 4)}
+            out = {
+                "mode": state.mode,
+                "program_id": state.program_id,
+                "age_ms": round((time.time_ns() - state.stamp_ns) / 1e6, 1),
+                "speed_rad_s": round(float(np.max(np.abs(state.velocity_rad_s))), 4),
+                "position_rad": np.round(state.position_rad, 3).tolist(),
+                "gripper_width_m": round(state.gripper_width_m, 4),
+            }
         if status:
             s = status[0]
-            out["program"] = {"id": s.program_id, "state": s.state, "progress": round(s.progress, 3),
-                              "reason": s.reason}
+            out["program"] = {
+                "id": s.program_id,
+                "state": s.state,
+                "progress": round(s.progress, 3),
+                "reason": s.reason,
+            }
         return out
 
 

@@ -182,7 +182,7 @@ class _PtyWriter:
         if not data:
             return data
         try:
-            return data[os.write(self.master_fd, data):]
+            return data[os.write(self.master_fd, data) :]
         except BlockingIOError:
             return data
 
@@ -216,9 +216,19 @@ def open_target(target: str, *, baud: int, system_id: int) -> tuple[Any, Callabl
 class SimImu:
     """The simulated device. ``run(stop)`` blocks; ``start()``/``stop()`` run it in a thread."""
 
-    def __init__(self, *, target: str, frames: list[Keyframe], rate_hz: float = 100.0, loop: bool = False,
-                 garbage_every: int = 0, send_quaternion: bool = True, baud: int = 57600,
-                 system_id: int = 1, seed: int = 0) -> None:
+    def __init__(
+        self,
+        *,
+        target: str,
+        frames: list[Keyframe],
+        rate_hz: float = 100.0,
+        loop: bool = False,
+        garbage_every: int = 0,
+        send_quaternion: bool = True,
+        baud: int = 57600,
+        system_id: int = 1,
+        seed: int = 0,
+    ) -> None:
         if rate_hz <= 0 or garbage_every < 0:
             raise ValueError("rate_hz must be positive and garbage_every >= 0")
         if not target.startswith(("udpout:", "pty:", "/")):
@@ -311,13 +321,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--log-level", default="info")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.basicConfig(
+        level=getattr(logging, args.log_level.upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
     try:
         frames = parse_script(DEMO_SCRIPT if args.script is None else args.script)
-        sim = SimImu(target=args.target, frames=frames, rate_hz=args.rate_hz, loop=args.loop or args.script is None,
-                     garbage_every=args.garbage_every, send_quaternion=not args.no_quaternion, baud=args.baud,
-                     system_id=args.system_id, seed=args.seed)
+        sim = SimImu(
+            target=args.target,
+            frames=frames,
+            rate_hz=args.rate_hz,
+            loop=args.loop or args.script is None,
+            garbage_every=args.garbage_every,
+            send_quaternion=not args.no_quaternion,
+            baud=args.baud,
+            system_id=args.system_id,
+            seed=args.seed,
+        )
     except ValueError as exc:  # json.JSONDecodeError is one too
         parser.error(str(exc))
     stop = threading.Event()

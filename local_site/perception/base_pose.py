@@ -70,10 +70,14 @@ def resolve_yaw(rect_angle_deg: float, rect_w: float, rect_h: float, predicted_y
     (``cv2.minAreaRect``'s angle is that of its ``w`` side), the one of the two opposite
     directions nearer the predicted yaw."""
     long_axis = math.radians(rect_angle_deg) + (0.0 if rect_w >= rect_h else math.pi / 2)
-    return min((wrap_angle(long_axis), wrap_angle(long_axis + math.pi)), key=lambda a: abs(wrap_angle(a - predicted_yaw_rad)))
+    return min(
+        (wrap_angle(long_axis), wrap_angle(long_axis + math.pi)), key=lambda a: abs(wrap_angle(a - predicted_yaw_rad))
+    )
 
 
-def fit_base_pose(points_world: np.ndarray, predicted: Sequence[float], config: BasePoseConfig = BasePoseConfig()) -> BasePoseFit:
+def fit_base_pose(
+    points_world: np.ndarray, predicted: Sequence[float], config: BasePoseConfig = BasePoseConfig()
+) -> BasePoseFit:
     """Fit the base's rectangle to world points (N, 3) near the predicted pose (x, y, yaw)."""
     cfg = config
     p = np.asarray(points_world, float).reshape(-1, 3)
@@ -82,8 +86,11 @@ def fit_base_pose(points_world: np.ndarray, predicted: Sequence[float], config: 
     xy = p[band, :2]
     xy = xy[np.linalg.norm(xy - centre, axis=1) <= cfg.search_radius_m]
     if len(xy) < 20:
-        return BasePoseFit(False, f"only {len(xy)} points at the platform's height within {cfg.search_radius_m} m "
-                                  "of the predicted pose: the base is hidden or not there")
+        return BasePoseFit(
+            False,
+            f"only {len(xy)} points at the platform's height within {cfg.search_radius_m} m "
+            "of the predicted pose: the base is hidden or not there",
+        )
     r = cfg.search_radius_m
     n = int(math.ceil(2 * r / cfg.resolution_m))
     idx = np.floor((xy - (centre - r)) / cfg.resolution_m).astype(int)
@@ -101,13 +108,16 @@ def fit_base_pose(points_world: np.ndarray, predicted: Sequence[float], config: 
     (cx, cy), (w, h), angle = cv2.minAreaRect(blob_xy.astype(np.float32))
     w, h = w + cfg.resolution_m, h + cfg.resolution_m  # cell centres to cell edges
     length, width = max(w, h), min(w, h)
-    fill = float(len(blob_xy) * cfg.resolution_m ** 2 / max(length * width, 1e-9))
+    fill = float(len(blob_xy) * cfg.resolution_m**2 / max(length * width, 1e-9))
     yaw = resolve_yaw(angle, w, h, float(predicted[2]))
     fit = BasePoseFit(True, "", float(cx), float(cy), yaw, float(length), float(width), fill)
     want_l, want_w = cfg.footprint_m
     if abs(length - want_l) > cfg.size_tolerance_m or abs(width - want_w) > cfg.size_tolerance_m:
-        return _refused(fit, f"the blob is {length:.2f} x {width:.2f} m, not the {want_l:.2f} x {want_w:.2f} m footprint "
-                             f"(within {cfg.size_tolerance_m:.2f} m)")
+        return _refused(
+            fit,
+            f"the blob is {length:.2f} x {width:.2f} m, not the {want_l:.2f} x {want_w:.2f} m footprint "
+            f"(within {cfg.size_tolerance_m:.2f} m)",
+        )
     if fill < cfg.min_fill:
         return _refused(fit, f"the blob fills {fill:.0%} of its rectangle (< {cfg.min_fill:.0%}): not the platform")
     return fit
@@ -117,8 +127,9 @@ def _refused(fit: BasePoseFit, reason: str) -> BasePoseFit:
     return BasePoseFit(False, reason, fit.x_m, fit.y_m, fit.yaw_rad, fit.length_m, fit.width_m, fit.fill)
 
 
-def search_window(intrinsics: PinholeIntrinsics, world_from_camera: np.ndarray, predicted: Sequence[float],
-                  config: BasePoseConfig) -> tuple[int, int, int, int]:
+def search_window(
+    intrinsics: PinholeIntrinsics, world_from_camera: np.ndarray, predicted: Sequence[float], config: BasePoseConfig
+) -> tuple[int, int, int, int]:
     """(u0, v0, u1, v1): the pixels that can see the search disc around the predicted pose
     (the disc's bounding square at the floor and at the band's top, projected), so only
     they are lifted: a tenth of the image, on a machine short of CPU."""
@@ -133,8 +144,13 @@ def search_window(intrinsics: PinholeIntrinsics, world_from_camera: np.ndarray, 
     return int(u0), int(v0), int(u1), int(v1)
 
 
-def base_pose_from_depth(depth_m: np.ndarray, intrinsics: PinholeIntrinsics, world_from_camera: np.ndarray,
-                         predicted: Sequence[float], config: BasePoseConfig = BasePoseConfig()) -> BasePoseFit:
+def base_pose_from_depth(
+    depth_m: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    world_from_camera: np.ndarray,
+    predicted: Sequence[float],
+    config: BasePoseConfig = BasePoseConfig(),
+) -> BasePoseFit:
     """``fit_base_pose`` on one overhead depth image, lifted through the calibrated camera pose
     (only the pixels of the search window)."""
     u0, v0, u1, v1 = search_window(intrinsics, world_from_camera, predicted, config)
@@ -163,8 +179,12 @@ class CorrectionConfig:
     # a drifting odometry makes the filter lag by (1 - gain) / gain frames of drift)
 
 
-def update_world_from_odom(world_from_odom: Sequence[float], fit_world_base: Sequence[float], odom_base: Sequence[float],
-                           config: CorrectionConfig = CorrectionConfig()) -> tuple[np.ndarray, str]:
+def update_world_from_odom(
+    world_from_odom: Sequence[float],
+    fit_world_base: Sequence[float],
+    odom_base: Sequence[float],
+    config: CorrectionConfig = CorrectionConfig(),
+) -> tuple[np.ndarray, str]:
     """The filtered correction after one camera fit, and "" or why the fit was ignored.
 
     ``odom_base`` is the odometry pose at the fit's frame time. The prediction is
@@ -177,8 +197,10 @@ def update_world_from_odom(world_from_odom: Sequence[float], fit_world_base: Seq
     jump = np.asarray(fit_world_base, float) - predicted
     jump_m, jump_rad = float(np.hypot(jump[0], jump[1])), abs(wrap_angle(float(jump[2])))
     if jump_m > config.gate_m or jump_rad > config.gate_rad:
-        return current.copy(), (f"the camera pose is {jump_m:.3f} m / {math.degrees(jump_rad):.1f} deg from the "
-                                f"prediction (gate {config.gate_m:.2f} m / {math.degrees(config.gate_rad):.0f} deg)")
+        return current.copy(), (
+            f"the camera pose is {jump_m:.3f} m / {math.degrees(jump_rad):.1f} deg from the "
+            f"prediction (gate {config.gate_m:.2f} m / {math.degrees(config.gate_rad):.0f} deg)"
+        )
     target = world_from_odom_of(fit_world_base, odom_base)
     out = current + config.gain * (target - current)
     out[2] = wrap_angle(float(current[2] + config.gain * wrap_angle(float(target[2] - current[2]))))

@@ -34,15 +34,22 @@ class OverheadCalibration:
     marker_px: np.ndarray  # (4, 2), in the order of the surveyed markers
 
 
-def marker_pixels(rgb: np.ndarray, hsv_ranges: Sequence[HsvRange], *, min_pixels: int = 20,
-                  max_pixels: int = 20_000) -> np.ndarray:
+def marker_pixels(
+    rgb: np.ndarray, hsv_ranges: Sequence[HsvRange], *, min_pixels: int = 20, max_pixels: int = 20_000
+) -> np.ndarray:
     """(M, 2) centroids of the marker-coloured blobs."""
     found = blobs(colour_mask(rgb, hsv_ranges), min_pixels, max_pixels)
     return np.array([b.mean(axis=0) for b in found]).reshape(-1, 2)
 
 
-def calibrate(rgb: np.ndarray, intrinsics: PinholeIntrinsics, markers_xy_m: Sequence[Sequence[float]],
-              hsv_ranges: Sequence[HsvRange], *, max_rms_px: float = 2.0) -> OverheadCalibration:
+def calibrate(
+    rgb: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    markers_xy_m: Sequence[Sequence[float]],
+    hsv_ranges: Sequence[HsvRange],
+    *,
+    max_rms_px: float = 2.0,
+) -> OverheadCalibration:
     floor = np.asarray(markers_xy_m, float).reshape(-1, 2)
     seen = marker_pixels(rgb, hsv_ranges)
     if len(seen) != len(floor):
@@ -64,7 +71,9 @@ def calibrate(rgb: np.ndarray, intrinsics: PinholeIntrinsics, markers_xy_m: Sequ
         if best is None or rms < best[0]:
             best = (rms, world_from_camera, px, camera_from_world)
     if best is None or best[0] > max_rms_px:
-        raise CalibrationError(f"the floor markers fit no camera pose within {max_rms_px} px"
-                               + ("" if best is None else f" (best {best[0]:.2f} px)"))
+        raise CalibrationError(
+            f"the floor markers fit no camera pose within {max_rms_px} px"
+            + ("" if best is None else f" (best {best[0]:.2f} px)")
+        )
     rms, world_from_camera, px, _ = best
     return OverheadCalibration(world_from_camera, floor_homography(px, floor), rms, px)

@@ -35,7 +35,9 @@ class Detection:
     yaw_rad: float = 0.0  # of the blob's outline on the floor, mod pi/2 (OpenCV minAreaRect)
 
 
-def outline_yaw(uv: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, world_from_camera: np.ndarray) -> float:
+def outline_yaw(
+    uv: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, world_from_camera: np.ndarray
+) -> float:
     """Yaw (mod pi/2) of the least rectangle around the blob's points on the floor."""
     z = depth_m[uv[:, 1], uv[:, 0]].astype(float)
     ok = np.isfinite(z) & (z > 0)
@@ -47,8 +49,9 @@ def outline_yaw(uv: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsi
 
 
 class Detector(Protocol):
-    def detect(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics,
-               world_from_camera: np.ndarray) -> list[Detection]: ...
+    def detect(
+        self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, world_from_camera: np.ndarray
+    ) -> list[Detection]: ...
 
 
 def colour_mask(rgb: np.ndarray, ranges: Sequence[HsvRange], *, hsv: np.ndarray | None = None) -> np.ndarray:
@@ -68,21 +71,28 @@ def blobs(mask: np.ndarray, min_pixels: int, max_pixels: int) -> list[np.ndarray
     bx, by, bw, bh = cv2.boundingRect(m)  # label only the part of the image with mask pixels
     if bw == 0 or bh == 0:
         return []
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(m[by:by + bh, bx:bx + bw], connectivity=8)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(m[by : by + bh, bx : bx + bw], connectivity=8)
     stats[:, cv2.CC_STAT_LEFT] += bx
     stats[:, cv2.CC_STAT_TOP] += by
     out = []
     for k in range(1, count):
         if min_pixels <= stats[k, cv2.CC_STAT_AREA] <= max_pixels:
-            x0, y0, w, h = (int(stats[k, i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
-                                                        cv2.CC_STAT_HEIGHT))
-            v, u = np.nonzero(labels[y0 - by:y0 - by + h, x0 - bx:x0 - bx + w] == k)  # in its bounding box only
+            x0, y0, w, h = (
+                int(stats[k, i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT)
+            )
+            v, u = np.nonzero(labels[y0 - by : y0 - by + h, x0 - bx : x0 - bx + w] == k)  # in its bounding box only
             out.append(np.stack((u + x0, v + y0), axis=1))
     return out
 
 
-def top_centre_in_world(uv: np.ndarray, brightness: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics,
-                        world_from_camera: np.ndarray, top_share: float) -> np.ndarray | None:
+def top_centre_in_world(
+    uv: np.ndarray,
+    brightness: np.ndarray,
+    depth_m: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    world_from_camera: np.ndarray,
+    top_share: float,
+) -> np.ndarray | None:
     """Centre of the blob's top face in the world, or None without enough valid depth.
 
     The top face is chosen by colour, not depth: lit from above it is the brightest part
@@ -120,8 +130,9 @@ class ColourDepthDetector:
             raise ValueError("the detector needs at least one class")
         object.__setattr__(self, "labels", tuple(self.classes))
 
-    def detect(self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics,
-               world_from_camera: np.ndarray) -> list[Detection]:
+    def detect(
+        self, rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, world_from_camera: np.ndarray
+    ) -> list[Detection]:
         out = []
         hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)
         for label, ranges in self.classes.items():

@@ -55,8 +55,9 @@ class PerceptionConfig:
             raise ValueError("the overhead calibration needs >= 4 surveyed floor markers")
 
 
-def calibrate_from_stream(node: Node, stream: RgbdStream, config: PerceptionConfig,
-                          stop: threading.Event) -> tuple[OverheadCalibration | None, object]:
+def calibrate_from_stream(
+    node: Node, stream: RgbdStream, config: PerceptionConfig, stop: threading.Event
+) -> tuple[OverheadCalibration | None, object]:
     """Frames until the markers fit (or stop); (calibration, last frame). Logs the first failure once."""
     logged = False
     while not stop.is_set():
@@ -70,8 +71,12 @@ def calibrate_from_stream(node: Node, stream: RgbdStream, config: PerceptionConf
                 node.log.warning("overhead calibration: %s; retrying on each frame", exc)
                 logged = True
             continue
-        node.log.info("overhead camera calibrated from %d floor markers: %.2f px rms, camera at (%.3f, %.3f, %.3f)",
-                      len(config.markers_xy_m), cal.rms_px, *cal.world_from_camera[:3, 3])
+        node.log.info(
+            "overhead camera calibrated from %d floor markers: %.2f px rms, camera at (%.3f, %.3f, %.3f)",
+            len(config.markers_xy_m),
+            cal.rms_px,
+            *cal.world_from_camera[:3, 3],
+        )
         return cal, frame
     return None, None
 
@@ -108,10 +113,19 @@ class PerceptionService:
         world = np.array([t.position_in_world_m for t in tracks]).reshape(-1, 3)
         base = transform_points(invert(planar_pose(*self._pose)), world) if len(world) else world
         self.node.stats.update({"detections": float(len(detections)), "tracks": float(len(tracks))})
-        self.out.put(ObjectList(camera=self.config.camera, frame_sim_time_s=frame.sim_time_s, ids=[t.id for t in tracks],
-                                labels=[t.label for t in tracks], positions_in_world_m=world, positions_in_base_m=base,
-                                hits=[t.hits for t in tracks], yaws_rad=np.array([t.yaw_rad for t in tracks], float),
-                                position_std_m=np.array([t.std_m for t in tracks], float)))
+        self.out.put(
+            ObjectList(
+                camera=self.config.camera,
+                frame_sim_time_s=frame.sim_time_s,
+                ids=[t.id for t in tracks],
+                labels=[t.label for t in tracks],
+                positions_in_world_m=world,
+                positions_in_base_m=base,
+                hits=[t.hits for t in tracks],
+                yaws_rad=np.array([t.yaw_rad for t in tracks], float),
+                position_std_m=np.array([t.std_m for t in tracks], float),
+            )
+        )
         if self._have_odom:  # without odometry there is no prediction to search near
             self.base_pose(frame, cal)
 
@@ -120,7 +134,9 @@ class PerceptionService:
         at the frame's time: the search radius (0.6 m) covers the motion between them, and
         the planner pairs the fit with the odometry at the frame time itself."""
         predicted = compose_planar(self._world_from_odom, self._pose)
-        fit = base_pose_from_depth(frame.depth_m, frame.intrinsics, cal.world_from_camera, predicted, self.config.base_pose)
+        fit = base_pose_from_depth(
+            frame.depth_m, frame.intrinsics, cal.world_from_camera, predicted, self.config.base_pose
+        )
         if fit.ok:
             self._world_from_odom = world_from_odom_of(fit.pose, self._pose)
             self.fits["ok"] += 1
@@ -129,10 +145,23 @@ class PerceptionService:
             if self._last_fit_ok:  # log when the fits start failing, not every frame
                 self.node.log.info("base pose fit refused: %s", fit.reason)
         self._last_fit_ok = fit.ok
-        self.node.stats.update({"base_fits_ok": float(self.fits["ok"]), "base_fits_refused": float(self.fits["refused"])})
-        self.base_out.put(BasePose(camera=self.config.camera, sim_time_s=frame.sim_time_s, ok=fit.ok, x_m=fit.x_m,
-                                   y_m=fit.y_m, yaw_rad=fit.yaw_rad, length_m=fit.length_m, width_m=fit.width_m,
-                                   fill=min(fit.fill, 1.5), reason=fit.reason[:512]))
+        self.node.stats.update(
+            {"base_fits_ok": float(self.fits["ok"]), "base_fits_refused": float(self.fits["refused"])}
+        )
+        self.base_out.put(
+            BasePose(
+                camera=self.config.camera,
+                sim_time_s=frame.sim_time_s,
+                ok=fit.ok,
+                x_m=fit.x_m,
+                y_m=fit.y_m,
+                yaw_rad=fit.yaw_rad,
+                length_m=fit.length_m,
+                width_m=fit.width_m,
+                fill=min(fit.fill, 1.5),
+                reason=fit.reason[:512],
+            )
+        )
 
 
 def body(node: Node, config: PerceptionConfig, stop: threading.Event) -> None:

@@ -98,8 +98,11 @@ class Tracker:
         """(track index, detection index) pairs within the gate, least total distance."""
         if not tracks or not dets:
             return []
-        cost = np.linalg.norm(np.array([t.position_in_world_m for t in tracks])[:, None, :2]
-                              - np.array([d.position_in_world_m for d in dets])[None, :, :2], axis=2)
+        cost = np.linalg.norm(
+            np.array([t.position_in_world_m for t in tracks])[:, None, :2]
+            - np.array([d.position_in_world_m for d in dets])[None, :, :2],
+            axis=2,
+        )
         if len(tracks) <= self.exact_limit and len(dets) <= self.exact_limit:
             best: tuple[int, float, list[tuple[int, int]]] = (0, 0.0, [])
             small, large = (tracks, dets) if len(tracks) <= len(dets) else (dets, tracks)

@@ -85,7 +85,9 @@ def place_point(box_in_base: np.ndarray, index: int, config: ArmTaskConfig) -> n
     return np.array([xy[0], xy[1], config.place_height_m])
 
 
-def task_targets(tops_in_base: Sequence[np.ndarray], box_in_base: np.ndarray, config: ArmTaskConfig) -> list[np.ndarray]:
+def task_targets(
+    tops_in_base: Sequence[np.ndarray], box_in_base: np.ndarray, config: ArmTaskConfig
+) -> list[np.ndarray]:
     """Every ee position the task will ask for (for reachability checks before driving)."""
     up = np.array([0.0, 0.0, config.approach_height_m])
     out = []
@@ -130,17 +132,23 @@ def unreachable(ik: ArmIk, targets: Sequence[np.ndarray], *, slack_m: float = 0.
     return None
 
 
-def task_obstacles(box_in_base: np.ndarray, others_in_base: Sequence[np.ndarray], config: ArmTaskConfig) -> list[Obstacle]:
+def task_obstacles(
+    box_in_base: np.ndarray, others_in_base: Sequence[np.ndarray], config: ArmTaskConfig
+) -> list[Obstacle]:
     """The floor, the box's walls and the objects not being picked, in the base frame."""
     h, t, wh = config.box_half_m, config.box_wall_m / 2, config.box_wall_height_m / 2
     bx, by = float(box_in_base[0]), float(box_in_base[1])
-    walls = [(f"box_wall_{k}", (bx + px, by + py, wh), (sx, sy, wh))
-             for k, (px, py, sx, sy) in enumerate(((h - t, 0, t, h), (-h + t, 0, t, h), (0, h - t, h, t), (0, -h + t, h, t)))]
+    walls = [
+        (f"box_wall_{k}", (bx + px, by + py, wh), (sx, sy, wh))
+        for k, (px, py, sx, sy) in enumerate(((h - t, 0, t, h), (-h + t, 0, t, h), (0, h - t, h, t), (0, -h + t, h, t)))
+    ]
     obstacles = workcell_obstacles(walls)
     for k, top in enumerate(others_in_base):
         placement = np.eye(4)
         placement[:3, 3] = [top[0], top[1], config.object_height_m / 2]
-        obstacles.append(Obstacle(f"object_{k}", coal.Cylinder(config.object_radius_m, config.object_height_m), placement))
+        obstacles.append(
+            Obstacle(f"object_{k}", coal.Cylinder(config.object_radius_m, config.object_height_m), placement)
+        )
     return obstacles
 
 
@@ -157,19 +165,35 @@ class ArmTask:
 
     def __init__(self, robot: RobotClient, *, kinematics: ArmKinematics, ik: ArmIk, config: ArmTaskConfig) -> None:
         self.robot, self.kinematics, self.ik, self.config = robot, kinematics, ik, config
-        self._planner_config = PlannerConfig(cartesian_speed_m_s=config.cartesian_speed_m_s,
-                                             lead_in_speed_m_s=config.lead_in_speed_m_s)
+        self._planner_config = PlannerConfig(
+            cartesian_speed_m_s=config.cartesian_speed_m_s, lead_in_speed_m_s=config.lead_in_speed_m_s
+        )
 
-    def pick_and_place(self, top_in_base: np.ndarray, box_in_base: np.ndarray, index: int,
-                       others_in_base: Sequence[np.ndarray], *, seen_top_in_base: Callable[[], np.ndarray | None],
-                       lifted: Callable[[], bool | None] = lambda: None, stop: threading.Event) -> PickOutcome:
+    def pick_and_place(
+        self,
+        top_in_base: np.ndarray,
+        box_in_base: np.ndarray,
+        index: int,
+        others_in_base: Sequence[np.ndarray],
+        *,
+        seen_top_in_base: Callable[[], np.ndarray | None],
+        lifted: Callable[[], bool | None] = lambda: None,
+        stop: threading.Event,
+    ) -> PickOutcome:
         """``lifted`` says, after the ascent, whether perception saw the object rise with the
         gripper (True), still standing where it was (False), or cannot tell (None)."""
         cfg = self.config
-        planner = TrajectoryPlanner(kinematics=self.kinematics, ik=self.ik, config=self._planner_config,
-                                    collisions=CollisionChecker(self.kinematics, task_obstacles(box_in_base, others_in_base, cfg)))
-        fsm = PickPlaceFsm(grasp_point(top_in_base, cfg), place_point(box_in_base, index, cfg),
-                           PickConfig(approach_height_m=cfg.approach_height_m, max_grasp_retries=cfg.max_grasp_retries))
+        planner = TrajectoryPlanner(
+            kinematics=self.kinematics,
+            ik=self.ik,
+            config=self._planner_config,
+            collisions=CollisionChecker(self.kinematics, task_obstacles(box_in_base, others_in_base, cfg)),
+        )
+        fsm = PickPlaceFsm(
+            grasp_point(top_in_base, cfg),
+            place_point(box_in_base, index, cfg),
+            PickConfig(approach_height_m=cfg.approach_height_m, max_grasp_retries=cfg.max_grasp_retries),
+        )
         action = fsm.action()
         while not fsm.finished:
             if stop.is_set():
@@ -177,17 +201,26 @@ class ArmTask:
                 break
             error = self._execute(action, planner)
             state = self.robot.arm_state
-            log.info("%s -> %s: gripper %.1f mm, ee %s", action.state.value, error or "done",
-                     1000 * (state.gripper_width_m if state else 0.0),
-                     None if state is None else np.round(state.ee_position_in_base_m, 3).tolist())
+            log.info(
+                "%s -> %s: gripper %.1f mm, ee %s",
+                action.state.value,
+                error or "done",
+                1000 * (state.gripper_width_m if state else 0.0),
+                None if state is None else np.round(state.ee_position_in_base_m, 3).tolist(),
+            )
             seen = seen_top_in_base()
             rose = lifted() if action.state is PickState.ASCEND and not error else None
             if action.state is PickState.ASCEND and not error:
                 log.info("lifted (perception): %s", {True: "yes", False: "no", None: "cannot tell"}[rose])
-            action = fsm.step(PickObservation(
-                done_command_id=None if error else action.command_id,
-                gripper_width_m=state.gripper_width_m if state else 0.0, error=error, object_lifted=rose,
-                object_xyz_m=None if seen is None else grasp_point(seen, cfg)))
+            action = fsm.step(
+                PickObservation(
+                    done_command_id=None if error else action.command_id,
+                    gripper_width_m=state.gripper_width_m if state else 0.0,
+                    error=error,
+                    object_lifted=rose,
+                    object_xyz_m=None if seen is None else grasp_point(seen, cfg),
+                )
+            )
         history = [(a.value, b.value, why) for a, b, why in fsm.history]
         return PickOutcome(fsm.state is PickState.DONE, fsm.reason or "placed", fsm.grasp_retries, history)
 
@@ -195,8 +228,12 @@ class ArmTask:
         """Move the tool beside the base, off the overhead camera's line to the box (it holds
         above the box after a release, hiding what is in it); the reason if it could not."""
         cfg = self.config
-        planner = TrajectoryPlanner(kinematics=self.kinematics, ik=self.ik, config=self._planner_config,
-                                    collisions=CollisionChecker(self.kinematics, task_obstacles(box_in_base, others_in_base, cfg)))
+        planner = TrajectoryPlanner(
+            kinematics=self.kinematics,
+            ik=self.ik,
+            config=self._planner_config,
+            collisions=CollisionChecker(self.kinematics, task_obstacles(box_in_base, others_in_base, cfg)),
+        )
         why = None
         for side in (1.0, -1.0):
             target = np.array([ARM_MOUNT_IN_BASE_M[0], side * cfg.clear_view_side_m, cfg.clear_view_height_m])
@@ -213,8 +250,9 @@ class ArmTask:
     def _execute(self, action: PickAction, planner: TrajectoryPlanner) -> str | None:
         """Carry out one command; the reason if it could not be."""
         if action.gripper is not None:
-            reply = self.robot.gripper("open" if action.gripper is Gripper.OPEN else "close",
-                                       timeout_s=self.config.request_timeout_s)
+            reply = self.robot.gripper(
+                "open" if action.gripper is Gripper.OPEN else "close", timeout_s=self.config.request_timeout_s
+            )
             if not reply.ok:
                 return f"gripper {action.gripper.value} refused: {reply.reason}"
             if not self._gripper_settled():  # the FSM judges by the width it sees; say so once
@@ -270,7 +308,9 @@ class ArmTask:
         # the fingers) they differ, and the driver times the first segment from its reference.
         quat = reachable_attitude(self.ik, target)
         if quat is None:
-            return f"({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}) is out of the arm's reach at every allowed tilt"
+            return (
+                f"({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}) is out of the arm's reach at every allowed tilt"
+            )
         program = planner.plan(target[None], quat[None], start_q_rad=arm.target_rad)
         if not program.ok:
             return "; ".join(program.problems)

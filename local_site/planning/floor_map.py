@@ -56,23 +56,45 @@ def robot_mask(grid: OccupancyGrid, base_xy: Sequence[float], radius_m: float) -
     return np.linalg.norm(centres - np.asarray(base_xy, float)[:2], axis=2) <= radius_m
 
 
-def raw_floor_grid(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics,
-                   calibration: OverheadCalibration, config: FloorMapConfig) -> OccupancyGrid:
+def raw_floor_grid(
+    rgb: np.ndarray,
+    depth_m: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    calibration: OverheadCalibration,
+    config: FloorMapConfig,
+) -> OccupancyGrid:
     """What one frame shows occupied, before growth and with the robot still in it."""
     grids = []
     if config.source in ("depth", "both"):
-        points = transform_points(calibration.world_from_camera, depth_to_points(intrinsics, depth_m, config.depth_stride))
-        grids.append(OccupancyGrid.from_floor_points(points, config.extent_m, config.resolution_m,
-                                                     min_height_m=config.min_height_m, max_height_m=config.max_height_m,
-                                                     min_points_per_cell=config.min_points_per_cell))
+        points = transform_points(
+            calibration.world_from_camera, depth_to_points(intrinsics, depth_m, config.depth_stride)
+        )
+        grids.append(
+            OccupancyGrid.from_floor_points(
+                points,
+                config.extent_m,
+                config.resolution_m,
+                min_height_m=config.min_height_m,
+                max_height_m=config.max_height_m,
+                min_points_per_cell=config.min_points_per_cell,
+            )
+        )
     if config.source in ("hsv", "both"):
         mask = hsv_obstacle_mask(rgb, config.obstacle_hsv)
-        grids.append(OccupancyGrid.from_floor_image(mask, calibration.floor_from_image, config.extent_m, config.resolution_m))
+        grids.append(
+            OccupancyGrid.from_floor_image(mask, calibration.floor_from_image, config.extent_m, config.resolution_m)
+        )
     return grids[0].merge(*grids[1:])
 
 
-def floor_grid(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, calibration: OverheadCalibration,
-               base_xy: Sequence[float], config: FloorMapConfig) -> OccupancyGrid:
+def floor_grid(
+    rgb: np.ndarray,
+    depth_m: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    calibration: OverheadCalibration,
+    base_xy: Sequence[float],
+    config: FloorMapConfig,
+) -> OccupancyGrid:
     """One frame's map: grown by ``grow_m``, the robot removed."""
     grid = raw_floor_grid(rgb, depth_m, intrinsics, calibration, config).inflate(config.grow_m)
     return grid.with_cells(grid.cells & ~robot_mask(grid, base_xy, config.robot_radius_m))

@@ -82,8 +82,9 @@ def floor_to_image(floor_from_image: np.ndarray, xy_m: np.ndarray) -> np.ndarray
     return cv2.perspectiveTransform(p[None].astype(np.float64), image_from_floor)[0].reshape(np.shape(xy_m))
 
 
-def hsv_obstacle_mask(rgb: np.ndarray, hsv_ranges: Sequence[tuple[Sequence[int], Sequence[int]]], *,
-                      open_px: int = 3, close_px: int = 5) -> np.ndarray:
+def hsv_obstacle_mask(
+    rgb: np.ndarray, hsv_ranges: Sequence[tuple[Sequence[int], Sequence[int]]], *, open_px: int = 3, close_px: int = 5
+) -> np.ndarray:
     """(H, W) bool mask of pixels inside any of the HSV ranges, cleaned up.
 
     ``rgb`` is (H, W, 3) uint8 in RGB order. Ranges are OpenCV HSV (H in 0..179, S and V in

@@ -23,7 +23,9 @@ Prism = tuple[coal.Box, coal.Transform3s]
 
 
 def floor_prism(x: float, y: float, yaw: float, half_x: float, half_y: float) -> Prism:
-    return coal.Box(2 * half_x, 2 * half_y, TALL_M), coal.Transform3s(planar_pose(x, y, yaw)[:3, :3], np.array([x, y, 0.0]))
+    return coal.Box(2 * half_x, 2 * half_y, TALL_M), coal.Transform3s(
+        planar_pose(x, y, yaw)[:3, :3], np.array([x, y, 0.0])
+    )
 
 
 def floor_distance_m(a: Prism, b: Prism) -> float:
@@ -32,8 +34,9 @@ def floor_distance_m(a: Prism, b: Prism) -> float:
     return float(coal.distance(a[0], a[1], b[0], b[1], request, result))
 
 
-def clearance_to(poses: Sequence[Sequence[float]], prisms: Sequence[Prism], footprint_m: tuple[float, float],
-                 *, near_m: float = 1.0) -> tuple[float, int]:
+def clearance_to(
+    poses: Sequence[Sequence[float]], prisms: Sequence[Prism], footprint_m: tuple[float, float], *, near_m: float = 1.0
+) -> tuple[float, int]:
     """(least footprint-to-prism distance over the (x, y, yaw) poses, index of that pose);
     (inf, -1) without prisms. Poses farther than ``near_m`` from every prism are skipped."""
     best, where = math.inf, -1

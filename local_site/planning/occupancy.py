@@ -110,7 +110,7 @@ class OccupancyGrid:
         k = int(math.floor(r_cells + 1e-9))
         if k == 0:
             return self
-        dy, dx = np.mgrid[-k:k + 1, -k:k + 1]
+        dy, dx = np.mgrid[-k : k + 1, -k : k + 1]
         kernel = (dx * dx + dy * dy <= r_cells * r_cells + 1e-9).astype(np.uint8)
         grown = cv2.dilate(self._padded(k, edge_occupied), kernel)[k:-k, k:-k]
         return self.with_cells(grown > 0)
@@ -124,14 +124,17 @@ class OccupancyGrid:
         pad = 1 if edge_occupied else 0
         free = np.where(self._padded(pad, edge_occupied) > 0, 0, 255).astype(np.uint8)
         dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(float)
-        return dist[pad:dist.shape[0] - pad, pad:dist.shape[1] - pad] * self.resolution_m
+        return dist[pad : dist.shape[0] - pad, pad : dist.shape[1] - pad] * self.resolution_m
 
     def merge(self, *others: OccupancyGrid) -> OccupancyGrid:
         """Logical or with grids of the same geometry (e.g. overhead camera + depth points)."""
         cells = self.cells.copy()
         for other in others:
-            if (other.shape != self.shape or other.resolution_m != self.resolution_m
-                    or not np.allclose(other.origin_xy_m, self.origin_xy_m)):
+            if (
+                other.shape != self.shape
+                or other.resolution_m != self.resolution_m
+                or not np.allclose(other.origin_xy_m, self.origin_xy_m)
+            ):
                 raise ValueError("merge needs grids with the same origin, resolution and shape")
             cells |= other.cells
         return self.with_cells(cells)
@@ -159,9 +162,16 @@ class OccupancyGrid:
         return grid.with_cells(cells.reshape(h, w))
 
     @classmethod
-    def from_floor_points(cls, points_in_world: np.ndarray, extent_m: Extent, resolution_m: float, *,
-                          min_height_m: float = 0.03, max_height_m: float = 1.0,
-                          min_points_per_cell: int = 1) -> OccupancyGrid:
+    def from_floor_points(
+        cls,
+        points_in_world: np.ndarray,
+        extent_m: Extent,
+        resolution_m: float,
+        *,
+        min_height_m: float = 0.03,
+        max_height_m: float = 1.0,
+        min_points_per_cell: int = 1,
+    ) -> OccupancyGrid:
         """Obstacles from a depth point cloud: cells holding at least ``min_points_per_cell``
         points with min_height_m <= z <= max_height_m (the floor itself and anything above
         the robot are not obstacles)."""
@@ -176,8 +186,15 @@ class OccupancyGrid:
         return grid.with_cells((counts >= min_points_per_cell).reshape(h, w))
 
     @classmethod
-    def from_floor_image(cls, mask: np.ndarray, floor_from_image: np.ndarray, extent_m: Extent,
-                         resolution_m: float, *, unseen_occupied: bool = False) -> OccupancyGrid:
+    def from_floor_image(
+        cls,
+        mask: np.ndarray,
+        floor_from_image: np.ndarray,
+        extent_m: Extent,
+        resolution_m: float,
+        *,
+        unseen_occupied: bool = False,
+    ) -> OccupancyGrid:
         """Obstacles from an overhead camera's (H, W) bool mask through its floor homography.
 
         A cell is occupied if a masked pixel centre maps into it (catches obstacles smaller
@@ -209,8 +226,7 @@ class OccupancyGrid:
 
 def _corners(poses: np.ndarray, half_l: float, half_w: float) -> np.ndarray:
     """(P, 4, 2) world corners of rectangles at (x, y, yaw) poses, x along the heading."""
-    local = np.array([[half_l, half_w, 0.0], [-half_l, half_w, 0.0], [-half_l, -half_w, 0.0],
-                      [half_l, -half_w, 0.0]])
+    local = np.array([[half_l, half_w, 0.0], [-half_l, half_w, 0.0], [-half_l, -half_w, 0.0], [half_l, -half_w, 0.0]])
     return np.stack([transform_points(planar_pose(x, y, yaw), local)[:, :2] for x, y, yaw in poses])
 
 
@@ -225,11 +241,12 @@ def _polygon_hits(grid: OccupancyGrid, polygon_xy: np.ndarray) -> bool:
     hull = cv2.convexHull((pix - lo).astype(np.float32)).reshape(-1, 2)
     mask = np.zeros((hi[1] - lo[1] + 1, hi[0] - lo[0] + 1), np.uint8)
     cv2.fillConvexPoly(mask, np.rint(hull * 256).astype(np.int32), 1, lineType=cv2.LINE_8, shift=8)
-    return bool(grid.cells[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1][mask > 0].any())
+    return bool(grid.cells[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1][mask > 0].any())
 
 
-def sweep_free(grid: OccupancyGrid, poses: np.ndarray, *, length_m: float, width_m: float,
-               margin_m: float = 0.0) -> np.ndarray:
+def sweep_free(
+    grid: OccupancyGrid, poses: np.ndarray, *, length_m: float, width_m: float, margin_m: float = 0.0
+) -> np.ndarray:
     """(max(P-1, 1),) bool: whether the (length x width + margin) rectangle moving from each
     (x, y, yaw) pose to the next (the hull of both; for one pose, just it) touches no occupied
     or unknown cell. Translations are exact; keep yaw steps small (2.5 degrees bulges the
@@ -243,8 +260,15 @@ def sweep_free(grid: OccupancyGrid, poses: np.ndarray, *, length_m: float, width
     return np.array([not _polygon_hits(grid, np.vstack((a, b))) for a, b in zip(corners[:-1], corners[1:])])
 
 
-def footprint_free(grid: OccupancyGrid, xy_m: Sequence[float], yaw_rad: float, *, length_m: float,
-                   width_m: float, margin_m: float = 0.0) -> bool:
+def footprint_free(
+    grid: OccupancyGrid,
+    xy_m: Sequence[float],
+    yaw_rad: float,
+    *,
+    length_m: float,
+    width_m: float,
+    margin_m: float = 0.0,
+) -> bool:
     """Whether the rectangle at (x, y, yaw) touches no occupied or unknown cell."""
     pose = np.array([[xy_m[0], xy_m[1], yaw_rad]], float)
     return bool(sweep_free(grid, pose, length_m=length_m, width_m=width_m, margin_m=margin_m)[0])

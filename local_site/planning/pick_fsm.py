@@ -129,8 +129,9 @@ class PickPlaceFsm:
         width, cfg, s = obs.gripper_width_m, self.config, self.state
         if s is PickState.MOVE_ABOVE_PICK:
             if width < cfg.open_width_m:
-                return self.abort(f"gripper did not open: {width * 1000:.1f} mm gap, "
-                                  f"need {cfg.open_width_m * 1000:.1f}")
+                return self.abort(
+                    f"gripper did not open: {width * 1000:.1f} mm gap, need {cfg.open_width_m * 1000:.1f}"
+                )
             self._go(PickState.DESCEND, "above the object, gripper open")
         elif s is PickState.DESCEND:
             self._go(PickState.GRASP, "at the object")

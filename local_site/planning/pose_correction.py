@@ -38,8 +38,9 @@ class PoseCorrectionConfig:
     reset_agree_rad: float = math.radians(3.0)
 
 
-def route_in_odom(odom_from_world: np.ndarray, waypoints_xy: np.ndarray, headings_rad: np.ndarray,
-                  goal_yaw_rad: float) -> tuple[np.ndarray, np.ndarray, float]:
+def route_in_odom(
+    odom_from_world: np.ndarray, waypoints_xy: np.ndarray, headings_rad: np.ndarray, goal_yaw_rad: float
+) -> tuple[np.ndarray, np.ndarray, float]:
     """A world route (waypoints, segment headings, goal yaw) in the odometry frame."""
     wp = np.asarray(waypoints_xy, float).reshape(-1, 2)
     pts = transform_points(planar_pose(*odom_from_world), np.hstack((wp, np.zeros((len(wp), 1)))))[:, :2]
@@ -121,8 +122,10 @@ class PoseCorrection:
         ``reset_after`` gated fits in a row that agree with each other replace the correction.
         "" if this fit did, else ``why``. (Under the lock.)"""
         cfg = self.config
-        agree = all(m <= cfg.reset_agree_m and rad <= cfg.reset_agree_rad
-                    for m, rad in (moved(g, implied, odom) for g in self._gated))
+        agree = all(
+            m <= cfg.reset_agree_m and rad <= cfg.reset_agree_rad
+            for m, rad in (moved(g, implied, odom) for g in self._gated)
+        )
         self._gated = [*self._gated, implied] if agree else [implied]
         if len(self._gated) < self.config.reset_after:
             return why

@@ -28,8 +28,16 @@ YOUBOT_ROUTE_RADIUS_M = YOUBOT_INSCRIBED_RADIUS_M + 0.05
 YOUBOT_FOOTPRINT_M = (0.58, 0.38)  # length along the heading, width
 _SQRT2 = math.sqrt(2.0)
 # (d_row, d_col, step in cells) of the 8-connected neighbourhood.
-_MOVES = ((0, 1, 1.0), (1, 0, 1.0), (0, -1, 1.0), (-1, 0, 1.0),
-          (1, 1, _SQRT2), (1, -1, _SQRT2), (-1, 1, _SQRT2), (-1, -1, _SQRT2))
+_MOVES = (
+    (0, 1, 1.0),
+    (1, 0, 1.0),
+    (0, -1, 1.0),
+    (-1, 0, 1.0),
+    (1, 1, _SQRT2),
+    (1, -1, _SQRT2),
+    (-1, 1, _SQRT2),
+    (-1, -1, _SQRT2),
+)
 
 
 class RouteError(Exception):
@@ -52,8 +60,9 @@ class Route:
     via_indices: tuple[int, ...] = ()  # waypoints that are operator via points
 
 
-def clearance_factor(distance_m: np.ndarray, *, robot_radius_m: float, clearance_weight: float,
-                     clearance_falloff_m: float) -> np.ndarray:
+def clearance_factor(
+    distance_m: np.ndarray, *, robot_radius_m: float, clearance_weight: float, clearance_falloff_m: float
+) -> np.ndarray:
     """(H, W) cost per metre from a grid's ``distance_m()``: 1 + weight at the inflated
     boundary, falling linearly to 1 at ``clearance_falloff_m`` beyond it. Never below 1, so
     the octile distance stays an admissible heuristic."""
@@ -61,21 +70,21 @@ def clearance_factor(distance_m: np.ndarray, *, robot_radius_m: float, clearance
     return 1.0 + clearance_weight * np.clip(1.0 - spare_m / max(clearance_falloff_m, 1e-9), 0.0, 1.0)
 
 
-def _check_endpoint(grid: OccupancyGrid, blocked: np.ndarray, xy: np.ndarray, what: str,
-                    cause: str) -> tuple[int, int]:
+def _check_endpoint(grid: OccupancyGrid, blocked: np.ndarray, xy: np.ndarray, what: str, cause: str) -> tuple[int, int]:
     rc = grid.cell_of(xy)
     if not grid.in_bounds(rc)[0]:
-        raise RouteError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is outside the grid {grid.extent_m}",
-                         cause="outside_grid")
+        raise RouteError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is outside the grid {grid.extent_m}", cause="outside_grid")
     r, c = int(rc[0, 0]), int(rc[0, 1])
     if blocked[r, c]:
-        raise RouteError(f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is blocked: an obstacle is closer than the "
-                         "robot radius", cause=cause)
+        raise RouteError(
+            f"{what} ({xy[0]:.2f}, {xy[1]:.2f}) is blocked: an obstacle is closer than the robot radius", cause=cause
+        )
     return r, c
 
 
-def _search(blocked: np.ndarray, factor: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
-            use_heuristic: bool) -> tuple[list[int], float, int]:
+def _search(
+    blocked: np.ndarray, factor: np.ndarray, start: tuple[int, int], goal: tuple[int, int], use_heuristic: bool
+) -> tuple[list[int], float, int]:
     """8-connected search (no corner cutting) on flat lists; returns (cells, cost in cells, expanded)."""
     h, w = blocked.shape
     blk, fac = blocked.ravel().tolist(), factor.ravel().tolist()
@@ -137,8 +146,14 @@ def _heading(a: np.ndarray, b: np.ndarray) -> float | None:
     return None if float(np.hypot(d[0], d[1])) < 1e-9 else math.atan2(d[1], d[0])
 
 
-def _shortcut_test(grid: OccupancyGrid, blocked: np.ndarray, distance_m: np.ndarray, pts: np.ndarray,
-                   enough_clearance_m: float, footprint: dict[str, float] | None):  # -> (i, j, yaw) -> bool
+def _shortcut_test(
+    grid: OccupancyGrid,
+    blocked: np.ndarray,
+    distance_m: np.ndarray,
+    pts: np.ndarray,
+    enough_clearance_m: float,
+    footprint: dict[str, float] | None,
+):  # -> (i, j, yaw) -> bool
     """Whether the straight line from grid path point i to j may replace the points between:
     it stays off the inflated obstacles, comes no closer to an obstacle than the grid path it
     replaces (one cell of slack; clearance beyond ``enough_clearance_m`` earns nothing), so
@@ -152,7 +167,7 @@ def _shortcut_test(grid: OccupancyGrid, blocked: np.ndarray, distance_m: np.ndar
         samples = _segment_samples(pts[i], pts[j], step)
         if _values_at(grid, blocked_f, samples, 1.0).any():
             return False
-        kept_m = float(path_d[i:j + 1].min()) - grid.resolution_m
+        kept_m = float(path_d[i : j + 1].min()) - grid.resolution_m
         if float(_values_at(grid, distance_m, samples, 0.0).min()) < kept_m:
             return False
         yaw = _heading(pts[i], pts[j]) if yaw is None else yaw
@@ -195,11 +210,21 @@ def _merge_same_heading(ok, idx: list[int], headings: np.ndarray) -> tuple[list[
     return keep, np.array(out)
 
 
-def plan_route(grid: OccupancyGrid, start_xy: Sequence[float], goal_xy: Sequence[float], *,
-               algorithm: str = "astar", robot_radius_m: float = YOUBOT_ROUTE_RADIUS_M,
-               clearance_weight: float = 2.0, clearance_falloff_m: float = 0.4, simplify: bool = True,
-               footprint_m: tuple[float, float] | None = YOUBOT_FOOTPRINT_M, footprint_margin_m: float = 0.05,
-               start_yaw_rad: float | None = None, goal_yaw_rad: float | None = None) -> Route:
+def plan_route(
+    grid: OccupancyGrid,
+    start_xy: Sequence[float],
+    goal_xy: Sequence[float],
+    *,
+    algorithm: str = "astar",
+    robot_radius_m: float = YOUBOT_ROUTE_RADIUS_M,
+    clearance_weight: float = 2.0,
+    clearance_falloff_m: float = 0.4,
+    simplify: bool = True,
+    footprint_m: tuple[float, float] | None = YOUBOT_FOOTPRINT_M,
+    footprint_margin_m: float = 0.05,
+    start_yaw_rad: float | None = None,
+    goal_yaw_rad: float | None = None,
+) -> Route:
     """Least-cost 8-connected route from start to goal, obstacles inflated by ``robot_radius_m``,
     with a heading plan for the ``footprint_m`` (length, width) rectangle (None: a round
     robot, no headings). If the rectangle cannot follow the route (it hugs a corner), the
@@ -221,9 +246,21 @@ def plan_route(grid: OccupancyGrid, start_xy: Sequence[float], goal_xy: Sequence
     first: RouteError | None = None
     for k, radius in enumerate(radii):
         try:
-            return _plan_once(grid, distance, start, goal, float(radius), algorithm == "astar", clearance_weight,
-                              clearance_falloff_m, simplify, footprint_m, footprint_margin_m, start_yaw_rad,
-                              goal_yaw_rad)
+            return _plan_once(
+                grid,
+                distance,
+                start,
+                goal,
+                float(radius),
+                algorithm == "astar",
+                clearance_weight,
+                clearance_falloff_m,
+                simplify,
+                footprint_m,
+                footprint_margin_m,
+                start_yaw_rad,
+                goal_yaw_rad,
+            )
         except RouteError as err:
             if err.cause != "footprint":
                 if first is None:
@@ -234,17 +271,32 @@ def plan_route(grid: OccupancyGrid, start_xy: Sequence[float], goal_xy: Sequence
     raise RouteError(f"{first.reason} (also tried robot radii up to {radii[k]:.2f} m)", cause="footprint")
 
 
-def _plan_once(grid: OccupancyGrid, distance: np.ndarray, start: np.ndarray, goal: np.ndarray, radius: float,
-               astar: bool, weight: float, falloff: float, simplify: bool, footprint_m: tuple[float, float] | None,
-               margin: float, start_yaw: float | None, goal_yaw: float | None) -> Route:
+def _plan_once(
+    grid: OccupancyGrid,
+    distance: np.ndarray,
+    start: np.ndarray,
+    goal: np.ndarray,
+    radius: float,
+    astar: bool,
+    weight: float,
+    falloff: float,
+    simplify: bool,
+    footprint_m: tuple[float, float] | None,
+    margin: float,
+    start_yaw: float | None,
+    goal_yaw: float | None,
+) -> Route:
     blocked = grid.inflate(radius, edge_occupied=True).cells
     factor = clearance_factor(distance, robot_radius_m=radius, clearance_weight=weight, clearance_falloff_m=falloff)
     s = _check_endpoint(grid, blocked, start, "start", "start_blocked")
     g = _check_endpoint(grid, blocked, goal, "goal", "goal_blocked")
     cells, cost_cells, expanded = _search(blocked, factor, s, g, astar)
     if not cells:
-        raise RouteError(f"no path from ({start[0]:.2f}, {start[1]:.2f}) to ({goal[0]:.2f}, {goal[1]:.2f}) "
-                         f"with {radius:.2f} m robot radius ({expanded} cells reachable)", cause="no_path")
+        raise RouteError(
+            f"no path from ({start[0]:.2f}, {start[1]:.2f}) to ({goal[0]:.2f}, {goal[1]:.2f}) "
+            f"with {radius:.2f} m robot radius ({expanded} cells reachable)",
+            cause="no_path",
+        )
     w = grid.shape[1]
     centres = grid.center_of(np.array([divmod(i, w) for i in cells]))
     dense = np.vstack((start, centres[1:-1], goal)) if len(cells) > 1 else np.vstack((start, goal))
@@ -252,16 +304,29 @@ def _plan_once(grid: OccupancyGrid, distance: np.ndarray, start: np.ndarray, goa
     ok = _shortcut_test(grid, blocked, distance, dense, radius + falloff, rect)
     # Fewest waypoints first: a long shortcut may leave the rectangle no room to line up
     # before a gap; the grid path itself has the most room.
-    candidates = [lambda: _simplify(ok, len(dense), farthest=True), lambda: _simplify(ok, len(dense), farthest=False),
-                  lambda: _collinear_kept(dense)] if simplify else [lambda: list(range(len(dense)))]
+    candidates = (
+        [
+            lambda: _simplify(ok, len(dense), farthest=True),
+            lambda: _simplify(ok, len(dense), farthest=False),
+            lambda: _collinear_kept(dense),
+        ]
+        if simplify
+        else [lambda: list(range(len(dense)))]
+    )
     headings = None
     for n, make in enumerate(candidates):
         idx = make()
         if footprint_m is None:
             break
         try:
-            headings = plan_headings(grid, dense[idx], footprint_m=footprint_m, margin_m=margin,
-                                     start_yaw_rad=start_yaw, goal_yaw_rad=goal_yaw)
+            headings = plan_headings(
+                grid,
+                dense[idx],
+                footprint_m=footprint_m,
+                margin_m=margin,
+                start_yaw_rad=start_yaw,
+                goal_yaw_rad=goal_yaw,
+            )
             break
         except RouteError:
             if n == len(candidates) - 1:
@@ -280,8 +345,13 @@ def _collinear_kept(pts: np.ndarray) -> list[int]:
     return [0, *(np.flatnonzero(turn) + 1).tolist(), len(pts) - 1]
 
 
-def replan_through(grid: OccupancyGrid, start_xy: Sequence[float], goal_xy: Sequence[float],
-                   via: Sequence[Sequence[float]], **options: object) -> Route:
+def replan_through(
+    grid: OccupancyGrid,
+    start_xy: Sequence[float],
+    goal_xy: Sequence[float],
+    via: Sequence[Sequence[float]],
+    **options: object,
+) -> Route:
     """A route through the operator's via points in order (seed 003 4.6.2); each leg is
     planned with ``plan_route(**options)``. A blocked via point raises RouteError
     (cause "via_blocked") naming its index."""
@@ -312,8 +382,9 @@ def replan_through(grid: OccupancyGrid, start_xy: Sequence[float], goal_xy: Sequ
     return Route(np.vstack(pieces), length, cost, expanded, all_headings, tuple(via_indices))
 
 
-def min_clearance_m(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
-                    distance_map_m: np.ndarray | None = None) -> float:
+def min_clearance_m(
+    grid: OccupancyGrid, waypoints_xy: np.ndarray, *, distance_map_m: np.ndarray | None = None
+) -> float:
     """A lower bound on the distance from the polyline to any occupied cell (as a square):
     the distance map at each sample, minus the sample's offset from its cell centre and half
     a cell diagonal. 0 if the polyline leaves the grid."""
@@ -338,9 +409,15 @@ def _arc(yaw0: float, yaw1: float) -> np.ndarray:
     return np.linspace(yaw0, yaw1, n)
 
 
-def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
-                  footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M, margin_m: float = 0.05,
-                  start_yaw_rad: float | None = None, goal_yaw_rad: float | None = None) -> np.ndarray:
+def plan_headings(
+    grid: OccupancyGrid,
+    waypoints_xy: np.ndarray,
+    *,
+    footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M,
+    margin_m: float = 0.05,
+    start_yaw_rad: float | None = None,
+    goal_yaw_rad: float | None = None,
+) -> np.ndarray:
     """(N-1,) yaw to hold on each segment so the rectangle, translated along the segments and
     turned in place at the waypoints (from ``start_yaw_rad`` at the start, onto
     ``goal_yaw_rad`` at the goal, if given), stays ``margin_m`` clear of every occupied or
@@ -396,8 +473,11 @@ def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
         c = cands[s]
         seg_m = float(np.linalg.norm(pts[s + 1] - pts[s]))
         # askew angle mod pi: driving backwards is not askew
-        askew = np.zeros(len(c)) if dirs[s] is None else np.abs(
-            np.remainder(c - dirs[s] + 0.5 * math.pi, math.pi) - 0.5 * math.pi)
+        askew = (
+            np.zeros(len(c))
+            if dirs[s] is None
+            else np.abs(np.remainder(c - dirs[s] + 0.5 * math.pi, math.pi) - 0.5 * math.pi)
+        )
         new_cost, new_yaw, new_back = np.full(len(c), math.inf), np.zeros(len(c)), np.full(len(c), -1)
         for k in range(len(c)):
             if not seg_ok(s, c[k]):
@@ -410,9 +490,12 @@ def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
                     new_cost[k], new_yaw[k], new_back[k] = total, y, kp
         if not np.isfinite(new_cost).any():
             a, b = pts[s], pts[s + 1]
-            raise RouteError(f"no heading lets the {footprint_m[0]:.2f} x {footprint_m[1]:.2f} m base "
-                             f"(+{margin_m:.2f} m) pass segment {s} from ({a[0]:.2f}, {a[1]:.2f}) to "
-                             f"({b[0]:.2f}, {b[1]:.2f})", cause="footprint")
+            raise RouteError(
+                f"no heading lets the {footprint_m[0]:.2f} x {footprint_m[1]:.2f} m base "
+                f"(+{margin_m:.2f} m) pass segment {s} from ({a[0]:.2f}, {a[1]:.2f}) to "
+                f"({b[0]:.2f}, {b[1]:.2f})",
+                cause="footprint",
+            )
         cost, yaw_prev = new_cost, new_yaw
         yaw_of.append(new_yaw)
         back.append(new_back)
@@ -421,8 +504,10 @@ def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
             final = yaw_prev[k] + math.remainder(goal_yaw_rad - yaw_prev[k], math.tau)
             cost[k] = cost[k] + abs(final - yaw_prev[k]) if turn_ok(n_seg, yaw_prev[k], final) else math.inf
         if not np.isfinite(cost).any():
-            raise RouteError(f"the base cannot turn to {goal_yaw_rad:.2f} rad at the goal ({pts[-1][0]:.2f}, "
-                             f"{pts[-1][1]:.2f})", cause="footprint")
+            raise RouteError(
+                f"the base cannot turn to {goal_yaw_rad:.2f} rad at the goal ({pts[-1][0]:.2f}, {pts[-1][1]:.2f})",
+                cause="footprint",
+            )
     k = int(np.argmin(cost))
     out = np.zeros(n_seg)
     for s in range(n_seg - 1, -1, -1):
@@ -431,9 +516,14 @@ def plan_headings(grid: OccupancyGrid, waypoints_xy: np.ndarray, *,
     return out
 
 
-def route_poses(waypoints_xy: np.ndarray, headings_rad: np.ndarray | None = None, *,
-                start_yaw_rad: float | None = None, goal_yaw_rad: float | None = None,
-                step_m: float | None = None) -> list[tuple[float, float, float]]:
+def route_poses(
+    waypoints_xy: np.ndarray,
+    headings_rad: np.ndarray | None = None,
+    *,
+    start_yaw_rad: float | None = None,
+    goal_yaw_rad: float | None = None,
+    step_m: float | None = None,
+) -> list[tuple[float, float, float]]:
     """The (x, y, yaw) poses the base passes following the route: in-place turns sampled
     every few degrees, translations by their ends (the sweep between two poses is their
     hull) or, with ``step_m``, every ``step_m`` along them (for checks pose by pose)."""
@@ -456,11 +546,16 @@ def route_poses(waypoints_xy: np.ndarray, headings_rad: np.ndarray | None = None
     return poses
 
 
-def footprint_collision(grid: OccupancyGrid, waypoints_xy: np.ndarray,
-                        headings_rad: np.ndarray | None = None, *,
-                        footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M, margin_m: float = 0.0,
-                        start_yaw_rad: float | None = None,
-                        goal_yaw_rad: float | None = None) -> tuple[float, float, float] | None:
+def footprint_collision(
+    grid: OccupancyGrid,
+    waypoints_xy: np.ndarray,
+    headings_rad: np.ndarray | None = None,
+    *,
+    footprint_m: tuple[float, float] = YOUBOT_FOOTPRINT_M,
+    margin_m: float = 0.0,
+    start_yaw_rad: float | None = None,
+    goal_yaw_rad: float | None = None,
+) -> tuple[float, float, float] | None:
     """The first (x, y, yaw) where the rectangle, holding ``headings_rad`` on each segment
     (default: driving lengthwise, turning the short way) and turning in place between them
     (from ``start_yaw_rad``, and onto ``goal_yaw_rad`` the short way, if given), touches an
@@ -515,15 +610,13 @@ def _index(via: Sequence[Sequence[float]], index: int, *, end_ok: bool = False) 
     return int(index)
 
 
-def insert_waypoint(via: Sequence[Sequence[float]], index: int,
-                    xy_m: Sequence[float]) -> list[tuple[float, float]]:
+def insert_waypoint(via: Sequence[Sequence[float]], index: int, xy_m: Sequence[float]) -> list[tuple[float, float]]:
     out = [_point(v) for v in via]
     out.insert(_index(via, index, end_ok=True), _point(xy_m))
     return out
 
 
-def move_waypoint(via: Sequence[Sequence[float]], index: int,
-                  xy_m: Sequence[float]) -> list[tuple[float, float]]:
+def move_waypoint(via: Sequence[Sequence[float]], index: int, xy_m: Sequence[float]) -> list[tuple[float, float]]:
     out = [_point(v) for v in via]
     out[_index(via, index)] = _point(xy_m)
     return out

@@ -31,7 +31,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import BasePose, BaseRoute, ObjectList, Odometry, PlannedRoute, Reply, RouteStatus, TaskRequest, TaskStatus
+from common.messages import (
+    BasePose,
+    BaseRoute,
+    ObjectList,
+    Odometry,
+    PlannedRoute,
+    Reply,
+    RouteStatus,
+    TaskRequest,
+    TaskStatus,
+)
 from common.node import NO_ANSWER, Node, new_request_id, wait_for
 from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
@@ -45,8 +55,18 @@ from local_site.planning.pick_fsm import PickState
 from local_site.planning.pose_correction import PoseCorrection, PoseCorrectionConfig, route_in_odom
 from local_site.planning.route import Route, RouteEdit, RouteEditError, RouteError, min_clearance_m
 from local_site.planning.stand_point import StandPoint, StandPointError
-from local_site.planning.task_plan import (Item, Leg, TaskPlanConfig, blocked_ahead, clutter_grid, items_of, keep_off_items,
-                                           plan_legs, replan_from, route_to)
+from local_site.planning.task_plan import (
+    Item,
+    Leg,
+    TaskPlanConfig,
+    blocked_ahead,
+    clutter_grid,
+    items_of,
+    keep_off_items,
+    plan_legs,
+    replan_from,
+    route_to,
+)
 from local_site.rgbd_stream import RgbdStream
 from local_site.robot_client import RobotClient
 from local_site.teaching.ik import ArmIk
@@ -104,8 +124,9 @@ OPERATOR_GONE = "operator gone"  # how the robot says it ended a route for this 
 STANDING_DZ_M = 0.008  # a top this close to its height on the floor is standing (the median of its face's depths)
 
 
-def rose_with_gripper(objects: ObjectList, track_id: int, planned_top: np.ndarray, *, hits_before: int, rise_m: float,
-                      gate_m: float) -> bool | None:
+def rose_with_gripper(
+    objects: ObjectList, track_id: int, planned_top: np.ndarray, *, hits_before: int, rise_m: float, gate_m: float
+) -> bool | None:
     """From one object list taken after the ascent: True if the object's track is ``rise_m``
     above its planned top, False if it was seen again (more hits) still standing there,
     None if this list cannot tell (no such track, or only its coasting last position)."""
@@ -123,7 +144,8 @@ def starved_before_grasp(reason: str) -> bool:
     """Whether an arm failure is the robot not answering (or a program left running) while
     moving above the pick spot: before any grasp, so trying again is safe."""
     return reason.startswith(PickState.MOVE_ABOVE_PICK.value) and any(
-        why in reason for why in (NO_ANSWER, "Timeout", "ended as running"))
+        why in reason for why in (NO_ANSWER, "Timeout", "ended as running")
+    )
 
 
 def leg_items(items: list[Item], leg: Leg) -> list[Item]:
@@ -132,8 +154,14 @@ def leg_items(items: list[Item], leg: Leg) -> list[Item]:
     return [items[i] for i in leg.objects] + [items[-1]]
 
 
-def seen_in_box(objects: ObjectList, labels: list[str], box_xy: np.ndarray, box_yaw: float, inner_half_m: float,
-                tolerance_m: float = 0.005) -> list[bool]:
+def seen_in_box(
+    objects: ObjectList,
+    labels: list[str],
+    box_xy: np.ndarray,
+    box_yaw: float,
+    inner_half_m: float,
+    tolerance_m: float = 0.005,
+) -> list[bool]:
     """Per label: does the overhead camera hold a track of it standing in the box (its top's
     centre within ``inner_half_m`` of the box centre, widened by ``tolerance_m``, at the height
     of a bottle standing on the box's floor)? A knocked-over bottle by its pick spot, one that
@@ -147,7 +175,9 @@ def seen_in_box(objects: ObjectList, labels: list[str], box_xy: np.ndarray, box_
                 continue
             d = np.asarray(p[:2], float) - np.asarray(box_xy, float)[:2]
             local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
-            found |= bool(np.all(np.abs(local) <= inner_half_m + tolerance_m) and abs(p[2] - VERIFY_TOP_M) < VERIFY_TOP_BAND_M)
+            found |= bool(
+                np.all(np.abs(local) <= inner_half_m + tolerance_m) and abs(p[2] - VERIFY_TOP_M) < VERIFY_TOP_BAND_M
+            )
         out.append(found)
     return out
 
@@ -208,8 +238,12 @@ class PlanningService:
     def map_worker(self, stop: threading.Event) -> None:
         cfg = self.config
         cal: OverheadCalibration | None
-        cal, frame = calibrate_from_stream(self.node, self.stream, PerceptionConfig(
-            camera=cfg.camera, markers_xy_m=cfg.markers_xy_m, marker_hsv=cfg.marker_hsv), stop)
+        cal, frame = calibrate_from_stream(
+            self.node,
+            self.stream,
+            PerceptionConfig(camera=cfg.camera, markers_xy_m=cfg.markers_xy_m, marker_hsv=cfg.marker_hsv),
+            stop,
+        )
         while not stop.is_set() and cal is not None:
             if frame is not None:
                 at = self.correction.odom_at(frame.sim_time_s)  # where the base was when the frame was taken
@@ -219,8 +253,9 @@ class PlanningService:
                 with self._lock:
                     self.grid, self.grid_count = grid, self.grid_count + 1
                 self.node.stats["occupied_cells"] = float(grid.cells.sum())
-                self.node.rerun.occupancy_grid(grid.cells, resolution_m=grid.resolution_m, origin_m=grid.origin_xy_m,
-                                               sim_time_s=frame.sim_time_s)
+                self.node.rerun.occupancy_grid(
+                    grid.cells, resolution_m=grid.resolution_m, origin_m=grid.origin_xy_m, sim_time_s=frame.sim_time_s
+                )
             frame = self.stream.next(timeout_s=1.0)
         self.stream.close()
 
@@ -252,8 +287,11 @@ class PlanningService:
             return handler(msg)
         if not self._plan_slot.acquire(blocking=False):
             op, started = self._planning_now
-            return Reply(ok=False, reason=f"still planning (a {op} started {time.monotonic() - started:.1f} s ago); "
-                                          "wait for its answer, then try again")
+            return Reply(
+                ok=False,
+                reason=f"still planning (a {op} started {time.monotonic() - started:.1f} s ago); "
+                "wait for its answer, then try again",
+            )
         try:
             self._planning_now = (msg.op, time.monotonic())
             return handler(msg)  # a refusal is counted and logged by the node
@@ -279,7 +317,9 @@ class PlanningService:
         box_id = msg.box_id
         if box_id not in objects.ids or objects.labels[objects.ids.index(box_id)] != self.config.box_label:
             boxes = [i for i, label in zip(objects.ids, objects.labels) if label == self.config.box_label]
-            return Reply(ok=False, reason=f"box id {box_id} is not a perceived {self.config.box_label!r}; boxes: {boxes}")
+            return Reply(
+                ok=False, reason=f"box id {box_id} is not a perceived {self.config.box_label!r}; boxes: {boxes}"
+            )
         if box_id in msg.object_ids:
             return Reply(ok=False, reason="the box cannot also be an object to pick")
         tops = np.array([self.object_world(i) for i in msg.object_ids])
@@ -291,29 +331,67 @@ class PlanningService:
         items = items_of(tops, box, self.config.arm, box_yaw, spread, self.config.plan.uncertainty_k)
         began = time.monotonic()
         try:
-            legs = plan_legs(grid, tops, box, start, algorithm=msg.algorithm, config=self.config.plan,
-                             arm=self.config.arm, ik=self.plan_ik, box_yaw_rad=box_yaw, uncertainty_m=spread)
+            legs = plan_legs(
+                grid,
+                tops,
+                box,
+                start,
+                algorithm=msg.algorithm,
+                config=self.config.plan,
+                arm=self.config.arm,
+                ik=self.plan_ik,
+                box_yaw_rad=box_yaw,
+                uncertainty_m=spread,
+            )
         except (StandPointError, RouteError) as exc:
             self.node.log.info("plan refused after %.1f s: %s", time.monotonic() - began, exc.reason)
             return Reply(ok=False, reason=f"infeasible selection ({exc.cause}): {exc.reason}")
         self.node.stats["last_plan_s"] = time.monotonic() - began
-        self.node.log.info("planned in %.1f s: %d stand point(s), items grown by %s m", time.monotonic() - began,
-                           len(legs), np.round(self.config.plan.uncertainty_k * spread, 4).tolist())
+        self.node.log.info(
+            "planned in %.1f s: %d stand point(s), items grown by %s m",
+            time.monotonic() - began,
+            len(legs),
+            np.round(self.config.plan.uncertainty_k * spread, 4).tolist(),
+        )
         stand, route = legs[0].stand, legs[0].route
         items = leg_items(items, legs[0])
-        plan = Plan(new_request_id(), list(msg.object_ids), box_id, msg.algorithm, stand, route, items, tops, box,
-                    legs=legs, labels=[objects.labels[objects.ids.index(i)] for i in msg.object_ids], box_yaw=box_yaw)
-        split = "" if len(legs) == 1 else "; no stand point serves all objects: split into " + ", then ".join(
-            f"objects {[msg.object_ids[i] for i in leg.objects]} from ({leg.stand.xy_m[0]:.2f}, {leg.stand.xy_m[1]:.2f})"
-            for leg in legs)
+        plan = Plan(
+            new_request_id(),
+            list(msg.object_ids),
+            box_id,
+            msg.algorithm,
+            stand,
+            route,
+            items,
+            tops,
+            box,
+            legs=legs,
+            labels=[objects.labels[objects.ids.index(i)] for i in msg.object_ids],
+            box_yaw=box_yaw,
+        )
+        split = (
+            ""
+            if len(legs) == 1
+            else "; no stand point serves all objects: split into "
+            + ", then ".join(
+                f"objects {[msg.object_ids[i] for i in leg.objects]} from ({leg.stand.xy_m[0]:.2f}, {leg.stand.xy_m[1]:.2f})"
+                for leg in legs
+            )
+        )
         with self._lock:
             self.plan = plan
-        self._set_status(TaskStatus(plan_id=plan.plan_id, state="planned", objects_total=len(plan.object_ids),
-                                    path_length_m=route.length_m))
+        self._set_status(
+            TaskStatus(
+                plan_id=plan.plan_id, state="planned", objects_total=len(plan.object_ids), path_length_m=route.length_m
+            )
+        )
         self.publish_route()
-        return Reply(ok=True, request_id=plan.plan_id,
-                     reason=f"stand at ({stand.xy_m[0]:.2f}, {stand.xy_m[1]:.2f}) facing {math.degrees(stand.heading_rad):.0f} deg; "
-                            f"route {route.length_m:.2f} m, {len(route.waypoints_xy)} waypoints ({msg.algorithm}){split}")
+        return Reply(
+            ok=True,
+            request_id=plan.plan_id,
+            reason=f"stand at ({stand.xy_m[0]:.2f}, {stand.xy_m[1]:.2f}) facing {math.degrees(stand.heading_rad):.0f} deg; "
+            f"route {route.length_m:.2f} m, {len(route.waypoints_xy)} waypoints ({msg.algorithm}){split}",
+        )
 
     def _edit(self, msg: TaskRequest) -> Reply:
         if self._busy():
@@ -326,8 +404,15 @@ class PlanningService:
         try:
             via = RouteEdit(msg.edit_op, msg.index, xy).apply(plan.via)
             pose = self.pose()
-            route = route_to(clutter_grid(grid, plan.items, self.config.plan), pose, plan.stand.xy_m,
-                             plan.stand.heading_rad, via, plan.algorithm, self.config.plan)
+            route = route_to(
+                clutter_grid(grid, plan.items, self.config.plan),
+                pose,
+                plan.stand.xy_m,
+                plan.stand.heading_rad,
+                via,
+                plan.algorithm,
+                self.config.plan,
+            )
             route = keep_off_items(route, grid, plan.items, pose, plan.stand.heading_rad, self.config.plan)
         except RouteEditError as exc:
             return Reply(ok=False, reason=str(exc))
@@ -336,8 +421,9 @@ class PlanningService:
         with self._lock:
             plan.via, plan.route, plan.revision = via, route, plan.revision + 1
         self.publish_route()
-        return Reply(ok=True, request_id=plan.plan_id,
-                     reason=f"re-planned through {len(via)} via points: {route.length_m:.2f} m")
+        return Reply(
+            ok=True, request_id=plan.plan_id, reason=f"re-planned through {len(via)} via points: {route.length_m:.2f} m"
+        )
 
     def _confirm(self, msg: TaskRequest) -> Reply:
         if self._busy():
@@ -361,8 +447,9 @@ class PlanningService:
     # --- the task ----------------------------------------------------------------------
 
     def _run_task(self, plan: Plan, stop: threading.Event) -> None:
-        status = TaskStatus(plan_id=plan.plan_id, state="driving", objects_total=len(plan.object_ids),
-                            path_length_m=plan.route.length_m)
+        status = TaskStatus(
+            plan_id=plan.plan_id, state="driving", objects_total=len(plan.object_ids), path_length_m=plan.route.length_m
+        )
         self._set_status(status)
         try:
             legs = plan.legs or [Leg(tuple(range(len(plan.object_ids))), plan.stand, plan.route)]
@@ -375,10 +462,12 @@ class PlanningService:
                         return
                 why = self._drive(plan, stop, status)
                 if why:
-                    self.node.request(self.node.keys.base_route, BaseRoute(route_id=self._route_id, op="cancel"), timeout_s=2.0)
+                    self.node.request(
+                        self.node.keys.base_route, BaseRoute(route_id=self._route_id, op="cancel"), timeout_s=2.0
+                    )
                     self._finish(status, "cancelled" if stop.is_set() else "failed", "; ".join([*failures, why]))
                     return
-                later = [i for other in legs[n + 1:] for i in other.objects]
+                later = [i for other in legs[n + 1 :] for i in other.objects]
                 failures += self._pick_all(plan, stop, status, list(leg.objects), later)
                 if stop.is_set():
                     break
@@ -390,21 +479,35 @@ class PlanningService:
             elif failures:
                 self._finish(status, "failed", "; ".join(failures + notes))
             else:
-                self._finish(status, "done", f"placed {status.objects_placed} objects"
-                             + ("" if len(legs) == 1 else f" from {len(legs)} stand points")
-                             + f"; the camera sees {status.objects_verified} in the box" + "".join(f"; {n}" for n in notes))
+                self._finish(
+                    status,
+                    "done",
+                    f"placed {status.objects_placed} objects"
+                    + ("" if len(legs) == 1 else f" from {len(legs)} stand points")
+                    + f"; the camera sees {status.objects_verified} in the box"
+                    + "".join(f"; {n}" for n in notes),
+                )
         except Exception as exc:  # a bug must not leave the base driving or the status stuck
             self.node.log.exception("task failed")
             self._finish(status, "failed", f"internal error: {exc}")
             self.robot.stop("planning task crashed")
 
-    def _send_route(self, route_id: str, route: Route, goal_yaw: float, world_from_odom: np.ndarray,
-                    continues: str = "") -> Reply:
+    def _send_route(
+        self, route_id: str, route: Route, goal_yaw: float, world_from_odom: np.ndarray, continues: str = ""
+    ) -> Reply:
         """Send (or refresh) a world route, re-expressed in the base's odometry frame."""
-        points, headings, yaw = route_in_odom(invert_planar(world_from_odom), route.waypoints_xy, route.headings_rad,
-                                              goal_yaw)
-        msg = BaseRoute(route_id=route_id, waypoints_xy_m=points, headings_rad=headings, has_goal_yaw=True,
-                        goal_yaw_rad=yaw, ttl_ms=2000.0, continues=continues)
+        points, headings, yaw = route_in_odom(
+            invert_planar(world_from_odom), route.waypoints_xy, route.headings_rad, goal_yaw
+        )
+        msg = BaseRoute(
+            route_id=route_id,
+            waypoints_xy_m=points,
+            headings_rad=headings,
+            has_goal_yaw=True,
+            goal_yaw_rad=yaw,
+            ttl_ms=2000.0,
+            continues=continues,
+        )
         return self.node.request(self.node.keys.base_route, msg, timeout_s=2.0)
 
     def _drive(self, plan: Plan, stop: threading.Event, status: TaskStatus) -> str:
@@ -419,8 +522,13 @@ class PlanningService:
                 break
         if not reply.ok:
             return f"the base refused the route: {reply.reason}"
-        self.node.log.info("route %s sent with the odometry correction (%.3f, %.3f, %.2f deg)", route_id, sent_with[0],
-                           sent_with[1], math.degrees(sent_with[2]))
+        self.node.log.info(
+            "route %s sent with the odometry correction (%.3f, %.3f, %.2f deg)",
+            route_id,
+            sent_with[0],
+            sent_with[1],
+            math.degrees(sent_with[2]),
+        )
         deadline, answered = time.monotonic() + cfg.drive_timeout_s, time.monotonic()
         last_check, checked_grid = time.monotonic(), self.grid_count
         resumes = 0
@@ -453,7 +561,9 @@ class PlanningService:
                 try:
                     with self._lock:
                         full = self.grid
-                    route = replan_from(full, self.pose(), plan.stand.xy_m, goal_yaw, plan.items, plan.algorithm, cfg.plan)
+                    route = replan_from(
+                        full, self.pose(), plan.stand.xy_m, goal_yaw, plan.items, plan.algorithm, cfg.plan
+                    )
                 except RouteError as exc:
                     return f"{ended}; no route from where the base stands: {exc.reason}"
                 k += 1
@@ -467,7 +577,9 @@ class PlanningService:
                 if not reply.ok and not reply.reason.startswith(NO_ANSWER) and OPERATOR_GONE not in reply.reason:
                     return f"the base refused the resumed route: {reply.reason}"
                 continue
-            elif time.monotonic() - answered > cfg.base_silent_s:  # one lost refresh is not the end: the base rests meanwhile
+            elif (
+                time.monotonic() - answered > cfg.base_silent_s
+            ):  # one lost refresh is not the end: the base rests meanwhile
                 return f"the base has not answered for {cfg.base_silent_s:.0f} s"
             if time.monotonic() - last_check >= cfg.replan_check_s and self.grid_count != checked_grid:
                 last_check, checked_grid = time.monotonic(), self.grid_count
@@ -475,7 +587,9 @@ class PlanningService:
                 new = self._replan_if_blocked(route, seg, plan)
                 if new is not None:
                     k += 1
-                    self.node.request(self.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0)
+                    self.node.request(
+                        self.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0
+                    )
                     route, route_id = new, f"{plan.plan_id}-{k}"
                     self._route_id = route_id
                     status.replans += 1
@@ -494,8 +608,16 @@ class PlanningService:
                 route_id = self._route_id
         return "cancelled by the operator"
 
-    def _resend_corrected(self, plan: Plan, route: Route, goal_yaw: float, route_id: str, k: int, status: TaskStatus,
-                          sent_with: np.ndarray) -> tuple[int, np.ndarray]:
+    def _resend_corrected(
+        self,
+        plan: Plan,
+        route: Route,
+        goal_yaw: float,
+        route_id: str,
+        k: int,
+        status: TaskStatus,
+        sent_with: np.ndarray,
+    ) -> tuple[int, np.ndarray]:
         """The camera moved the odometry correction: the same world route, re-expressed, under
         a new id that continues the old one (the base keeps its progress). (k, correction sent
         with); unchanged if the base refused (the old route ended meanwhile: its status says how)."""
@@ -509,8 +631,14 @@ class PlanningService:
         status.pose_corrections += 1
         self.node.stats["pose_corrections"] = float(status.pose_corrections)
         self._set_status(status)
-        self.node.log.info("odometry correction now (%.3f, %.3f, %.2f deg): route re-sent as %s (camera fits: %s)",
-                           now[0], now[1], math.degrees(now[2]), new_id, self.correction.counts)
+        self.node.log.info(
+            "odometry correction now (%.3f, %.3f, %.2f deg): route re-sent as %s (camera fits: %s)",
+            now[0],
+            now[1],
+            math.degrees(now[2]),
+            new_id,
+            self.correction.counts,
+        )
         return k + 1, now
 
     def _replan_if_blocked(self, route: Route, segment: int, plan: Plan) -> Route | None:
@@ -525,8 +653,9 @@ class PlanningService:
         try:
             with self._lock:
                 full = self.grid
-            return replan_from(full, pose, plan.stand.xy_m, plan.stand.heading_rad, plan.items, plan.algorithm,
-                               self.config.plan)
+            return replan_from(
+                full, pose, plan.stand.xy_m, plan.stand.heading_rad, plan.items, plan.algorithm, self.config.plan
+            )
         except RouteError as exc:
             self.node.log.warning("re-plan failed (%s); keeping the route", exc.reason)
             return None
@@ -535,25 +664,36 @@ class PlanningService:
         """Plan the route to leg ``n``'s stand point from where the base is; "" or why not."""
         with self._lock:
             grid = self.grid
-        items = leg_items(items_of(plan.tops_world, plan.box_world, self.config.arm,
-                                   plan.items[-1][2] if plan.items else 0.0), leg)
+        items = leg_items(
+            items_of(plan.tops_world, plan.box_world, self.config.arm, plan.items[-1][2] if plan.items else 0.0), leg
+        )
         try:
-            route = replan_from(grid, self.pose(), leg.stand.xy_m, leg.stand.heading_rad, items, plan.algorithm,
-                                self.config.plan)
+            route = replan_from(
+                grid, self.pose(), leg.stand.xy_m, leg.stand.heading_rad, items, plan.algorithm, self.config.plan
+            )
         except RouteError as exc:
             return f"no route to stand point {n + 1}: {exc.reason}"
         with self._lock:
             plan.stand, plan.route, plan.items, plan.revision = leg.stand, route, items, plan.revision + 1
         self.publish_route()
-        self.node.log.info("leg %d: to (%.2f, %.2f) for objects %s", n + 1, leg.stand.xy_m[0], leg.stand.xy_m[1],
-                           [plan.object_ids[i] for i in leg.objects])
+        self.node.log.info(
+            "leg %d: to (%.2f, %.2f) for objects %s",
+            n + 1,
+            leg.stand.xy_m[0],
+            leg.stand.xy_m[1],
+            [plan.object_ids[i] for i in leg.objects],
+        )
         return ""
 
-    def _pick_all(self, plan: Plan, stop: threading.Event, status: TaskStatus, indices: list[int],
-                  later: list[int]) -> list[str]:
+    def _pick_all(
+        self, plan: Plan, stop: threading.Event, status: TaskStatus, indices: list[int], later: list[int]
+    ) -> list[str]:
         """Pick and place the objects ``indices`` (into the selection) from where the base
         stands (``later``: those left for other stand points); why each one failed."""
-        if not wait_for(lambda: self.robot.odom is not None and abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01, 5.0):
+        if not wait_for(
+            lambda: self.robot.odom is not None and abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01,
+            5.0,
+        ):
             self.node.log.warning("the base is not at rest; picking anyway")
         status.state = "picking"
         self._set_status(status)
@@ -565,31 +705,47 @@ class PlanningService:
                 break
             base_from_world = invert(planar_pose(*self.pose()))
             top = self.current_top(plan, index)
-            others = [transform_points(base_from_world, self.current_top(plan, k)[None])[0]
-                      for k in [*indices[at + 1:], *later]]
+            others = [
+                transform_points(base_from_world, self.current_top(plan, k)[None])[0]
+                for k in [*indices[at + 1 :], *later]
+            ]
 
             def seen(k: int = index) -> np.ndarray | None:
                 return transform_points(invert(planar_pose(*self.pose())), self.current_top(plan, k)[None])[0]
 
             for attempt in range(1 + self.config.arm_pauses):
-                outcome = self.arm.pick_and_place(transform_points(base_from_world, top[None])[0],
-                                                  transform_points(base_from_world, box_world[None])[0], index, others,
-                                                  seen_top_in_base=seen, lifted=lambda k=index: self.lifted(plan, k),
-                                                  stop=stop)
+                outcome = self.arm.pick_and_place(
+                    transform_points(base_from_world, top[None])[0],
+                    transform_points(base_from_world, box_world[None])[0],
+                    index,
+                    others,
+                    seen_top_in_base=seen,
+                    lifted=lambda k=index: self.lifted(plan, k),
+                    stop=stop,
+                )
                 # A starved host: the robot did not answer before anything was grasped. Pause
                 # and try the object again rather than fail it (nothing is held, so nothing drops).
                 if outcome.ok or not starved_before_grasp(outcome.reason) or attempt == self.config.arm_pauses:
                     break
-                self.node.log.warning("object %d: %s; pausing %.0f s, then again (%d of %d)", track_id, outcome.reason,
-                                      self.config.arm_pause_s, attempt + 1, self.config.arm_pauses)
+                self.node.log.warning(
+                    "object %d: %s; pausing %.0f s, then again (%d of %d)",
+                    track_id,
+                    outcome.reason,
+                    self.config.arm_pause_s,
+                    attempt + 1,
+                    self.config.arm_pauses,
+                )
                 if stop.wait(self.config.arm_pause_s):
                     break
                 base_from_world = invert(planar_pose(*self.pose()))
-            self.node.log.info("object %d: top %s, box %s (base frame): %s; %s", track_id,
-                               np.round(transform_points(base_from_world, top[None])[0], 3).tolist(),
-                               np.round(transform_points(base_from_world, box_world[None])[0], 3).tolist(),
-                               "placed" if outcome.ok else outcome.reason,
-                               " > ".join(f"{b}" for _, b, _ in outcome.history))
+            self.node.log.info(
+                "object %d: top %s, box %s (base frame): %s; %s",
+                track_id,
+                np.round(transform_points(base_from_world, top[None])[0], 3).tolist(),
+                np.round(transform_points(base_from_world, box_world[None])[0], 3).tolist(),
+                "placed" if outcome.ok else outcome.reason,
+                " > ".join(f"{b}" for _, b, _ in outcome.history),
+            )
             status.grasp_retries += outcome.grasp_retries
             if outcome.ok:
                 status.objects_placed += 1
@@ -612,9 +768,14 @@ class PlanningService:
         # one leaning over a wall, 3.7 cm outside, read as inside with the walls alone)
         inner = self.config.arm.box_half_m - self.config.arm.box_wall_m - self.config.arm.object_radius_m
         seen = [False] * len(plan.labels)
-        for _ in range(self.config.verify_frames):  # a frame taken after the arm moved clear; one more if any is missing
-            if not wait_for(lambda: self.objects is not None and self.objects.frame_sim_time_s > since_s,
-                            self.config.verify_timeout_s, period_s=0.05):
+        for _ in range(
+            self.config.verify_frames
+        ):  # a frame taken after the arm moved clear; one more if any is missing
+            if not wait_for(
+                lambda: self.objects is not None and self.objects.frame_sim_time_s > since_s,
+                self.config.verify_timeout_s,
+                period_s=0.05,
+            ):
                 break
             now = self.objects
             seen = [a or b for a, b in zip(seen, seen_in_box(now, plan.labels, plan.box_world, plan.box_yaw, inner))]
@@ -623,12 +784,19 @@ class PlanningService:
                 break
         status.objects_verified = sum(seen)
         self._set_status(status)
-        self.node.log.info("the overhead camera sees %d of %d objects in the box: %s", status.objects_verified,
-                           len(seen), dict(zip(plan.labels, seen)))
+        self.node.log.info(
+            "the overhead camera sees %d of %d objects in the box: %s",
+            status.objects_verified,
+            len(seen),
+            dict(zip(plan.labels, seen)),
+        )
         if status.objects_verified >= status.objects_placed:
             return []
-        return [f"object {i} ({label}): placed, but the camera does not see it in the box"
-                for i, label, ok in zip(plan.object_ids, plan.labels, seen) if not ok]
+        return [
+            f"object {i} ({label}): placed, but the camera does not see it in the box"
+            for i, label, ok in zip(plan.object_ids, plan.labels, seen)
+            if not ok
+        ]
 
     def lifted(self, plan: Plan, index: int) -> bool | None:
         """After the ascent: did the object rise with the gripper, as the overhead camera sees
@@ -643,12 +811,21 @@ class PlanningService:
         for _ in range(2):
             before = self.objects
             hits = before.hits[before.ids.index(track_id)] if before is not None and track_id in before.ids else 0
-            if not wait_for(lambda: self.objects is not None and self.objects.frame_sim_time_s > since_s,
-                            self.config.lift_check_timeout_s, period_s=0.05):
+            if not wait_for(
+                lambda: self.objects is not None and self.objects.frame_sim_time_s > since_s,
+                self.config.lift_check_timeout_s,
+                period_s=0.05,
+            ):
                 return None
             now = self.objects
-            verdict = rose_with_gripper(now, track_id, planned, hits_before=hits, rise_m=self.config.lift_rise_m,
-                                        gate_m=self.config.track_gate_m)
+            verdict = rose_with_gripper(
+                now,
+                track_id,
+                planned,
+                hits_before=hits,
+                rise_m=self.config.lift_rise_m,
+                gate_m=self.config.track_gate_m,
+            )
             if verdict is not False:
                 return verdict
             since_s = now.frame_sim_time_s
@@ -673,9 +850,23 @@ class PlanningService:
     # --- publishing --------------------------------------------------------------------
 
     def _set_status(self, status: TaskStatus) -> None:
-        self.status = TaskStatus(**{k: getattr(status, k) for k in ("plan_id", "state", "objects_total", "objects_placed",
-                                                                    "grasp_retries", "replans", "path_length_m", "reason",
-                                                                    "pose_corrections", "objects_verified")})
+        self.status = TaskStatus(
+            **{
+                k: getattr(status, k)
+                for k in (
+                    "plan_id",
+                    "state",
+                    "objects_total",
+                    "objects_placed",
+                    "grasp_retries",
+                    "replans",
+                    "path_length_m",
+                    "reason",
+                    "pose_corrections",
+                    "objects_verified",
+                )
+            }
+        )
         self.status_out.put(self.status)
 
     def publish_route(self) -> None:
@@ -685,10 +876,20 @@ class PlanningService:
             return
         r = plan.route
         clearance = min_clearance_m(grid, r.waypoints_xy) if grid is not None else 0.0
-        self.route_out.put(PlannedRoute(plan_id=plan.plan_id, algorithm=plan.algorithm, waypoints_xy_m=r.waypoints_xy,
-                                        headings_rad=r.headings_rad, via_xy_m=np.array(plan.via, float).reshape(-1, 2),
-                                        stand_xy_m=plan.stand.xy_m, stand_yaw_rad=plan.stand.heading_rad,
-                                        length_m=r.length_m, min_clearance_m=clearance, revision=plan.revision))
+        self.route_out.put(
+            PlannedRoute(
+                plan_id=plan.plan_id,
+                algorithm=plan.algorithm,
+                waypoints_xy_m=r.waypoints_xy,
+                headings_rad=r.headings_rad,
+                via_xy_m=np.array(plan.via, float).reshape(-1, 2),
+                stand_xy_m=plan.stand.xy_m,
+                stand_yaw_rad=plan.stand.heading_rad,
+                length_m=r.length_m,
+                min_clearance_m=clearance,
+                revision=plan.revision,
+            )
+        )
         self.node.rerun.base_route(r.waypoints_xy)
         self.node.rerun.stand_point(float(plan.stand.xy_m[0]), float(plan.stand.xy_m[1]), float(plan.stand.heading_rad))
 

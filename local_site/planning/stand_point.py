@@ -37,9 +37,14 @@ class StandPointError(Exception):
         self.cause = cause
 
 
-def reach_limits_m(*, arm_reach_m: float = YOUBOT_ARM_REACH_M, arm_mount_forward_m: float = YOUBOT_ARM_MOUNT_FORWARD_M,
-                   half_length_m: float = 0.5 * YOUBOT_LENGTH_M, object_radius_m: float = 0.04,
-                   margin_m: float = 0.05) -> tuple[float, float]:
+def reach_limits_m(
+    *,
+    arm_reach_m: float = YOUBOT_ARM_REACH_M,
+    arm_mount_forward_m: float = YOUBOT_ARM_MOUNT_FORWARD_M,
+    half_length_m: float = 0.5 * YOUBOT_LENGTH_M,
+    object_radius_m: float = 0.04,
+    margin_m: float = 0.05,
+) -> tuple[float, float]:
     """(S, D) for eq. 21 from the robot: S keeps the object clear of the base's front edge,
     D is the reach straight ahead (mount offset + arm reach)."""
     return half_length_m + object_radius_m + margin_m, arm_mount_forward_m + arm_reach_m
@@ -108,10 +113,17 @@ def candidates(objects: np.ndarray, start: np.ndarray, config: StandPointConfig)
     return np.repeat(points, len(offsets), axis=0), heading
 
 
-def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid: OccupancyGrid,
-                     config: StandPointConfig = StandPointConfig(), *,
-                     accept: Callable[[StandPoint], bool] | None = None, max_accept_tries: int = 8,
-                     refused_spacing_m: float = 0.1, rank: Rank | None = None) -> StandPoint:
+def find_stand_point(
+    objects_xy_m: np.ndarray,
+    start_xy_m: Sequence[float],
+    grid: OccupancyGrid,
+    config: StandPointConfig = StandPointConfig(),
+    *,
+    accept: Callable[[StandPoint], bool] | None = None,
+    max_accept_tries: int = 8,
+    refused_spacing_m: float = 0.1,
+    rank: Rank | None = None,
+) -> StandPoint:
     """The collision-free, reachable stand point for all objects that ranks best (default:
     nearest the start, eq. 20), or StandPointError with the reason.
 
@@ -148,8 +160,14 @@ def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid
         in_reach[inside] = reachable[rc[inside, 0], rc[inside, 1]]
 
     def free(i: int) -> bool:
-        return footprint_free(grid, cand[i], heading[i], length_m=config.length_m, width_m=config.width_m,
-                              margin_m=config.footprint_margin_m)
+        return footprint_free(
+            grid,
+            cand[i],
+            heading[i],
+            length_m=config.length_m,
+            width_m=config.width_m,
+            margin_m=config.footprint_margin_m,
+        )
 
     refused: list[np.ndarray] = []
     for i in idx[in_reach]:
@@ -162,15 +180,23 @@ def find_stand_point(objects_xy_m: np.ndarray, start_xy_m: Sequence[float], grid
         if len(refused) >= max_accept_tries:
             break
     if refused:
-        raise StandPointError(f"{len(refused)} collision-free, reachable stand points were refused by the caller's "
-                              f"check, the nearest at ({refused[0][0]:.2f}, {refused[0][1]:.2f})", cause="refused")
+        raise StandPointError(
+            f"{len(refused)} collision-free, reachable stand points were refused by the caller's "
+            f"check, the nearest at ({refused[0][0]:.2f}, {refused[0][1]:.2f})",
+            cause="refused",
+        )
     if any(free(i) for i in idx[~in_reach][:2000]):
-        raise StandPointError(f"collision-free stand points exist but none is reachable from the start "
-                              f"({start[0]:.2f}, {start[1]:.2f}) with {config.route_robot_radius_m:.2f} m robot radius",
-                              cause="unreachable")
-    raise StandPointError(f"all {len(idx)} stand points within reach of the {len(objects)} objects put the "
-                          f"{config.length_m:.2f} x {config.width_m:.2f} m footprint "
-                          f"(+{config.footprint_margin_m:.2f} m) on an obstacle", cause="blocked")
+        raise StandPointError(
+            f"collision-free stand points exist but none is reachable from the start "
+            f"({start[0]:.2f}, {start[1]:.2f}) with {config.route_robot_radius_m:.2f} m robot radius",
+            cause="unreachable",
+        )
+    raise StandPointError(
+        f"all {len(idx)} stand points within reach of the {len(objects)} objects put the "
+        f"{config.length_m:.2f} x {config.width_m:.2f} m footprint "
+        f"(+{config.footprint_margin_m:.2f} m) on an obstacle",
+        cause="blocked",
+    )
 
 
 def _reachable_cells(grid: OccupancyGrid, start: np.ndarray, radius_m: float | None) -> np.ndarray | None:
@@ -181,8 +207,11 @@ def _reachable_cells(grid: OccupancyGrid, start: np.ndarray, radius_m: float | N
     free = ~grid.inflate(radius_m, edge_occupied=True).cells
     rc = grid.cell_of(start)
     if not grid.in_bounds(rc)[0] or not free[rc[0, 0], rc[0, 1]]:
-        raise StandPointError(f"the start ({start[0]:.2f}, {start[1]:.2f}) is off the grid or closer than "
-                              f"{radius_m:.2f} m to an obstacle", cause="start_blocked")
+        raise StandPointError(
+            f"the start ({start[0]:.2f}, {start[1]:.2f}) is off the grid or closer than "
+            f"{radius_m:.2f} m to an obstacle",
+            cause="start_blocked",
+        )
     _, labels = cv2.connectedComponents(free.astype(np.uint8), connectivity=4)
     return labels == labels[rc[0, 0], rc[0, 1]]
 
@@ -192,8 +221,13 @@ def _infeasible(objects: np.ndarray, s_m: float, d_m: float, config: StandPointC
     gaps = np.linalg.norm(objects[:, None, :] - objects[None, :, :], axis=2)
     i, j = np.unravel_index(int(np.argmax(gaps)), gaps.shape)
     if gaps[i, j] > 2.0 * d_m:
-        return StandPointError(f"objects {i} and {j} are {gaps[i, j]:.2f} m apart: no stand point within "
-                               f"{d_m:.2f} m of both", cause="too_far_apart")
+        return StandPointError(
+            f"objects {i} and {j} are {gaps[i, j]:.2f} m apart: no stand point within {d_m:.2f} m of both",
+            cause="too_far_apart",
+        )
     reach = "" if config.arm_reach_m is None else f" with the arm ({config.arm_reach_m:.2f} m) reaching each"
-    return StandPointError(f"no stand point is between {s_m:.2f} and {d_m:.2f} m from all {len(objects)} "
-                           f"objects{reach} (objects spread {gaps[i, j]:.2f} m)", cause="out_of_reach")
+    return StandPointError(
+        f"no stand point is between {s_m:.2f} and {d_m:.2f} m from all {len(objects)} "
+        f"objects{reach} (objects spread {gaps[i, j]:.2f} m)",
+        cause="out_of_reach",
+    )

@@ -26,8 +26,15 @@ from common.transforms import invert, planar_pose, transform_points
 from local_site.planning.arm_task import ArmTaskConfig, task_targets, unreachable
 from local_site.planning.item_clearance import clearance_to, floor_prism
 from local_site.planning.occupancy import OccupancyGrid
-from local_site.planning.route import (YOUBOT_FOOTPRINT_M, Route, RouteError, footprint_collision, plan_headings,
-                                       replan_through, route_poses)
+from local_site.planning.route import (
+    YOUBOT_FOOTPRINT_M,
+    Route,
+    RouteError,
+    footprint_collision,
+    plan_headings,
+    replan_through,
+    route_poses,
+)
 from local_site.planning.stand_point import StandPoint, StandPointConfig, StandPointError, find_stand_point
 from local_site.teaching.ik import ArmIk
 
@@ -61,22 +68,32 @@ class TaskPlanConfig:
     rank_item_clearance_cap_m: float = 0.04  # ... to the items (the arm must still reach them) ...
     rank_reach_cap_m: float = 0.04  # ... and reach to spare
     rank_start_weight: float = 0.01  # per metre from the start: a tie-break
-    docking_m: tuple[float, ...] = (0.3, 0.18)  # the straight last stretch into the stand point, tried in turn (then none)
+    docking_m: tuple[float, ...] = (
+        0.3,
+        0.18,
+    )  # the straight last stretch into the stand point, tried in turn (then none)
 
     def __post_init__(self) -> None:
         if not 0 < self.min_distance_m < self.max_distance_m:
             raise ValueError("need 0 < min_distance_m < max_distance_m")
 
 
-def items_of(tops: np.ndarray, box: np.ndarray, arm: ArmTaskConfig, box_yaw_rad: float = 0.0,
-             uncertainty_m: np.ndarray | None = None, k: float = 2.0) -> list[Item]:
+def items_of(
+    tops: np.ndarray,
+    box: np.ndarray,
+    arm: ArmTaskConfig,
+    box_yaw_rad: float = 0.0,
+    uncertainty_m: np.ndarray | None = None,
+    k: float = 2.0,
+) -> list[Item]:
     """The selected objects (squares around their discs) and the box (its square outline, at
     the yaw perception measured), each grown by ``k`` times its measured position
     uncertainty (one per object, then the box; perception's spread of the track's detections)."""
     n = len(tops)
     grow = np.zeros(n + 1) if uncertainty_m is None else k * np.nan_to_num(np.asarray(uncertainty_m, float), nan=0.0)
     return [(np.asarray(t, float)[:2], arm.object_radius_m + float(grow[i]), 0.0) for i, t in enumerate(tops)] + [
-        (np.asarray(box, float)[:2], arm.box_half_m + BOX_ALLOWANCE_M + float(grow[n]), float(box_yaw_rad))]
+        (np.asarray(box, float)[:2], arm.box_half_m + BOX_ALLOWANCE_M + float(grow[n]), float(box_yaw_rad))
+    ]
 
 
 def clear_items(grid: OccupancyGrid, items: list[tuple[np.ndarray, float]]) -> OccupancyGrid:
@@ -92,13 +109,14 @@ def clear_items(grid: OccupancyGrid, items: list[tuple[np.ndarray, float]]) -> O
 
 def items_grid(grid: OccupancyGrid, items: list[Item]) -> OccupancyGrid:
     """Only the items, as their squares (the cells those overlap)."""
-    return OccupancyGrid.from_boxes([(f"item_{k}", xy[:2], (h, h), yaw) for k, (xy, h, yaw) in enumerate(items)],
-                                    grid.extent_m, grid.resolution_m)
+    return OccupancyGrid.from_boxes(
+        [(f"item_{k}", xy[:2], (h, h), yaw) for k, (xy, h, yaw) in enumerate(items)], grid.extent_m, grid.resolution_m
+    )
 
 
 def grown(items: list[Item], grid: OccupancyGrid, config: TaskPlanConfig) -> list[tuple[np.ndarray, float]]:
     """Discs as far as the map's blobs of the items reach (their squares, its growth and a cell)."""
-    return [(xy, h * 2 ** 0.5 + config.map_grow_m + 1.5 * grid.resolution_m) for xy, h, _ in items]
+    return [(xy, h * 2**0.5 + config.map_grow_m + 1.5 * grid.resolution_m) for xy, h, _ in items]
 
 
 def clutter_grid(grid: OccupancyGrid, items: list[Item], config: TaskPlanConfig) -> OccupancyGrid:
@@ -111,20 +129,38 @@ def task_grid(grid: OccupancyGrid, items: list[Item], config: TaskPlanConfig) ->
     return clear_items(grid, grown(items, grid, config)).merge(items_grid(grid, items))
 
 
-def route_to(grid: OccupancyGrid, start: np.ndarray, goal_xy: np.ndarray, goal_yaw: float,
-             via: list[tuple[float, float]], algorithm: str, config: TaskPlanConfig) -> Route:
+def route_to(
+    grid: OccupancyGrid,
+    start: np.ndarray,
+    goal_xy: np.ndarray,
+    goal_yaw: float,
+    via: list[tuple[float, float]],
+    algorithm: str,
+    config: TaskPlanConfig,
+) -> Route:
     """The route from the base pose ``start`` (x, y, yaw) through ``via`` onto the goal pose."""
-    return replan_through(grid, start[:2], goal_xy, via, algorithm=algorithm, start_yaw_rad=float(start[2]),
-                          goal_yaw_rad=float(goal_yaw), footprint_margin_m=config.footprint_margin_m,
-                          clearance_weight=config.clearance_weight, clearance_falloff_m=config.clearance_falloff_m)
+    return replan_through(
+        grid,
+        start[:2],
+        goal_xy,
+        via,
+        algorithm=algorithm,
+        start_yaw_rad=float(start[2]),
+        goal_yaw_rad=float(goal_yaw),
+        footprint_margin_m=config.footprint_margin_m,
+        clearance_weight=config.clearance_weight,
+        clearance_falloff_m=config.clearance_falloff_m,
+    )
 
 
-def items_hit(items: list[Item], route: Route, start_yaw: float, goal_yaw: float, margin_m: float,
-              step_m: float = 0.02) -> tuple[float, float, float] | None:
+def items_hit(
+    items: list[Item], route: Route, start_yaw: float, goal_yaw: float, margin_m: float, step_m: float = 0.02
+) -> tuple[float, float, float] | None:
     """The first (x, y, yaw) on ``route`` where the footprint comes closer than ``margin_m``
     to an item (exactly, item_clearance.py), or None."""
-    poses = route_poses(route.waypoints_xy, route.headings_rad, start_yaw_rad=start_yaw, goal_yaw_rad=goal_yaw,
-                        step_m=step_m)
+    poses = route_poses(
+        route.waypoints_xy, route.headings_rad, start_yaw_rad=start_yaw, goal_yaw_rad=goal_yaw, step_m=step_m
+    )
     least, k = clearance_to(poses, item_prisms(items), YOUBOT_FOOTPRINT_M)
     return None if least >= margin_m else tuple(float(v) for v in poses[k])  # type: ignore[return-value]
 
@@ -151,17 +187,29 @@ def _rank(clutter: OccupancyGrid, items: list[Item], start: np.ndarray, config: 
             d = np.asarray(xy, float)[:2] - points
             local = np.abs(np.stack((c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]), axis=1))
             to_items = np.minimum(to_items, np.linalg.norm(np.maximum(local - half, 0.0), axis=1) - h * math.sqrt(2))
-        score = (np.minimum(np.maximum(to_clutter, 0.0), config.rank_clearance_cap_m)
-                 + np.minimum(np.maximum(to_items, -1.0), config.rank_item_clearance_cap_m)
-                 + np.minimum(reach, config.rank_reach_cap_m))
+        score = (
+            np.minimum(np.maximum(to_clutter, 0.0), config.rank_clearance_cap_m)
+            + np.minimum(np.maximum(to_items, -1.0), config.rank_item_clearance_cap_m)
+            + np.minimum(reach, config.rank_reach_cap_m)
+        )
         return -score + config.rank_start_weight * np.linalg.norm(points - start[:2], axis=1)
 
     return cost
 
 
-def plan_task(full_grid: OccupancyGrid, tops: np.ndarray, box: np.ndarray, start: np.ndarray, *, algorithm: str,
-              config: TaskPlanConfig, arm: ArmTaskConfig, ik: ArmIk, box_yaw_rad: float = 0.0,
-              uncertainty_m: np.ndarray | None = None) -> tuple[StandPoint, Route]:
+def plan_task(
+    full_grid: OccupancyGrid,
+    tops: np.ndarray,
+    box: np.ndarray,
+    start: np.ndarray,
+    *,
+    algorithm: str,
+    config: TaskPlanConfig,
+    arm: ArmTaskConfig,
+    ik: ArmIk,
+    box_yaw_rad: float = 0.0,
+    uncertainty_m: np.ndarray | None = None,
+) -> tuple[StandPoint, Route]:
     """The stand point and the route to it; StandPointError or RouteError with the reason.
     ``uncertainty_m`` (one per object, then the box) grows each item's outline."""
     tops, box, start = np.asarray(tops, float).reshape(-1, 3), np.asarray(box, float), np.asarray(start, float)
@@ -177,29 +225,44 @@ def plan_task(full_grid: OccupancyGrid, tops: np.ndarray, box: np.ndarray, start
             reasons.append(f"the base would stand {least * 100:.1f} cm from an object or the box")
             return False
         base_from_world = invert(planar_pose(point.xy_m[0], point.xy_m[1], point.heading_rad))
-        targets = task_targets(list(transform_points(base_from_world, tops)),
-                               transform_points(base_from_world, box[None])[0], arm)
+        targets = task_targets(
+            list(transform_points(base_from_world, tops)), transform_points(base_from_world, box[None])[0], arm
+        )
         why = unreachable(ik, targets, slack_m=config.reach_slack_m)
         if why:
             reasons.append(f"arm cannot reach {why}")
             return False
         try:
             routes[(float(point.xy_m[0]), float(point.xy_m[1]))] = replan_from(
-                full_grid, start, point.xy_m, point.heading_rad, items, algorithm, config)
+                full_grid, start, point.xy_m, point.heading_rad, items, algorithm, config
+            )
         except RouteError as exc:
             reasons.append(exc.reason)
             return False
         return True
 
-    sp_config = StandPointConfig(min_distance_m=config.min_distance_m, max_distance_m=config.max_distance_m,
-                                 arm_reach_m=config.arm_reach_m, footprint_margin_m=config.stand_margin_m,
-                                 around_each=True, heading_offsets_rad=config.heading_offsets_rad,
-                                 radial_step_m=config.radial_step_m, angular_step_rad=config.angular_step_rad)
+    sp_config = StandPointConfig(
+        min_distance_m=config.min_distance_m,
+        max_distance_m=config.max_distance_m,
+        arm_reach_m=config.arm_reach_m,
+        footprint_margin_m=config.stand_margin_m,
+        around_each=True,
+        heading_offsets_rad=config.heading_offsets_rad,
+        radial_step_m=config.radial_step_m,
+        angular_step_rad=config.angular_step_rad,
+    )
     points = np.vstack((tops[:, :2], box[None, :2]))
     try:
-        stand = find_stand_point(points, start[:2], clutter, sp_config, accept=accept,
-                                 max_accept_tries=config.max_accept_tries, refused_spacing_m=0.03,
-                                 rank=_rank(clutter, items, start, config))
+        stand = find_stand_point(
+            points,
+            start[:2],
+            clutter,
+            sp_config,
+            accept=accept,
+            max_accept_tries=config.max_accept_tries,
+            refused_spacing_m=0.03,
+            rank=_rank(clutter, items, start, config),
+        )
     except StandPointError as exc:
         if exc.cause == "refused" and reasons:
             raise StandPointError(f"{exc.reason}; first: {reasons[0]}", cause="refused") from None
@@ -207,7 +270,14 @@ def plan_task(full_grid: OccupancyGrid, tops: np.ndarray, box: np.ndarray, start
     return stand, routes[(float(stand.xy_m[0]), float(stand.xy_m[1]))]
 
 
-def _headings_with_items(route: Route, grid: OccupancyGrid, clutter: OccupancyGrid, start: np.ndarray, goal_yaw: float, config: TaskPlanConfig) -> Route | None:
+def _headings_with_items(
+    route: Route,
+    grid: OccupancyGrid,
+    clutter: OccupancyGrid,
+    start: np.ndarray,
+    goal_yaw: float,
+    config: TaskPlanConfig,
+) -> Route | None:
     """The same waypoints with yaws planned against clutter and items, if they keep the full
     margin to the clutter; else None."""
     kw = {"start_yaw_rad": float(start[2]), "goal_yaw_rad": float(goal_yaw)}
@@ -220,8 +290,15 @@ def _headings_with_items(route: Route, grid: OccupancyGrid, clutter: OccupancyGr
     return dataclasses.replace(route, headings_rad=headings)
 
 
-def replan_from(full_grid: OccupancyGrid, pose: np.ndarray, goal_xy: np.ndarray, goal_yaw: float, items: list[Item],
-                algorithm: str, config: TaskPlanConfig) -> Route:
+def replan_from(
+    full_grid: OccupancyGrid,
+    pose: np.ndarray,
+    goal_xy: np.ndarray,
+    goal_yaw: float,
+    items: list[Item],
+    algorithm: str,
+    config: TaskPlanConfig,
+) -> Route:
     """A route from ``pose`` to the stand point: on the clutter with the full margin, kept
     off the items (yaws planned again with them if need be), driving straight in over the
     last ``docking_m`` (the first that works, else direct); RouteError (the last reason) if none."""
@@ -238,8 +315,9 @@ def replan_from(full_grid: OccupancyGrid, pose: np.ndarray, goal_xy: np.ndarray,
     raise error
 
 
-def keep_off_items(route: Route, full_grid: OccupancyGrid, items: list[Item], pose: np.ndarray, goal_yaw: float,
-                   config: TaskPlanConfig) -> Route:
+def keep_off_items(
+    route: Route, full_grid: OccupancyGrid, items: list[Item], pose: np.ndarray, goal_yaw: float, config: TaskPlanConfig
+) -> Route:
     """``route`` if it keeps ``item_margin_m`` off the items (exactly), else the same
     waypoints with yaws planned again with them; RouteError if that does not help either."""
     hit = items_hit(items, route, float(pose[2]), goal_yaw, config.item_margin_m)
@@ -248,20 +326,24 @@ def keep_off_items(route: Route, full_grid: OccupancyGrid, items: list[Item], po
     clutter = clutter_grid(full_grid, items, config)
     fixed = _headings_with_items(route, task_grid(full_grid, items, config), clutter, pose, goal_yaw, config)
     if fixed is None or items_hit(items, fixed, float(pose[2]), goal_yaw, config.item_margin_m) is not None:
-        raise RouteError(f"the base would touch an object or the box at ({hit[0]:.2f}, {hit[1]:.2f}, {hit[2]:.2f} rad)",
-                         cause="footprint")
+        raise RouteError(
+            f"the base would touch an object or the box at ({hit[0]:.2f}, {hit[1]:.2f}, {hit[2]:.2f} rad)",
+            cause="footprint",
+        )
     return fixed
 
 
-def blocked_ahead(grid: OccupancyGrid, route: Route, segment: int, pose: np.ndarray, goal_yaw: float,
-                  config: TaskPlanConfig) -> tuple[float, float, float] | None:
+def blocked_ahead(
+    grid: OccupancyGrid, route: Route, segment: int, pose: np.ndarray, goal_yaw: float, config: TaskPlanConfig
+) -> tuple[float, float, float] | None:
     """Where the rest of ``route`` (from ``pose`` on, segment ``segment`` onwards) now hits the
     task grid, or None."""
     if segment >= len(route.headings_rad):  # only the final turn is left: checked when planned
         return None
-    rest = np.vstack((np.asarray(pose, float)[:2], route.waypoints_xy[segment + 1:]))
-    return footprint_collision(grid, rest, route.headings_rad[segment:], start_yaw_rad=float(pose[2]),
-                               goal_yaw_rad=goal_yaw)
+    rest = np.vstack((np.asarray(pose, float)[:2], route.waypoints_xy[segment + 1 :]))
+    return footprint_collision(
+        grid, rest, route.headings_rad[segment:], start_yaw_rad=float(pose[2]), goal_yaw_rad=goal_yaw
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,9 +355,19 @@ class Leg:
     route: Route  # from the start (the first leg) or the previous leg's stand point
 
 
-def plan_legs(full_grid: OccupancyGrid, tops: np.ndarray, box: np.ndarray, start: np.ndarray, *, algorithm: str,
-              config: TaskPlanConfig, arm: ArmTaskConfig, ik: ArmIk, box_yaw_rad: float = 0.0,
-              uncertainty_m: np.ndarray | None = None) -> list[Leg]:
+def plan_legs(
+    full_grid: OccupancyGrid,
+    tops: np.ndarray,
+    box: np.ndarray,
+    start: np.ndarray,
+    *,
+    algorithm: str,
+    config: TaskPlanConfig,
+    arm: ArmTaskConfig,
+    ik: ArmIk,
+    box_yaw_rad: float = 0.0,
+    uncertainty_m: np.ndarray | None = None,
+) -> list[Leg]:
     """One stand point for every object if there is one; else the task split as a person
     would: the largest subset one stand point serves, then the rest from a second (and so
     on). StandPointError or RouteError (the whole selection's reason) if no split serves."""
@@ -284,9 +376,18 @@ def plan_legs(full_grid: OccupancyGrid, tops: np.ndarray, box: np.ndarray, start
 
     def one(indices: tuple[int, ...], here: np.ndarray, tries: int) -> Leg:
         idx = list(indices)
-        stand, route = plan_task(full_grid, tops[idx], box, here, algorithm=algorithm,
-                                 config=dataclasses.replace(config, max_accept_tries=tries), arm=arm, ik=ik,
-                                 box_yaw_rad=box_yaw_rad, uncertainty_m=np.append(spread[idx], spread[-1]))
+        stand, route = plan_task(
+            full_grid,
+            tops[idx],
+            box,
+            here,
+            algorithm=algorithm,
+            config=dataclasses.replace(config, max_accept_tries=tries),
+            arm=arm,
+            ik=ik,
+            box_yaw_rad=box_yaw_rad,
+            uncertainty_m=np.append(spread[idx], spread[-1]),
+        )
         return Leg(indices, stand, route)
 
     def split(indices: tuple[int, ...], here: np.ndarray) -> list[Leg] | None:
@@ -320,6 +421,9 @@ def plan_legs(full_grid: OccupancyGrid, tops: np.ndarray, box: np.ndarray, start
                     one((i,), np.asarray(start, float), config.split_accept_tries)
                 except (StandPointError, RouteError) as exc:
                     alone.append(f"selected object {i + 1} cannot be served on its own: {exc.reason}")
-            raise type(whole)(f"{whole.reason}; no split of the {len(tops)} objects over several stand points serves "
-                              f"them either{''.join('; ' + a for a in alone)}", cause=whole.cause) from None
+            raise type(whole)(
+                f"{whole.reason}; no split of the {len(tops)} objects over several stand points serves "
+                f"them either{''.join('; ' + a for a in alone)}",
+                cause=whole.cause,
+            ) from None
         return legs

@@ -85,8 +85,7 @@ def _still(state: ArmState, q_rad: np.ndarray | None, config: CaptureConfig) -> 
     return near and float(np.max(np.abs(state.velocity_rad_s))) < config.settle_velocity_rad_s
 
 
-def wait_still(arm_history: ArmHistory, q_rad: np.ndarray, config: CaptureConfig,
-               stop: threading.Event) -> float:
+def wait_still(arm_history: ArmHistory, q_rad: np.ndarray, config: CaptureConfig, stop: threading.Event) -> float:
     """Sim time at which the arm has been at ``q_rad`` and still for ``settle_hold_s``."""
     deadline = time.monotonic() + config.settle_timeout_s
     still_since_s: float | None = None
@@ -110,9 +109,17 @@ def _consistent(points: np.ndarray) -> np.ndarray:
     return close if close.any() else np.ones(len(points), dtype=bool)
 
 
-def _capture_camera(capture: StopCapture, camera: str, source: FrameSource, *, settled_s: float,
-                    kin: ArmKinematics, arm_history: ArmHistory, config: CaptureConfig,
-                    stop: threading.Event) -> None:
+def _capture_camera(
+    capture: StopCapture,
+    camera: str,
+    source: FrameSource,
+    *,
+    settled_s: float,
+    kin: ArmKinematics,
+    arm_history: ArmHistory,
+    config: CaptureConfig,
+    stop: threading.Event,
+) -> None:
     in_base, in_camera = [], []
     problems: collections.Counter[str] = collections.Counter()
     deadline = time.monotonic() + config.frame_timeout_s
@@ -139,17 +146,29 @@ def _capture_camera(capture: StopCapture, camera: str, source: FrameSource, *, s
         capture.in_camera_m[camera] = np.array(in_camera)[keep].mean(axis=0)
         return
     seen = len(in_camera) + sum(problems.values())
-    why = (problems.most_common(1)[0][0] if problems
-           else f"no frame after the arm settled within {config.frame_timeout_s} s")
+    why = (
+        problems.most_common(1)[0][0]
+        if problems
+        else f"no frame after the arm settled within {config.frame_timeout_s} s"
+    )
     capture.failures[camera] = f"marker measured in {len(in_camera)} of {seen} frames ({why})"
 
 
-def capture_stop(index: int, q_rad: np.ndarray, *, sources: dict[str, FrameSource], kin: ArmKinematics,
-                 arm_history: ArmHistory, config: CaptureConfig, stop: threading.Event) -> StopCapture:
+def capture_stop(
+    index: int,
+    q_rad: np.ndarray,
+    *,
+    sources: dict[str, FrameSource],
+    kin: ArmKinematics,
+    arm_history: ArmHistory,
+    config: CaptureConfig,
+    stop: threading.Event,
+) -> StopCapture:
     """Wait until the arm rests at ``q_rad``, then measure the marker in every camera."""
     settled_s = wait_still(arm_history, q_rad, config, stop)
     capture = StopCapture(index=index, q_rad=np.asarray(q_rad, dtype=float).copy())
     for camera, source in sources.items():
-        _capture_camera(capture, camera, source, settled_s=settled_s, kin=kin, arm_history=arm_history,
-                        config=config, stop=stop)
+        _capture_camera(
+            capture, camera, source, settled_s=settled_s, kin=kin, arm_history=arm_history, config=config, stop=stop
+        )
     return capture

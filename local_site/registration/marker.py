@@ -95,10 +95,12 @@ def largest_blob(mask: np.ndarray, config: MarkerConfig) -> np.ndarray:
     best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     area = int(stats[best, cv2.CC_STAT_AREA])
     if area < config.min_area_px:
-        raise MarkerError(f"largest marker-coloured blob has {area} px, fewer than {config.min_area_px}",
-                          cause="too_small")
-    x, y, w, h = (int(stats[best, i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
-                                                 cv2.CC_STAT_HEIGHT))
+        raise MarkerError(
+            f"largest marker-coloured blob has {area} px, fewer than {config.min_area_px}", cause="too_small"
+        )
+    x, y, w, h = (
+        int(stats[best, i]) for i in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT)
+    )
     m = config.border_margin_px
     if x < m or y < m or x + w > mask.shape[1] - m or y + h > mask.shape[0] - m:
         raise MarkerError(f"marker blob at x {x}..{x + w}, y {y}..{y + h} touches the image border", cause="border")
@@ -116,8 +118,9 @@ def _on_sphere(residual_m: np.ndarray, previous: np.ndarray, config: MarkerConfi
     return np.abs(residual_m) <= max(config.outlier_sigmas * spread_m, config.inlier_floor_m)
 
 
-def fit_sphere_known_radius(points_m: np.ndarray, centre_guess_m: np.ndarray, config: MarkerConfig
-                            ) -> tuple[np.ndarray, np.ndarray, float]:
+def fit_sphere_known_radius(
+    points_m: np.ndarray, centre_guess_m: np.ndarray, config: MarkerConfig
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Robust Gauss-Newton for the centre c of a sphere of radius r through ``points_m``.
 
     Returns (centre, inlier mask, rms of the inliers' residuals |p - c| - r).
@@ -141,8 +144,9 @@ def fit_sphere_known_radius(points_m: np.ndarray, centre_guess_m: np.ndarray, co
     return centre, keep, float(np.sqrt(np.mean(residual[keep] ** 2))) if keep.any() else float("inf")
 
 
-def refine_along_rays(points_m: np.ndarray, centre_m: np.ndarray, config: MarkerConfig
-                      ) -> tuple[np.ndarray, np.ndarray, float]:
+def refine_along_rays(
+    points_m: np.ndarray, centre_m: np.ndarray, config: MarkerConfig
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Refit the centre with residuals along each pixel's ray (measured minus predicted range).
 
     Depth noise moves a point along its ray, not towards the centre; near the rim that
@@ -180,12 +184,14 @@ def _plane_rms(points_m: np.ndarray) -> float:
     return float(singular[-1] / np.sqrt(len(points_m)))
 
 
-def find_marker(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics,
-                config: MarkerConfig = MarkerConfig()) -> MarkerDetection:
+def find_marker(
+    rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, config: MarkerConfig = MarkerConfig()
+) -> MarkerDetection:
     """The marker sphere's centre in the camera frame; raises MarkerError with the reason."""
     if rgb.shape[:2] != depth_m.shape or rgb.shape[:2] != (intrinsics.height, intrinsics.width):
-        raise ValueError(f"rgb {rgb.shape}, depth {depth_m.shape} and intrinsics "
-                         f"{intrinsics.width}x{intrinsics.height} disagree")
+        raise ValueError(
+            f"rgb {rgb.shape}, depth {depth_m.shape} and intrinsics {intrinsics.width}x{intrinsics.height} disagree"
+        )
     blob = largest_blob(marker_mask(rgb, config), config)
     moments = cv2.moments(blob, binaryImage=True)
     centroid = (moments["m10"] / moments["m00"], moments["m01"] / moments["m00"])
@@ -197,8 +203,9 @@ def find_marker(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrins
     z = depth_m[vs, us].astype(np.float64)
     valid = np.isfinite(z) & (z > 0)
     if np.count_nonzero(valid) < config.min_depth_pixels:
-        raise MarkerError(f"only {np.count_nonzero(valid)} marker pixels have depth, need {config.min_depth_pixels}",
-                          cause="no_depth")
+        raise MarkerError(
+            f"only {np.count_nonzero(valid)} marker pixels have depth, need {config.min_depth_pixels}", cause="no_depth"
+        )
     points = back_project_many(intrinsics, np.stack((us[valid], vs[valid]), axis=1), z[valid])
 
     # Start on the centroid's ray, a little behind the median surface point.
@@ -209,8 +216,9 @@ def find_marker(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrins
     if keep.sum() >= config.min_depth_pixels:
         centre, keep, rms = refine_along_rays(points, centre, config)
     if keep.sum() < max(config.min_depth_pixels, len(points) // 2):
-        raise MarkerError(f"only {int(keep.sum())} of {len(points)} depth pixels lie on a {config.radius_m} m sphere",
-                          cause="bad_fit")
+        raise MarkerError(
+            f"only {int(keep.sum())} of {len(points)} depth pixels lie on a {config.radius_m} m sphere", cause="bad_fit"
+        )
     # The centre must sit on the colour blob's ray, and the points must be curved like the
     # ball: a cap of radius r is ~r/4 rms away from its best plane, a flat blue patch is not.
     lateral_m = float(np.linalg.norm(centre - (centre @ ray) * ray))
@@ -218,7 +226,15 @@ def find_marker(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: PinholeIntrins
         raise MarkerError(f"sphere fit is {1000 * lateral_m:.1f} mm off the colour blob's ray", cause="bad_fit")
     plane_rms_m = _plane_rms(points[keep])
     if rms > config.max_sphere_to_plane_rms * plane_rms_m:
-        raise MarkerError(f"the marker pixels are flat (plane rms {1000 * plane_rms_m:.1f} mm, sphere rms "
-                          f"{1000 * rms:.1f} mm): not a {config.radius_m} m ball", cause="bad_fit")
-    return MarkerDetection(centre_in_camera_m=centre, centroid_uv=centroid, area_px=int(moments["m00"]),
-                           depth_pixels=int(keep.sum()), rms_m=rms)
+        raise MarkerError(
+            f"the marker pixels are flat (plane rms {1000 * plane_rms_m:.1f} mm, sphere rms "
+            f"{1000 * rms:.1f} mm): not a {config.radius_m} m ball",
+            cause="bad_fit",
+        )
+    return MarkerDetection(
+        centre_in_camera_m=centre,
+        centroid_uv=centroid,
+        area_px=int(moments["m00"]),
+        depth_pixels=int(keep.sum()),
+        rms_m=rms,
+    )

@@ -102,11 +102,13 @@ class RegistrationService:
     def __init__(self, node: Node, config: RegistrationConfig) -> None:
         self.node, self.config = node, config
         self.kin = ArmKinematics()
-        targets = square_corners(centre_xy_m=config.square_centre_m, side_m=config.square_side_m,
-                                 heights_m=config.heights_m)
+        targets = square_corners(
+            centre_xy_m=config.square_centre_m, side_m=config.square_side_m, heights_m=config.heights_m
+        )
         # Planned once, up front: a layout the arm cannot reach fails the service's start.
-        self.stops_rad = plan_stops(self.kin, targets, wrist_pitch_rad=config.wrist_pitch_rad,
-                                    clearance=config.clearance)
+        self.stops_rad = plan_stops(
+            self.kin, targets, wrist_pitch_rad=config.wrist_pitch_rad, clearance=config.clearance
+        )
         self.robot = RobotClient(node)
         self.arm_history = ArmHistory()
         node.subscribe(node.keys.arm_state, ArmState, self.arm_history.append)
@@ -134,19 +136,25 @@ class RegistrationService:
         cameras = list(msg.cameras) or list(self.config.cameras)
         unknown = sorted(set(cameras) - set(self.config.cameras))
         if unknown:
-            return Reply(ok=False,
-                         reason=f"unknown cameras {unknown}; this service registers {list(self.config.cameras)}")
+            return Reply(
+                ok=False, reason=f"unknown cameras {unknown}; this service registers {list(self.config.cameras)}"
+            )
         state = self.robot.arm_state
         if state is None:
             return Reply(ok=False, reason="no arm state from the robot yet")
         if state.mode == "program":
             return Reply(ok=False, reason=f"the arm is running program {state.program_id}; try again when it is done")
         tol = JOINT_LIMIT_TOLERANCE_RAD
-        outside = [i + 1 for i, (q, (lo, hi)) in enumerate(zip(state.position_rad, ARM_LIMITS_RAD))
-                   if not lo - tol <= q <= hi + tol]  # also keeps the path check below bounded
+        outside = [
+            i + 1
+            for i, (q, (lo, hi)) in enumerate(zip(state.position_rad, ARM_LIMITS_RAD))
+            if not lo - tol <= q <= hi + tol
+        ]  # also keeps the path check below bounded
         if outside:
-            return Reply(ok=False, reason=f"the arm state puts joints {outside} outside their limits; "
-                                          "no registration run from there")
+            return Reply(
+                ok=False,
+                reason=f"the arm state puts joints {outside} outside their limits; no registration run from there",
+            )
         try:
             self._approach_and_retreat(state.position_rad)  # refuse now rather than in the result
         except RunFailed as exc:
@@ -159,8 +167,11 @@ class RegistrationService:
             self._pending = (run_id, cameras)
         self._wake.set()
         keys = [self.node.keys.registration(c) for c in cameras]
-        return Reply(ok=True, request_id=run_id,
-                     reason=f"registration run {run_id} started: {len(self.stops_rad)} stops; results on {keys}")
+        return Reply(
+            ok=True,
+            request_id=run_id,
+            reason=f"registration run {run_id} started: {len(self.stops_rad)} stops; results on {keys}",
+        )
 
     def _busy_reason(self) -> str | None:
         run = self._running or (self._pending[0] if self._pending else None)
@@ -202,8 +213,11 @@ class RegistrationService:
                 self._move(q, stop)
             for i, q in enumerate(self.stops_rad):
                 self._move(q, stop)
-                captures.append(capture_stop(i, q, sources=sources, kin=self.kin, arm_history=self.arm_history,
-                                             config=self.config, stop=stop))
+                captures.append(
+                    capture_stop(
+                        i, q, sources=sources, kin=self.kin, arm_history=self.arm_history, config=self.config, stop=stop
+                    )
+                )
             for q in retreat:
                 self._move(q, stop)
             self._check_base(odom_start)
@@ -251,8 +265,10 @@ class RegistrationService:
             if status is not None and status.state == "paused":
                 deadline += time.monotonic() - t0
         if status is None or status.state != "done":
-            raise RunFailed(f"arm program {pid} {status.state if status else 'did not finish'}"
-                            f"{': ' + status.reason if status and status.reason else ''}; the arm is left where it is")
+            raise RunFailed(
+                f"arm program {pid} {status.state if status else 'did not finish'}"
+                f"{': ' + status.reason if status and status.reason else ''}; the arm is left where it is"
+            )
 
     def _base_pose(self) -> np.ndarray | None:
         odom = self.robot.odom
@@ -276,30 +292,60 @@ class RegistrationService:
         in_camera = np.array([c.in_camera_m[camera] for c in seen]).reshape(-1, 3)
         head = f"run {run_id}: marker seen at {len(seen)} of {len(captures)} stops"
         try:
-            fit = fit_rigid(in_camera, in_base, inlier_threshold_m=cfg.inlier_threshold_mm / 1000,
-                            min_inliers=cfg.min_inliers, max_rms_m=cfg.max_rms_mm / 1000)
+            fit = fit_rigid(
+                in_camera,
+                in_base,
+                inlier_threshold_m=cfg.inlier_threshold_mm / 1000,
+                min_inliers=cfg.min_inliers,
+                max_rms_m=cfg.max_rms_mm / 1000,
+            )
         except PoorFitError as exc:
             return self._failed(camera, f"{head}; {exc}", in_base=in_base, in_camera=in_camera, fit=exc.fit)
         except SolveError as exc:
-            return self._failed(camera, f"{head}; {exc}" + (f" ({'; '.join(missed)})" if missed else ""),
-                                in_base=in_base, in_camera=in_camera)
+            return self._failed(
+                camera,
+                f"{head}; {exc}" + (f" ({'; '.join(missed)})" if missed else ""),
+                in_base=in_base,
+                in_camera=in_camera,
+            )
         reason = f"{head}, {int(fit.inliers.sum())} inliers, rms {1000 * fit.rms_m:.2f} mm"
-        return RegistrationResult(camera=camera, ok=True, reason=reason[:1024], base_from_camera=fit.a_from_b,
-                                  marker_in_base_m=in_base, marker_in_camera_m=in_camera,
-                                  residuals_mm=1000 * fit.residuals_m, inliers=fit.inliers,
-                                  rms_mm=1000 * fit.rms_m, sim_time_s=self._sim_time_s())
+        return RegistrationResult(
+            camera=camera,
+            ok=True,
+            reason=reason[:1024],
+            base_from_camera=fit.a_from_b,
+            marker_in_base_m=in_base,
+            marker_in_camera_m=in_camera,
+            residuals_mm=1000 * fit.residuals_m,
+            inliers=fit.inliers,
+            rms_mm=1000 * fit.rms_m,
+            sim_time_s=self._sim_time_s(),
+        )
 
-    def _failed(self, camera: str, reason: str, *, in_base: np.ndarray | None = None,
-                in_camera: np.ndarray | None = None, fit: RigidFit | None = None) -> RegistrationResult:
+    def _failed(
+        self,
+        camera: str,
+        reason: str,
+        *,
+        in_base: np.ndarray | None = None,
+        in_camera: np.ndarray | None = None,
+        fit: RigidFit | None = None,
+    ) -> RegistrationResult:
         """A refusal: the pairs and residuals we have (if any), and the identity as the pose."""
         in_base = np.zeros((0, 3)) if in_base is None else in_base
         n = len(in_base)
         return RegistrationResult(
-            camera=camera, ok=False, reason=reason[:1024], base_from_camera=np.eye(4), marker_in_base_m=in_base,
+            camera=camera,
+            ok=False,
+            reason=reason[:1024],
+            base_from_camera=np.eye(4),
+            marker_in_base_m=in_base,
             marker_in_camera_m=np.zeros((0, 3)) if in_camera is None else in_camera,
             residuals_mm=np.zeros(n) if fit is None else 1000 * fit.residuals_m,
             inliers=np.zeros(n, dtype=bool) if fit is None else fit.inliers,
-            rms_mm=0.0 if fit is None else 1000 * fit.rms_m, sim_time_s=self._sim_time_s())
+            rms_mm=0.0 if fit is None else 1000 * fit.rms_m,
+            sim_time_s=self._sim_time_s(),
+        )
 
     def _sim_time_s(self) -> float:
         latest = self.arm_history.latest()
@@ -307,8 +353,12 @@ class RegistrationService:
 
     def _publish(self, camera: str, result: RegistrationResult, *, keep: bool = False) -> None:
         """Publish (and with ``keep``, journal an ok result first, so what is published survives)."""
-        if keep and result.ok and not self.journal.write(_record(camera), {"result": encode(result)}, version=1) \
-                and self.journal.enabled:
+        if (
+            keep
+            and result.ok
+            and not self.journal.write(_record(camera), {"result": encode(result)}, version=1)
+            and self.journal.enabled
+        ):
             result.reason = f"{result.reason}; NOT kept on disk: {self.journal.fault(_record(camera))}"[:1024]
         (self.node.log.info if result.ok else self.node.log.warning)("%s: %s", camera, result.reason)
         with self._lock:
@@ -316,8 +366,9 @@ class RegistrationService:
         self.result_out[camera].put(result)
         pose = self._base_pose()  # the camera in the odometry frame, as the base stood when it was measured
         self.node.rerun.registration(result, world_from_base=None if pose is None else planar_pose(*pose))
-        self.node.stats.update({"runs": float(self.runs), f"{camera}/ok": float(result.ok),
-                                f"{camera}/rms_mm": result.rms_mm})
+        self.node.stats.update(
+            {"runs": float(self.runs), f"{camera}/ok": float(result.ok), f"{camera}/rms_mm": result.rms_mm}
+        )
         self.journal.report(self.node.stats, self.node.notes)
 
     # --- durable state -------------------------------------------------------------------
@@ -328,9 +379,15 @@ class RegistrationService:
             if restored is None or restored.body.camera != camera:
                 continue
             self.unchecked[camera] = restored
-            self._publish(camera, self._failed(camera, f"restored {restored.body.reason} (journaled "
-                                                       f"{restored.age_s():.0f} s ago); not yet re-checked against "
-                                                       "the arm, so not used"))
+            self._publish(
+                camera,
+                self._failed(
+                    camera,
+                    f"restored {restored.body.reason} (journaled "
+                    f"{restored.age_s():.0f} s ago); not yet re-checked against "
+                    "the arm, so not used",
+                ),
+            )
         self.journal.report(self.node.stats, self.node.notes)
 
     def recheck(self, stop: threading.Event) -> None:
@@ -338,30 +395,51 @@ class RegistrationService:
         restored pose puts it with where forward kinematics does."""
         state = self.arm_history.latest()
         cfg = self.config
-        if state is None or state.mode == "program" or np.max(np.abs(state.velocity_rad_s)) >= cfg.settle_velocity_rad_s:
+        if (
+            state is None
+            or state.mode == "program"
+            or np.max(np.abs(state.velocity_rad_s)) >= cfg.settle_velocity_rad_s
+        ):
             return  # the arm is busy or moving: look again later
         cameras = list(self.unchecked)
         try:
-            capture = capture_stop(-1, state.position_rad, sources={c: self.streams[c] for c in cameras}, kin=self.kin,
-                                   arm_history=self.arm_history, config=cfg, stop=stop)
+            capture = capture_stop(
+                -1,
+                state.position_rad,
+                sources={c: self.streams[c] for c in cameras},
+                kin=self.kin,
+                arm_history=self.arm_history,
+                config=cfg,
+                stop=stop,
+            )
         except StopFailed:
             return
         for camera in cameras:
             restored = self.unchecked[camera].body
             if camera not in capture.in_camera_m:
                 continue  # the marker is not in view from here; the result stays unused
-            predicted = restored.base_from_camera[:3, :3] @ capture.in_camera_m[camera] + restored.base_from_camera[:3, 3]
+            predicted = (
+                restored.base_from_camera[:3, :3] @ capture.in_camera_m[camera] + restored.base_from_camera[:3, 3]
+            )
             off_mm = 1000 * float(np.linalg.norm(predicted - capture.in_base_m[camera]))
             age = f"restored {restored.reason} (journaled {self.unchecked[camera].age_s():.0f} s ago)"
             del self.unchecked[camera]
             if off_mm <= cfg.inlier_threshold_mm:
                 restored.stamp_ns = 0  # a new result: stamped when published
-                restored.reason = f"{age}; re-checked against the arm: the marker is {off_mm:.1f} mm from where it puts it"[:1024]
+                restored.reason = (
+                    f"{age}; re-checked against the arm: the marker is {off_mm:.1f} mm from where it puts it"[:1024]
+                )
                 self._publish(camera, restored)
             else:
-                self._publish(camera, self._failed(camera, f"{age} failed its re-check: the marker is {off_mm:.1f} mm "
-                                                           f"from where it puts it (over {cfg.inlier_threshold_mm:g} mm); "
-                                                           "the camera or the base moved: run the registration again"))
+                self._publish(
+                    camera,
+                    self._failed(
+                        camera,
+                        f"{age} failed its re-check: the marker is {off_mm:.1f} mm "
+                        f"from where it puts it (over {cfg.inlier_threshold_mm:g} mm); "
+                        "the camera or the base moved: run the registration again",
+                    ),
+                )
 
     def republish_loop(self, stop: threading.Event) -> None:
         while not stop.wait(self.config.republish_period_s):
@@ -398,8 +476,9 @@ def body(node: Node, config: RegistrationConfig, stop: threading.Event) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=RegistrationConfig, body=body, default_name="registration",
-                       default_site="local")
+    return run_service(
+        argv, config_type=RegistrationConfig, body=body, default_name="registration", default_site="local"
+    )
 
 
 if __name__ == "__main__":

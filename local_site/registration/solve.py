@@ -116,8 +116,15 @@ def _consensus(b: np.ndarray, a: np.ndarray, threshold_m: float, rng: np.random.
     return best
 
 
-def fit_rigid(points_in_b: np.ndarray, points_in_a: np.ndarray, *, inlier_threshold_m: float = 0.005,
-              min_inliers: int = 4, max_rms_m: float = 0.003, seed: int = 0) -> RigidFit:
+def fit_rigid(
+    points_in_b: np.ndarray,
+    points_in_a: np.ndarray,
+    *,
+    inlier_threshold_m: float = 0.005,
+    min_inliers: int = 4,
+    max_rms_m: float = 0.003,
+    seed: int = 0,
+) -> RigidFit:
     """``a_from_b`` from paired points with outliers rejected.
 
     Raises TooFewPointsError (fewer than ``min_inliers`` pairs, or inliers), DegeneratePointsError
@@ -131,8 +138,10 @@ def fit_rigid(points_in_b: np.ndarray, points_in_a: np.ndarray, *, inlier_thresh
     inliers = _consensus(b, a, inlier_threshold_m, np.random.default_rng(seed))
     for _ in range(10):  # refit on the inliers until the set is stable
         if inliers.sum() < min_inliers:
-            raise TooFewPointsError(f"only {int(inliers.sum())} of {len(b)} pairs agree within "
-                                    f"{1000 * inlier_threshold_m:.1f} mm, need {min_inliers}")
+            raise TooFewPointsError(
+                f"only {int(inliers.sum())} of {len(b)} pairs agree within "
+                f"{1000 * inlier_threshold_m:.1f} mm, need {min_inliers}"
+            )
         a_from_b = kabsch(b[inliers], a[inliers])
         r = residuals_m(a_from_b, b, a)
         updated = r <= inlier_threshold_m
@@ -147,6 +156,7 @@ def fit_rigid(points_in_b: np.ndarray, points_in_a: np.ndarray, *, inlier_thresh
     rms = float(np.sqrt(np.mean(r[inliers] ** 2)))
     fit = RigidFit(a_from_b=a_from_b, residuals_m=r, inliers=inliers, rms_m=rms)
     if rms > max_rms_m:
-        raise PoorFitError(f"rms residual {1000 * rms:.2f} mm over {int(inliers.sum())} inliers exceeds "
-                           f"{1000 * max_rms_m:.2f} mm", fit)
+        raise PoorFitError(
+            f"rms residual {1000 * rms:.2f} mm over {int(inliers.sum())} inliers exceeds {1000 * max_rms_m:.2f} mm", fit
+        )
     return fit

@@ -67,8 +67,15 @@ class MarkerIk:
     can be, the pitch as closely as the arm allows.
     """
 
-    def __init__(self, kinematics: ArmKinematics, *, damping: float = 1e-3, max_iterations: int = 300,
-                 tolerance_m: float = 1e-5, max_step_rad: float = 0.2) -> None:
+    def __init__(
+        self,
+        kinematics: ArmKinematics,
+        *,
+        damping: float = 1e-3,
+        max_iterations: int = 300,
+        tolerance_m: float = 1e-5,
+        max_step_rad: float = 0.2,
+    ) -> None:
         self.kin = kinematics
         self.damping, self.max_iterations = damping, max_iterations
         self.tolerance_m, self.max_step_rad = tolerance_m, max_step_rad
@@ -81,8 +88,9 @@ class MarkerIk:
     def _jacobian(self, q: np.ndarray) -> np.ndarray:
         # base_link sits at the Pinocchio world origin (planar base held at 0), so
         # world-aligned Jacobian rows are base-frame rows.
-        return pin.computeFrameJacobian(self.kin.model, self.kin.data, self.kin.full_q(q), self._frame_id,
-                                        pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3, self._cols]
+        return pin.computeFrameJacobian(
+            self.kin.model, self.kin.data, self.kin.full_q(q), self._frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )[:3, self._cols]
 
     def solve(self, marker_in_base_m: np.ndarray, *, wrist_pitch_rad: float, seed_rad: np.ndarray) -> np.ndarray:
         """Arm angles (5,) putting the marker at ``marker_in_base_m``, pitch near the wish."""
@@ -107,11 +115,13 @@ class MarkerIk:
             return q
         raise StopPlanningError(
             f"marker target {np.round(target, 3).tolist()} m is out of reach "
-            f"(closest {np.round(reached, 3).tolist()} m at q={np.round(q, 2).tolist()})")
+            f"(closest {np.round(reached, 3).tolist()} m at q={np.round(q, 2).tolist()})"
+        )
 
 
-def plan_stops(kinematics: ArmKinematics, targets_m: np.ndarray, *, wrist_pitch_rad: float,
-               clearance: TableClearance) -> np.ndarray:
+def plan_stops(
+    kinematics: ArmKinematics, targets_m: np.ndarray, *, wrist_pitch_rad: float, clearance: TableClearance
+) -> np.ndarray:
     """(N, 5) joint stops for the marker targets, each seeded from the previous one."""
     ik = MarkerIk(kinematics)
     seed = np.array([0.0, 0.4, 0.6, wrist_pitch_rad - 1.0, 0.0])
@@ -128,8 +138,9 @@ def plan_stops(kinematics: ArmKinematics, targets_m: np.ndarray, *, wrist_pitch_
 _CHECKED_FRAMES = ("arm_link_4", "marker", "ee")
 
 
-def path_violation(kinematics: ArmKinematics, waypoints_rad: np.ndarray, clearance: TableClearance,
-                   step_rad: float = 0.02) -> str | None:
+def path_violation(
+    kinematics: ArmKinematics, waypoints_rad: np.ndarray, clearance: TableClearance, step_rad: float = 0.02
+) -> str | None:
     """Why the joint-space straight lines through ``waypoints_rad`` pass too close to the
     table (the driver interpolates programs linearly in joint space), or None."""
     c = clearance
@@ -140,8 +151,10 @@ def path_violation(kinematics: ArmKinematics, waypoints_rad: np.ndarray, clearan
             for frame in _CHECKED_FRAMES:
                 x, y, z = kinematics.frame_in_base(q, frame)[:3, 3]
                 if c.x_min_m <= x <= c.x_max_m and abs(y) <= c.y_half_m and z < c.top_z_m + c.margin_m:
-                    return (f"{frame} would pass {1000 * (z - c.top_z_m):.0f} mm above the table top at "
-                            f"q={np.round(q, 2).tolist()}; the margin is {1000 * c.margin_m:.0f} mm")
+                    return (
+                        f"{frame} would pass {1000 * (z - c.top_z_m):.0f} mm above the table top at "
+                        f"q={np.round(q, 2).tolist()}; the margin is {1000 * c.margin_m:.0f} mm"
+                    )
     return None
 
 
@@ -149,4 +162,3 @@ def check_path(kinematics: ArmKinematics, waypoints_rad: np.ndarray, clearance: 
     reason = path_violation(kinematics, waypoints_rad, clearance)
     if reason:
         raise StopPlanningError(reason)
-

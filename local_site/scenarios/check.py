@@ -75,10 +75,14 @@ class Check:
     # --- the steps -------------------------------------------------------------------
 
     def wait_for_sites(self) -> bool:
-        wanted = {f"remote/{s}" for s in self.config.remote_services} | {f"local/{s}" for s in self.config.local_services}
+        wanted = {f"remote/{s}" for s in self.config.remote_services} | {
+            f"local/{s}" for s in self.config.local_services
+        }
         up = self.pace.wait_for(lambda: wanted <= self.alive, self.config.startup_timeout_s)
         state = self.robot.wait_arm_state(10.0)
-        frames = self.pace.wait_for(lambda: all(self._stat("local/monitor", f"camera/{c}/frames") > 0 for c in self.config.cameras), 30.0)
+        frames = self.pace.wait_for(
+            lambda: all(self._stat("local/monitor", f"camera/{c}/frames") > 0 for c in self.config.cameras), 30.0
+        )
         return self.step("sites_up", up and state is not None and frames, missing=sorted(wanted - self.alive))
 
     def arm_by_program(self) -> bool:
@@ -117,7 +121,11 @@ class Check:
         for command, target in (("close", 0.0), ("open", 2 * GRIPPER_OPEN_M)):
             reply = self.robot.gripper(command)
             reached = self.pace.wait_for(lambda: abs(self.robot.arm_state.gripper_width_m - target) < 0.002, 3.0)
-            results[command] = {"accepted": reply.ok, "width_m": round(self.robot.arm_state.gripper_width_m, 4), "reached": reached}
+            results[command] = {
+                "accepted": reply.ok,
+                "width_m": round(self.robot.arm_state.gripper_width_m, 4),
+                "reached": reached,
+            }
         return self.step("gripper", all(r["accepted"] and r["reached"] for r in results.values()), **results)
 
     def base_square(self) -> bool:
@@ -133,8 +141,12 @@ class Check:
         self.pace.wait_for(lambda: abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01, 3.0)
         back = math.hypot(self.robot.odom.x_m - odom0.x_m, self.robot.odom.y_m - odom0.y_m)
         far = max(math.hypot(x - odom0.x_m, y - odom0.y_m) for x, y in corners)
-        return self.step("base_square", back < 0.05 and far > 0.7 * side * math.sqrt(2),
-                         return_error_m=round(back, 4), corners=corners)
+        return self.step(
+            "base_square",
+            back < 0.05 and far > 0.7 * side * math.sqrt(2),
+            return_error_m=round(back, 4),
+            corners=corners,
+        )
 
     def _drive(self, vx: float, vy: float, seconds: float) -> None:
         """Stream cmd_vel for the leg, including the acceleration ramp, then come to rest."""
@@ -180,11 +192,18 @@ class Check:
         cameras = {}
         for cam in self.config.cameras:
             s = lambda k: round(self._stat("local/monitor", f"camera/{cam}/{k}", math.nan), 2)  # noqa: E731
-            cameras[cam] = {"frames": int(s("frames")), "fps": s("fps"), "frames_skipped": int(s("frames_skipped")),
-                            "latency_ms": {"p50": s("latency_p50_ms"), "p99": s("latency_p99_ms")},
-                            "render_p50_ms": round(self._stat(f"remote/camera_{cam}", "render_p50_ms", math.nan), 2),
-                            "encode_p50_ms": round(self._stat(f"remote/camera_{cam}", "encode_p50_ms", math.nan), 2)}
-        services = {site: sorted(n.split("/", 1)[1] for n in self.alive if n.startswith(site + "/")) for site in ("remote", "local")}
+            cameras[cam] = {
+                "frames": int(s("frames")),
+                "fps": s("fps"),
+                "frames_skipped": int(s("frames_skipped")),
+                "latency_ms": {"p50": s("latency_p50_ms"), "p99": s("latency_p99_ms")},
+                "render_p50_ms": round(self._stat(f"remote/camera_{cam}", "render_p50_ms", math.nan), 2),
+                "encode_p50_ms": round(self._stat(f"remote/camera_{cam}", "encode_p50_ms", math.nan), 2),
+            }
+        services = {
+            site: sorted(n.split("/", 1)[1] for n in self.alive if n.startswith(site + "/"))
+            for site in ("remote", "local")
+        }
         success = all(step["ok"] for step in self.steps.values()) and all(c["frames"] > 0 for c in cameras.values())
         return {
             "success": success,
@@ -199,7 +218,13 @@ class Check:
     def run(self) -> dict[str, Any]:
         if not self.wait_for_sites():
             return self.report({})
-        for step in (self.arm_by_program, self.arm_by_streaming, self.gripper, self.base_square, self.bad_input_survives):
+        for step in (
+            self.arm_by_program,
+            self.arm_by_streaming,
+            self.gripper,
+            self.base_square,
+            self.bad_input_survives,
+        ):
             self.pace.stage = step.__name__
             step()
         self.pace.stage = "command_rtt"

@@ -48,8 +48,14 @@ BOTTLE_HALF_M = 0.02
 GOAL_BEFORE_BOX_M = 0.55  # the marked spot: the base's centre this far before the box, on the box's axis
 STREAM_S, HEARTBEAT_S = 0.05, 0.25  # static/teleop.js STREAM_MS, HEARTBEAT_MS
 # The keys a person holds for a direction in the base frame (static/teleop.js DRIVE_KEYS).
-DRIVE_KEYS = {"KeyW": (1, 0, 0), "KeyS": (-1, 0, 0), "KeyA": (0, 1, 0), "KeyD": (0, -1, 0), "KeyQ": (0, 0, 1),
-              "KeyE": (0, 0, -1)}
+DRIVE_KEYS = {
+    "KeyW": (1, 0, 0),
+    "KeyS": (-1, 0, 0),
+    "KeyA": (0, 1, 0),
+    "KeyD": (0, -1, 0),
+    "KeyQ": (0, 0, 1),
+    "KeyE": (0, 0, -1),
+}
 
 
 @dataclass(frozen=True)
@@ -80,8 +86,12 @@ def drive_command(held: set[str], scale: float, limits: dict[str, float]) -> dic
         total += DRIVE_KEYS[code]
     norm = max(1.0, math.hypot(total[0], total[1]))  # a diagonal at the same speed
     linear = scale * limits["max_linear_m_s"]
-    return {"type": "drive", "vx": total[0] / norm * linear, "vy": total[1] / norm * linear,
-            "wz": float(np.sign(total[2])) * scale * limits["max_angular_rad_s"]}
+    return {
+        "type": "drive",
+        "vx": total[0] / norm * linear,
+        "vy": total[1] / norm * linear,
+        "wz": float(np.sign(total[2])) * scale * limits["max_angular_rad_s"],
+    }
 
 
 def keys_towards(direction_in_base: np.ndarray, yaw_error_rad: float, tolerance_rad: float) -> set[str]:
@@ -115,11 +125,19 @@ def course_grid(truth: SimTruth, margin_m: float, resolution_m: float = 0.02) ->
             # the rotated box's axis-aligned bounds, then grown by the footprint
             hx = abs(math.cos(yaw)) * half[0] + abs(math.sin(yaw)) * half[1]
             hy = abs(math.sin(yaw)) * half[0] + abs(math.cos(yaw)) * half[1]
-            boxes.append((name, (x, y), (hx + FOOTPRINT_HALF_M[0] + margin_m, hy + FOOTPRINT_HALF_M[1] + margin_m), 0.0))
+            boxes.append(
+                (name, (x, y), (hx + FOOTPRINT_HALF_M[0] + margin_m, hy + FOOTPRINT_HALF_M[1] + margin_m), 0.0)
+            )
     for name, p in zip(truth.body_names, truth.body_positions_m):  # the bottles: not to be knocked over
         if name.startswith("object_"):
-            boxes.append((name, (p[0], p[1]), (BOTTLE_HALF_M + FOOTPRINT_HALF_M[0] + margin_m,
-                                               BOTTLE_HALF_M + FOOTPRINT_HALF_M[1] + margin_m), 0.0))
+            boxes.append(
+                (
+                    name,
+                    (p[0], p[1]),
+                    (BOTTLE_HALF_M + FOOTPRINT_HALF_M[0] + margin_m, BOTTLE_HALF_M + FOOTPRINT_HALF_M[1] + margin_m),
+                    0.0,
+                )
+            )
     return OccupancyGrid.from_boxes(boxes, ARENA_M, resolution_m)
 
 
@@ -129,8 +147,15 @@ def goal_of(truth: SimTruth) -> np.ndarray:
     return np.array([x - GOAL_BEFORE_BOX_M * math.cos(yaw), y - GOAL_BEFORE_BOX_M * math.sin(yaw)])
 
 
-def predict_pose(pose: np.ndarray, applied: np.ndarray, sent: list[tuple[float, np.ndarray]], from_s: float,
-                 to_s: float, delay_s: float, dt_s: float = 0.01) -> np.ndarray:
+def predict_pose(
+    pose: np.ndarray,
+    applied: np.ndarray,
+    sent: list[tuple[float, np.ndarray]],
+    from_s: float,
+    to_s: float,
+    delay_s: float,
+    dt_s: float = 0.01,
+) -> np.ndarray:
     """Where the base will be at ``to_s``: from ``pose`` (world x, y, yaw) and the twist it
     applied at ``from_s`` (its odometry's time), playing forward the commands ``sent`` (send
     time, base-frame twist; oldest first), each taking effect ``delay_s`` after it was sent,
@@ -191,7 +216,9 @@ class Drive:
         self.samples: list[SimTruth] = []
         self.latency_ms: list[float] = []
         self._events: list[int] = []  # input events (time.time_ns) still waiting for their command to apply
-        self._sent: list[tuple[float, np.ndarray]] = []  # (time.time() s, twist) of each drive message, for the prediction
+        self._sent: list[
+            tuple[float, np.ndarray]
+        ] = []  # (time.time() s, twist) of each drive message, for the prediction
         self._lock = threading.Lock()
         self._recording = threading.Event()
         self.node.watch_liveliness(keys.alive_pattern("*"), self._on_alive)
@@ -229,8 +256,16 @@ class Drive:
     def run(self) -> dict[str, Any]:
         cfg = self.config
         wanted = {f"remote/{s}" for s in REMOTE} | {f"local/{s}" for s in LOCAL}
-        if not self.pace.wait_for(lambda: wanted <= self.alive and self.truth is not None and self.odom is not None
-                                  and self.console_port is not None, cfg.startup_timeout_s, period_s=0.1):
+        if not self.pace.wait_for(
+            lambda: (
+                wanted <= self.alive
+                and self.truth is not None
+                and self.odom is not None
+                and self.console_port is not None
+            ),
+            cfg.startup_timeout_s,
+            period_s=0.1,
+        ):
             return self.fail("startup", f"missing: {sorted(wanted - self.alive)}, console port {self.console_port}")
         self.pace.stage = "planning"
         truth = self.truth
@@ -238,8 +273,15 @@ class Drive:
         self.odom_at_start = np.array([self.odom.x_m, self.odom.y_m, self.odom.yaw_rad])
         self.goal = goal_of(truth)
         try:
-            route = plan_route(course_grid(truth, cfg.margin_m), self.start_pose[:2], self.goal, robot_radius_m=0.0,
-                               footprint_m=None, clearance_weight=4.0, clearance_falloff_m=0.3)
+            route = plan_route(
+                course_grid(truth, cfg.margin_m),
+                self.start_pose[:2],
+                self.goal,
+                robot_radius_m=0.0,
+                footprint_m=None,
+                clearance_weight=4.0,
+                clearance_falloff_m=0.3,
+            )
         except RouteError as exc:
             return self.fail("planning", f"no way through the course at margin {cfg.margin_m} m: {exc.reason}")
         self.path = route.waypoints_xy
@@ -254,8 +296,9 @@ class Drive:
         d = np.array([o.x_m, o.y_m]) - self.odom_at_start[:2]
         turn = self.start_pose[2] - self.odom_at_start[2]
         c, s = math.cos(turn), math.sin(turn)
-        return np.array([self.start_pose[0] + c * d[0] - s * d[1], self.start_pose[1] + s * d[0] + c * d[1],
-                         o.yaw_rad + turn]), o
+        return np.array(
+            [self.start_pose[0] + c * d[0] - s * d[1], self.start_pose[1] + s * d[0] + c * d[1], o.yaw_rad + turn]
+        ), o
 
     def pose(self) -> np.ndarray:
         """The pose the person steers by: the seen one or, with ``predict``, where the commands
@@ -265,7 +308,11 @@ class Drive:
             return seen
         now_s = time.time()
         with self._lock:
-            delay_s = float(np.median(self.latency_ms[-20:])) / 1000 if self.latency_ms else max(0.0, now_s - o.stamp_ns / 1e9)
+            delay_s = (
+                float(np.median(self.latency_ms[-20:])) / 1000
+                if self.latency_ms
+                else max(0.0, now_s - o.stamp_ns / 1e9)
+            )
             sent = list(self._sent)
         return predict_pose(seen, o.commanded, sent, o.stamp_ns / 1e9, now_s + delay_s, delay_s)
 
@@ -313,7 +360,11 @@ class Drive:
             c, s = math.cos(-pose[2]), math.sin(-pose[2])
             direction = np.array([c * d[0] - s * d[1], s * d[0] + c * d[1]])
             yaw_error = math.remainder(pose[2] - self.start_pose[2], math.tau)
-            want = keys_towards(direction, yaw_error, cfg.heading_tolerance_rad) if to_goal >= cfg.goal_tolerance_m * 0.5 else set()
+            want = (
+                keys_towards(direction, yaw_error, cfg.heading_tolerance_rad)
+                if to_goal >= cfg.goal_tolerance_m * 0.5
+                else set()
+            )
             want_scale = cfg.slow_scale if to_goal < 0.5 or self._tight(pose) else cfg.speed_scale
             now = time.monotonic()
             if want != held or want_scale != scale:  # a key down or up: sent at once, and timed
@@ -374,12 +425,19 @@ class Drive:
             out["time_s"] = round(self.drive_time_s, 2)
         with self._lock:
             latency = np.array(self.latency_ms)
-        out["command_latency_ms"] = ({"p50": round(float(np.percentile(latency, 50)), 2),
-                                      "p99": round(float(np.percentile(latency, 99)), 2),
-                                      "max": round(float(latency.max()), 2), "n": int(latency.size)}
-                                     if latency.size else {"n": 0})
-        out["success"] = bool(success and out.get("collisions", 1) == 0
-                              and out.get("goal_error_m", math.inf) <= cfg.goal_tolerance_m)
+        out["command_latency_ms"] = (
+            {
+                "p50": round(float(np.percentile(latency, 50)), 2),
+                "p99": round(float(np.percentile(latency, 99)), 2),
+                "max": round(float(latency.max()), 2),
+                "n": int(latency.size),
+            }
+            if latency.size
+            else {"n": 0}
+        )
+        out["success"] = bool(
+            success and out.get("collisions", 1) == 0 and out.get("goal_error_m", math.inf) <= cfg.goal_tolerance_m
+        )
         return out
 
 
@@ -411,8 +469,13 @@ class _Page:
             if data.get("type") == "hello":
                 self.limits = data["teleop"]
             elif data.get("type") == "reply":
-                self.answers.append({"kind": data.get("kind"), "ok": data.get("ok"),
-                                     "reason": " | ".join(r.get("reason", "") for r in data.get("replies", []))})
+                self.answers.append(
+                    {
+                        "kind": data.get("kind"),
+                        "ok": data.get("ok"),
+                        "reason": " | ".join(r.get("reason", "") for r in data.get("replies", [])),
+                    }
+                )
                 del self.answers[:-50]
             elif "control" in data:
                 self.control = data["control"]

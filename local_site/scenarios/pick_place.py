@@ -21,8 +21,17 @@ from typing import Any
 
 import numpy as np
 
-from common.messages import (ArmState, BasePose, ObjectList, Odometry, PlannedRoute, Reply, SimTruth, TaskRequest,
-                             TaskStatus)
+from common.messages import (
+    ArmState,
+    BasePose,
+    ObjectList,
+    Odometry,
+    PlannedRoute,
+    Reply,
+    SimTruth,
+    TaskRequest,
+    TaskStatus,
+)
 from common.node import NO_ANSWER, Node
 from common.transforms import invert, planar_of, transform_points, wrap_angle
 from local_site.planning.item_clearance import Prism, floor_distance_m, floor_prism
@@ -87,10 +96,14 @@ def camera_pose_errors(fits: list[BasePose], truth: np.ndarray, max_gap_s: float
             yaw.append(math.degrees(abs(wrap_angle(fit.yaw_rad - truth[k, 3]))))
     if not pos:
         return {"camera_pose_fits": len(fits), "camera_pose_fits_scored": 0}
-    return {"camera_pose_fits": len(fits), "camera_pose_fits_scored": len(pos),
-            "camera_pose_error_m": round(float(np.median(pos)), 4), "camera_pose_error_max_m": round(float(max(pos)), 4),
-            "camera_pose_yaw_error_deg": round(float(np.median(yaw)), 3),
-            "camera_pose_yaw_error_max_deg": round(float(max(yaw)), 3)}
+    return {
+        "camera_pose_fits": len(fits),
+        "camera_pose_fits_scored": len(pos),
+        "camera_pose_error_m": round(float(np.median(pos)), 4),
+        "camera_pose_error_max_m": round(float(max(pos)), 4),
+        "camera_pose_yaw_error_deg": round(float(np.median(yaw)), 3),
+        "camera_pose_yaw_error_max_deg": round(float(max(yaw)), 3),
+    }
 
 
 def stand_point_feasible_truth(truth: SimTruth, algorithm: str = "astar") -> tuple[bool, str]:
@@ -115,12 +128,25 @@ def stand_point_feasible_truth(truth: SimTruth, algorithm: str = "astar") -> tup
     grid = OccupancyGrid.from_boxes(boxes, floor.extent_m, floor.resolution_m).inflate(floor.grow_m)
     k = truth.box_names.index("obstacle_box_floor")
     bx, by, byaw = planar_of(truth.world_from_boxes[k])
-    tops = np.array([[p[0], p[1], 2 * p[2]] for name, p in zip(truth.body_names, truth.body_positions_m)
-                     if name.startswith("object_")])
+    tops = np.array(
+        [
+            [p[0], p[1], 2 * p[2]]
+            for name, p in zip(truth.body_names, truth.body_positions_m)
+            if name.startswith("object_")
+        ]
+    )
     try:
-        stand, _ = plan_task(grid, tops, np.array([bx, by, 0.035]), np.asarray(truth.base_pose, float),
-                             algorithm=algorithm, config=TaskPlanConfig(), arm=ArmTaskConfig(), ik=ArmIk(),
-                             box_yaw_rad=byaw)
+        stand, _ = plan_task(
+            grid,
+            tops,
+            np.array([bx, by, 0.035]),
+            np.asarray(truth.base_pose, float),
+            algorithm=algorithm,
+            config=TaskPlanConfig(),
+            arm=ArmTaskConfig(),
+            ik=ArmIk(),
+            box_yaw_rad=byaw,
+        )
     except (StandPointError, RouteError) as exc:
         return False, f"{exc.cause}: {exc.reason}"
     return True, f"stand at ({stand.xy_m[0]:.2f}, {stand.xy_m[1]:.2f}, {stand.heading_rad:.2f} rad)"
@@ -166,7 +192,9 @@ class PickPlace:
         self.odom: Odometry | None = None
         self.node.subscribe(keys.base_odom, Odometry, lambda m: setattr(self, "odom", m))
         self.camera_fits: deque[BasePose] = deque(maxlen=2000)  # the good camera fits of the base
-        self.truth_poses: deque[tuple[float, float, float, float]] = deque(maxlen=60_000)  # (t, x, y, yaw), to score them
+        self.truth_poses: deque[tuple[float, float, float, float]] = deque(
+            maxlen=60_000
+        )  # (t, x, y, yaw), to score them
         self.node.subscribe(keys.perception_base_pose, BasePose, self._on_base_pose)
 
     def _on_alive(self, key: str, up: bool) -> None:
@@ -199,8 +227,12 @@ class PickPlace:
             if not (reply.reason.startswith(NO_ANSWER) or STILL_PLANNING in reply.reason):
                 break
             self.node.log.warning("route edit %s: %s; asking again", fields.get("edit_op"), reply.reason)
-            if self.pace.wait_for(lambda: self.route is not None and self.route.plan_id == plan_id
-                        and len(self.route.via_xy_m) == vias_after, 10.0):
+            if self.pace.wait_for(
+                lambda: (
+                    self.route is not None and self.route.plan_id == plan_id and len(self.route.via_xy_m) == vias_after
+                ),
+                10.0,
+            ):
                 return Reply(ok=True, reason=f"applied (the route shows {vias_after} via points); its reply was lost")
             reply = self.request(op="edit", plan_id=plan_id, **fields)
         return reply
@@ -215,8 +247,11 @@ class PickPlace:
     def run(self) -> dict[str, Any]:
         cfg = self.config
         wanted = {f"remote/{s}" for s in REMOTE} | {f"local/{s}" for s in LOCAL}
-        if not self.pace.wait_for(lambda: wanted <= self.alive and self.arm is not None and self.truth is not None,
-                        cfg.startup_timeout_s, period_s=0.1):
+        if not self.pace.wait_for(
+            lambda: wanted <= self.alive and self.arm is not None and self.truth is not None,
+            cfg.startup_timeout_s,
+            period_s=0.1,
+        ):
             return self.fail("startup", f"missing: {sorted(wanted - self.alive)}")
 
         def perceived() -> bool:
@@ -277,14 +312,23 @@ class PickPlace:
             reply = self.request(op="confirm", plan_id=plan_id)
         if not reply.ok:
             return self.fail("confirm", reply.reason)
-        ended = self.pace.wait_for(lambda: self.status is not None and self.status.plan_id == plan_id
-                         and self.status.state in ("done", "failed", "cancelled"), cfg.task_timeout_s, period_s=0.2)
+        ended = self.pace.wait_for(
+            lambda: (
+                self.status is not None
+                and self.status.plan_id == plan_id
+                and self.status.state in ("done", "failed", "cancelled")
+            ),
+            cfg.task_timeout_s,
+            period_s=0.2,
+        )
         self.end_sim_s = self.arm.sim_time_s
         self.pace.sleep(1.5)  # let the last object settle in the box
         self._recording.clear()
         if not ended:
             self.request(op="cancel")
-            return self.fail("task", f"not finished after {cfg.task_timeout_s:.0f} s: {self.status.state if self.status else '?'}")
+            return self.fail(
+                "task", f"not finished after {cfg.task_timeout_s:.0f} s: {self.status.state if self.status else '?'}"
+            )
         self.steps["task"] = f"{self.status.state}: {self.status.reason}"
         return self.report(success=self.status.state == "done")
 
@@ -328,8 +372,14 @@ class PickPlace:
     def report(self, *, success: bool) -> dict[str, Any]:
         cfg = self.config
         status = self.status
-        out: dict[str, Any] = {"success": False, "clutter": cfg.clutter, "objects_total": cfg.objects,
-                               "algorithm": cfg.algorithm, "disturb": list(cfg.disturb), "steps": self.steps}
+        out: dict[str, Any] = {
+            "success": False,
+            "clutter": cfg.clutter,
+            "objects_total": cfg.objects,
+            "algorithm": cfg.algorithm,
+            "disturb": list(cfg.disturb),
+            "steps": self.steps,
+        }
         final = self.truth
         if final is not None:
             placed = objects_in_box(final)
@@ -339,15 +389,21 @@ class PickPlace:
         samples = self.samples
         if samples:
             poses = np.array([s.base_pose for s in samples])
-            clutter = obstacle_prisms(samples[0], lambda n: n.startswith("obstacle_") and not n.startswith("obstacle_box"))
+            clutter = obstacle_prisms(
+                samples[0], lambda n: n.startswith("obstacle_") and not n.startswith("obstacle_box")
+            )
             out["min_clearance_m"] = round(clearance_along(poses, clutter), 4)
-            out["min_box_clearance_m"] = round(clearance_along(poses, obstacle_prisms(samples[0], lambda n: n.startswith("obstacle_box"))), 4)
+            out["min_box_clearance_m"] = round(
+                clearance_along(poses, obstacle_prisms(samples[0], lambda n: n.startswith("obstacle_box"))), 4
+            )
             out["collisions"] = int(sum(1 for s in samples if s.robot_obstacle_contacts > 0))
             out["path_length_m"] = round(float(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum()), 3)
         if final is not None and self.odom is not None:  # how far odometry drifted from the truth
             o = self.odom
             out["odometry_error_m"] = round(float(np.hypot(o.x_m - final.base_pose[0], o.y_m - final.base_pose[1])), 4)
-            out["odometry_yaw_error_deg"] = round(math.degrees(abs(math.remainder(o.yaw_rad - final.base_pose[2], math.tau))), 3)
+            out["odometry_yaw_error_deg"] = round(
+                math.degrees(abs(math.remainder(o.yaw_rad - final.base_pose[2], math.tau))), 3
+            )
         out.update(camera_pose_errors(list(self.camera_fits), np.array(self.truth_poses).reshape(-1, 4)))
         if hasattr(self, "feasible_truth"):
             out["plan_refusals"] = self.plan_refusals
@@ -355,15 +411,20 @@ class PickPlace:
         if hasattr(self, "end_sim_s"):
             out["task_time_s"] = round(self.end_sim_s - self.start_sim_s, 2)
         if status is not None:
-            out.update(replans=status.replans, pose_corrections=status.pose_corrections, grasp_retries=status.grasp_retries, task_state=status.state,
-                       objects_placed_reported=status.objects_placed, verified_placed=status.objects_verified)
+            out.update(
+                replans=status.replans,
+                pose_corrections=status.pose_corrections,
+                grasp_retries=status.grasp_retries,
+                task_state=status.state,
+                objects_placed_reported=status.objects_placed,
+                verified_placed=status.objects_verified,
+            )
         out["success"] = bool(success and out.get("objects_placed", 0) == cfg.objects and out.get("collisions", 1) == 0)
         return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_scenario(argv, config_type=PickPlaceConfig, scenario=PickPlace,
-                        name="scenario_pick_place")
+    return run_scenario(argv, config_type=PickPlaceConfig, scenario=PickPlace, name="scenario_pick_place")
 
 
 if __name__ == "__main__":

@@ -105,8 +105,9 @@ def run_until_stopped(scenario: Scenario, pace: Pace) -> dict[str, Any]:
     return interrupted_report(scenario, pace)
 
 
-def run_scenario(argv: list[str] | None, *, config_type: type[C], scenario: Callable[[Node, C, Pace], Scenario],
-                 name: str) -> int:
+def run_scenario(
+    argv: list[str] | None, *, config_type: type[C], scenario: Callable[[Node, C, Pace], Scenario], name: str
+) -> int:
     """The scenario's ``main``: a local-site process whose config has a ``report_path``."""
 
     def body(node: Node, config: C, stop: threading.Event) -> None:

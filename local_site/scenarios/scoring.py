@@ -30,8 +30,14 @@ def inset_polygon_px(corners_px: np.ndarray, inset_px: float) -> np.ndarray:
     return np.array(out)
 
 
-def pixel_ray_on_plane(intr: PinholeIntrinsics, base_from_camera: np.ndarray, u: float, v: float,
-                       plane_point: np.ndarray, plane_normal: np.ndarray) -> np.ndarray:
+def pixel_ray_on_plane(
+    intr: PinholeIntrinsics,
+    base_from_camera: np.ndarray,
+    u: float,
+    v: float,
+    plane_point: np.ndarray,
+    plane_normal: np.ndarray,
+) -> np.ndarray:
     """Where the ray through pixel (u, v) meets a plane: the true surface point under a click."""
     origin = base_from_camera[:3, 3]
     direction = base_from_camera[:3, :3] @ back_project(intr, u, v, 1.0)
@@ -56,13 +62,19 @@ def distance_to_polyline_m(points: np.ndarray, polyline: np.ndarray) -> np.ndarr
 
 def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """(translation error mm, rotation error deg) between two poses."""
-    return float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) * 1000), float(np.degrees(rotation_angle_rad(estimate, truth)))
+    return float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) * 1000), float(
+        np.degrees(rotation_angle_rad(estimate, truth))
+    )
 
 
 def stats(values: np.ndarray) -> dict[str, float | None]:
     """Mean and max, as the reports give them."""
     v = np.asarray(values, float)
-    return {"mean": round(float(np.mean(v)), 3), "max": round(float(np.max(v)), 3)} if v.size else {"mean": None, "max": None}
+    return (
+        {"mean": round(float(np.mean(v)), 3), "max": round(float(np.max(v)), 3)}
+        if v.size
+        else {"mean": None, "max": None}
+    )
 
 
 def stats_mm(values_m: np.ndarray) -> dict[str, float | None]:

@@ -38,9 +38,24 @@ def run_one(clutter: str, seed: int, *, objects: int, timeout_s: float, log_path
     """One pick-place demo run's report (or why there is none); its log to ``log_path``."""
     with tempfile.TemporaryDirectory(prefix="farside-sweep-") as tmp:
         report_path = Path(tmp) / "report.json"
-        cmd = farside_command("demo", "--scenario", "pick-place", "--clutter", clutter, "--objects", str(objects),
-                              "--seed", str(seed), "--duration", "1", "--rerun", "off", "--report", str(report_path),
-                              log_level="info" if log_path else "warning")
+        cmd = farside_command(
+            "demo",
+            "--scenario",
+            "pick-place",
+            "--clutter",
+            clutter,
+            "--objects",
+            str(objects),
+            "--seed",
+            str(seed),
+            "--duration",
+            "1",
+            "--rerun",
+            "off",
+            "--report",
+            str(report_path),
+            log_level="info" if log_path else "warning",
+        )
         started = time.monotonic()
         try:
             out = run_child(cmd, capture_output=True, text=True, timeout_s=timeout_s)
@@ -50,8 +65,13 @@ def run_one(clutter: str, seed: int, *, objects: int, timeout_s: float, log_path
         if log_path:
             log_path.write_text(out.stderr)
         if not report_path.exists():
-            return {"success": False, "clutter": clutter, "seed": seed, "wall_s": wall_s,
-                    "error": f"exit {out.returncode}, no report: {out.stderr[-1500:]}"}
+            return {
+                "success": False,
+                "clutter": clutter,
+                "seed": seed,
+                "wall_s": wall_s,
+                "error": f"exit {out.returncode}, no report: {out.stderr[-1500:]}",
+            }
         report = json.loads(report_path.read_text())
     return {**report, "seed": seed, "wall_s": wall_s}
 
@@ -79,21 +99,28 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "path_length_m_mean": round(float(paths.mean()), 2) if paths.size else None,
         "replans": int(values("replans").sum()),
         "grasp_retries": int(values("grasp_retries").sum()),
-        "failed": {str(r["seed"]): r.get("steps", {}).get("failed_stage") or r.get("task_state") or r.get("error", "?")
-                   for r in runs if not r.get("success")},
+        "failed": {
+            str(r["seed"]): r.get("steps", {}).get("failed_stage") or r.get("task_state") or r.get("error", "?")
+            for r in runs
+            if not r.get("success")
+        },
     }
 
 
 def table(summary: dict[str, dict[str, Any]]) -> str:
     """The per-level figures as a Markdown table."""
-    rows = ["| clutter | success | objects placed | collisions | min clearance m | task time s mean / max "
-            "| path m mean | replans | grasp retries | failed seeds |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| clutter | success | objects placed | collisions | min clearance m | task time s mean / max "
+        "| path m mean | replans | grasp retries | failed seeds |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for level, s in summary.items():
         failed = ", ".join(f"{seed} ({why})" for seed, why in s["failed"].items()) or "-"
-        rows.append(f"| {level} | {s['success']}/{s['runs']} | {s['objects_placed']}/{s['objects_total']} "
-                    f"| {s['collisions']} | {s['min_clearance_m']} | {s['task_time_s_mean']} / {s['task_time_s_max']} "
-                    f"| {s['path_length_m_mean']} | {s['replans']} | {s['grasp_retries']} | {failed} |")
+        rows.append(
+            f"| {level} | {s['success']}/{s['runs']} | {s['objects_placed']}/{s['objects_total']} "
+            f"| {s['collisions']} | {s['min_clearance_m']} | {s['task_time_s_mean']} / {s['task_time_s_max']} "
+            f"| {s['path_length_m_mean']} | {s['replans']} | {s['grasp_retries']} | {failed} |"
+        )
     return "\n".join(rows)
 
 
@@ -107,14 +134,27 @@ def sweep(config: SweepConfig, *, report_path: str = "") -> dict[str, Any]:
         logs.mkdir(exist_ok=True)
     for level in config.clutter:
         for seed in config.seeds:
-            run = run_one(level, seed, objects=config.objects, timeout_s=config.timeout_s,
-                          log_path=logs / f"{level}-{seed}.log" if logs else None)
+            run = run_one(
+                level,
+                seed,
+                objects=config.objects,
+                timeout_s=config.timeout_s,
+                log_path=logs / f"{level}-{seed}.log" if logs else None,
+            )
             runs[level].append(run)
-            log.warning("pick-place %s seed %d: %s in %.0f s wall (%s)", level, seed,
-                        "success" if run.get("success") else "FAILED", run.get("wall_s", 0.0),
-                        run.get("task_time_s", run.get("error", "")))
-            result = {"config": {"clutter": list(config.clutter), "seeds": list(config.seeds), "objects": config.objects},
-                      "summary": {lv: summarise(rs) for lv, rs in runs.items() if rs}, "runs": runs}
+            log.warning(
+                "pick-place %s seed %d: %s in %.0f s wall (%s)",
+                level,
+                seed,
+                "success" if run.get("success") else "FAILED",
+                run.get("wall_s", 0.0),
+                run.get("task_time_s", run.get("error", "")),
+            )
+            result = {
+                "config": {"clutter": list(config.clutter), "seeds": list(config.seeds), "objects": config.objects},
+                "summary": {lv: summarise(rs) for lv, rs in runs.items() if rs},
+                "runs": runs,
+            }
             if report_path:
                 Path(report_path).write_text(json.dumps(result, indent=2) + "\n")
     return result

@@ -106,9 +106,14 @@ class WeldPath:
         self.executed: list[ArmState] = []
         self._recording = threading.Event()
         self.node.watch_liveliness(keys.alive_pattern("*"), self._on_alive)
-        self.node.subscribe(keys.camera_info(self.config.camera), CameraInfo, lambda m: self.infos.__setitem__(m.camera, m))
-        self.node.subscribe(keys.registration(self.config.camera), RegistrationResult,
-                            lambda m: self.registrations.__setitem__(m.camera, m))
+        self.node.subscribe(
+            keys.camera_info(self.config.camera), CameraInfo, lambda m: self.infos.__setitem__(m.camera, m)
+        )
+        self.node.subscribe(
+            keys.registration(self.config.camera),
+            RegistrationResult,
+            lambda m: self.registrations.__setitem__(m.camera, m),
+        )
         self.node.subscribe(keys.teach_path, TaughtPath, lambda m: setattr(self, "path", m))
         self.node.subscribe(keys.arm_state, ArmState, self._on_arm_state)
         self.node.subscribe(keys.imu_attitude, ImuAttitude, lambda m: setattr(self, "imu", m))
@@ -135,8 +140,10 @@ class WeldPath:
     def run(self) -> dict[str, Any]:
         cam = self.config.camera
         wanted = {f"remote/{s}" for s in REMOTE} | {f"local/{s}" for s in LOCAL}
-        if not self.pace.wait_for(lambda: wanted <= self.alive and cam in self.infos and self.robot.arm_state is not None,
-                        self.config.startup_timeout_s):
+        if not self.pace.wait_for(
+            lambda: wanted <= self.alive and cam in self.infos and self.robot.arm_state is not None,
+            self.config.startup_timeout_s,
+        ):
             return self.fail("startup", f"missing: {sorted(wanted - self.alive)}")
         self.truth.wait()
 
@@ -147,8 +154,11 @@ class WeldPath:
         self.pace.check()
         if not reply.ok:
             return self.fail("registration", reply.reason)
-        if not self.pace.wait_for(lambda: cam in self.registrations and self.registrations[cam].stamp_ns > requested_ns,
-                        self.config.registration_timeout_s, period_s=0.2):
+        if not self.pace.wait_for(
+            lambda: cam in self.registrations and self.registrations[cam].stamp_ns > requested_ns,
+            self.config.registration_timeout_s,
+            period_s=0.2,
+        ):
             return self.fail("registration", "no result in time")
         self._timed("registration", t0)
         registration = self.registrations[cam]
@@ -159,7 +169,9 @@ class WeldPath:
         t0 = time.monotonic()
         clicks, truth_points = self.click_plan()
         for u, v in clicks:
-            reply = self.node.request(self.node.keys.teach_edit, PathEdit(op="add", camera=cam, u=u, v=v), timeout_s=5.0)
+            reply = self.node.request(
+                self.node.keys.teach_edit, PathEdit(op="add", camera=cam, u=u, v=v), timeout_s=5.0
+            )
             self.pace.check()
             if not reply.ok:
                 return self.fail("teaching", f"click ({u:.1f}, {v:.1f}) refused: {reply.reason}")
@@ -217,23 +229,41 @@ class WeldPath:
         """Run the simulated handheld device (real MAVLink over UDP) and teach with it."""
         script = json.dumps(imu_script(self.config.device_yaw_deg))
         # Dies with this process even if it is killed (and with this thread, which waits for it here).
-        device = start_child([sys.executable, "-m", "local_site.devices.sim_imu", "--target", self.config.imu_target,
-                              "--script", script, "--rate-hz", "100"])
+        device = start_child(
+            [
+                sys.executable,
+                "-m",
+                "local_site.devices.sim_imu",
+                "--target",
+                self.config.imu_target,
+                "--script",
+                script,
+                "--rate-hz",
+                "100",
+            ]
+        )
         try:
             # The device is level for its first two seconds: calibrate then.
             if not self.pace.wait_for(lambda: self.imu is not None and not self.imu.stale, 10.0):
                 return "the simulated handheld device sent nothing the bridge accepted"
-            reply = self.node.request(self.node.keys.teach_command, TeachCommand(command="calibrate_imu"), timeout_s=5.0)
+            reply = self.node.request(
+                self.node.keys.teach_command, TeachCommand(command="calibrate_imu"), timeout_s=5.0
+            )
             self.pace.check()
             self.steps["calibrate_imu"] = reply.reason
             if not reply.ok:
                 return reply.reason
-            reply = self.node.request(self.node.keys.teach_command, TeachCommand(command="teach_attitude"), timeout_s=5.0)
+            reply = self.node.request(
+                self.node.keys.teach_command, TeachCommand(command="teach_attitude"), timeout_s=5.0
+            )
             self.pace.check()
             if not reply.ok:
                 return reply.reason
-            done = self.pace.wait_for(lambda: self.path is not None and self.path.status.startswith("attitude taught"),
-                            self.config.teaching_timeout_s, period_s=0.1)
+            done = self.pace.wait_for(
+                lambda: self.path is not None and self.path.status.startswith("attitude taught"),
+                self.config.teaching_timeout_s,
+                period_s=0.1,
+            )
             self.steps["attitude_teaching"] = self.path.status if self.path else ""
             return "" if done else f"attitude teaching did not finish: {self.steps['attitude_teaching']}"
         finally:
@@ -244,15 +274,30 @@ class WeldPath:
     def report_so_far(self) -> dict[str, Any]:
         return self.report(success=False)
 
-    def report(self, *, success: bool, registration: RegistrationResult | None = None,
-               taught: np.ndarray | None = None, truth_points: np.ndarray | None = None) -> dict[str, Any]:
+    def report(
+        self,
+        *,
+        success: bool,
+        registration: RegistrationResult | None = None,
+        taught: np.ndarray | None = None,
+        truth_points: np.ndarray | None = None,
+    ) -> dict[str, Any]:
         cfg = self.config
-        out: dict[str, Any] = {"success": success, "registration": {}, "steps": self.steps, "durations_s": self.durations}
+        out: dict[str, Any] = {
+            "success": success,
+            "registration": {},
+            "steps": self.steps,
+            "durations_s": self.durations,
+        }
         for cam, result in self.registrations.items():
             if result.ok:
                 t_mm, r_deg = pose_errors(result.base_from_camera, self.truth.base_from_camera(cam))
-                out["registration"][cam] = {"translation_error_mm": round(t_mm, 3), "rotation_error_deg": round(r_deg, 4),
-                                            "rms_mm": round(result.rms_mm, 3), "points": int(np.sum(result.inliers))}
+                out["registration"][cam] = {
+                    "translation_error_mm": round(t_mm, 3),
+                    "rotation_error_deg": round(r_deg, 4),
+                    "rms_mm": round(result.rms_mm, 3),
+                    "points": int(np.sum(result.inliers)),
+                }
         if taught is None:
             return out
         base_from_box, half = self.truth.box_in_base(cfg.workpiece)
@@ -262,16 +307,24 @@ class WeldPath:
             "point_error_mm": stats_mm(np.linalg.norm(taught - truth_points, axis=1)),
             "plane_error_mm": stats_mm(plane_distances_m(taught, top[0], base_from_box[:3, 2])),
         }
-        tips = np.array([tip_from_ee(pose_from_pos_quat(s.ee_position_in_base_m, s.ee_quat_in_base_wxyz)) for s in self.executed])
+        tips = np.array(
+            [tip_from_ee(pose_from_pos_quat(s.ee_position_in_base_m, s.ee_quat_in_base_wxyz)) for s in self.executed]
+        )
         # Score the seam itself: from the sample nearest the first taught point to the one nearest the last.
         first = int(np.argmin(np.linalg.norm(tips - taught[0], axis=1)))
         last = first + int(np.argmin(np.linalg.norm(tips[first:] - taught[-1], axis=1)))
-        seam = tips[first:last + 1]
+        seam = tips[first : last + 1]
         # The executed attitude at each taught point: the sample passing nearest to it.
         nearest = [first + int(np.argmin(np.linalg.norm(seam - p, axis=1))) for p in taught]
-        attitude_error = [math.degrees(rotation_angle_rad(pose_from_pos_quat(np.zeros(3), q),
-                                                          pose_from_pos_quat(np.zeros(3), self.executed[k].ee_quat_in_base_wxyz)))
-                          for q, k in zip(self.path.quats_wxyz, nearest)]
+        attitude_error = [
+            math.degrees(
+                rotation_angle_rad(
+                    pose_from_pos_quat(np.zeros(3), q),
+                    pose_from_pos_quat(np.zeros(3), self.executed[k].ee_quat_in_base_wxyz),
+                )
+            )
+            for q, k in zip(self.path.quats_wxyz, nearest)
+        ]
         out["execution"] = {
             "samples": len(seam),
             "path_deviation_mm": stats_mm(distance_to_polyline_m(seam, taught)),
@@ -284,8 +337,7 @@ class WeldPath:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_scenario(argv, config_type=WeldPathConfig, scenario=WeldPath,
-                        name="scenario_weld_path")
+    return run_scenario(argv, config_type=WeldPathConfig, scenario=WeldPath, name="scenario_weld_path")
 
 
 if __name__ == "__main__":

@@ -18,8 +18,10 @@ from common.camera_model import PinholeIntrinsics, project
 from common.robot_model import ARM_JOINTS, ROBOT_MJCF
 from common.transforms import invert, transform_points
 
-_RING = np.stack([np.cos(np.linspace(0, 2 * np.pi, 16, endpoint=False)),
-                  np.sin(np.linspace(0, 2 * np.pi, 16, endpoint=False))], axis=1)
+_RING = np.stack(
+    [np.cos(np.linspace(0, 2 * np.pi, 16, endpoint=False)), np.sin(np.linspace(0, 2 * np.pi, 16, endpoint=False))],
+    axis=1,
+)
 
 
 def _sphere_samples(radius: float, centre_z: float = 0.0) -> np.ndarray:
@@ -54,11 +56,15 @@ class RobotOverlay:
         self.model, self.visual = models[0], models[2]
         self.data, self.visual_data = self.model.createData(), pin.GeometryData(self.visual)
         self._arm_idx_q = np.array([self.model.joints[self.model.getJointId(n)].idx_q for n in ARM_JOINTS])
-        self._samples = [(i, pts) for i, g in enumerate(self.visual.geometryObjects)
-                         if (pts := _surface_samples(g.geometry)) is not None]
+        self._samples = [
+            (i, pts)
+            for i, g in enumerate(self.visual.geometryObjects)
+            if (pts := _surface_samples(g.geometry)) is not None
+        ]
 
-    def silhouettes(self, q_arm_rad: np.ndarray, intrinsics: PinholeIntrinsics,
-                    base_from_camera: np.ndarray) -> list[np.ndarray]:
+    def silhouettes(
+        self, q_arm_rad: np.ndarray, intrinsics: PinholeIntrinsics, base_from_camera: np.ndarray
+    ) -> list[np.ndarray]:
         """One convex polygon (K, 2) of pixel coordinates per visible geom."""
         q = pin.neutral(self.model)
         q[self._arm_idx_q] = q_arm_rad
@@ -74,11 +80,21 @@ class RobotOverlay:
             polygons.append(cv2.convexHull(uv).reshape(-1, 2))
         return polygons
 
-    def draw(self, rgb: np.ndarray, q_arm_rad: np.ndarray, intrinsics: PinholeIntrinsics, base_from_camera: np.ndarray,
-             *, color_rgb: tuple[int, int, int] = (0, 220, 255), alpha: float = 0.45) -> np.ndarray:
+    def draw(
+        self,
+        rgb: np.ndarray,
+        q_arm_rad: np.ndarray,
+        intrinsics: PinholeIntrinsics,
+        base_from_camera: np.ndarray,
+        *,
+        color_rgb: tuple[int, int, int] = (0, 220, 255),
+        alpha: float = 0.45,
+    ) -> np.ndarray:
         """A copy of ``rgb`` with the virtual robot blended in and outlined."""
         layer = rgb.copy()
-        polygons = [np.round(p * 16).astype(np.int32) for p in self.silhouettes(q_arm_rad, intrinsics, base_from_camera)]
+        polygons = [
+            np.round(p * 16).astype(np.int32) for p in self.silhouettes(q_arm_rad, intrinsics, base_from_camera)
+        ]
         for poly in polygons:  # sub-pixel vertices: 4 fractional bits
             cv2.fillConvexPoly(layer, poly, color_rgb, lineType=cv2.LINE_AA, shift=4)
         out = cv2.addWeighted(layer, alpha, rgb, 1.0 - alpha, 0.0)
@@ -86,8 +102,14 @@ class RobotOverlay:
         return out
 
 
-def draw_path(rgb: np.ndarray, intrinsics: PinholeIntrinsics, base_from_camera: np.ndarray, *,
-              taught_in_base: np.ndarray, planned_in_base: np.ndarray | None = None) -> np.ndarray:
+def draw_path(
+    rgb: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    base_from_camera: np.ndarray,
+    *,
+    taught_in_base: np.ndarray,
+    planned_in_base: np.ndarray | None = None,
+) -> np.ndarray:
     """Taught points (numbered circles) and the planned end-effector path, drawn in place."""
     camera_from_base = invert(base_from_camera)
 
@@ -99,5 +121,7 @@ def draw_path(rgb: np.ndarray, intrinsics: PinholeIntrinsics, base_from_camera: 
         cv2.polylines(rgb, [pixels(planned_in_base)], False, (255, 200, 0), 2, cv2.LINE_AA)
     for i, (u, v) in enumerate(pixels(taught_in_base) if len(taught_in_base) else []):
         cv2.circle(rgb, (int(u), int(v)), 5, (255, 60, 60), 2, cv2.LINE_AA)
-        cv2.putText(rgb, str(i), (int(u) + 6, int(v) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 60, 60), 1, cv2.LINE_AA)
+        cv2.putText(
+            rgb, str(i), (int(u) + 6, int(v) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 60, 60), 1, cv2.LINE_AA
+        )
     return rgb

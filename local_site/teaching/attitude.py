@@ -55,8 +55,12 @@ def yaw_part(q_wxyz: np.ndarray) -> np.ndarray:
     return np.array([w / norm, 0.0, 0.0, z / norm])
 
 
-def calibrate_yaw_offset(q_device_wxyz: np.ndarray, q_robot_reference_wxyz: np.ndarray = TOOL_DOWN_WXYZ, *,
-                         device_from_tool_wxyz: np.ndarray = DEVICE_FROM_TOOL_WXYZ) -> np.ndarray:
+def calibrate_yaw_offset(
+    q_device_wxyz: np.ndarray,
+    q_robot_reference_wxyz: np.ndarray = TOOL_DOWN_WXYZ,
+    *,
+    device_from_tool_wxyz: np.ndarray = DEVICE_FROM_TOOL_WXYZ,
+) -> np.ndarray:
     """One-step calibration of ``Q`` (base_from_geographic, yaw only).
 
     The operator holds the device aligned with the reference tool attitude
@@ -77,7 +81,8 @@ def device_to_base(yaw_offset_wxyz: np.ndarray, q_device_wxyz: np.ndarray) -> np
     return _wxyz(_quat(yaw_offset_wxyz) * _quat(q_device_wxyz))
 
 
-def tool_from_device_reading(yaw_offset_wxyz: np.ndarray, q_device_wxyz: np.ndarray, *,
-                             device_from_tool_wxyz: np.ndarray = DEVICE_FROM_TOOL_WXYZ) -> np.ndarray:
+def tool_from_device_reading(
+    yaw_offset_wxyz: np.ndarray, q_device_wxyz: np.ndarray, *, device_from_tool_wxyz: np.ndarray = DEVICE_FROM_TOOL_WXYZ
+) -> np.ndarray:
     """The tool attitude in the base frame the device commands: ``Q * q_g * device_from_tool``."""
     return _wxyz(_quat(device_to_base(yaw_offset_wxyz, q_device_wxyz)) * _quat(device_from_tool_wxyz))

@@ -21,6 +21,7 @@ import pinocchio as pin
 
 from common.robot_model import ARM_JOINTS, GRIPPER_JOINTS, GRIPPER_OPEN_M, ROBOT_MJCF, ArmKinematics
 
+
 class CollisionModelError(ValueError):
     """A scene that cannot be turned into collision obstacles."""
 
@@ -85,16 +86,26 @@ def scene_obstacles(mjcf_path: Path, *, base_from_world: np.ndarray | None = Non
         world_from_geom = np.eye(4)
         world_from_geom[:3, :3] = data.geom_xmat[g].reshape(3, 3)
         world_from_geom[:3, 3] = data.geom_xpos[g]
-        out.append(Obstacle(name, _coal_shape(int(model.geom_type[g]), model.geom_size[g], name),
-                            base_from_world @ world_from_geom))
+        out.append(
+            Obstacle(
+                name, _coal_shape(int(model.geom_type[g]), model.geom_size[g], name), base_from_world @ world_from_geom
+            )
+        )
     return out
 
 
 class CollisionChecker:
     """Which arm geoms touch the world or the robot itself at a joint configuration."""
 
-    def __init__(self, kinematics: ArmKinematics, obstacles: list[Obstacle], *, clearance_m: float = 0.002,
-                 finger_opening_m: float = GRIPPER_OPEN_M, robot_mjcf: Path = ROBOT_MJCF) -> None:
+    def __init__(
+        self,
+        kinematics: ArmKinematics,
+        obstacles: list[Obstacle],
+        *,
+        clearance_m: float = 0.002,
+        finger_opening_m: float = GRIPPER_OPEN_M,
+        robot_mjcf: Path = ROBOT_MJCF,
+    ) -> None:
         if clearance_m < 0:
             raise ValueError(f"clearance_m must be >= 0, got {clearance_m}")
         self.kinematics = kinematics
@@ -113,12 +124,17 @@ class CollisionChecker:
         world = []
         for obstacle in obstacles:
             placement = world_from_base * pin.SE3(np.asarray(obstacle.base_from_obstacle, dtype=float))
-            world.append(self.geom_model.addGeometryObject(
-                pin.GeometryObject(obstacle.name, 0, 0, placement, obstacle.geometry)))
+            world.append(
+                self.geom_model.addGeometryObject(pin.GeometryObject(obstacle.name, 0, 0, placement, obstacle.geometry))
+            )
 
         pairs = [(a, o) for a in arm for o in world]
-        pairs += [(a, b) for a in arm for b in robot  # each arm/base and arm/arm pair once
-                  if (b not in arm or a < b) and not self._adjacent(a, b)]
+        pairs += [
+            (a, b)
+            for a in arm
+            for b in robot  # each arm/base and arm/arm pair once
+            if (b not in arm or a < b) and not self._adjacent(a, b)
+        ]
         margins = []
         for a, b in pairs:
             self.geom_model.addCollisionPair(pin.CollisionPair(a, b))
@@ -141,5 +157,8 @@ class CollisionChecker:
         q[self._finger_idx_q] = self._finger_opening_m
         if not pin.computeCollisions(self._model, self._data, self.geom_model, self.geom_data, q, False):
             return []
-        return [f"{a} vs {b}" for (a, b), result in zip(self.pair_names, self.geom_data.collisionResults)
-                if result.isCollision()]
+        return [
+            f"{a} vs {b}"
+            for (a, b), result in zip(self.pair_names, self.geom_data.collisionResults)
+            if result.isCollision()
+        ]

@@ -20,10 +20,15 @@ IMU_RECORD, IMU_VERSION = "imu_calibration", 1
 
 
 def path_record(path: TaughtPath, speed_scale: float) -> dict[str, Any]:
-    return {"revision": path.revision, "speed_scale": float(speed_scale),
-            "positions_m": path.positions_m, "quats_wxyz": path.quats_wxyz, "residuals_deg": path.residuals_deg,
-            "cameras": [p.camera for p in path.points],
-            "pixels": np.array([p.pixel for p in path.points], dtype=float).reshape(-1, 2)}
+    return {
+        "revision": path.revision,
+        "speed_scale": float(speed_scale),
+        "positions_m": path.positions_m,
+        "quats_wxyz": path.quats_wxyz,
+        "residuals_deg": path.residuals_deg,
+        "cameras": [p.camera for p in path.points],
+        "pixels": np.array([p.pixel for p in path.points], dtype=float).reshape(-1, 2),
+    }
 
 
 def path_from_record(body: Any) -> tuple[TaughtPath, float]:
@@ -39,9 +44,12 @@ def path_from_record(body: Any) -> tuple[TaughtPath, float]:
     pixels = np.asarray(body["pixels"], dtype=float).reshape(n, 2)
     if len(cameras) != n or not all(isinstance(c, str) for c in cameras):
         raise ValueError("one camera name per point is needed")
-    points = tuple(TaughtPoint(position_m=p, quat_wxyz=q, attitude_residual_deg=float(r), camera=c,
-                               pixel=(float(px[0]), float(px[1])))
-                   for p, q, r, c, px in zip(saved.positions_m, saved.quats_wxyz, residuals, cameras, pixels))
+    points = tuple(
+        TaughtPoint(
+            position_m=p, quat_wxyz=q, attitude_residual_deg=float(r), camera=c, pixel=(float(px[0]), float(px[1]))
+        )
+        for p, q, r, c, px in zip(saved.positions_m, saved.quats_wxyz, residuals, cameras, pixels)
+    )
     return TaughtPath(points, revision), saved.speed_scale
 
 

@@ -125,8 +125,10 @@ def reach_problem(position_m: np.ndarray, quat_wxyz: np.ndarray) -> str | None:
     wrist = p - DH_D5_M * matrix_from_quat(quat_wxyz)[:, 2]
     wrist_distance = min(float(np.linalg.norm(wrist - s)) for s in shoulders)
     if wrist_distance > WRIST_REACH_M:
-        return (f"with this attitude the wrist would be {wrist_distance:.3f} m from the shoulder, "
-                f"reach {WRIST_REACH_M:.3f} m")
+        return (
+            f"with this attitude the wrist would be {wrist_distance:.3f} m from the shoulder, "
+            f"reach {WRIST_REACH_M:.3f} m"
+        )
     return None
 
 
@@ -147,14 +149,21 @@ class ArmIk:
         self._model = self.kinematics.model
         self._data = self._model.createData()
         self._frame_id = self._model.getFrameId(IK_FRAME)
-        self._idx_v = np.array([self._model.joints[self._model.getJointId(f"arm_joint_{i}")].idx_v
-                                for i in range(1, 6)])
+        self._idx_v = np.array(
+            [self._model.joints[self._model.getJointId(f"arm_joint_{i}")].idx_v for i in range(1, 6)]
+        )
         base = self._model.getFrameId("base_link")
         pin.framesForwardKinematics(self._model, self._data, self.kinematics.full_q(np.zeros(5)))
         self._world_from_base = self._data.oMf[base].copy()  # the base is held fixed
 
-    def solve(self, position_m: np.ndarray, quat_wxyz: np.ndarray, *, q_seed_rad: np.ndarray | None = None,
-              restarts: bool = True) -> IkResult:
+    def solve(
+        self,
+        position_m: np.ndarray,
+        quat_wxyz: np.ndarray,
+        *,
+        q_seed_rad: np.ndarray | None = None,
+        restarts: bool = True,
+    ) -> IkResult:
         """Joint angles putting ``ee`` at the pose (in the base frame), after ``project_attitude``.
 
         ``q_seed_rad`` is tried first (warm start); with ``restarts`` a fixed, deterministic
@@ -224,13 +233,13 @@ class ArmIk:
     def _error(self, q_arm: np.ndarray, target: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
         """Weighted error (6,) and its Jacobian (6, 5) at ``q_arm``, both in world axes."""
         q = self.kinematics.full_q(q_arm)
-        jac = pin.computeFrameJacobian(self._model, self._data, q, self._frame_id,
-                                       pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:, self._idx_v]
+        jac = pin.computeFrameJacobian(
+            self._model, self._data, q, self._frame_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )[:, self._idx_v]
         pin.updateFramePlacement(self._model, self._data, self._frame_id)
         now = self._data.oMf[self._frame_id]
         w = self.config.orientation_weight_m_per_rad
-        err = np.concatenate([target.translation - now.translation,
-                              w * pin.log3(target.rotation @ now.rotation.T)])
+        err = np.concatenate([target.translation - now.translation, w * pin.log3(target.rotation @ now.rotation.T)])
         jac[3:] *= w
         return err, jac
 
@@ -240,8 +249,10 @@ class ArmIk:
         err, jac = self._error(q, target)
         cost, lam = float(err @ err), cfg.lambda_init
         for _ in range(cfg.max_iterations):
-            if (np.linalg.norm(err[:3]) <= cfg.position_tolerance_m
-                    and np.linalg.norm(err[3:]) / w <= cfg.orientation_tolerance_rad):
+            if (
+                np.linalg.norm(err[:3]) <= cfg.position_tolerance_m
+                and np.linalg.norm(err[3:]) / w <= cfg.orientation_tolerance_rad
+            ):
                 break
             jtj = jac.T @ jac
             damping = lam * (np.diag(np.diag(jtj)) + cfg.diagonal_floor * np.eye(5))
@@ -262,5 +273,7 @@ class ArmIk:
             return reason
         at_limit = [f"joint {j + 1}" for j in range(5) if min(q[j] - _LOWER[j], _UPPER[j] - q[j]) < 1e-3]
         limits = f"; {', '.join(at_limit)} at its limit" if at_limit else ""
-        return (f"no joint solution within the limits: best is {1000 * pos_err:.1f} mm and "
-                f"{np.degrees(rot_err):.1f} deg off{limits}")
+        return (
+            f"no joint solution within the limits: best is {1000 * pos_err:.1f} mm and "
+            f"{np.degrees(rot_err):.1f} deg off{limits}"
+        )

@@ -83,21 +83,30 @@ def _window_depth(depth_m: np.ndarray, u: float, v: float, cfg: ClickConfig) -> 
     r = cfg.window_px
     rows, cols = slice(max(cv - r, 0), cv + r + 1), slice(max(cu - r, 0), cu + r + 1)
     window = depth_m[rows, cols].astype(float)
-    dv, du = np.meshgrid(np.arange(rows.start, rows.start + window.shape[0]) - v,
-                         np.arange(cols.start, cols.start + window.shape[1]) - u, indexing="ij")
+    dv, du = np.meshgrid(
+        np.arange(rows.start, rows.start + window.shape[0]) - v,
+        np.arange(cols.start, cols.start + window.shape[1]) - u,
+        indexing="ij",
+    )
     ok = np.isfinite(window) & (window > 0)
     if not ok.any() or ok.sum() < cfg.min_valid_fraction * window.size:
-        raise ClickError(f"only {ok.sum()} of {window.size} pixels around ({u:.1f}, {v:.1f}) have a depth reading",
-                         reason="no_depth")
+        raise ClickError(
+            f"only {ok.sum()} of {window.size} pixels around ({u:.1f}, {v:.1f}) have a depth reading", reason="no_depth"
+        )
     median = float(np.median(window[ok]))
     inlier = ok & (np.abs(np.where(ok, window, median) - median) <= cfg.outlier_m)
     if inlier.sum() < cfg.min_inlier_fraction * ok.sum():
-        raise ClickError(f"({u:.1f}, {v:.1f}) is on a depth edge: only {inlier.sum()} of {ok.sum()} depths "
-                         f"agree within {100 * cfg.outlier_m:.0f} cm", reason="depth_edge")
+        raise ClickError(
+            f"({u:.1f}, {v:.1f}) is on a depth edge: only {inlier.sum()} of {ok.sum()} depths "
+            f"agree within {100 * cfg.outlier_m:.0f} cm",
+            reason="depth_edge",
+        )
     centre = float(depth_m[cv, cu])
     if np.isfinite(centre) and centre > 0 and abs(centre - median) > cfg.outlier_m:
-        raise ClickError(f"the clicked pixel's depth {centre:.3f} m differs from its surroundings ({median:.3f} m)",
-                         reason="depth_edge")
+        raise ClickError(
+            f"the clicked pixel's depth {centre:.3f} m differs from its surroundings ({median:.3f} m)",
+            reason="depth_edge",
+        )
     n = int(inlier.sum())
     design = np.column_stack([np.ones(n), du[inlier], dv[inlier]])
     if n < 6 or np.linalg.matrix_rank(design) < 3:  # too few for a plane: the median it is
@@ -123,10 +132,19 @@ def _window_depth(depth_m: np.ndarray, u: float, v: float, cfg: ClickConfig) -> 
     return depth, n, pixel_sigma * np.sqrt(var_coef0)
 
 
-def point_from_click(frame_depth_m: np.ndarray, intrinsics: PinholeIntrinsics, base_from_camera: np.ndarray,
-                     u: float, v: float, *, window_px: int | None = None, config: ClickConfig | None = None,
-                     depth_intrinsics: PinholeIntrinsics | None = None, color_from_depth: np.ndarray | None = None,
-                     camera: str = "") -> ClickPoint:
+def point_from_click(
+    frame_depth_m: np.ndarray,
+    intrinsics: PinholeIntrinsics,
+    base_from_camera: np.ndarray,
+    u: float,
+    v: float,
+    *,
+    window_px: int | None = None,
+    config: ClickConfig | None = None,
+    depth_intrinsics: PinholeIntrinsics | None = None,
+    color_from_depth: np.ndarray | None = None,
+    camera: str = "",
+) -> ClickPoint:
     """The base-frame point under colour pixel (u, v); sub-pixel (u, v) are used as given.
 
     ``frame_depth_m`` is on the depth camera's grid (``depth_intrinsics``, default: the
@@ -140,22 +158,27 @@ def point_from_click(frame_depth_m: np.ndarray, intrinsics: PinholeIntrinsics, b
     if depth_img.shape != (d_intr.height, d_intr.width):
         raise ValueError(f"depth image shape {depth_img.shape} != {(d_intr.height, d_intr.width)}")
     if not (np.isfinite(u) and np.isfinite(v) and intrinsics.contains(u, v)):
-        raise ClickError(f"pixel ({u}, {v}) is outside the {intrinsics.width}x{intrinsics.height} image",
-                         reason="outside_image")
+        raise ClickError(
+            f"pixel ({u}, {v}) is outside the {intrinsics.width}x{intrinsics.height} image", reason="outside_image"
+        )
     ray = back_project(intrinsics, u, v, 1.0)  # colour camera, z = 1
     if color_from_depth is None:
         depth, used, sigma = _window_depth(depth_img, u, v, cfg)
         point_cam, along_ray = ray * depth, ray  # d(point)/d(depth)
     else:
-        point_cam, depth, used, sigma, along_ray = _depth_from_other_camera(depth_img, d_intr, color_from_depth, ray, cfg)
+        point_cam, depth, used, sigma, along_ray = _depth_from_other_camera(
+            depth_img, d_intr, color_from_depth, ray, cfg
+        )
     cov_cam = _ray_covariance(point_cam, along_ray, sigma, cfg.pixel_sigma_px * point_cam[2] / intrinsics.fx)
     rot = np.asarray(base_from_camera, dtype=float)[:3, :3]
-    return ClickPoint(transform_points(base_from_camera, point_cam), point_cam, depth, used, sigma,
-                      rot @ cov_cam @ rot.T, camera)
+    return ClickPoint(
+        transform_points(base_from_camera, point_cam), point_cam, depth, used, sigma, rot @ cov_cam @ rot.T, camera
+    )
 
 
-def _depth_from_other_camera(depth_img: np.ndarray, d_intr: PinholeIntrinsics, color_from_depth: np.ndarray,
-                      ray: np.ndarray, cfg: ClickConfig) -> tuple[np.ndarray, float, int, float, np.ndarray]:
+def _depth_from_other_camera(
+    depth_img: np.ndarray, d_intr: PinholeIntrinsics, color_from_depth: np.ndarray, ray: np.ndarray, cfg: ClickConfig
+) -> tuple[np.ndarray, float, int, float, np.ndarray]:
     """Separate depth camera: find t so the colour-ray point t*ray reads its own depth there.
 
     Fixed-point iteration: put the point on the ray, project it into the depth image
@@ -173,8 +196,10 @@ def _depth_from_other_camera(depth_img: np.ndarray, d_intr: PinholeIntrinsics, c
     for _ in range(8):
         uv = project(d_intr, (rot @ (t * ray) + trans)[None])[0]
         if not (np.all(np.isfinite(uv)) and d_intr.contains(*uv)):
-            raise ClickError(f"the clicked point maps to depth pixel {uv.round(1)}, outside the depth image",
-                             reason="outside_depth_image")
+            raise ClickError(
+                f"the clicked point maps to depth pixel {uv.round(1)}, outside the depth image",
+                reason="outside_depth_image",
+            )
         depth, used, sigma = _window_depth(depth_img, float(uv[0]), float(uv[1]), cfg)
         t_new = (depth - float(trans[2])) / dz_dt
         if abs(t_new - t) < 1e-5:
@@ -183,8 +208,9 @@ def _depth_from_other_camera(depth_img: np.ndarray, d_intr: PinholeIntrinsics, c
     raise ClickError("the depth under the click does not settle between cameras (a depth edge)", reason="depth_edge")
 
 
-def _ray_covariance(point_cam: np.ndarray, along_ray: np.ndarray, depth_sigma_m: float,
-                    lateral_sigma_m: float) -> np.ndarray:
+def _ray_covariance(
+    point_cam: np.ndarray, along_ray: np.ndarray, depth_sigma_m: float, lateral_sigma_m: float
+) -> np.ndarray:
     """Covariance of a back-projected point: depth noise along the ray, pixel noise across."""
     direction = point_cam / np.linalg.norm(point_cam)
     along = np.outer(direction, direction)
@@ -192,11 +218,20 @@ def _ray_covariance(point_cam: np.ndarray, along_ray: np.ndarray, depth_sigma_m:
     return sigma_along**2 * along + lateral_sigma_m**2 * (np.eye(3) - along)
 
 
-def point_from_frames(depth_frames_m: Sequence[np.ndarray], intrinsics: PinholeIntrinsics,
-                      base_from_camera: np.ndarray, u: float, v: float, *, combine: str = "median",
-                      window_px: int | None = None, config: ClickConfig | None = None,
-                      depth_intrinsics: PinholeIntrinsics | None = None, color_from_depth: np.ndarray | None = None,
-                      camera: str = "") -> ClickPoint:
+def point_from_frames(
+    depth_frames_m: Sequence[np.ndarray],
+    intrinsics: PinholeIntrinsics,
+    base_from_camera: np.ndarray,
+    u: float,
+    v: float,
+    *,
+    combine: str = "median",
+    window_px: int | None = None,
+    config: ClickConfig | None = None,
+    depth_intrinsics: PinholeIntrinsics | None = None,
+    color_from_depth: np.ndarray | None = None,
+    camera: str = "",
+) -> ClickPoint:
     """``point_from_click`` on the per-pixel ``combine`` ("median" or "mean") of N depth frames.
 
     Invalid readings (0 / non-finite) are ignored per pixel, so dropout in one frame does
@@ -223,8 +258,17 @@ def point_from_frames(depth_frames_m: Sequence[np.ndarray], intrinsics: PinholeI
     valid_any = np.any(np.isfinite(part), axis=0)
     reduce = np.nanmedian if combine == "median" else np.nanmean
     combined[region][valid_any] = reduce(part[:, valid_any], axis=0)
-    return point_from_click(combined, intrinsics, base_from_camera, u, v, config=cfg,
-                            depth_intrinsics=depth_intrinsics, color_from_depth=color_from_depth, camera=camera)
+    return point_from_click(
+        combined,
+        intrinsics,
+        base_from_camera,
+        u,
+        v,
+        config=cfg,
+        depth_intrinsics=depth_intrinsics,
+        color_from_depth=color_from_depth,
+        camera=camera,
+    )
 
 
 def fuse_points(points: Sequence[ClickPoint] | np.ndarray, *, weights: np.ndarray | None = None) -> FusedPoint:
@@ -266,8 +310,14 @@ class TableTop:
 DEFAULT_TABLE = TableTop((0.33, 0.73), (-0.35, 0.35), 0.11)  # remote_site/world/scene.xml, base at start
 
 
-def reach_violation(point_in_base_m: np.ndarray, *, margin_m: float = 0.02, table: TableTop | None = DEFAULT_TABLE,
-                    floor_z_m: float = 0.0, below_tolerance_m: float = 0.01) -> str | None:
+def reach_violation(
+    point_in_base_m: np.ndarray,
+    *,
+    margin_m: float = 0.02,
+    table: TableTop | None = DEFAULT_TABLE,
+    floor_z_m: float = 0.0,
+    below_tolerance_m: float = 0.01,
+) -> str | None:
     """Quick, conservative reason a clicked point cannot be a target, or None.
 
     Checks the distance from the shoulder (joint 2, turned to face the point) against the
@@ -282,7 +332,11 @@ def reach_violation(point_in_base_m: np.ndarray, *, margin_m: float = 0.02, tabl
         return f"point {distance:.3f} m from the shoulder, reach {REACH_M - margin_m:.3f} m (with margin)"
     if p[2] < floor_z_m - below_tolerance_m:
         return f"point is {1000 * (floor_z_m - p[2]):.0f} mm below the floor"
-    if table is not None and table.x_range_m[0] <= p[0] <= table.x_range_m[1] \
-            and table.y_range_m[0] <= p[1] <= table.y_range_m[1] and p[2] < table.top_z_m - below_tolerance_m:
+    if (
+        table is not None
+        and table.x_range_m[0] <= p[0] <= table.x_range_m[1]
+        and table.y_range_m[0] <= p[1] <= table.y_range_m[1]
+        and p[2] < table.top_z_m - below_tolerance_m
+    ):
         return f"point is {1000 * (table.top_z_m - p[2]):.0f} mm below the table top"
     return None

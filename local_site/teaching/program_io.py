@@ -58,14 +58,19 @@ class SavedPath:
         positions = np.asarray(self.positions_m, dtype=float)
         quats = np.asarray(self.quats_wxyz, dtype=float)
         if positions.ndim != 2 or positions.shape[1] != 3 or quats.shape != (len(positions), 4):
-            raise ProgramFileError(f"need (N, 3) positions and (N, 4) quaternions, "
-                                   f"got {positions.shape} and {quats.shape}")
+            raise ProgramFileError(
+                f"need (N, 3) positions and (N, 4) quaternions, got {positions.shape} and {quats.shape}"
+            )
         if not 1 <= len(positions) <= MAX_POINTS:
             raise ProgramFileError(f"a path has 1..{MAX_POINTS} points, got {len(positions)}")
         for i, (p, q) in enumerate(zip(positions, quats)):
             _check_point(i, p, q)
-        if not (isinstance(self.speed_scale, (int, float)) and not isinstance(self.speed_scale, bool)
-                and math.isfinite(self.speed_scale) and self.speed_scale > 0):
+        if not (
+            isinstance(self.speed_scale, (int, float))
+            and not isinstance(self.speed_scale, bool)
+            and math.isfinite(self.speed_scale)
+            and self.speed_scale > 0
+        ):
             raise ProgramFileError(f"speed_scale must be a positive number, got {self.speed_scale!r}")
         object.__setattr__(self, "positions_m", positions)
         object.__setattr__(self, "quats_wxyz", quats / np.linalg.norm(quats, axis=1, keepdims=True))
@@ -82,10 +87,15 @@ def _check_point(i: int, position: np.ndarray, quat: np.ndarray) -> None:
 
 
 def dumps_json(path: SavedPath) -> str:
-    doc = {"schema": SCHEMA, "version": VERSION, "speed_scale": float(path.speed_scale),
-           "metadata": dict(path.metadata),
-           "points": [{"position_m": p.tolist(), "quat_wxyz": q.tolist()}
-                      for p, q in zip(path.positions_m, path.quats_wxyz)]}
+    doc = {
+        "schema": SCHEMA,
+        "version": VERSION,
+        "speed_scale": float(path.speed_scale),
+        "metadata": dict(path.metadata),
+        "points": [
+            {"position_m": p.tolist(), "quat_wxyz": q.tolist()} for p, q in zip(path.positions_m, path.quats_wxyz)
+        ],
+    }
     return json.dumps(doc, indent=1, allow_nan=False)
 
 
@@ -94,8 +104,11 @@ def _reject_constant(token: str) -> float:
 
 
 def _numbers(value: object, n: int, where: str) -> np.ndarray:
-    if not isinstance(value, list) or len(value) != n or any(
-            isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+    if (
+        not isinstance(value, list)
+        or len(value) != n
+        or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)
+    ):
         raise ProgramFileError(f"{where} must be a list of {n} numbers, got {value!r}"[:200])
     return np.array(value, dtype=float)
 
@@ -118,8 +131,7 @@ def loads_json(text: str) -> SavedPath:
     if doc["version"] != VERSION or isinstance(doc["version"], bool):
         raise ProgramFileError(f"version {doc['version']!r} is not supported (this reads {VERSION})")
     metadata = doc["metadata"]
-    if not isinstance(metadata, dict) or any(
-            not isinstance(v, (str, int, float, bool)) for v in metadata.values()):
+    if not isinstance(metadata, dict) or any(not isinstance(v, (str, int, float, bool)) for v in metadata.values()):
         raise ProgramFileError("metadata must be an object of strings, numbers or booleans")
     points = doc["points"]
     if not isinstance(points, list):
@@ -130,8 +142,7 @@ def loads_json(text: str) -> SavedPath:
             raise ProgramFileError(f"point {i}: needs exactly position_m and quat_wxyz")
         positions.append(_numbers(point["position_m"], 3, f"point {i}: position_m"))
         quats.append(_numbers(point["quat_wxyz"], 4, f"point {i}: quat_wxyz"))
-    return SavedPath(np.array(positions).reshape(-1, 3), np.array(quats).reshape(-1, 4),
-                     doc["speed_scale"], metadata)
+    return SavedPath(np.array(positions).reshape(-1, 3), np.array(quats).reshape(-1, 4), doc["speed_scale"], metadata)
 
 
 def save_json(file: Path, path: SavedPath) -> None:
@@ -195,15 +206,21 @@ def loads_xml(data: bytes | str) -> SavedPath:
         if point.tag != "point":
             raise ProgramFileError(f"element {i} of <trajectory> is <{point.tag}>, expected <point>")
         position, orientation = _children(point, ("position", "orientation"), f"point {i}")
-        positions.append([_float(e, f"point {i} <{e.tag}>")
-                          for e in _children(position, _POSITION_TAGS, f"point {i} <position>")])
-        quats.append([_float(e, f"point {i} <{e.tag}>")
-                      for e in _children(orientation, _ORIENTATION_TAGS, f"point {i} <orientation>")])
+        positions.append(
+            [_float(e, f"point {i} <{e.tag}>") for e in _children(position, _POSITION_TAGS, f"point {i} <position>")]
+        )
+        quats.append(
+            [
+                _float(e, f"point {i} <{e.tag}>")
+                for e in _children(orientation, _ORIENTATION_TAGS, f"point {i} <orientation>")
+            ]
+        )
     return SavedPath(np.array(positions).reshape(-1, 3), np.array(quats).reshape(-1, 4))
 
 
 def _parse_without_declarations(raw: bytes) -> ET.Element:
     """The element tree of ``raw``, built by expat; any DTD or entity declaration is refused."""
+
     def refuse(*_args: object) -> None:
         raise ProgramFileError("DOCTYPE / ENTITY declarations are not allowed in a trajectory file")
 

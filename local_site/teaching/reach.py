@@ -29,8 +29,9 @@ class ReachableAttitude:
     ik: IkResult  # the joint solution for it
 
 
-def nearest_reachable(ik: ArmIk, tip_in_base_m: np.ndarray, wanted_wxyz: np.ndarray, *,
-                      q_seed_rad: np.ndarray | None = None) -> ReachableAttitude | None:
+def nearest_reachable(
+    ik: ArmIk, tip_in_base_m: np.ndarray, wanted_wxyz: np.ndarray, *, q_seed_rad: np.ndarray | None = None
+) -> ReachableAttitude | None:
     """The reachable attitude nearest ``wanted_wxyz`` for the tool tip at ``tip_in_base_m``;
     None if no tilt within the search range reaches the point."""
     in_plane, _ = project_attitude(tip_in_base_m, wanted_wxyz)

@@ -128,16 +128,21 @@ class TeachingService:
         self._virtual_q: np.ndarray | None = None  # shown in the preview instead of the real arm
         self._teaching = threading.Event()
         self._paused = threading.Event()
-        self.views = {cam: CameraView(RgbdStream(node, cam), collections.deque(maxlen=config.frames_per_click))
-                      for cam in config.cameras}
+        self.views = {
+            cam: CameraView(RgbdStream(node, cam), collections.deque(maxlen=config.frames_per_click))
+            for cam in config.cameras
+        }
         self.kinematics = ArmKinematics()
         self.ik = ArmIk(self.kinematics)
         obstacles = workcell_obstacles([(b.name, b.center_m, b.half_size_m) for b in config.workcell])
         # The planner runs on its own lane, beside edits and the preview: Pinocchio data is not
         # shared across threads, so it has kinematics and IK of its own.
         plan_kinematics = ArmKinematics()
-        self.planner = TrajectoryPlanner(kinematics=plan_kinematics, ik=ArmIk(plan_kinematics),
-                                         collisions=CollisionChecker(plan_kinematics, obstacles, finger_opening_m=0.0))
+        self.planner = TrajectoryPlanner(
+            kinematics=plan_kinematics,
+            ik=ArmIk(plan_kinematics),
+            collisions=CollisionChecker(plan_kinematics, obstacles, finger_opening_m=0.0),
+        )
         self.overlay = RobotOverlay()
         self.robot = RobotClient(node)
         self.files_dir = Path(config.files_dir or user_data_dir() / "teaching").resolve()
@@ -181,7 +186,9 @@ class TeachingService:
                     self._paused.clear()
                 if button in ("faster", "slower"):
                     self._keep_path()  # the speed is part of the path as saved
-            self.node.log.info("button %s: speed x%.2f%s", button, self.speed_scale, " (paused)" if self._paused.is_set() else "")
+            self.node.log.info(
+                "button %s: speed x%.2f%s", button, self.speed_scale, " (paused)" if self._paused.is_set() else ""
+            )
         self.publish_path()
 
     def _stop_robot(self) -> None:
@@ -230,15 +237,26 @@ class TeachingService:
         frames = list(view.recent)
         if not frames:
             raise PathEditError(f"no frames from camera {camera!r} yet")
-        estimates = [point_from_click(f.depth_m, f.intrinsics, view.base_from_camera, u, v, camera=camera) for f in frames]
+        estimates = [
+            point_from_click(f.depth_m, f.intrinsics, view.base_from_camera, u, v, camera=camera) for f in frames
+        ]
         point = fuse_points(estimates).point_in_base_m
         reason = reach_violation(point)
-        attitude = None if reason else nearest_reachable(self.ik, point, WELD_REFERENCE_WXYZ, q_seed_rad=self._current_q())
+        attitude = (
+            None if reason else nearest_reachable(self.ik, point, WELD_REFERENCE_WXYZ, q_seed_rad=self._current_q())
+        )
         if attitude is None:
             reason = reason or "no tool attitude reaches it"
-            raise PathEditError(f"point at ({', '.join(f'{1000 * c:.0f}' for c in point)}) mm is out of reach: {reason}")
-        return TaughtPoint(position_m=point, quat_wxyz=attitude.quat_wxyz, attitude_residual_deg=attitude.residual_deg,
-                           camera=camera, pixel=(float(u), float(v)))
+            raise PathEditError(
+                f"point at ({', '.join(f'{1000 * c:.0f}' for c in point)}) mm is out of reach: {reason}"
+            )
+        return TaughtPoint(
+            position_m=point,
+            quat_wxyz=attitude.quat_wxyz,
+            attitude_residual_deg=attitude.residual_deg,
+            camera=camera,
+            pixel=(float(u), float(v)),
+        )
 
     def _accept(self, new: TaughtPath) -> None:
         """Make ``new`` the path, if it passes the checks every way in shares (click, edit,
@@ -261,13 +279,18 @@ class TeachingService:
     def _keep_path(self) -> str:
         """Journal the path as it stands (call under the lock, before acknowledging the
         change): "" once it is on disk, else what the operator's reply should add."""
-        if self.journal.write(durable.PATH_RECORD, durable.path_record(self.path, self.speed_scale),
-                              version=durable.PATH_VERSION) or not self.journal.enabled:
+        if (
+            self.journal.write(
+                durable.PATH_RECORD, durable.path_record(self.path, self.speed_scale), version=durable.PATH_VERSION
+            )
+            or not self.journal.enabled
+        ):
             return ""
         return f"; NOT kept on disk, a restart would lose it: {self.journal.fault(durable.PATH_RECORD)}"
 
     def _restore(self) -> None:
         """The path and calibration the journal holds, through the checks every path gets."""
+
         def checked(body: object) -> tuple[TaughtPath, float]:
             path, speed_scale = durable.path_from_record(body)
             self._accept(path)  # PathEditError is a ValueError: the journal keeps such a record aside
@@ -277,10 +300,15 @@ class TeachingService:
             restored = self.journal.restore(durable.PATH_RECORD, version=durable.PATH_VERSION, parse=checked)
             if restored is not None:
                 self.speed_scale = restored.body[1]
-                self.node.log.info("restored the taught path: %d points, revision %d, journaled %.0f s ago",
-                                   len(self.path), self.path.revision, restored.age_s())
-        calibration = self.journal.restore(durable.IMU_RECORD, version=durable.IMU_VERSION,
-                                           parse=durable.imu_from_record)
+                self.node.log.info(
+                    "restored the taught path: %d points, revision %d, journaled %.0f s ago",
+                    len(self.path),
+                    self.path.revision,
+                    restored.age_s(),
+                )
+        calibration = self.journal.restore(
+            durable.IMU_RECORD, version=durable.IMU_VERSION, parse=durable.imu_from_record
+        )
         if calibration is not None:
             self.yaw_offset = calibration.body
             self.node.log.info("restored the IMU calibration, journaled %.0f s ago", calibration.age_s())
@@ -297,8 +325,11 @@ class TeachingService:
                 return handler(msg)
             if not self._plan_slot.acquire(blocking=False):  # one plan at a time: a second is refused, not queued
                 command, started = self._plan_running
-                return Reply(ok=False, reason=f"a {command} is still planning (started {time.monotonic() - started:.1f} s"
-                                              " ago); wait for its answer, then try again")
+                return Reply(
+                    ok=False,
+                    reason=f"a {command} is still planning (started {time.monotonic() - started:.1f} s"
+                    " ago); wait for its answer, then try again",
+                )
             try:
                 self._plan_running = (msg.command, time.monotonic())
                 return handler(msg)
@@ -317,8 +348,11 @@ class TeachingService:
         with self._lock:
             self.yaw_offset = offset
             kept = self.journal.write(durable.IMU_RECORD, durable.imu_record(offset), version=durable.IMU_VERSION)
-        unkept = "" if kept or not self.journal.enabled else \
-            f"; NOT kept on disk, a restart would lose it: {self.journal.fault(durable.IMU_RECORD)}"
+        unkept = (
+            ""
+            if kept or not self.journal.enabled
+            else f"; NOT kept on disk, a restart would lose it: {self.journal.fault(durable.IMU_RECORD)}"
+        )
         return Reply(ok=True, reason=f"device calibrated: yaw offset {self._yaw_deg():.1f} deg{unkept}")
 
     def _yaw_deg(self) -> float:
@@ -465,15 +499,21 @@ class TeachingService:
                 raise PathEditError("the path is empty")
             revision, tips, quats = self.path.revision, self.path.positions_m, self.path.quats_wxyz
         if seen_revision >= 0 and seen_revision != revision:
-            raise PathEditError(f"the path changed since it was shown (revision {seen_revision}, now {revision});"
-                                " look at it again, then send the command again")
+            raise PathEditError(
+                f"the path changed since it was shown (revision {seen_revision}, now {revision});"
+                " look at it again, then send the command again"
+            )
         self.status = f"planning {len(tips)} points (budget {self.config.plan_budget_s:g} s)"
         self.publish_path()
         ee = [ee_pose_for_tip(p, q) for p, q in zip(tips, quats)]
         try:
-            planned = self.planner.plan(np.array([e[0] for e in ee]), np.array([e[1] for e in ee]),
-                                        start_q_rad=self._current_q(), speed_scale=self.speed_scale,
-                                        budget_s=self.config.plan_budget_s)
+            planned = self.planner.plan(
+                np.array([e[0] for e in ee]),
+                np.array([e[1] for e in ee]),
+                start_q_rad=self._current_q(),
+                speed_scale=self.speed_scale,
+                budget_s=self.config.plan_budget_s,
+            )
             if not planned.ok:
                 more = f" (and {len(planned.problems) - 3} more)" if len(planned.problems) > 3 else ""
                 raise PlanError("the program was not sent: " + "; ".join(planned.problems[:3]) + more)
@@ -484,7 +524,9 @@ class TeachingService:
         with self._lock:
             if self.path.revision == revision:  # an edit during the plan leaves the new path unplanned
                 self.planned = planned
-                self.planned_tips = np.array([tip_from_ee(self.planner.kinematics.frame_in_base(q)) for q in planned.q_rad])
+                self.planned_tips = np.array(
+                    [tip_from_ee(self.planner.kinematics.frame_in_base(q)) for q in planned.q_rad]
+                )
         self.status = f"planned: {len(planned.times_s)} waypoints, {planned.duration_s:.1f} s"
         self.publish_path()
         return planned, revision
@@ -501,7 +543,8 @@ class TeachingService:
         progress = self.robot.program_status.get(self.executing) if self.executing else None
         if progress is not None:
             self.status = f"program {progress.program_id}: {progress.state} {100 * progress.progress:.0f} %" + (
-                f" ({progress.reason})" if progress.reason else "")
+                f" ({progress.reason})" if progress.reason else ""
+            )
             if progress.state != "running":
                 self.executing = ""
         with self._lock:
@@ -510,9 +553,14 @@ class TeachingService:
         self.node.rerun.taught_path(path.positions_m, self.planned_tips if self.planned is not None else None)
 
     def _path_message(self, path: TaughtPath) -> TaughtPathMsg:
-        return TaughtPathMsg(revision=path.revision, positions_m=path.positions_m, quats_wxyz=path.quats_wxyz,
-                             attitude_residual_deg=path.residuals_deg, speed_scale=self.speed_scale,
-                             status=self.status[:1000])
+        return TaughtPathMsg(
+            revision=path.revision,
+            positions_m=path.positions_m,
+            quats_wxyz=path.quats_wxyz,
+            attitude_residual_deg=path.residuals_deg,
+            speed_scale=self.speed_scale,
+            status=self.status[:1000],
+        )
 
     def pump(self, stop: threading.Event) -> None:
         """Decode the newest frames of every camera (at most ``pump_rate_hz``); draw the preview."""
@@ -525,8 +573,14 @@ class TeachingService:
                 if frame is not None:
                     view.recent.append(frame)
                     if view.base_from_camera is not None:  # the cloud in the base frame (thinned to ~1 Hz)
-                        self.node.rerun.point_cloud(cam, frame.depth_m, frame.intrinsics, view.base_from_camera,
-                                                    sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
+                        self.node.rerun.point_cloud(
+                            cam,
+                            frame.depth_m,
+                            frame.intrinsics,
+                            view.base_from_camera,
+                            sim_time_s=frame.sim_time_s,
+                            capture_ns=frame.capture_ns,
+                        )
                     if cam == self.config.preview_camera and t0 >= next_preview:
                         next_preview = t0 + 1.0 / self.config.preview_rate_hz
                         self.publish_preview(frame, view)
@@ -537,19 +591,37 @@ class TeachingService:
             return  # nothing to overlay without a registered camera pose
         q = self._virtual_q if self._virtual_q is not None else self.robot.arm_state.position_rad
         image = self.overlay.draw(frame.rgb, q, frame.intrinsics, view.base_from_camera)
-        draw_path(image, frame.intrinsics, view.base_from_camera, taught_in_base=self.path.positions_m,
-                  planned_in_base=self.planned_tips if self.planned is not None else None)
+        draw_path(
+            image,
+            frame.intrinsics,
+            view.base_from_camera,
+            taught_in_base=self.path.positions_m,
+            planned_in_base=self.planned_tips if self.planned is not None else None,
+        )
         jpeg = encode_color_jpeg(image)
-        self.preview_out.put(ColorFrame(camera=frame.camera, frame_index=frame.frame_index, sim_time_s=frame.sim_time_s,
-                                        capture_ns=frame.capture_ns, jpeg=jpeg))
+        self.preview_out.put(
+            ColorFrame(
+                camera=frame.camera,
+                frame_index=frame.frame_index,
+                sim_time_s=frame.sim_time_s,
+                capture_ns=frame.capture_ns,
+                jpeg=jpeg,
+            )
+        )
         self.node.rerun.preview(frame.camera, jpeg, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns)
 
     def run(self, stop: threading.Event) -> None:
         join = start_workers(stop, self.pump)
         while not stop.wait(1.0):
             self.publish_path()
-            self.node.stats.update({"points": float(len(self.path)), "speed_scale": self.speed_scale,
-                                    "revision": float(self.path.revision), "imu_calibrated": float(self.yaw_offset is not None)})
+            self.node.stats.update(
+                {
+                    "points": float(len(self.path)),
+                    "speed_scale": self.speed_scale,
+                    "revision": float(self.path.revision),
+                    "imu_calibrated": float(self.yaw_offset is not None),
+                }
+            )
             if self.yaw_offset is not None:
                 self.node.stats["imu_yaw_offset_deg"] = self._yaw_deg()
             self.journal.report(self.node.stats, self.node.notes)

@@ -89,5 +89,9 @@ class TaughtPath:
     def with_attitudes(self, quats_wxyz: np.ndarray, residuals_deg: np.ndarray) -> TaughtPath:
         if len(quats_wxyz) != len(self.points) or len(residuals_deg) != len(self.points):
             raise PathEditError("one attitude per taught point is needed")
-        return self._with([replace(p, quat_wxyz=np.asarray(q, float), attitude_residual_deg=float(r))
-                           for p, q, r in zip(self.points, quats_wxyz, residuals_deg)])
+        return self._with(
+            [
+                replace(p, quat_wxyz=np.asarray(q, float), attitude_residual_deg=float(r))
+                for p, q, r in zip(self.points, quats_wxyz, residuals_deg)
+            ]
+        )

@@ -59,8 +59,17 @@ class PlannerConfig:
     max_joint_jump_rad: float = 0.25  # per dense step; more means a configuration switch
 
     def __post_init__(self) -> None:
-        positive = ("cartesian_speed_m_s", "cartesian_accel_m_s2", "rotation_radius_m", "step_m", "step_rad",
-                    "lead_in_step_rad", "lead_in_speed_m_s", "max_speed_scale", "max_joint_jump_rad")
+        positive = (
+            "cartesian_speed_m_s",
+            "cartesian_accel_m_s2",
+            "rotation_radius_m",
+            "step_m",
+            "step_rad",
+            "lead_in_step_rad",
+            "lead_in_speed_m_s",
+            "max_speed_scale",
+            "max_joint_jump_rad",
+        )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -95,8 +104,9 @@ class PlannedProgram:
             raise PlanError("program has no motion")
         if len(self.times_s) - 1 > MAX_WAYPOINTS:
             raise PlanError(f"{len(self.times_s) - 1} waypoints exceed the message limit of {MAX_WAYPOINTS}")
-        return JointTrajectory(program_id=program_id, time_from_start_s=self.times_s[1:].copy(),
-                               position_rad=self.q_rad[1:].copy())
+        return JointTrajectory(
+            program_id=program_id, time_from_start_s=self.times_s[1:].copy(), position_rad=self.q_rad[1:].copy()
+        )
 
 
 def joint_accelerations_rad_s2(times_s: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
@@ -109,8 +119,15 @@ def joint_accelerations_rad_s2(times_s: np.ndarray, q_rad: np.ndarray) -> np.nda
     return np.diff(v_ext, axis=0) / (0.5 * (dt_ext[:-1] + dt_ext[1:]))[:, None]
 
 
-def time_path(q_rad: np.ndarray, ds_m: np.ndarray, speed_cap_m_s: np.ndarray, stops: np.ndarray, *,
-              config: PlannerConfig, check_budget: Callable[[str], None] = lambda _done: None) -> tuple[np.ndarray, bool]:
+def time_path(
+    q_rad: np.ndarray,
+    ds_m: np.ndarray,
+    speed_cap_m_s: np.ndarray,
+    stops: np.ndarray,
+    *,
+    config: PlannerConfig,
+    check_budget: Callable[[str], None] = lambda _done: None,
+) -> tuple[np.ndarray, bool]:
     """Waypoint times for a path with segment lengths ``ds_m`` (path metric); see module doc.
     ``check_budget`` is called each pass and may raise to stop a plan that takes too long.
 
@@ -152,15 +169,28 @@ def _slerp(q0_wxyz: np.ndarray, q1_wxyz: np.ndarray, s: float) -> np.ndarray:
 class TrajectoryPlanner:
     """Builds ``PlannedProgram``s; holds the IK solver and the collision model (built once)."""
 
-    def __init__(self, *, kinematics: ArmKinematics, ik: ArmIk, collisions: CollisionChecker | None,
-                 config: PlannerConfig | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        kinematics: ArmKinematics,
+        ik: ArmIk,
+        collisions: CollisionChecker | None,
+        config: PlannerConfig | None = None,
+    ) -> None:
         self.kinematics, self.ik, self.collisions = kinematics, ik, collisions
         self.config = config if config is not None else PlannerConfig()
         self._deadline: float | None = None  # of the plan in progress (one at a time per planner)
         self._budget_s: float | None = None
 
-    def plan(self, positions_m: np.ndarray, quats_wxyz: np.ndarray, *, start_q_rad: np.ndarray,
-             speed_scale: float = 1.0, budget_s: float | None = None) -> PlannedProgram:
+    def plan(
+        self,
+        positions_m: np.ndarray,
+        quats_wxyz: np.ndarray,
+        *,
+        start_q_rad: np.ndarray,
+        speed_scale: float = 1.0,
+        budget_s: float | None = None,
+    ) -> PlannedProgram:
         """Plan the program; with ``budget_s``, a plan that takes longer raises PlanError
         (checked per IK sample and per collision check: a hopeless path cannot hold a worker)."""
         cfg = self.config
@@ -186,16 +216,19 @@ class TrajectoryPlanner:
         taught_index = taught_sample + len(lead)
         poses = [self.kinematics.frame_in_base(q) for q in q_all]
         ee = np.array([p[:3, 3] for p in poses])
-        ds = np.array([max(np.linalg.norm(b[:3, 3] - a[:3, 3]), cfg.rotation_radius_m * rotation_angle_rad(a, b))
-                       for a, b in zip(poses[:-1], poses[1:])])
+        ds = np.array(
+            [
+                max(np.linalg.norm(b[:3, 3] - a[:3, 3]), cfg.rotation_radius_m * rotation_angle_rad(a, b))
+                for a, b in zip(poses[:-1], poses[1:])
+            ]
+        )
         speed_cap = np.full(len(ds), cfg.cartesian_speed_m_s * speed_scale)
         speed_cap[: len(lead)] = cfg.lead_in_speed_m_s * speed_scale
         if self.collisions is not None:
             problems += self._collision_problems(q_all, len(lead), segment)
         if len(q_all) < 2:
             return PlannedProgram(np.zeros(1), q_all, ee, residual_deg, taught_index, problems)
-        times, accel_ok = time_path(q_all, ds, speed_cap, taught_index, config=cfg,
-                                     check_budget=self._check_budget)
+        times, accel_ok = time_path(q_all, ds, speed_cap, taught_index, config=cfg, check_budget=self._check_budget)
         if not accel_ok:
             problems.append("could not time the path within the joint acceleration limits")
         return PlannedProgram(times, q_all, ee, residual_deg, taught_index, problems)
@@ -215,8 +248,9 @@ class TrajectoryPlanner:
             taught.append(len(targets) - 1)  # a repeated pose (n = 0) shares the previous sample
         return targets, np.array(segment), np.array(taught)
 
-    def _solve(self, targets: list, segment: np.ndarray, taught_sample: np.ndarray, start: np.ndarray,
-               problems: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    def _solve(
+        self, targets: list, segment: np.ndarray, taught_sample: np.ndarray, start: np.ndarray, problems: list[str]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """IK along the samples, warm-started; failures reported per taught point and per segment."""
         q_prev, out, residual_rad, failed = start, [], [], {}
         taught_set = set(taught_sample.tolist())
@@ -246,8 +280,10 @@ class TrajectoryPlanner:
 
     def _check_budget(self, done: str) -> None:
         if self._deadline is not None and time.monotonic() > self._deadline:
-            raise PlanError(f"planning stopped at its budget of {self._budget_s:g} s ({done}): "
-                            "shorten the path or move its points closer together")
+            raise PlanError(
+                f"planning stopped at its budget of {self._budget_s:g} s ({done}): "
+                "shorten the path or move its points closer together"
+            )
 
     def _lead_in(self, start: np.ndarray, first: np.ndarray) -> np.ndarray:
         """Joint-space samples from the start angles up to (not including) the first pose."""
