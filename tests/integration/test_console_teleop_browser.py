@@ -1,0 +1,322 @@
+"""Direct teleoperation through the page, in headless Chromium, against both sites running
+for real: held keys drive the base, release, a lost focus or a hidden page stop it, a joint
+jog moves the arm and stops at the limit with the reason shown, one page at a time holds
+control, and STOP works from either page. The test reads the robot through its own Zenoh
+client (odometry, arm state, and every cmd_vel the console sends).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from common.messages import Twist
+from common.node import wait_for
+from common.robot_model import ARM_LIMITS_RAD
+from tests.integration.test_console_browser import PAGE_WAIT_MS, Console, Page, logged_in_console
+
+
+BASE_LINEAR_LIMIT_M_S, BASE_ACCEL_LIMIT_M_S2 = 0.8, 0.5  # seed 002; the base's own limits
+LEASE_S, HEARTBEAT_S = 1.0, 0.25  # the console's control lease; static/teleop.js HEARTBEAT_MS
+
+
+@dataclass
+class CmdVelLog:
+    """Every cmd_vel on the wire, stamped on arrival at the test."""
+
+    seen: list[tuple[float, Twist]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add(self, msg: Twist) -> None:
+        with self.lock:
+            self.seen.append((time.monotonic(), msg))
+
+    def zero_after(self, t_s: float) -> float | None:
+        """When the first all-zero cmd_vel after ``t_s`` arrived, if one did."""
+        with self.lock:
+            return next((at for at, m in self.seen if at >= t_s and not (m.vx_m_s or m.vy_m_s or m.wz_rad_s)), None)
+
+    def moving_after(self, t_s: float) -> int:
+        with self.lock:
+            return sum(1 for at, m in self.seen if at >= t_s and (m.vx_m_s or m.vy_m_s or m.wz_rad_s))
+
+
+@dataclass
+class Teleop:
+    console: Console
+    second: Page  # another browser context: another login, another operator
+    cmd_vel: CmdVelLog
+
+    @property
+    def robot(self):
+        return self.console.robot
+
+    def pose(self) -> np.ndarray:
+        o = self.robot.odom
+        return np.array([o.x_m, o.y_m, o.yaw_rad])
+
+    def at_rest(self) -> bool:
+        """Told to stand still, and standing still (the wheels' measured twist)."""
+        o = self.robot.odom
+        return not np.any(np.abs(o.commanded) > 1e-6) and max(abs(o.vx_m_s), abs(o.vy_m_s), abs(o.wz_rad_s)) < 0.005
+
+
+def _page_for(console: Console) -> Page:
+    context = console.page.context.browser.new_context(viewport={"width": 1400, "height": 1000}, bypass_csp=True)
+    page = context.new_page()
+    page.goto(console.login_url)
+    page.wait_for_function("window.farsideConsole.state && window.farsideConsole.teleop.limits", timeout=PAGE_WAIT_MS)
+    return page
+
+
+@pytest.fixture(scope="module")
+def teleop(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Teleop]:
+    for console in logged_in_console(tmp_path_factory.mktemp("teleop")):
+        log = CmdVelLog()
+        node = console.sites.node
+        node.subscribe(node.keys.base_cmd_vel, Twist, log.add)
+        assert wait_for(lambda: console.robot.odom is not None, 30.0)
+        console.page.wait_for_function(
+            "window.farsideConsole.state && window.farsideConsole.teleop.limits", timeout=PAGE_WAIT_MS
+        )
+        yield Teleop(console, _page_for(console), log)
+
+
+def _focus(page: Page) -> None:
+    page.locator("h1").click()  # the page has the keyboard (not the speed slider)
+
+
+def _answer(page: Page, text: str) -> str:
+    js = "text => { const a = document.querySelector('#teleop-answer'); return a.textContent.includes(text) && a.textContent; }"
+    return page.wait_for_function(js, arg=text, timeout=PAGE_WAIT_MS).json_value()
+
+
+def _hold_until_moved(t: Teleop, page: Page, key: str, metres: float) -> np.ndarray:
+    start = t.pose()
+    _focus(page)
+    page.keyboard.down(key)
+    assert wait_for(lambda: np.hypot(*(t.pose() - start)[:2]) > metres, 15.0, period_s=0.01), (
+        start,
+        t.pose(),
+        page.locator("#teleop-answer").inner_text(),
+    )
+    return start
+
+
+def _assert_stopped(t: Teleop, since_s: float) -> float:
+    """The console sent a zero at once (not left to the base's timeout), and the base came to
+    rest; returns when the zero arrived at the test's client."""
+    assert wait_for(lambda: t.cmd_vel.zero_after(since_s) is not None, 5.0, period_s=0.005)
+    assert wait_for(t.at_rest, 5.0, period_s=0.01)  # 0.24 m/s at 0.5 m/s² takes 0.5 s
+    rest = t.pose()
+    time.sleep(0.3)
+    assert np.hypot(*(t.pose() - rest)[:2]) < 0.003 and t.at_rest()
+    return t.cmd_vel.zero_after(since_s)
+
+
+def test_a_held_key_drives_the_base_within_its_limits_and_release_stops_it(teleop: Teleop) -> None:
+    t, page = teleop, teleop.console.page
+    samples: list[tuple[float, np.ndarray]] = []
+    start = _hold_until_moved(t, page, "s", 0.05)  # backwards: the table is in front
+    for _ in range(30):  # 0.3 s of the applied twist
+        samples.append((t.robot.odom.sim_time_s, np.array(t.robot.odom.commanded)))
+        time.sleep(0.01)
+    assert t.pose()[0] < start[0] - 0.04  # it went backwards
+    released = time.monotonic()
+    page.keyboard.up("s")
+    latency_s = _assert_stopped(t, released) - released
+    print(f"\nkey up -> zero cmd_vel at the test's client: {1000 * latency_s:.0f} ms")
+    speeds = np.array([np.hypot(*c[:2]) for _, c in samples])
+    assert speeds.max() <= 0.3 * BASE_LINEAR_LIMIT_M_S + 1e-6  # the page's default 30 % speed scale
+    page.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)  # the key took control
+
+
+def test_losing_focus_or_being_hidden_stops_the_base(teleop: Teleop) -> None:
+    t, page = teleop, teleop.console.page
+    _hold_until_moved(t, page, "a", 0.03)
+    lost = time.monotonic()
+    page.evaluate("window.dispatchEvent(new Event('blur'))")  # the operator clicked another window
+    _assert_stopped(t, lost)
+    assert t.cmd_vel.moving_after(lost + 0.2) == 0  # the key is still down, but nothing more is sent
+    page.keyboard.up("a")
+    _hold_until_moved(t, page, "d", 0.03)
+    hidden = time.monotonic()
+    page.evaluate("""() => { Object.defineProperty(document, 'visibilityState', {value: 'hidden', configurable: true});
+                             document.dispatchEvent(new Event('visibilitychange')); }""")
+    _assert_stopped(t, hidden)
+    page.evaluate("() => { delete document.visibilityState; }")  # visible again (the prototype's getter)
+    page.keyboard.up("d")
+    beats = page.evaluate("window.farsideConsole.teleop.heartbeats")  # visible: its heartbeats resume
+    page.wait_for_function(f"window.farsideConsole.teleop.heartbeats > {beats} + 2", timeout=PAGE_WAIT_MS)
+
+
+def test_a_joint_jog_moves_the_arm_and_stops_at_the_limit_with_the_reason(teleop: Teleop) -> None:
+    t, page = teleop, teleop.console.page
+    page.evaluate("() => { const s = document.getElementById('speed-scale'); s.value = 100; }")
+    start = t.robot.arm_state.position_rad.copy()
+    lower = ARM_LIMITS_RAD[1, 0]
+    button = page.locator('button[data-jog="joint:1:-1"]')  # joint 2 back: nothing behind the arm
+    button.scroll_into_view_if_needed()
+    button.hover()
+    page.mouse.down()
+    assert wait_for(lambda: t.robot.arm_state.position_rad[1] < start[1] - 0.1, 15.0, period_s=0.02)
+    assert t.robot.arm_state.mode == "streaming"
+    answer = _answer(page, "limit")  # held on past the limit
+    page.mouse.up()
+    assert f"joint 2 at its lower limit ({lower:.3f} rad)" in answer, answer
+    assert "joint 2 at its lower limit" in page.locator("#error").inner_text()
+    assert wait_for(lambda: abs(t.robot.arm_state.position_rad[1] - lower) < 0.02, 10.0), t.robot.arm_state.position_rad
+    others = np.delete(t.robot.arm_state.position_rad - start, 1)
+    assert np.max(np.abs(others)) < 0.02  # only joint 2 moved
+    assert wait_for(lambda: t.robot.arm_state.mode == "hold", 5.0)  # targets stopped: the driver holds
+    # The console never sent a target past the limit (one expired on a loaded host is not a refusal).
+    assert not any(k.endswith("arm/target: refused") for k in t.console.sites.rejected("remote/driver")), (
+        t.console.sites.rejected("remote/driver")
+    )
+    # Back off the limit (the other direction is allowed), and the gripper from its buttons.
+    back = page.locator('button[data-jog="joint:1:1"]')
+    back.hover()
+    page.mouse.down()
+    assert wait_for(lambda: t.robot.arm_state.position_rad[1] > lower + 0.2, 10.0, period_s=0.02)
+    page.mouse.up()
+    page.click('button[data-gripper="close"]')
+    assert wait_for(lambda: t.robot.arm_state.gripper_target_m == 0.0, 10.0)
+    page.evaluate("() => { document.getElementById('speed-scale').value = 30; }")
+
+
+def test_a_second_page_watches_until_control_is_released_or_lapses(teleop: Teleop) -> None:
+    t, first, second = teleop, teleop.console.page, teleop.second
+    # The first page took control with its keys; taken again here in case a loaded host
+    # starved its heartbeats for a second since (the console then logs the lapse).
+    first.click("#take-control")
+    first.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
+    second.wait_for_function(
+        "document.querySelector('#control-status').dataset.holder.startsWith('operator-1')", timeout=PAGE_WAIT_MS
+    )
+    # The watcher's keys and jogs are refused with who holds control; nothing moves.
+    before, t0 = t.pose(), time.monotonic()
+    _focus(second)
+    second.keyboard.down("w")
+    answer = _answer(second, "control is held by operator-1")
+    time.sleep(0.5)
+    second.keyboard.up("w")
+    assert "refused" in answer and t.cmd_vel.moving_after(t0) == 0 and np.allclose(t.pose(), before, atol=1e-3)
+    second.click('button[data-gripper="open"]')
+    assert "control is held by operator-1" in second.locator("#error").inner_text()
+    # Released: the second page takes over.
+    first.click("#release-control")
+    first.wait_for_selector('#control-status[data-mine="false"]', timeout=PAGE_WAIT_MS)
+    released = time.monotonic()
+    _hold_until_moved(t, second, "d", 0.02)
+    second.keyboard.up("d")
+    _assert_stopped(t, released)
+    second.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
+    first.wait_for_function(
+        "document.querySelector('#control-status').dataset.holder.startsWith('operator-2')", timeout=PAGE_WAIT_MS
+    )
+    # The holder goes silent (a hung page: its socket open, nothing sent): control lapses 1 s
+    # after the last thing it sent, which was up to one heartbeat (250 ms) before this.
+    try:
+        second.evaluate("() => { window.farsideConsole.ws.send = () => {}; }")
+        silent = time.monotonic()
+        first.wait_for_function("document.querySelector('#control-status').dataset.holder === ''", timeout=PAGE_WAIT_MS)
+        lapsed_s = time.monotonic() - silent
+        assert LEASE_S - HEARTBEAT_S - 0.05 < lapsed_s < 5.0, lapsed_s
+        _hold_until_moved(t, first, "a", 0.02)
+        first.keyboard.up("a")
+        first.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
+        print(
+            f"\ncontrol lapsed {lapsed_s:.2f} s after the holder went silent (lease 1 s, checked every 0.1 s, "
+            "state shown at 5 Hz)"
+        )
+    finally:  # a fresh page of the second operator (one that sends again), for the STOP test
+        second.reload()
+        second.wait_for_function("window.farsideConsole.teleop.limits", timeout=PAGE_WAIT_MS)
+
+
+@pytest.mark.parametrize("who", ["watcher", "holder"])
+def test_stop_works_from_either_page(teleop: Teleop, who: str) -> None:
+    t, holder = teleop, teleop.console.page
+    presser = teleop.second if who == "watcher" else holder
+    key = "q" if who == "watcher" else "e"
+    _focus(holder)
+    holder.keyboard.down(key)  # turning in place
+    assert wait_for(lambda: abs(t.robot.odom.commanded[2]) > 0.05, 10.0)
+    pressed = time.monotonic()
+    presser.click("#stop")
+    answer = presser.wait_for_function(
+        "() => { const li = document.querySelector('#events li[data-kind=\"stop\"]'); return li && li.textContent; }",
+        timeout=PAGE_WAIT_MS,
+    ).json_value()
+    assert "stop: ok" in answer and "base stopping" in answer and "arm holding" in answer, answer
+    stopped = _assert_stopped(t, pressed)
+    if who == "watcher":  # the holder's key is still down: it must be pressed again to move
+        assert t.cmd_vel.moving_after(stopped) == 0
+        assert "STOP was pressed" in holder.locator("#error").inner_text()
+    holder.keyboard.up(key)
+    presser.evaluate("() => { const li = document.querySelector('#events li[data-kind=\"stop\"]'); li.remove(); }")
+
+
+def test_the_page_shows_the_video_delay_and_the_command_round_trip(teleop: Teleop) -> None:
+    page = teleop.console.page
+    page.wait_for_function(
+        "window.farsideConsole.state.control.command_rtt_n > 0 && window.farsideConsole.teleop.wsRttMs !== null",
+        timeout=PAGE_WAIT_MS,
+    )
+    delay = page.locator("#delay").inner_text()
+    print(f"\n{delay}")
+    assert "video delay" in delay and "command round trip" in delay and "– / –" not in delay.split("command")[1], delay
+
+
+FAKE_PAD = """() => {
+  window.__pad = { id: "test pad (standard)", index: 0, connected: true, mapping: "standard", axes: [0, 0, 0, 0],
+                   buttons: Array.from({ length: 17 }, () => ({ pressed: false, value: 0 })) };
+  Object.defineProperty(navigator, "getGamepads", { value: () => [window.__pad], configurable: true });
+}"""
+
+
+def _pad(page: Page, js: str) -> None:
+    page.evaluate(f"() => {{ const p = window.__pad; {js}; }}")
+
+
+def test_a_gamepad_drives_only_while_its_deadman_is_held(teleop: Teleop) -> None:
+    """navigator.getGamepads faked with a standard-mapping pad: the sticks do nothing without
+    the deadman (LB), drive with it, and letting it go stops at once; B opens the gripper."""
+    t, page = teleop, teleop.console.page
+    page.evaluate(FAKE_PAD)
+    try:
+        page.click("#take-control")
+        page.wait_for_selector('#control-status[data-mine="true"]', timeout=PAGE_WAIT_MS)
+        page.wait_for_function(
+            "document.querySelector('#gamepad-status').textContent.includes('test pad')", timeout=PAGE_WAIT_MS
+        )
+        before, t0 = t.pose(), time.monotonic()
+        _pad(page, "p.axes[1] = 1")  # left stick pulled back: reverse (the table is in front)
+        time.sleep(0.6)
+        assert t.cmd_vel.moving_after(t0) == 0 and np.allclose(t.pose(), before, atol=1e-3)  # no deadman: nothing
+        _pad(page, "p.buttons[4].pressed = true; p.buttons[4].value = 1")
+        back = lambda: -(np.cos(before[2]) * (t.pose()[0] - before[0]) + np.sin(before[2]) * (t.pose()[1] - before[1]))  # noqa: E731
+        assert wait_for(lambda: back() > 0.03, 15.0, period_s=0.01), (
+            before,
+            t.pose(),
+            page.locator("#teleop-answer").inner_text(),
+        )
+        moved = t.pose()[:2] - before[:2]
+        lateral = -np.sin(before[2]) * moved[0] + np.cos(before[2]) * moved[1]  # in the base frame
+        assert abs(lateral) < 0.02, (moved, before)  # straight back, no strafe
+        let_go = time.monotonic()
+        _pad(page, "p.buttons[4].pressed = false; p.buttons[4].value = 0")
+        _assert_stopped(t, let_go)
+        assert t.cmd_vel.moving_after(let_go + 0.2) == 0  # the stick is still pulled back
+        _pad(page, "p.axes[1] = 0; p.buttons[0].pressed = true")  # A: close
+        assert wait_for(lambda: t.robot.arm_state.gripper_target_m == 0.0, 10.0)
+        _pad(page, "p.buttons[0].pressed = false; p.buttons[1].pressed = true")  # B: open
+        assert wait_for(lambda: t.robot.arm_state.gripper_target_m > 0.0, 10.0)
+        _pad(page, "p.buttons[1].pressed = false")
+    finally:
+        _pad(page, "p.connected = false")
