@@ -18,6 +18,11 @@ Does:      keeps a floor occupancy grid from the overhead camera, fused over its
            frame, and re-sent, re-expressed, when the correction moves while driving.
 Publishes: planning/route (PlannedRoute, on change and 1 Hz), planning/status (TaskStatus,
            on change and 2 Hz).
+Keeps:     the task (selection, stand points, routes, progress) in its journal
+           (``state_dir``/<name>/task, task_journal.py), written before a plan, an edit or a
+           confirm is answered and at each step of the task. A restored task that was running
+           is held (arm held, base stopped) and resumed only on the operator's confirm
+           (status ``awaiting_confirm``, the request in the status, the replies and the health).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.journal import service_journal
 from common.messages import (
     BasePose,
     BaseRoute,
@@ -51,7 +57,7 @@ from local_site.perception.service import MARKER_HSV, MARKERS_XY_M, PerceptionCo
 from local_site.planning.arm_task import ArmTask, ArmTaskConfig
 from local_site.planning.floor_map import FloorFusion, FloorMapConfig, raw_floor_grid, robot_mask
 from local_site.planning.occupancy import OccupancyGrid
-from local_site.planning.pick_fsm import PickState
+from local_site.planning.pick_fsm import PickConfig, PickState
 from local_site.planning.pose_correction import PoseCorrection, PoseCorrectionConfig, route_in_odom
 from local_site.planning.route import Route, RouteEdit, RouteEditError, RouteError, min_clearance_m
 from local_site.planning.stand_point import StandPoint, StandPointError
@@ -66,6 +72,15 @@ from local_site.planning.task_plan import (
     plan_legs,
     replan_from,
     route_to,
+)
+from local_site.planning.task_journal import (
+    AWAITING_CONFIRM,
+    TASK_RECORD,
+    TASK_VERSION,
+    TaskProgress,
+    awaiting_reason,
+    task_from_record,
+    task_record,
 )
 from local_site.rgbd_stream import RgbdStream
 from local_site.robot_client import RobotClient
@@ -98,6 +113,7 @@ class PlanningConfig:
     resume_wait_s: float = 1.0
     pose: PoseCorrectionConfig = PoseCorrectionConfig()  # odometry corrected by the camera's base fits
     arm: ArmTaskConfig = ArmTaskConfig()
+    state_dir: str = ""  # the site's state directory (--state-dir); "" = nothing journaled
 
 
 @dataclass
@@ -202,6 +218,10 @@ class PlanningService:
         self._task_stop = threading.Event()
         self._task: threading.Thread | None = None
         self._route_id = ""  # the route the base is (or was last) following
+        self._route_tag = ""  # route ids are <tag>-<k>: a resumed task's or a later leg's never repeat an ended one
+        self.journal = service_journal(config.state_dir, node.name, logger=node.log)
+        self.progress = TaskProgress()  # of self.plan, as journaled
+        self.awaiting = ""  # a restored task waiting for the operator's confirm: what they are told
         self.correction = PoseCorrection(config.pose)
         node.subscribe(keys.base_odom, Odometry, self.correction.on_odom)
         node.subscribe(keys.perception_base_pose, BasePose, self._on_base_pose)
@@ -215,6 +235,7 @@ class PlanningService:
         self._quick = ThreadPoolExecutor(max_workers=2, thread_name_prefix="plan-quick")
         self._plan_slot = threading.Lock()  # held by the one plan, edit or confirm running
         self._planning_now = ("", 0.0)  # (op, monotonic start) of it, for the refusal
+        self._restore()
         node.serve(keys.planning_task, TaskRequest, self.on_task, lane=self._lane)
         self.route_out = node.publisher(keys.planning_route)
         self.status_out = node.publisher(keys.planning_status)
@@ -272,6 +293,71 @@ class PlanningService:
             return np.zeros(len(track_ids))
         std = np.array([objects.position_std_m[objects.ids.index(i)] for i in track_ids], float)
         return np.clip(np.nan_to_num(std, nan=0.0), 0.0, self.config.max_position_std_m)
+
+    # --- durable state -------------------------------------------------------------------
+
+    def _restore(self) -> None:
+        """The journaled task: a plan not yet confirmed comes back planned (confirm runs it, as
+        before); one that was running is held (arm held, base stopped) and waits for the
+        operator's confirm; one that ended comes back as its final status."""
+        restored = self.journal.restore(TASK_RECORD, version=TASK_VERSION, parse=task_from_record)
+        if restored is None:
+            return
+        fields, progress = restored.body
+        plan = Plan(**fields)
+        self.plan, self.progress, age = plan, progress, restored.age_s()
+        counts = dict(
+            plan_id=plan.plan_id,
+            objects_total=len(plan.object_ids),
+            objects_placed=len(progress.placed),
+            grasp_retries=progress.grasp_retries,
+            replans=progress.replans,
+            pose_corrections=progress.pose_corrections,
+            path_length_m=plan.route.length_m,
+        )
+        if progress.state == "ended":
+            reason = f"{progress.final_reason} (restored: journaled {age:.0f} s ago)"
+            self.status = TaskStatus(state=progress.final_state or "done", reason=reason[:1024], **counts)
+        elif progress.state == "planned":
+            reason = f"restored plan (journaled {age:.0f} s ago): confirm plan {plan.plan_id} to run it"
+            self.status = TaskStatus(state="planned", reason=reason, **counts)
+        else:
+            self.awaiting = awaiting_reason(plan.plan_id, progress, len(plan.object_ids), max(1, len(plan.legs)), age)
+            self.status = TaskStatus(state=AWAITING_CONFIRM, reason=self.awaiting[:1024], **counts)
+            # The robot may still be moving for the planner that died: hold it until the operator says.
+            self.robot.stop("the planner restarted in the middle of a task; held until the operator confirms")
+        self.node.log.warning("task %s: %s", plan.plan_id, self.status.reason)
+
+    def _keep_task(self, plan: Plan, progress: TaskProgress) -> str:
+        """Journal the task as it stands (before the request is answered, or at a step of the
+        task): "" once it is on disk, else what the operator's reply should add."""
+        with self._lock:
+            body = task_record(plan, progress)
+        if self.journal.write(TASK_RECORD, body, version=TASK_VERSION) or not self.journal.enabled:
+            return ""
+        return f"; NOT kept on disk, a restart would lose it: {self.journal.fault(TASK_RECORD)}"
+
+    def _held_object(self) -> str:
+        """Why a restored task cannot resume yet: the fingers hold something (an object was
+        being carried when the planner died; the pick would open them where they are)."""
+        arm, cfg = self.robot.arm_state, PickConfig()
+        if arm is None or self.progress.picking < 0:
+            return ""
+        if cfg.closed_width_m < arm.gripper_width_m < cfg.open_width_m:
+            return (
+                f"not resumed: the gripper holds something ({1000 * arm.gripper_width_m:.0f} mm between the fingers; "
+                f"object #{self.progress.picking} was being picked when the planner stopped): open the gripper "
+                "over the box from the console, then confirm, or cancel"
+            )
+        return ""
+
+    def _report_health(self) -> None:
+        self.journal.report(self.node.stats, self.node.notes)
+        self.node.stats["task_awaiting_confirm"] = float(bool(self.awaiting))
+        if self.awaiting:
+            self.node.notes["task"] = self.awaiting[:250]
+        else:
+            self.node.notes.pop("task", None)
 
     # --- requests ----------------------------------------------------------------------
 
@@ -379,7 +465,11 @@ class PlanningService:
             )
         )
         with self._lock:
-            self.plan = plan
+            old, self.plan = self.plan, plan
+        # A new plan replaces a restored task the operator did not confirm (they chose to).
+        dropped = f"; the restored task {old.plan_id} is dropped" if self.awaiting and old is not None else ""
+        self.awaiting, self.progress = "", TaskProgress()
+        unkept = self._keep_task(plan, self.progress)
         self._set_status(
             TaskStatus(
                 plan_id=plan.plan_id, state="planned", objects_total=len(plan.object_ids), path_length_m=route.length_m
@@ -390,12 +480,14 @@ class PlanningService:
             ok=True,
             request_id=plan.plan_id,
             reason=f"stand at ({stand.xy_m[0]:.2f}, {stand.xy_m[1]:.2f}) facing {math.degrees(stand.heading_rad):.0f} deg; "
-            f"route {route.length_m:.2f} m, {len(route.waypoints_xy)} waypoints ({msg.algorithm}){split}",
+            f"route {route.length_m:.2f} m, {len(route.waypoints_xy)} waypoints ({msg.algorithm}){split}{dropped}{unkept}",
         )
 
     def _edit(self, msg: TaskRequest) -> Reply:
         if self._busy():
             return Reply(ok=False, reason="the route cannot be edited while the task runs")
+        if self.awaiting:  # its route is planned again from where the base stands when it resumes
+            return Reply(ok=False, reason=f"the route of a restored task cannot be edited: {self.awaiting}")
         with self._lock:
             plan, grid = self.plan, self.grid
         if plan is None or (msg.plan_id and msg.plan_id != plan.plan_id):
@@ -420,9 +512,12 @@ class PlanningService:
             return Reply(ok=False, reason=f"route not changed ({exc.cause}): {exc.reason}")
         with self._lock:
             plan.via, plan.route, plan.revision = via, route, plan.revision + 1
+        unkept = self._keep_task(plan, self.progress)
         self.publish_route()
         return Reply(
-            ok=True, request_id=plan.plan_id, reason=f"re-planned through {len(via)} via points: {route.length_m:.2f} m"
+            ok=True,
+            request_id=plan.plan_id,
+            reason=f"re-planned through {len(via)} via points: {route.length_m:.2f} m{unkept}",
         )
 
     def _confirm(self, msg: TaskRequest) -> Reply:
@@ -430,45 +525,109 @@ class PlanningService:
             return Reply(ok=False, reason="the task is already running")
         plan = self.plan
         if plan is None or msg.plan_id != plan.plan_id:
-            return Reply(ok=False, reason=f"no plan {msg.plan_id!r} to confirm (plan first)")
+            pending = f"; {self.awaiting}" if self.awaiting else ""
+            return Reply(ok=False, reason=f"no plan {msg.plan_id!r} to confirm (plan first){pending}"[:1024])
+        resumed = bool(self.awaiting)
+        if resumed:  # the operator's word on a restored task: on from its journaled progress
+            why = self._held_object()
+            if why:
+                return Reply(ok=False, reason=why)
+            progress = self.progress
+            progress.resumes += 1
+            said = (
+                f"resuming the restored task: {len(progress.placed)} of {len(plan.object_ids)} objects placed, "
+                f"leg {progress.leg + 1}; " + ("picking from here" if progress.at_stand else "driving from here")
+            )
+        else:
+            progress, said = TaskProgress(), "driving to the stand point"
+        progress.state = "running"
+        unkept = self._keep_task(plan, progress)  # on disk before the robot moves: a restart finds it running
+        self.progress, self.awaiting = progress, ""
         self._task_stop = threading.Event()
-        self._task = threading.Thread(target=self._run_task, args=(plan, self._task_stop), name="task", daemon=True)
+        self._task = threading.Thread(
+            target=self._run_task, args=(plan, self._task_stop, progress, resumed), name="task", daemon=True
+        )
         self._task.start()
-        return Reply(ok=True, request_id=plan.plan_id, reason="driving to the stand point")
+        return Reply(ok=True, request_id=plan.plan_id, reason=f"{said}{unkept}")
 
     def _cancel(self, msg: TaskRequest) -> Reply:
+        dropped = bool(self.awaiting) and self.plan is not None and not self._busy()
+        if dropped:  # the operator drops a restored task
+            self.awaiting = ""
+            self.progress.state, self.progress.final_state = "ended", "cancelled"
+            self.progress.final_reason = "the restored task was cancelled by the operator"
+            self._keep_task(self.plan, self.progress)
+            self._set_status(
+                TaskStatus(
+                    plan_id=self.plan.plan_id,
+                    state="cancelled",
+                    objects_total=len(self.plan.object_ids),
+                    objects_placed=len(self.progress.placed),
+                    reason=self.progress.final_reason,
+                )
+            )
         self._task_stop.set()
         route_id = self._route_id
         if route_id:
             self.node.request(self.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0)
         self.robot.stop("task cancelled by the operator")
-        return Reply(ok=True, reason="cancelled" if self._busy() else "nothing was running")
+        return Reply(
+            ok=True,
+            reason="cancelled"
+            if self._busy()
+            else "the restored task is dropped"
+            if dropped
+            else "nothing was running",
+        )
 
     # --- the task ----------------------------------------------------------------------
 
-    def _run_task(self, plan: Plan, stop: threading.Event) -> None:
+    def _run_task(self, plan: Plan, stop: threading.Event, progress: TaskProgress, resumed: bool = False) -> None:
+        """The confirmed task, from ``progress`` (journaled at each step): a resumed one skips the
+        legs and objects already done and plans its route again from where the base stands."""
         status = TaskStatus(
-            plan_id=plan.plan_id, state="driving", objects_total=len(plan.object_ids), path_length_m=plan.route.length_m
+            plan_id=plan.plan_id,
+            state="driving",
+            objects_total=len(plan.object_ids),
+            path_length_m=plan.route.length_m,
+            objects_placed=len(progress.placed),
+            grasp_retries=progress.grasp_retries,
+            replans=progress.replans,
+            pose_corrections=progress.pose_corrections,
         )
         self._set_status(status)
         try:
             legs = plan.legs or [Leg(tuple(range(len(plan.object_ids))), plan.stand, plan.route)]
-            failures: list[str] = []
+            failures: list[str] = list(progress.failures)
             for n, leg in enumerate(legs):
-                if n > 0:  # the next stand point, from here, on the map as it is now
+                if n < progress.leg:
+                    continue
+                # Route ids never repeat one the base has ended (it would answer "already ended").
+                self._route_tag = (
+                    plan.plan_id + (f"-leg{n}" if n else "") + (f"-r{progress.resumes}" if resumed else "")
+                )
+                there = resumed and n == progress.leg and progress.at_stand
+                if (n > 0 or resumed) and not there:  # the stand point, from here, on the map as it is now
                     why = self._next_leg(plan, leg, n)
                     if why:
                         self._finish(status, "failed", "; ".join([*failures, why]))
                         return
-                why = self._drive(plan, stop, status)
+                if n != progress.leg:
+                    progress.leg, progress.at_stand = n, False
+                    self._keep_task(plan, progress)
+                why = "" if there else self._drive(plan, stop, status)
                 if why:
                     self.node.request(
                         self.node.keys.base_route, BaseRoute(route_id=self._route_id, op="cancel"), timeout_s=2.0
                     )
                     self._finish(status, "cancelled" if stop.is_set() else "failed", "; ".join([*failures, why]))
                     return
-                later = [i for other in legs[n + 1 :] for i in other.objects]
-                failures += self._pick_all(plan, stop, status, list(leg.objects), later)
+                progress.at_stand = True
+                progress.replans, progress.pose_corrections = status.replans, status.pose_corrections
+                self._keep_task(plan, progress)
+                later = [i for other in legs[n + 1 :] for i in other.objects if not progress.finished(i)]
+                todo = [i for i in leg.objects if not progress.finished(i)]
+                failures += self._pick_all(plan, stop, status, todo, later, progress)
                 if stop.is_set():
                     break
             # What the camera sees is reported beside the planner's count, not instead of it:
@@ -514,7 +673,7 @@ class PlanningService:
         """Drive to the stand point; "" when there, else why not."""
         cfg = self.config
         route, goal_yaw, k = plan.route, plan.stand.heading_rad, 0
-        route_id = self._route_id = f"{plan.plan_id}-{k}"
+        route_id = self._route_id = f"{self._route_tag or plan.plan_id}-{k}"
         sent_with = self.correction.world_from_odom  # the odometry correction the route was sent with
         for _ in range(3):  # the first send may meet a busy link: retry a silence, never a refusal
             reply = self._send_route(route_id, route, goal_yaw, sent_with)
@@ -567,7 +726,7 @@ class PlanningService:
                 except RouteError as exc:
                     return f"{ended}; no route from where the base stands: {exc.reason}"
                 k += 1
-                route_id = self._route_id = f"{plan.plan_id}-{k}"
+                route_id = self._route_id = f"{self._route_tag or plan.plan_id}-{k}"
                 with self._lock:
                     plan.route, plan.revision = route, plan.revision + 1
                 self.publish_route()
@@ -590,7 +749,7 @@ class PlanningService:
                     self.node.request(
                         self.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0
                     )
-                    route, route_id = new, f"{plan.plan_id}-{k}"
+                    route, route_id = new, f"{self._route_tag or plan.plan_id}-{k}"
                     self._route_id = route_id
                     status.replans += 1
                     status.path_length_m = float(new.length_m)
@@ -622,7 +781,7 @@ class PlanningService:
         a new id that continues the old one (the base keeps its progress). (k, correction sent
         with); unchanged if the base refused (the old route ended meanwhile: its status says how)."""
         now = self.correction.world_from_odom
-        new_id = f"{plan.plan_id}-{k + 1}"
+        new_id = f"{self._route_tag or plan.plan_id}-{k + 1}"
         reply = self._send_route(new_id, route, goal_yaw, now, continues=route_id)
         if not reply.ok:
             self.node.log.info("pose correction not sent: %s", reply.reason)
@@ -686,10 +845,17 @@ class PlanningService:
         return ""
 
     def _pick_all(
-        self, plan: Plan, stop: threading.Event, status: TaskStatus, indices: list[int], later: list[int]
+        self,
+        plan: Plan,
+        stop: threading.Event,
+        status: TaskStatus,
+        indices: list[int],
+        later: list[int],
+        progress: TaskProgress,
     ) -> list[str]:
         """Pick and place the objects ``indices`` (into the selection) from where the base
-        stands (``later``: those left for other stand points); why each one failed."""
+        stands (``later``: those left for other stand points); why each one failed. Each
+        object's start and outcome is journaled (``progress``)."""
         if not wait_for(
             lambda: self.robot.odom is not None and abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01,
             5.0,
@@ -712,6 +878,9 @@ class PlanningService:
 
             def seen(k: int = index) -> np.ndarray | None:
                 return transform_points(invert(planar_pose(*self.pose())), self.current_top(plan, k)[None])[0]
+
+            progress.picking = index
+            self._keep_task(plan, progress)
 
             for attempt in range(1 + self.config.arm_pauses):
                 outcome = self.arm.pick_and_place(
@@ -749,9 +918,16 @@ class PlanningService:
             status.grasp_retries += outcome.grasp_retries
             if outcome.ok:
                 status.objects_placed += 1
+                progress.placed.append(index)
+            elif not stop.is_set():  # cancelled mid-pick is not a failure of the object
+                failures.append(f"object {track_id}: {outcome.reason}")
+                progress.failed.append(index)
+                progress.failures.append(failures[-1])
+                self.node.log.warning("object %d not placed: %s", track_id, outcome.reason)
             else:
                 failures.append(f"object {track_id}: {outcome.reason}")
-                self.node.log.warning("object %d not placed: %s", track_id, outcome.reason)
+            progress.picking, progress.grasp_retries = -1, status.grasp_retries
+            self._keep_task(plan, progress)
             self._set_status(status)
         return failures
 
@@ -844,6 +1020,10 @@ class PlanningService:
 
     def _finish(self, status: TaskStatus, state: str, reason: str) -> None:
         status.state, status.reason = state, reason
+        plan, progress = self.plan, self.progress
+        if plan is not None and plan.plan_id == status.plan_id and progress.state == "running":
+            progress.state, progress.final_state, progress.final_reason = "ended", state, reason[:1024]
+            self._keep_task(plan, progress)
         self._set_status(status)
         self.node.log.info("task %s: %s (%s)", status.plan_id, state, reason)
 
@@ -898,6 +1078,7 @@ class PlanningService:
         while not stop.wait(0.5):
             tick += 1
             self.status_out.put(self.status)
+            self._report_health()
             if tick % 2 == 0:
                 self.publish_route()
 
