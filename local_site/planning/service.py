@@ -338,18 +338,17 @@ class PlanningService:
         return f"; NOT kept on disk, a restart would lose it: {self.journal.fault(TASK_RECORD)}"
 
     def _held_object(self) -> str:
-        """Why a restored task cannot resume yet: the fingers hold something (an object was
-        being carried when the planner died; the pick would open them where they are)."""
+        """Why a task cannot resume yet: the fingers hold something (an object was being
+        carried when the task stopped; the next pick would open them where they are)."""
         arm, cfg = self.robot.arm_state, PickConfig()
-        if arm is None or self.progress.picking < 0:
+        if arm is None or not cfg.closed_width_m < arm.gripper_width_m < cfg.open_width_m:
             return ""
-        if cfg.closed_width_m < arm.gripper_width_m < cfg.open_width_m:
-            return (
-                f"not resumed: the gripper holds something ({1000 * arm.gripper_width_m:.0f} mm between the fingers; "
-                f"object #{self.progress.picking} was being picked when the planner stopped): open the gripper "
-                "over the box from the console, then confirm, or cancel"
-            )
-        return ""
+        k = self.progress.picking
+        return (
+            f"not resumed: the gripper holds something ({1000 * arm.gripper_width_m:.0f} mm between the fingers"
+            + (f"; object #{k} was being picked when the task stopped" if k >= 0 else "")
+            + "): open the gripper over the box from the console, then confirm, or cancel"
+        )
 
     def _report_health(self) -> None:
         self.journal.report(self.node.stats, self.node.notes)
@@ -527,15 +526,22 @@ class PlanningService:
         if plan is None or msg.plan_id != plan.plan_id:
             pending = f"; {self.awaiting}" if self.awaiting else ""
             return Reply(ok=False, reason=f"no plan {msg.plan_id!r} to confirm (plan first){pending}"[:1024])
-        resumed = bool(self.awaiting)
-        if resumed:  # the operator's word on a restored task: on from its journaled progress
+        progress = self.progress
+        if progress.state == "ended" and progress.final_state == "done":  # never the same task twice
+            return Reply(
+                ok=False, reason=f"task {plan.plan_id} is done already ({progress.final_reason}); plan a new one"
+            )
+        # The operator's word on a restored task, or on one that stopped (failed, cancelled): on
+        # from its journaled progress, what is placed left alone, what failed tried again.
+        resumed = bool(self.awaiting) or progress.state == "ended"
+        if resumed:
             why = self._held_object()
             if why:
                 return Reply(ok=False, reason=why)
-            progress = self.progress
             progress.resumes += 1
+            progress.failed, progress.failures, progress.final_state, progress.final_reason = [], [], "", ""
             said = (
-                f"resuming the restored task: {len(progress.placed)} of {len(plan.object_ids)} objects placed, "
+                f"resuming task {plan.plan_id}: {len(progress.placed)} of {len(plan.object_ids)} objects placed, "
                 f"leg {progress.leg + 1}; " + ("picking from here" if progress.at_stand else "driving from here")
             )
         else:
