@@ -20,6 +20,10 @@ Publishes: imu/attitude (ImuAttitude) at ``publish_rate_hz``, from the first att
            (nothing before it: "no device yet" is not the identity attitude, and a consumer
            must not teach with it); imu/buttons (ImuButtons) on each change of the held set,
            ``pressed`` being the rising edges.
+Keeps:     the device followed (its system and component id) in its journal
+           (``state_dir``/<name>/device), written when the bridge locks onto it: a restarted
+           bridge follows the same device, and another takes over only by the rules above
+           (the restored one silent for ``relock_after_ms`` from the restart).
 
 The quaternion is the device's own, unchanged: MAVLink's body frame (x front, y right,
 z down) in the device's earth frame. Mapping it into the robot base is the teaching
@@ -43,6 +47,7 @@ import pinocchio as pin
 from pymavlink import mavutil
 
 from common.errors import WireError
+from common.journal import service_journal
 from common.messages import IMU_BUTTONS, ImuAttitude, ImuButtons
 from common.node import Node
 from common.service_main import run_service, start_workers
@@ -61,6 +66,7 @@ class ImuBridgeConfig:
     publish_rate_hz: float = 50.0
     button_map: tuple[str, ...] = IMU_BUTTONS  # bit i -> name; "" leaves a bit unused
     relock_after_ms: float = 3000.0  # silence of the followed device before another may take over (3 heartbeats)
+    state_dir: str = ""  # the site's state directory (--state-dir); "" = the device followed is not journaled
 
     def __post_init__(self) -> None:
         if not (self.device.startswith("udpin:") or self.device.startswith("/")):
@@ -220,6 +226,16 @@ class Followed:
         return now_s - self.heard_s >= relock_after_s or reopens != self.reopens
 
 
+DEVICE_RECORD = "device"  # the journal record of the device followed (v1)
+
+
+def _sender_from_record(body: Any) -> Sender:
+    ids = Sender(int(body["system_id"]), int(body["component_id"]))
+    if not (0 <= ids.system_id <= 255 and 0 <= ids.component_id <= 255):
+        raise ValueError(f"MAVLink ids are 0..255, not {tuple(ids)}")
+    return ids
+
+
 # --- the service ---------------------------------------------------------------------
 
 
@@ -240,6 +256,11 @@ class ImuBridge:
         self.messages_total = self.bad_messages = self.attitudes = 0
         self.other_messages = self.unannounced_messages = 0  # refused: another sender; before any heartbeat
         self._rate_mark = (time.monotonic(), 0)
+        self.journal = service_journal(config.state_dir, node.name, logger=node.log)
+        restored = self.journal.restore(DEVICE_RECORD, version=1, parse=_sender_from_record)
+        if restored is not None:  # as if just heard: another device takes over only by the usual rules
+            self.followed = Followed(restored.body, heard_s=time.monotonic(), reopens=self.link.reopens)
+            node.log.info("following the journaled device system %d component %d", *restored.body)
 
     # --- the device (reader thread) ---------------------------------------------------
 
@@ -300,6 +321,7 @@ class ImuBridge:
                     *sender,
                 )
             self.followed = Followed(sender, heard_s=now_s, reopens=self.link.reopens)
+            self.journal.write(DEVICE_RECORD, {"system_id": sender[0], "component_id": sender[1]}, version=1)
             return True
         if free:  # joined mid-stream, or a sender that never announces itself: not an error
             if not self.unannounced_messages:
@@ -371,6 +393,7 @@ class ImuBridge:
         if now_s - mark_s >= 1.0:
             self.node.stats["attitude_hz"] = (self.attitudes - mark_n) / (now_s - mark_s)
             self._rate_mark = (now_s, self.attitudes)
+            self.journal.report(self.node.stats, self.node.notes)
         self.node.stats.update(
             messages_total=float(self.messages_total), bad_messages=float(self.bad_messages),
             stale=float(self._stale), device_open=float(self.link.is_open), reopens=float(self.link.reopens),

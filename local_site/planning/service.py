@@ -535,7 +535,10 @@ class PlanningService:
         # from its journaled progress, what is placed left alone, what failed tried again.
         resumed = bool(self.awaiting) or progress.state == "ended"
         if resumed:
-            why = self._held_object()
+            with self._lock:
+                mapped = self.grid is not None
+            why = "" if mapped else "no floor map yet (the restarted planner is calibrating the overhead camera)"
+            why = why or self._held_object()
             if why:
                 return Reply(ok=False, reason=why)
             progress.resumes += 1

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 
 from common import journal
 from common.keys import Keys
@@ -28,6 +29,7 @@ from local_site.teaching.durable import PATH_RECORD, path_record
 from local_site.teaching.service import TeachingService
 from local_site.teaching.taught_path import TOOL_DOWN_WXYZ, TaughtPoint
 from local_site.teaching.taught_path import TaughtPath as PathValue
+from tests.integration.test_imu_bridge import POSE_A, sim_device, udp_config
 from tests.integration.test_teaching_jobs import ready_teaching, zigzag
 
 CLICKS = [(240.0, 200.0), (320.0, 240.0), (400.0, 280.0), (300.0, 300.0), (360.0, 180.0)]
@@ -205,3 +207,71 @@ def test_sigkill_after_a_burst_of_edits_loses_no_acknowledged_edit(tmp_path: Pat
         finally:
             stop.set()
             running.join(timeout=20.0)
+
+
+# --- the IMU bridge: the device it follows survives its SIGKILL ----------------------------
+
+
+def test_a_killed_imu_bridge_follows_the_same_device_after_its_restart(tmp_path: Path) -> None:
+    """The bridge's acknowledged state is the device it locked onto (its health says which).
+    Killed, it comes back following that device: a second one sending heartbeats twenty times
+    as often right after the kill (which a bridge starting empty would lock onto first) is
+    refused and counted."""
+    ep, keys = f"tcp/127.0.0.1:{free_port()}", Keys(f"durimu{os.getpid()}")
+    target, config = udp_config()
+    site = SiteSpec(
+        site="local",
+        robot=keys.robot,
+        services=(ServiceSpec(name="imu_bridge", module="local_site.imu_bridge", settings={"device": config.device}),),
+    )
+    supervisor = Supervisor(
+        site, router_endpoint=ep, log_level="warning", extra_args=("--state-dir", str(tmp_path / "state"))
+    )
+    stop, loud = threading.Event(), threading.Event()
+    with (
+        open_session(ZenohConfig(mode="router", listen=(ep,))) as session,
+        Node(session, keys=keys, site="local", name="operator") as client,
+        sim_device(target, [{"t": 0, "rpy_deg": POSE_A}], "--system-id", "1", "--loop"),
+    ):
+        health: list[ServiceHealth] = []
+        client.subscribe(keys.health("local", "imu_bridge"), ServiceHealth, health.append)
+        running = threading.Thread(target=supervisor.run, args=(stop,), daemon=True)
+        running.start()
+        second = mavutil.mavlink_connection(target, source_system=2)
+
+        def other_device() -> None:  # heartbeats at 20 Hz (the followed one sends them at 1 Hz)
+            while not stop.wait(0.05):
+                if loud.is_set():
+                    second.mav.heartbeat_send(
+                        mavutil.mavlink.MAV_TYPE_GENERIC, mavutil.mavlink.MAV_AUTOPILOT_GENERIC, 0, 0, 0
+                    )
+                    second.mav.attitude_quaternion_send(0, 1.0, 0.0, 0.0, 0.0, 0, 0, 0)
+
+        sender = threading.Thread(target=other_device, daemon=True)
+        sender.start()
+        try:
+            assert wait_for(
+                lambda: (
+                    health
+                    and health[-1].stats.get("device_system_id") == 1.0
+                    and health[-1].notes.get("journal") == "ok"
+                ),
+                60.0,
+            ), health[-1:]
+            victim = _teaching_pid(supervisor)
+            os.kill(victim, signal.SIGKILL)
+            loud.set()
+            assert wait_for(lambda: (_teaching_pid(supervisor) or victim) != victim, 20.0), "not restarted"
+            restarted_at = len(health)
+            assert wait_for(
+                lambda: len(health) > restarted_at and health[-1].stats.get("other_sender_messages", 0) > 20, 60.0
+            ), health[-1:]
+            after = health[restarted_at:]
+            assert all(h.stats.get("device_system_id") in (1.0, None) for h in after), [
+                h.stats.get("device_system_id") for h in after
+            ]
+            assert any(k.endswith("sender_2_1") or "sender_2_" in k for k in health[-1].rejected), health[-1].rejected
+        finally:
+            stop.set()
+            running.join(timeout=20.0)
+            second.close()
