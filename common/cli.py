@@ -422,13 +422,13 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         impairment = impairment_for(args) if args.command == "demo" else None
         rerun = demo_rerun_spec(args.rerun, args.rerun_id) if args.command == "demo" else None
-        if args.command in ("register", "teach"):
+        if args.command in ("register", "teach", "status"):
             rerun = parse_rerun(args.rerun, args.rerun_id)
         secure = CertDir(Path(args.secure)) if getattr(args, "secure", None) else None
     except (ValueError, FileExistsError) as exc:  # a bad site file, flag or profile: say what, no traceback
         print(f"farside {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    if args.command in ("register", "teach"):
+    if args.command in ("register", "teach", "status"):
         return operator_cli.run(args, rerun)
     from common.demo import drive_overrides, pick_place_overrides, run_demo  # only the demo needs it
 

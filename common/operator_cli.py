@@ -1,8 +1,10 @@
-"""``farside register`` and ``farside teach``: the operator's commands from a terminal.
+"""``farside register``, ``farside teach`` and ``farside status``: the operator's commands
+from a terminal.
 
 A thin Zenoh client of the local site's router: it sends the same messages the console
 and the scenario operators send, prints the service's answer, and exits non-zero when the
-request was refused. With ``--rerun`` it also logs what it got (the registration result,
+request was refused (``status``: when a service reports a fault in its notes, e.g. a journal
+that cannot keep what the operator did). With ``--rerun`` it also logs what it got (the registration result,
 the taught path) into the recording, e.g. the one the sites log into (``--rerun-id``).
 """
 
@@ -14,7 +16,15 @@ import time
 import numpy as np
 
 from common.keys import Keys
-from common.messages import PathEdit, RegistrationRequest, RegistrationResult, Reply, TaughtPath, TeachCommand
+from common.messages import (
+    PathEdit,
+    RegistrationRequest,
+    RegistrationResult,
+    Reply,
+    ServiceHealth,
+    TaughtPath,
+    TeachCommand,
+)
 from common.node import Node, wait_for
 from common.rerun import RerunSpec, add_rerun_flags
 from common.rerun.launcher import RerunLauncher
@@ -54,7 +64,11 @@ def add_parsers(sub: argparse._SubParsersAction, default_connect: str) -> None:
         default=-1,
         help="simulate/execute: only if the path is still at this revision (see teach show)",
     )
-    for p in (reg, teach):
+    status = sub.add_parser(
+        "status", help="every service's health: alive, CPU, and any fault it reports (journal, a task to confirm)"
+    )
+    status.add_argument("--listen", type=float, default=3.0, help="seconds to gather health (sent once a second)")
+    for p in (reg, teach, status):
         p.add_argument("--connect", default=default_connect, help="the local site's router")
         p.add_argument("--robot", default="youbot")
         p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for an answer")
@@ -75,7 +89,27 @@ def run(args: argparse.Namespace, rerun_spec: RerunSpec) -> int:
         open_session(ZenohConfig(mode="client", connect=(args.connect,)), wait_s=5.0) as session,
         Node(session, keys=Keys(args.robot), site="local", name=name, rerun=rerun) as node,
     ):
-        return register(node, args) if args.command == "register" else teach(node, args)
+        return {"register": register, "teach": teach, "status": status}[args.command](node, args)
+
+
+def status(node: Node, args: argparse.Namespace) -> int:
+    """Each service's health as heard for ``--listen`` seconds, with its notes in words; exit 1
+    if a service's journal is at fault (the disk full, read-only, a record kept aside)."""
+    seen: dict[str, ServiceHealth] = {}
+    node.subscribe(f"{node.keys.root}/health/**", ServiceHealth, lambda m: seen.__setitem__(f"{m.site}/{m.service}", m))
+    time.sleep(min(args.listen, args.timeout))
+    if not seen:
+        print("no service health heard: is a site running?")
+        return 1
+    faults = 0
+    for name, health in sorted(seen.items()):
+        refused = sum(health.rejected.values())
+        print(f"{name:32s} cpu {health.stats.get('cpu_percent', float('nan')):5.1f} %  refused {refused}")
+        for what, note in sorted(health.notes.items()):
+            print(f"    {what}: {note}")
+        journal = health.notes.get("journal", "ok")
+        faults += journal != "ok" and not journal.startswith("off")
+    return 1 if faults else 0
 
 
 def register(node: Node, args: argparse.Namespace) -> int:

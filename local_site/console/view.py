@@ -210,6 +210,7 @@ class ConsoleView:
                     "health_age_s": None if at is None else round(now - at, 1),
                     "stale": at is None or now - at > self.health_stale_s,
                     "rejected": dict(msg.rejected) if msg else {},
+                    "notes": dict(msg.notes) if msg else {},  # reasons in words: a journal fault, a task to confirm
                 }
             )
         return out

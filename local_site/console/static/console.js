@@ -260,6 +260,9 @@ function showServices(services) {
       (rejected ? ` · ${rejected} rejected` : "");
     li.title = Object.entries(s.rejected).map(([k, n]) => `${k}: ${n}`).join("\n");
     li.className = !s.alive ? "bad" : s.stale ? "stale" : "ok";
+    const journal = (s.notes || {}).journal || "ok";  // a full disk, a read-only or corrupt journal: with its reason
+    if (journal !== "ok" && !journal.startsWith("off")) { li.textContent += ` · journal: ${journal}`; li.className = "bad"; }
+    if ((s.notes || {}).task) li.textContent += ` · ${s.notes.task}`;  // a restored task waiting for the operator's confirm
     li.dataset.name = s.name;
     li.dataset.alive = s.alive;
     list.append(li);
