@@ -173,6 +173,60 @@ def depth_m_to_mm(depth_m: np.ndarray) -> np.ndarray:
     return np.rint(mm, out=mm).astype(np.uint16)
 
 
+# A depth block (downscale) or an interpolated pixel (upscale) spans a depth edge when its
+# readings differ by more than this (20 mm, or 3 % of the depth: the noise of the far
+# overhead view alone spans ~50 mm in a 4x4 block).
+EDGE_MM, EDGE_FRACTION = 20, 0.03
+
+
+def _edge_mm(depth_mm: np.ndarray) -> np.ndarray:
+    return np.maximum(np.float32(EDGE_MM), depth_mm * np.float32(EDGE_FRACTION))
+
+
+def downscale_depth_mm(depth_mm: np.ndarray, scale: int) -> np.ndarray:
+    """(H, W) uint16 mm -> (H / scale, W / scale): each scale x scale block's mean (rounded),
+    or 0 (no reading) where the block has a pixel without one or spans a depth edge.
+
+    A mean, not every scale-th pixel: a sample stands for its block's centre, so a surface
+    comes back where it is (picking one pixel of each block shifts it by half a pixel, ~0.9 mm
+    at 1 m), with the noise averaged over the block. Mixed blocks are dropped, never blended
+    into depths between the two surfaces (flying pixels). ~0.5 ms at 640x480."""
+    if scale == 1:
+        return depth_mm
+    height, width = depth_mm.shape
+    if height % scale or width % scale:
+        raise ValueError(f"a {width}x{height} depth does not divide into {scale}x{scale} blocks")
+    views = [depth_mm[i::scale, j::scale] for i in range(scale) for j in range(scale)]
+    high, low, total = views[0].copy(), views[0].copy(), views[0].astype(np.uint32)
+    for view in views[1:]:
+        np.maximum(high, view, out=high)
+        np.minimum(low, view, out=low)
+        total += view
+    mean = (total + scale * scale // 2) // (scale * scale)
+    mean[(low == 0) | (high - low > _edge_mm(low))] = 0
+    return mean.astype(np.uint16)
+
+
+def upscale_depth_mm(small_mm: np.ndarray, scale: int) -> np.ndarray:
+    """A :func:`downscale_depth_mm` image back on the camera's grid, (H, W) uint16 mm.
+
+    Bilinear between block centres (a plane comes back a plane) where a block and its eight
+    neighbours all have readings within the edge bound of each other (``EDGE_MM``,
+    ``EDGE_FRACTION``); near an edge or a missing reading, the pixel's own block (nearest),
+    never a blend of two surfaces. A pixel is 0 only where its block is. ~0.5 ms at 640x480."""
+    if scale == 1:
+        return small_mm
+    size = (small_mm.shape[1] * scale, small_mm.shape[0] * scale)
+    out = cv2.resize(small_mm, size, interpolation=cv2.INTER_LINEAR)
+    kernel = np.ones((3, 3), np.uint8)
+    high, low = cv2.dilate(small_mm, kernel), cv2.erode(small_mm, kernel)
+    near_edge = (low == 0) | (high - low > _edge_mm(low))
+    if near_edge.any():
+        mask = cv2.resize(near_edge.view(np.uint8), size, interpolation=cv2.INTER_NEAREST).view(bool)
+        np.copyto(out, cv2.resize(small_mm, size, interpolation=cv2.INTER_NEAREST), where=mask)
+    return out
+
+
 def depth_mm_to_m(depth_mm: np.ndarray) -> np.ndarray:
     """uint16 millimetres -> float32 metres (0 stays 0 = invalid)."""
     return np.asarray(depth_mm).astype(np.float32) * np.float32(0.001)

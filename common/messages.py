@@ -434,15 +434,18 @@ class ColorFrame(Message):
 
 
 DEPTH_CODECS = ("zstd", "png")  # common.image_codec encodes and decodes them
+DEPTH_SCALES = (1, 2, 4)  # a depth frame's block size (DepthFrame.scale)
 
 
 @dataclass(kw_only=True)
 class DepthFrame(Message):
     """A lossless uint16 depth image (units of CameraInfo.depth_scale_m, 0 = no reading),
-    encoded as ``codec`` says (zstd: Blosc2 byte shuffle + zstd; png: 16-bit grayscale)."""
+    encoded as ``codec`` says (zstd: Blosc2 byte shuffle + zstd; png: 16-bit grayscale).
+    ``scale`` > 1: the camera's image in blocks of scale x scale pixels, (H / scale, W / scale)
+    (common.image_codec.downscale_depth_mm: a thin link's depth)."""
 
     SCHEMA: ClassVar[str] = "farside.DepthFrame"
-    VERSION: ClassVar[int] = 2  # 2: ``codec`` added, the image moved from ``png`` to ``data``
+    VERSION: ClassVar[int] = 3  # 2: ``codec`` added, the image moved from ``png`` to ``data``; 3: ``scale``
     MAX_BYTES: ClassVar[int] = MAX_IMAGE_BYTES + 4096
     camera: str = text(max_len=64)
     frame_index: int
@@ -450,9 +453,11 @@ class DepthFrame(Message):
     capture_ns: int
     codec: str = text("zstd", max_len=16)
     data: bytes = blob(max_len=MAX_IMAGE_BYTES)
+    scale: int = 1
 
     def check(self) -> None:
         _require(type(self), self.codec in DEPTH_CODECS, "codec", f"{self.codec!r} is not one of {DEPTH_CODECS}")
+        _require(type(self), self.scale in DEPTH_SCALES, "scale", f"{self.scale!r} is not one of {DEPTH_SCALES}")
 
 
 CAMERA_STREAMS = ("color", "depth")

@@ -3,7 +3,8 @@
 Colour and depth travel on separate keys at their own rates (the depth may come at a
 fraction of the colour's rate, and later, being larger). ``next`` pairs the newest depth
 frame with the colour frame of the same index (both were rendered together) and decodes
-both (JPEG or H.264 colour; zstd or PNG depth); ``next_color`` gives the newest colour alone (what an operator watches). Older
+both (JPEG or H.264 colour; zstd or PNG depth, a thin link's coarser depth brought back to
+the camera's grid); ``next_color`` gives the newest colour alone (what an operator watches). Older
 frames are dropped, never queued. Every local service that looks at images takes them
 from here. Arriving messages come from the Node's fan-out (decoded once per process,
 shared with e.g. the monitor's FeedbackMeter; ~15 µs for a 220 KB frame). JPEG and depth
@@ -37,7 +38,7 @@ import numpy as np
 
 from common.camera_model import PinholeIntrinsics
 from common.errors import WireError
-from common.image_codec import decode_color_jpeg, decode_depth, depth_mm_to_m
+from common.image_codec import decode_color_jpeg, decode_depth, depth_mm_to_m, upscale_depth_mm
 from common.messages import CameraInfo, ColorFrame, DepthFrame
 from common.node import Node, Subscription
 from common.video_codec import to_rgb
@@ -260,7 +261,7 @@ class RgbdStream:
         keys = self.node.keys
         rgb = self._pool.submit(self._rgb_of, color)
         try:
-            depth_m = depth_mm_to_m(decode_depth(depth.data, depth.codec, (k.height, k.width)))
+            depth_m = depth_mm_to_m(self._depth_mm(depth, k))
         except WireError as exc:
             self.node.rejections.add(keys.camera_depth(self.camera), exc)
             return None
@@ -271,6 +272,15 @@ class RgbdStream:
             return None
         msg = color.msg
         return RgbdFrame(self.camera, msg.frame_index, msg.sim_time_s, msg.capture_ns, time.time_ns(), rgb, depth_m, k)
+
+    @staticmethod
+    def _depth_mm(depth: DepthFrame, k: PinholeIntrinsics) -> np.ndarray:
+        """The depth on the camera's grid: a thin link's frame of ``scale``-pixel blocks back
+        at full size (``upscale_depth_mm``), so every consumer sees colour and depth aligned."""
+        s = depth.scale
+        if k.height % s or k.width % s:
+            raise WireError(f"a depth of {s}x{s} blocks does not tile the camera's {k.width}x{k.height}", cause="shape")
+        return upscale_depth_mm(decode_depth(depth.data, depth.codec, (k.height // s, k.width // s)), s)
 
     def close(self) -> None:
         self._pool.shutdown(wait=False)

@@ -13,7 +13,10 @@ Queueing shows up as latency above the least latency seen lately (the base delay
 path plus one frame's serialisation). Using that difference, not the latency itself, keeps
 the signal free of any offset between the two hosts' clocks. The window's *least* latency
 is what counts (as in LEDBAT): a queue delays every frame, while a retransmitted packet or
-a busy CPU delays only some.
+a busy CPU delays only some. A depth frame's least latency depends on its size (its own
+serialisation on a thin link: a full-resolution frame ~190 ms at 10 Mbit/s, one of 4x4
+blocks ~12 ms), so each depth ``scale`` has its own least latency: a depth that steps up
+in resolution is judged by whether its frames queue, not by being larger than the last.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ class Arrival:
     seq: int  # the publisher's sequence number
     latency_ms: float
     bytes: int
+    size_class: int = 1  # frames of one class share a least latency (a depth frame's scale)
 
 
 class _StreamArrivals:
@@ -48,16 +52,22 @@ class _StreamArrivals:
 
     def __init__(self) -> None:
         self.arrivals: deque[Arrival] = deque()
-        self.base = LeastOver(BASE_HISTORY_S)  # the least latency: the path's base delay
+        self.base: dict[int, LeastOver] = {}  # per size class, the least latency: the path's base delay
 
     def add(self, arrival: Arrival) -> None:
         self.arrivals.append(arrival)
-        self.base.add(arrival.at_s, arrival.latency_ms)
+        self.base.setdefault(arrival.size_class, LeastOver(BASE_HISTORY_S)).add(arrival.at_s, arrival.latency_ms)
 
     def forget_before(self, now_s: float) -> None:
         while self.arrivals and self.arrivals[0].at_s < now_s - MAX_WINDOW_S:
             self.arrivals.popleft()
-        self.base.forget_before(now_s - BASE_HISTORY_S)
+        for base in self.base.values():
+            base.forget_before(now_s - BASE_HISTORY_S)
+
+    def queue_delay_ms(self, window: list[Arrival]) -> float:
+        """The window's least latency above the least of its size class (LEDBAT's queueing)."""
+        least = {size_class: base.least or 0.0 for size_class, base in self.base.items()}
+        return max(0.0, min(a.latency_ms - least.get(a.size_class, a.latency_ms) for a in window))
 
 
 class FeedbackMeter:
@@ -69,13 +79,15 @@ class FeedbackMeter:
         self._streams = {stream: _StreamArrivals() for stream in CAMERA_STREAMS}
         keys = node.keys
         node.subscribe(keys.camera_color(camera), ColorFrame, lambda m: self._on_sample("color", m, len(m.image_bytes)))
-        node.subscribe(keys.camera_depth(camera), DepthFrame, lambda m: self._on_sample("depth", m, len(m.data)))
+        node.subscribe(
+            keys.camera_depth(camera), DepthFrame, lambda m: self._on_sample("depth", m, len(m.data), m.scale)
+        )
 
-    def _on_sample(self, stream: str, msg: ColorFrame | DepthFrame, size: int) -> None:
+    def _on_sample(self, stream: str, msg: ColorFrame | DepthFrame, size: int, size_class: int = 1) -> None:
         now_ns, now_s = time.time_ns(), time.monotonic()
         with self._lock:
             arrivals = self._streams[stream]
-            arrivals.add(Arrival(now_s, msg.seq, (now_ns - msg.capture_ns) / 1e6, size))
+            arrivals.add(Arrival(now_s, msg.seq, (now_ns - msg.capture_ns) / 1e6, size, size_class))
             arrivals.forget_before(now_s)
 
     def feedback(self, stream: str = "color") -> StreamFeedback:
@@ -86,7 +98,7 @@ class FeedbackMeter:
             arrivals.forget_before(now_s)
             recent = [a for a in arrivals.arrivals if a.at_s >= now_s - self.window_s]
             window = recent if len(recent) >= MIN_FRAMES else list(arrivals.arrivals)[-MIN_FRAMES:]
-            base_ms = arrivals.base.least or 0.0
+            queue_delay_ms = arrivals.queue_delay_ms(window) if window else 0.0
         if not window:
             return StreamFeedback(
                 camera=self.camera,
@@ -111,5 +123,5 @@ class FeedbackMeter:
             frames_lost=max(0, max(seqs) - min(seqs) + 1 - len(set(seqs))),
             bytes_received=sum(a.bytes for a in window),
             latency_p50_ms=float(np.median(latencies)),
-            queue_delay_ms=max(0.0, min(latencies) - base_ms),
+            queue_delay_ms=queue_delay_ms,
         )

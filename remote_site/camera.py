@@ -10,7 +10,8 @@ Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.p
            asked, at most one per ``min_keyframe_gap_s``; or JPEG); at up to
            ``depth_fps`` of those frames also adds Kinect-like depth noise and encodes depth
            as uint16 millimetres, lossless (``depth_codec``: zstd or png). Colour and depth have their own rates: on a thin link
-           the depth slows first, then the H.264 bitrate (set live in x264, down to
+           the depth slows first (below ``depth_downscale_below_fps`` in 2x2, then 4x4 pixel
+           blocks instead, up to ``max_depth_scale``), then the H.264 bitrate (set live in x264, down to
            ``min_h264_bitrate_kbps``), and only then the colour's rate. Rendering and encoding run in two threads (OpenCV releases
            the GIL), newest frame only; the colour goes out before its depth is encoded.
 Publishes: camera/<cam>/color (ColorFrame, priority DATA), camera/<cam>/depth (DepthFrame,
@@ -34,7 +35,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
-from common.image_codec import depth_m_to_mm, encode_color_jpeg, encode_depth  # noqa: E402
+from common.image_codec import depth_m_to_mm, downscale_depth_mm, encode_color_jpeg, encode_depth  # noqa: E402
 from common.messages import (  # noqa: E402
     COLOR_CODECS,
     DEPTH_CODECS,
@@ -52,10 +53,23 @@ from common.video_codec import H264Encoder  # noqa: E402
 from remote_site.depth_sensors import SENSOR_NAMES, DepthSensor, make_depth_sensor  # noqa: E402
 from remote_site.factory_calibration import factory_intrinsics  # noqa: E402
 from remote_site.rendering import RgbdRenderer  # noqa: E402
-from remote_site.stream_rate import BitrateConfig, ColorDepthRates, StreamRateConfig  # noqa: E402
+from remote_site.stream_rate import (  # noqa: E402
+    BitrateConfig,
+    ColorDepthRates,
+    DepthScaleConfig,
+    StreamRateConfig,
+)
 from remote_site.world import load_scene  # noqa: E402
 
 DEPTH_SCALE_M = 0.001
+# A stream that began less than this ago may have sent nothing that could have arrived yet
+# (a 240 KB depth frame over a 3 Mbit/s, 300 ms link takes ~1 s): no frames in its first
+# feedback is not starvation (it cut the depth to its floor at every start on a thin link).
+STARTUP_S = 2.0
+# A state this close to the last one rendered (every joint within 10 µrad, every body within
+# 10 µm: ~0.006 px at 1 m) shows the same picture: it is not rendered again. An idle scene
+# then costs the camera its encoding and depth noise, not ~14 ms of software GL per frame.
+STILL_QPOS = 1e-5
 
 
 @dataclass(frozen=True)
@@ -79,6 +93,8 @@ class CameraConfig:
     min_fps: float = 1.0
     depth_fps: float = 0.0  # the depth's own top rate; 0: the colour's (``fps``)
     min_depth_fps: float = 0.5
+    max_depth_scale: int = 4  # a thin link's depth in blocks of up to this many pixels a side (1: never)
+    depth_downscale_below_fps: float = 5.0  # rather than cut the depth's rate below this, halve its resolution
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -96,9 +112,12 @@ class CameraConfig:
             raise ValueError(f"depth_fps must be >= 0 (0: the colour's rate), got {self.depth_fps}")
         if self.sensor not in SENSOR_NAMES:
             raise ValueError(f"sensor must be one of {SENSOR_NAMES}, got {self.sensor!r}")
+        if self.width % self.max_depth_scale or self.height % self.max_depth_scale:
+            raise ValueError(f"max_depth_scale {self.max_depth_scale} must divide {self.width}x{self.height}")
         self.stream_rate_config()  # validates the pairs
         self.depth_rate_config()
         self.bitrate_config()
+        self.depth_scale_config()
 
     def stream_rate_config(self) -> StreamRateConfig:
         # A camera set slower than the floor (an overhead map camera at 0.2 fps) is its own floor.
@@ -107,6 +126,9 @@ class CameraConfig:
     def depth_rate_config(self) -> StreamRateConfig:
         top = min(self.depth_fps or self.fps, self.fps)  # depth rides on colour frames: never faster than they come
         return StreamRateConfig(max_fps=top, min_fps=min(self.min_depth_fps, top))
+
+    def depth_scale_config(self) -> DepthScaleConfig:
+        return DepthScaleConfig(max_scale=self.max_depth_scale, downscale_below_fps=self.depth_downscale_below_fps)
 
     def bitrate_config(self) -> BitrateConfig | None:
         """The H.264 bitrate the link controller may set (None: JPEG has none)."""
@@ -143,9 +165,16 @@ class CameraService:
         self.render_ms, self.encode_ms, self.depth_encode_ms = Window(), Window(), Window()
         self.rate, self.depth_rate = RateMeter(), RateMeter()
         self.dropped = 0  # rendered frames replaced before the encoder took them
-        self.rates = ColorDepthRates(config.stream_rate_config(), config.depth_rate_config(), config.bitrate_config())
+        self.still_frames = 0  # frames of a state the last render already showed (not rendered again)
+        self.rates = ColorDepthRates(
+            config.stream_rate_config(),
+            config.depth_rate_config(),
+            config.bitrate_config(),
+            config.depth_scale_config(),
+        )
         self.bitrate_kbps = float(config.h264_bitrate_kbps) if config.codec == "h264" else 0.0  # what x264 was set to
         self._last_sent_s = {"color": -float("inf"), "depth": -float("inf")}
+        self._first_sent_s: dict[str, float] = {}
         self._last_depth_capture_ns = -(1 << 62)
         self.keyframe_requests = 0
         self._keyframe_asked = False
@@ -164,7 +193,11 @@ class CameraService:
         now_s = time.monotonic()
         rates = self.rates
         before, was_congested = (rates.color.fps, rates.depth.fps), rates.congested
-        rates.on_feedback(fb, now_s, sending=now_s - self._last_sent_s[fb.stream] < fb.window_s)
+        sending = (
+            now_s - self._last_sent_s[fb.stream] < fb.window_s
+            and now_s - self._first_sent_s.get(fb.stream, now_s) >= STARTUP_S
+        )
+        rates.on_feedback(fb, now_s, sending=sending)
         if rates.congested and not was_congested:
             decreases = (
                 rates.color.decreases + rates.depth.decreases + (rates.bitrate.decreases if rates.bitrate else 0)
@@ -214,14 +247,17 @@ class CameraService:
             if cfg.factory_calibration:
                 self.info = factory_intrinsics(self.info, seed=cfg.seed)
             index, sim_time_s = 0, None
+            rendered: tuple[np.ndarray, np.ndarray] | None = None  # the last render, of self.data's state
             next_s = time.monotonic()
             while not stop.is_set():
                 period_s = 1.0 / self.rates.color.fps
                 world = self.world.take(timeout_s=0.0 if sim_time_s is not None else 0.5)
                 if world is not None and world.qpos.shape == (self.model.nq,):
-                    self.data.qpos[:] = world.qpos
-                    mujoco.mj_kinematics(self.model, self.data)
-                    mujoco.mj_camlight(self.model, self.data)
+                    if rendered is None or np.max(np.abs(world.qpos - self.data.qpos)) > STILL_QPOS:
+                        self.data.qpos[:] = world.qpos
+                        mujoco.mj_kinematics(self.model, self.data)
+                        mujoco.mj_camlight(self.model, self.data)
+                        rendered = None
                     sim_time_s = world.sim_time_s
                 elif world is not None:
                     self.node.rejections.add(
@@ -230,9 +266,13 @@ class CameraService:
                 if sim_time_s is None:
                     continue  # no simulator yet: nothing true to show
                 capture_ns = time.time_ns()
-                t0 = time.perf_counter()
-                rgb, depth_m = renderer.render(self.data)
-                self.render_ms.add((time.perf_counter() - t0) * 1000)
+                if rendered is None:
+                    t0 = time.perf_counter()
+                    rendered = renderer.render(self.data)  # new arrays, never written to downstream
+                    self.render_ms.add((time.perf_counter() - t0) * 1000)
+                else:
+                    self.still_frames += 1
+                rgb, depth_m = rendered
                 index += 1
                 self._hand_over(RawFrame(index, sim_time_s, capture_ns, rgb, depth_m))
                 next_s = max(next_s + period_s, time.monotonic() - period_s)
@@ -262,7 +302,8 @@ class CameraService:
                 if frame is None:
                     continue
                 t0 = time.perf_counter()
-                depth = depth_pool.submit(self._encode_depth, frame) if self._depth_due(frame) else None
+                scale = self.rates.depth_scale.scale
+                depth = depth_pool.submit(self._encode_depth, frame, scale) if self._depth_due(frame) else None
                 header = dict(
                     camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns
                 )
@@ -272,7 +313,7 @@ class CameraService:
                 depth_mm = None
                 if depth is not None:
                     depth_mm, data = depth.result()
-                    self.depth_out.put(DepthFrame(codec=self.config.depth_codec, data=data, **header))
+                    self.depth_out.put(DepthFrame(codec=self.config.depth_codec, data=data, scale=scale, **header))
                     self._sent("depth", self.depth_rate, t0, self.depth_encode_ms)
                 if color.codec == "h264":  # every sample: each picture may be the next one's reference
                     self.node.rerun.camera_video(
@@ -319,14 +360,16 @@ class CameraService:
         self._last_depth_capture_ns = frame.capture_ns
         return True
 
-    def _encode_depth(self, frame: RawFrame) -> tuple[np.ndarray, bytes]:
+    def _encode_depth(self, frame: RawFrame, scale: int) -> tuple[np.ndarray, bytes]:
+        """The sensor's depth at full resolution (for Rerun, here), and on the wire in ``scale``-pixel blocks."""
         depth_mm = depth_m_to_mm(self.sensor.apply(frame.depth_m, frame.rgb))
-        return depth_mm, encode_depth(depth_mm, self.config.depth_codec)
+        return depth_mm, encode_depth(downscale_depth_mm(depth_mm, scale), self.config.depth_codec)
 
     def _sent(self, stream: str, rate: RateMeter, t0: float, took_ms: Window) -> None:
         took_ms.add((time.perf_counter() - t0) * 1000)
         rate.tick()
         self._last_sent_s[stream] = time.monotonic()
+        self._first_sent_s.setdefault(stream, self._last_sent_s[stream])
 
     # --- the service -----------------------------------------------------------------
 
@@ -339,10 +382,12 @@ class CameraService:
             rates = self.rates
             self.node.stats.update({
                 "fps": self.rate.rate_hz, "frames": float(self.rate.count), "dropped_before_encode": float(self.dropped),
+                "still_frames": float(self.still_frames),
                 "render_p50_ms": self.render_ms.percentiles(50)[0], "encode_p50_ms": self.encode_ms.percentiles(50)[0],
                 "fps_target": rates.color.fps, "rate_decreases": float(rates.color.decreases + rates.depth.decreases),
                 "depth_fps": self.depth_rate.rate_hz, "depth_frames": float(self.depth_rate.count),
                 "depth_fps_target": rates.depth.fps, "depth_encode_p50_ms": self.depth_encode_ms.percentiles(50)[0],
+                "depth_scale": float(rates.depth_scale.scale), "depth_scale_changes": float(rates.depth_scale.changes),
                 "color_rate_decreases": float(rates.color.decreases), "depth_rate_decreases": float(rates.depth.decreases),
                 "keyframes": float(self.keyframes), "keyframe_requests": float(self.keyframe_requests),
                 "h264_bitrate_kbps": self.bitrate_kbps,

@@ -6,7 +6,9 @@ drains instead of growing (video lag that builds up is the failure this exists t
 While the link keeps up, the rate creeps back up towards the configured one, never far
 above what actually arrives. Without any feedback (no local site measuring) the camera
 keeps its configured rate. Colour and depth each have a rate (``ColorDepthRates``); on a
-thin link the depth slows first, then the H.264 colour's bitrate (``Bitrate``: the same
+thin link the depth slows first, and below ``DepthScaleConfig.downscale_below_fps`` it
+halves its resolution instead (``DepthScale``: a quarter of the bytes, so four times the
+rate for the same bandwidth), then the H.264 colour's bitrate (``Bitrate``: the same
 pictures in fewer bits), and only then the colour's rate, so the colour the operator
 watches keeps its rate as long as its bitrate can give way.
 """
@@ -150,11 +152,79 @@ class Bitrate:
         )
 
 
+@dataclass(frozen=True)
+class DepthScaleConfig:
+    max_scale: int = 1  # 1: the depth always at full resolution; 2, 4: blocks of 2x2, 4x4 pixels allowed
+    downscale_below_fps: float = 5.0  # a cut below this halves the resolution instead (issue 11: depth >= 5 fps on lte)
+    probe_after_s: float = 10.0  # at 4x that rate (or its top) this long: try twice the resolution
+    max_probe_after_s: float = 80.0  # a probe cut back at once waits twice as long before the next, up to this
+
+    def __post_init__(self) -> None:
+        if self.max_scale not in (1, 2, 4):
+            raise ValueError(f"max_scale must be 1, 2 or 4, got {self.max_scale}")
+        values = (self.downscale_below_fps, self.probe_after_s, self.max_probe_after_s)
+        if not all(math.isfinite(v) and v > 0 for v in values) or self.max_probe_after_s < self.probe_after_s:
+            raise ValueError("depth scale settings must be positive, max_probe_after_s >= probe_after_s")
+
+
+class DepthScale:
+    """The depth's block size (1: full resolution; 2, 4: a quarter, a sixteenth of the pixels).
+
+    Halved resolution at the same rate is a quarter of the bytes, so a step down keeps the
+    bandwidth and takes four times the frames; a step up (a probe, once the depth has held
+    four times its floor rate for ``probe_after_s``) takes a quarter of them. A probe that is
+    cut back within its wait doubles the wait (up to ``max_probe_after_s``), so a link that
+    cannot carry the finer depth is asked less and less often. The finer depth is worth more
+    than the rate above its floor (clicks, registration and maps need the resolution; the
+    floor is what an operator needs to see), so the step up is tried as soon as the same
+    bandwidth would give the finer depth its floor rate."""
+
+    def __init__(self, config: DepthScaleConfig) -> None:
+        self.config = config
+        self.scale = 1
+        self.changes = 0
+        self._wait_s = config.probe_after_s
+        self._probed_s = -math.inf
+        self._top_since_s: float | None = None
+
+    @property
+    def at_floor(self) -> bool:
+        return self.scale >= self.config.max_scale
+
+    def down(self, depth: StreamRate, now_s: float) -> None:
+        self.scale *= 2
+        self.changes += 1
+        depth.fps = min(depth.config.max_fps, 4.0 * depth.fps)
+        failed_probe = now_s - self._probed_s < self._wait_s
+        self._wait_s = (
+            min(self.config.max_probe_after_s, 2 * self._wait_s) if failed_probe else self.config.probe_after_s
+        )
+        self._top_since_s = None
+
+    def maybe_up(self, depth: StreamRate, now_s: float, *, congested: bool) -> None:
+        """After each feedback: once the depth has kept a rate at which the finer depth would
+        still meet its floor (4 x ``downscale_below_fps``, or its top rate) for the probe's
+        wait (its cuts included, as long as they stay above that), and nothing is congested
+        now, try twice the resolution."""
+        if self.scale == 1 or depth.fps < min(depth.config.max_fps, 4.0 * self.config.downscale_below_fps):
+            self._top_since_s = None
+            return
+        if self._top_since_s is None:
+            self._top_since_s = now_s
+        elif now_s - self._top_since_s >= self._wait_s and not congested:
+            self.scale //= 2
+            self.changes += 1
+            depth.fps = max(depth.config.min_fps, depth.fps / 4.0)
+            self._probed_s, self._top_since_s = now_s, None
+
+
 class ColorDepthRates:
     """Colour and depth at their own rates on one link, colour first.
 
     Both streams share the link, so congestion seen on either is the link's: the depth
-    (~10x the colour's bytes) gives way first, down to its floor, then the colour's bitrate
+    (~10x the colour's bytes) gives way first, its rate and, below
+    ``DepthScaleConfig.downscale_below_fps``, its resolution (``depth_scale``), down to
+    its floor (its least rate at its coarsest resolution), then the colour's bitrate
     (H.264: ``bitrate``; None for JPEG), down to its floor, and only then the colour's rate.
     A depth at its floor whose frames only queue (behind the colour, at a lower priority; a
     0.5 fps stream's latency is its own serialisation) cuts nothing: cutting the colour for
@@ -165,9 +235,16 @@ class ColorDepthRates:
     per ``hold_s`` for all of them, so the feedback of one can show before the next.
     """
 
-    def __init__(self, color: StreamRateConfig, depth: StreamRateConfig, bitrate: BitrateConfig | None = None) -> None:
+    def __init__(
+        self,
+        color: StreamRateConfig,
+        depth: StreamRateConfig,
+        bitrate: BitrateConfig | None = None,
+        depth_scale: DepthScaleConfig = DepthScaleConfig(),
+    ) -> None:
         self.color, self.depth = StreamRate(color), StreamRate(depth)
         self.bitrate = None if bitrate is None else Bitrate(bitrate)
+        self.depth_scale = DepthScale(depth_scale)
         self._arrived_fps = {"color": color.max_fps, "depth": depth.max_fps}
         self._congested = {"color": False, "depth": False}
         self._last_feedback_s: dict[str, float] = {}  # per stream: each grows at its own feedback's pace
@@ -176,6 +253,11 @@ class ColorDepthRates:
     @property
     def congested(self) -> bool:
         return any(self._congested.values())
+
+    @property
+    def depth_at_floor(self) -> bool:
+        """The depth at its least rate and its coarsest resolution: it has nothing left to give."""
+        return self.depth.fps <= self.depth.config.min_fps and self.depth_scale.at_floor
 
     @property
     def color_whole(self) -> bool:
@@ -194,12 +276,17 @@ class ColorDepthRates:
         self._last_feedback_s[fb.stream] = now_s
         self._arrived_fps[fb.stream] = fb.frames / fb.window_s
         self._congested[fb.stream] = own.congested = own.judge(fb, sending=sending)
-        if now_s - self._last_decrease_s < max(self.color.config.hold_s, self.depth.config.hold_s):
-            return
-        bitrate = self.bitrate
+        if now_s - self._last_decrease_s >= max(self.color.config.hold_s, self.depth.config.hold_s):
+            self._adjust(fb, now_s, dt, sending=sending)
+        self.depth_scale.maybe_up(self.depth, now_s, congested=self.congested)
+
+    def _adjust(self, fb: StreamFeedback, now_s: float, dt: float, *, sending: bool) -> None:
+        bitrate, scale = self.bitrate, self.depth_scale
         if self._congested[fb.stream]:
-            if self.depth.fps > self.depth.config.min_fps:
+            if not self.depth_at_floor:
                 self.depth.decrease(self._arrived_fps["depth"], now_s)
+                if self.depth.fps < scale.config.downscale_below_fps and not scale.at_floor:
+                    scale.down(self.depth, now_s)
             elif fb.stream == "depth" and not self.depth.starved(fb, sending=sending):
                 return  # at its floor and only queued: that is the depth's own wait; the colour is not cut for it
             elif bitrate is not None and not bitrate.at_floor:

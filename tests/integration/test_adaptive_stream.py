@@ -3,8 +3,10 @@
 The RGB-D stream is ~55 Mbit/s at 30 fps (the noisy depth PNG is most of it). Through a
 10 Mbit/s cap most frames used to be torn by congestion drops, with the latency of a full
 queue. With the local site's feedback the camera sends what fits, and colour and depth
-have their own rates: the depth slows, the H.264 colour (~1-2 Mbit/s) keeps its full rate
-(measured idle: ~30 fps colour beside ~3 fps depth through the cap; the order in which
+have their own rates: the depth slows and, rather than fall below 5 fps, comes in 2x2 or
+4x4 pixel blocks (a quarter or a sixteenth of the bytes), which the local site brings back
+to the camera's grid; the H.264 colour (~1-2 Mbit/s) keeps its full rate (measured idle
+before the blocks: ~30 fps colour beside ~3 fps depth through the cap; the order in which
 depth, bitrate and colour rate give way is pinned in test_stream_rate.py).
 """
 
@@ -17,9 +19,10 @@ import numpy as np
 from common.impairment.profile import parse_profile
 from common.keys import Keys
 from common.linked_sites import linked_sites
-from common.messages import ServiceHealth
+from common.messages import DepthFrame, ServiceHealth
 from common.node import Node, wait_for
 from common.zenoh_session import ZenohConfig, open_session
+from local_site.rgbd_stream import RgbdStream
 from local_site.robot_client import RobotClient
 from local_site.stream_feedback import FeedbackMeter
 
@@ -36,6 +39,9 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
             arrivals = FeedbackMeter(node, "main")
             camera: dict[str, float] = {}
             node.subscribe(node.keys.health("remote", "camera_main"), ServiceHealth, lambda h: camera.update(h.stats))
+            scales: list[int] = []
+            node.subscribe(node.keys.camera_depth("main"), DepthFrame, lambda m: scales.append(m.scale))
+            rgbd = RgbdStream(node, "main")
             client = RobotClient(node)
             assert wait_for(lambda: arrivals.feedback().frames > 0 and client.arm_state is not None, 90.0)
             time.sleep(8.0)  # the camera finds the link's rate
@@ -44,6 +50,13 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
                 time.sleep(1.0)
                 samples.append(arrivals.feedback("depth"))
                 color_samples.append(arrivals.feedback("color"))
+            coarse = None
+            deadline = time.monotonic() + 20.0
+            while coarse is None and time.monotonic() < deadline:  # a frame of blocks, as a consumer takes it
+                frame = rgbd.next(timeout_s=2.0)
+                if frame is not None and scales and scales[-1] > 1:
+                    coarse = frame
+            rgbd.close()
             rtt_ms = []
             for _ in range(9):  # small replies ride the same congested direction as the frames
                 hold = client.arm_state.position_rad
@@ -69,12 +82,19 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
     # Replies are not stuck behind the full video backlog (~600 ms without the feedback); a
     # loaded CI machine measured medians of 100-420 ms with it, so the bound is that backlog.
     assert np.median(rtt_ms) < 600, rtt_ms
-    assert camera.get("depth_rate_decreases", 0) >= 1 and camera["depth_fps_target"] < 20, camera
-    # The depth gives way first (the order is pinned in test_stream_rate.py): the colour keeps a
-    # higher rate and arrives faster. On an idle host the colour is never cut here; on a loaded
-    # one the CPU's delay reads as queueing and, with the depth at its floor, the colour is cut
-    # too (seen at load average ~35), so its exact rate is not asserted.
-    assert camera["fps_target"] > camera["depth_fps_target"], camera
+    assert camera.get("depth_rate_decreases", 0) >= 1, camera
+    # A full-resolution depth (~1.9 Mbit a frame) cannot keep 5 fps beside the colour in
+    # 10 Mbit/s: the depth comes in blocks instead, and a consumer still gets it on the
+    # camera's grid, aligned with the colour, with readings.
+    assert camera["depth_scale_changes"] >= 1 and max(scales) > 1, (camera, sorted(set(scales)))
+    assert coarse is not None, "no RGB-D frame of a coarse depth was taken"
+    assert coarse.depth_m.shape == coarse.rgb.shape[:2] == (480, 640)
+    assert (coarse.depth_m > 0).mean() > 0.5
+    # The depth gives way first (the order is pinned in test_stream_rate.py). On an idle host
+    # the colour is never cut here; on a loaded one the CPU's delay reads as queueing and,
+    # with the depth at its floor, the colour is cut too (seen at load average ~35), so its
+    # exact rate is not asserted.
+    assert camera["fps_target"] >= camera["depth_fps_target"], camera
     # Colour priority, in order: the depth gives way, then the H.264 bitrate, and only with
     # both at their floors the colour's rate. The colour (~1-2 Mbit/s) fits the 10 Mbit/s
     # beside the depth at a few fps, so on an idle host its rate is never cut here.
@@ -82,5 +102,3 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
         camera["h264_bitrate_kbps"] > 300
     ):  # the colour's rate comes back before its bitrate: above the floor, it is whole
         assert camera["fps_target"] == 30, camera
-    color_fps = np.mean([fb.frames / fb.window_s for fb in color_samples])
-    assert color_fps > 1.5 * np.mean(arrived_fps), (color_fps, arrived_fps)

@@ -13,9 +13,11 @@ from common.image_codec import (
     decode_depth_png,
     depth_m_to_mm,
     depth_mm_to_m,
+    downscale_depth_mm,
     encode_color_jpeg,
     encode_depth,
     encode_depth_png,
+    upscale_depth_mm,
 )
 
 RNG = np.random.default_rng(0)
@@ -178,3 +180,56 @@ def test_decode_depth_zstd_refuses_with_a_cause(name: str) -> None:
 def test_an_unknown_depth_codec_is_refused() -> None:
     with pytest.raises(WireError, match="codec"):
         decode_depth(ZSTD, "rvl", (48, 64))
+
+
+# --- a thin link's depth in blocks (DepthFrame.scale) ---------------------------------------
+
+
+def _scene_mm(h: int = 96, w: int = 128, noise_mm: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """A slanted table at ~1 m, a box 300 mm in front of it, a strip with no readings:
+    (the truth in float mm, 0 = none; the noisy uint16 frame a sensor gives)."""
+    y, x = np.mgrid[0:h, 0:w]
+    truth = 1000.0 + 2.0 * x + 1.0 * y
+    truth[24:56, 32:80] = 700.0
+    truth[72:80, :] = 0.0
+    noisy = np.rint(truth + np.random.default_rng(5).normal(0.0, noise_mm, truth.shape)).astype(np.uint16)
+    noisy[truth == 0] = 0
+    return truth, noisy
+
+
+@pytest.mark.parametrize("scale", [2, 4])
+def test_a_depth_in_blocks_comes_back_on_the_cameras_grid_where_the_surfaces_are(scale: int) -> None:
+    truth, noisy = _scene_mm()
+    small = downscale_depth_mm(noisy, scale)
+    assert small.shape == (96 // scale, 128 // scale) and small.dtype == np.uint16
+    back = upscale_depth_mm(small, scale)
+    assert back.shape == noisy.shape and back.dtype == np.uint16
+    seen = (back > 0) & (truth > 0)
+    assert not ((back > 0) & (truth == 0)).any()  # no reading is made up where there was none
+    error = np.abs(back.astype(float) - truth)[seen]
+    # Never a depth between the table and the box (a blend would be up to 300 mm off): every
+    # pixel is within the noise of one of the two surfaces.
+    assert error.max() < 6 * 3.0, error.max()
+    # Block means at the blocks' centres: no shift of the surface (picking one pixel per block
+    # would put the 2 mm/px slope ~1-3 mm off), and less noise than one pixel's.
+    table = (truth > 900) & seen
+    assert abs(float(np.mean(back[table] - truth[table]))) < 0.5
+    assert float(np.std(back[table] - truth[table])) < 3.0
+    assert seen.sum() > 0.8 * (truth > 0).sum()  # edges cost a block or so, not the image
+
+
+def test_a_block_that_spans_an_edge_or_a_hole_has_no_reading() -> None:
+    depth = np.full((4, 4), 1000, np.uint16)
+    depth[0, 0] = 1300  # an edge inside the top-left block
+    depth[3, 3] = 0  # a hole inside the bottom-right one
+    assert downscale_depth_mm(depth, 2).tolist() == [[0, 1000], [1000, 0]]
+    assert downscale_depth_mm(depth, 1) is depth
+    with pytest.raises(ValueError, match="blocks"):
+        downscale_depth_mm(np.zeros((6, 5), np.uint16), 2)
+
+
+def test_a_depth_in_blocks_is_a_quarter_of_the_bytes_or_less() -> None:
+    _, noisy = _scene_mm(480, 640)
+    full = len(encode_depth(noisy, "zstd"))
+    assert len(encode_depth(downscale_depth_mm(noisy, 2), "zstd")) < 0.3 * full
+    assert len(encode_depth(downscale_depth_mm(noisy, 4), "zstd")) < 0.1 * full

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
+import numpy as np
 import pytest
 
 from common.messages import StreamFeedback
-from remote_site.stream_rate import BitrateConfig, ColorDepthRates, StreamRate, StreamRateConfig
+from remote_site.stream_rate import BitrateConfig, ColorDepthRates, DepthScaleConfig, StreamRate, StreamRateConfig
 
 
 def feedback(*, frames: int, lost: int = 0, queue_ms: float = 0.0, window_s: float = 1.0) -> StreamFeedback:
@@ -247,3 +250,84 @@ def test_a_depth_at_its_floor_that_is_lost_still_makes_the_colour_give_way():
     t += 1.0
     rates.on_feedback(stream_feedback("depth", frames=0), now_s=t)  # sent, none arrived
     assert rates.bitrate.kbps == pytest.approx(1280) and rates.color.fps == 30
+
+
+# --- the depth's resolution (DepthScale) --------------------------------------------------
+
+FULL_FRAME_MBIT = 1.9  # a noisy 640x480 depth frame (~240 KB); a 2x2-block one is a quarter of it
+
+
+def depth_on_a_link(
+    rates: ColorDepthRates, link_mbit: float | Callable[[int], float], t: float, seconds: float
+) -> tuple[float, list[float]]:
+    """Feed the controller what a link of ``link_mbit`` (beside a ~1 Mbit/s colour; or a function
+    of the depth's scale) would report: the depth queues whenever its bytes exceed what is
+    left, else both keep up. Returns the time and the depth fps sent, per step."""
+    sent = []
+    while seconds > 0:
+        t += 0.2
+        seconds -= 0.2
+        link_mbit_now = link_mbit(rates.depth_scale.scale) if callable(link_mbit) else link_mbit
+        depth_mbit = rates.depth.fps * FULL_FRAME_MBIT / rates.depth_scale.scale**2
+        fits = depth_mbit <= link_mbit_now - 1.0
+        arrived = rates.depth.fps if fits else (link_mbit_now - 1.0) / (FULL_FRAME_MBIT / rates.depth_scale.scale**2)
+        rates.on_feedback(stream_feedback("color", frames=30, queue_ms=5), now_s=t)
+        rates.on_feedback(stream_feedback("depth", frames=max(1, round(arrived)), queue_ms=0 if fits else 300), now_s=t)
+        sent.append(rates.depth.fps)
+    return t, sent
+
+
+def scaled_rates(max_scale: int = 4) -> ColorDepthRates:
+    return ColorDepthRates(
+        StreamRateConfig(max_fps=30),
+        StreamRateConfig(max_fps=30, min_fps=0.5),
+        BitrateConfig(max_kbps=2000, min_kbps=300),
+        DepthScaleConfig(max_scale=max_scale, downscale_below_fps=5.0, probe_after_s=10.0),
+    )
+
+
+def test_on_a_thin_link_the_depth_halves_its_resolution_rather_than_fall_below_its_floor_rate():
+    """LTE over UDP carries ~3-4 Mbit/s: a full-resolution depth gets ~1 fps there (it got 0-0.6,
+    issue 11 wants >= 5); in 2x2 or 4x4 blocks it fits several times that, the colour untouched."""
+    rates = scaled_rates()
+    t, sent = depth_on_a_link(rates, link_mbit=4.0, t=0.0, seconds=60.0)
+    assert rates.depth_scale.scale >= 2 and rates.depth_scale.changes >= 1
+    assert min(sent[-50:]) >= 5.0, sent[-50:]  # from then on at its floor rate or above
+    assert rates.color.fps == 30 and rates.color.decreases == 0 and rates.bitrate.kbps == 2000
+
+
+def test_a_depth_that_may_not_downscale_keeps_the_old_ladder():
+    rates = scaled_rates(max_scale=1)
+    t, sent = depth_on_a_link(rates, link_mbit=4.0, t=0.0, seconds=30.0)
+    assert rates.depth_scale.scale == 1 and sent[-1] < 5.0
+
+
+def test_when_the_link_frees_the_depth_probes_back_to_full_resolution_and_a_failed_probe_waits_longer():
+    rates = scaled_rates()
+    t, _ = depth_on_a_link(rates, link_mbit=4.0, t=0.0, seconds=40.0)
+    coarse = rates.depth_scale.scale
+    assert coarse >= 2
+    t, _ = depth_on_a_link(rates, link_mbit=100.0, t=t, seconds=120.0)  # now wifi-like: room for full depth
+    assert rates.depth_scale.scale == 1 and rates.depth.fps == 30
+    # A link that carries the coarse depth at its top rate but never the finer one (a full
+    # frame queues whatever its rate): each probe fails and waits twice as long as the one
+    # before, so the finer depth is tried ever more rarely, and the depth keeps its rate.
+    rates = scaled_rates(max_scale=2)
+    coarse_only = lambda scale: 20.0 if scale == 2 else 1.0  # noqa: E731
+    t, _ = depth_on_a_link(rates, coarse_only, t=0.0, seconds=30.0)
+    assert rates.depth_scale.scale == 2
+    probes_at = []
+    for _ in range(1000):
+        before = rates.depth_scale.scale
+        t, sent = depth_on_a_link(rates, coarse_only, t=t, seconds=0.2)
+        if before == 2 and rates.depth_scale.scale == 1:
+            probes_at.append(t)
+    gaps = np.diff(probes_at)
+    assert len(gaps) >= 2 and all(b > a for a, b in zip(gaps, gaps[1:])), probes_at
+    assert rates.depth.fps >= 5.0
+
+
+def test_bad_depth_scale_settings_are_refused():
+    for kwargs in (dict(max_scale=3), dict(downscale_below_fps=0.0), dict(probe_after_s=20, max_probe_after_s=10)):
+        with pytest.raises(ValueError):
+            DepthScaleConfig(**kwargs)
