@@ -42,8 +42,10 @@ class ConsoleConfig:
     drive_max_angular_rad_s: float = 1.0
     jog_joint_rad_s: float = 0.5  # a joint jog at full speed scale (below every joint's velocity limit)
     jog_tool_m_s: float = 0.05  # a tool jog at full speed scale
+    jog_tool_rad_s: float = 0.3  # a tool tilt or roll at full speed scale
     jog_restart_s: float = 0.5  # a jog after this long idle starts again from the measured joints
     teleop_max_hz: float = 50.0  # cmd_vel and arm targets go out at most this often (newest wins)
+    predict_rate_hz: float = 20.0  # the predictive display (predictive.py) pushed to each page
     # Teleop messages stream at ~20 Hz while a key is held: a budget of their own, not page_rate_limit.
     teleop_rate_limit: RateLimit = field(default_factory=lambda: RateLimit(rate_hz=200.0, burst=100))
 
@@ -66,8 +68,10 @@ class ConsoleConfig:
             "drive_max_angular_rad_s",
             "jog_joint_rad_s",
             "jog_tool_m_s",
+            "jog_tool_rad_s",
             "jog_restart_s",
             "teleop_max_hz",
+            "predict_rate_hz",
         ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")

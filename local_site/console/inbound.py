@@ -36,8 +36,12 @@ LAYERS = ("color", "preview")  # the live camera image, or the teaching service'
 SERVICE_REQUESTS = ("edit", "teach", "button", "stop", "register", "task", "gripper")
 TELEOP = ("drive", "jog", "control")  # streamed by a held key or button: their own path, not the request budget
 TYPES = (*SERVICE_REQUESTS, *TELEOP, "view", "frame_ack")
-JOG_FRAMES = {"joint": 5, "base": 3}  # jog axes: the five joints, or the tool's x, y, z in the base frame
+# Jog axes per frame, and how many a message may carry: the five joints; or the tool's x, y, z
+# in the base or the tool frame, optionally followed by its tilt (in the arm plane) and roll.
+JOG_FRAMES = {"joint": (5,), "base": (3, 5), "tool": (3, 5)}
 CONTROL_OPS = ("take", "release", "heartbeat")
+# The page's set of the device's buttons: not the clutch, which acts while held on the device.
+PAGE_BUTTONS = tuple(b for b in IMU_BUTTONS if b != "clutch")
 ID_MAX_CHARS = 64
 
 
@@ -145,11 +149,12 @@ def parse(text: str | bytes, *, cameras: tuple[str, ...], max_bytes: int) -> Inb
         return Drive(request_id, fields.number("vx", 0.0), fields.number("vy", 0.0), fields.number("wz", 0.0))
     if kind == "jog":
         frame = fields.choice("frame", tuple(JOG_FRAMES))
-        n = JOG_FRAMES[frame]
-        velocity = fields.numbers("velocity", max_len=n)
-        if len(velocity) != n or max(abs(v) for v in velocity) > 1.0:
+        sizes = JOG_FRAMES[frame]
+        velocity = fields.numbers("velocity", max_len=max(sizes))
+        if len(velocity) not in sizes or max(abs(v) for v in velocity) > 1.0:
             raise BadRequest(
-                f"jog.velocity: expected {n} numbers in [-1, 1] for frame {frame!r}, got {velocity}",
+                f"jog.velocity: expected {' or '.join(map(str, sizes))} numbers in [-1, 1] for frame {frame!r}, "
+                f"got {velocity}",
                 cause="range",
                 request_id=request_id,
             )
@@ -179,7 +184,7 @@ def _service_message(kind: str, f: _Fields, cameras: tuple[str, ...]) -> Message
             command=f.text("command", ""), path=f.text("path", "", max_len=1024), revision=f.integer("revision", -1)
         )
     if kind == "button":
-        return ImuButtons(held=[], pressed=[f.choice("name", IMU_BUTTONS)])
+        return ImuButtons(held=[], pressed=[f.choice("name", PAGE_BUTTONS)])
     if kind == "stop":
         return StopRequest(reason=f.text("reason", "operator stop from the console"))
     if kind == "gripper":

@@ -1,6 +1,7 @@
 """Console service: the operator's web page on the local site.
 
 Listens:   what ConsoleView lists (path, registration, camera info, arm, health, liveliness),
+           imu/attitude and imu/buttons (the device's clutch),
            and, while a page watches, camera/<cam>/color or teach/preview/<cam>.
 Does:      serves the page (static/) to a logged-in browser of its own origin only (access.py:
            a login token, a session cookie, the Origin checked before the websocket upgrade,
@@ -9,7 +10,9 @@ Does:      serves the page (static/) to a logged-in browser of its own origin on
            requests, validated (inbound.py) and sent on as farside messages (actions.py);
            every answer, refusals included, goes back to the page that asked. Direct
            teleoperation (teleop.py): the held keys and jog buttons of the page holding the
-           control lease stream as cmd_vel and arm targets, on a path of their own.
+           control lease stream as cmd_vel and arm targets, on a path of their own; so does
+           the handheld device's attitude while its clutch is held (imu_live.py); the
+           predictive display (predictive.py) is pushed to every page.
 Publishes: imu/buttons (the console's start/stop/faster/slower), requests on teach/edit,
            teach/command, registration/run, arm/gripper and stop; base/cmd_vel and arm/target
            (teleoperation); its figures in its health stats.
@@ -22,6 +25,7 @@ import itertools
 import ssl
 import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -36,6 +40,7 @@ from local_site.console.access import SECURITY_HEADERS, Access, Refused, url_hos
 from local_site.console.actions import Actions
 from local_site.console.config import LOOPBACK_HOSTS, ConsoleConfig
 from local_site.console.feeds import JpegFeed
+from local_site.console.imu_live import ImuLive
 from local_site.console.inbound import (
     LAYERS,
     BadRequest,
@@ -47,6 +52,7 @@ from local_site.console.inbound import (
     parse,
 )
 from local_site.console.page import PageSession
+from local_site.console.predictive import PredictiveDisplay
 from local_site.console.teleop import Outcome
 from local_site.console.teleop import Teleop as TeleopService
 from local_site.console.view import ConsoleView
@@ -65,6 +71,9 @@ class Console:
         self.view = ConsoleView(node, self.robot, cameras=config.cameras, health_stale_s=config.health_stale_s)
         self.actions = Actions(node, self.robot, config)
         self.teleop = TeleopService(node, self.robot, config, loop)
+        self.predictive = PredictiveDisplay(self.view, self.teleop)
+        self.imu_live = ImuLive(node, self.teleop, loop)  # the handheld device's clutch: the tool follows it
+        self._predict_failed = False  # its failure is logged once, and the page's other feeds go on
         self._page_ids = itertools.count(1)
         keys = node.keys
         key = {"color": keys.camera_color, "preview": keys.teach_preview}
@@ -197,6 +206,7 @@ class Console:
         elif isinstance(request, TeleopInput):  # streamed while held: never queued, newest wins
             await self._on_teleop(page, request)
         elif request.kind == "stop":  # never refused for the page's budget, never queued behind other work
+            self.imu_live.end("STOP pressed: the arm holds", send=False)
             self.teleop.on_stop()
             self._start(page, request, self._stop_pool)
         elif request.kind == "gripper" and (reason := self.teleop.claim(page.holder)):
@@ -248,6 +258,7 @@ class Console:
             "max_angular_rad_s": c.drive_max_angular_rad_s,
             "jog_joint_rad_s": c.jog_joint_rad_s,
             "jog_tool_m_s": c.jog_tool_m_s,
+            "jog_tool_rad_s": c.jog_tool_rad_s,
             "control_timeout_s": c.control_timeout_s,
         }
 
@@ -326,21 +337,46 @@ class Console:
             if self.pages:
                 state = {**self.view.snapshot(), "console": {k: round(v, 2) for k, v in figures.items()}}
                 await asyncio.gather(
-                    *(p.send_json({**state, "control": self.teleop.status(p.holder)}) for p in list(self.pages))
+                    *(
+                        p.send_json({**state, "control": {**self.teleop.status(p.holder), "imu": self.imu_live.status}})
+                        for p in list(self.pages)
+                    )
                 )
+
+    async def _push_prediction(self, stop: threading.Event) -> None:
+        """The predictive display, to every page, faster than the state (it moves with the keys)."""
+        period = 1.0 / self.config.predict_rate_hz
+        while not stop.is_set():
+            await asyncio.sleep(period)
+            if not self.pages:
+                continue
+            try:
+                prediction = self.predictive.snapshot()
+            except Exception:
+                if not self._predict_failed:
+                    self.node.log.exception("predictive display failed")
+                    self._predict_failed = True
+                continue
+            if prediction is not None:
+                await asyncio.gather(*(p.send_json(prediction) for p in list(self.pages)))
 
     async def _watch_lease(self, stop: threading.Event) -> None:
         """A silent holder loses control within a tenth of the lease timeout."""
         while not stop.is_set():
             await asyncio.sleep(self.config.control_timeout_s / 10)
             self.teleop.tick()
+            self.imu_live.tick(time.monotonic())
 
     async def serve(self, stop: threading.Event) -> None:
         runner = web.AppRunner(self.app(), access_log=None)  # no log line per request
         await runner.setup()
         try:
             await self._bind(runner, stop)
-            tasks = [asyncio.create_task(self._push_state(stop)), asyncio.create_task(self._watch_lease(stop))]
+            tasks = [
+                asyncio.create_task(self._push_state(stop)),
+                asyncio.create_task(self._watch_lease(stop)),
+                asyncio.create_task(self._push_prediction(stop)),
+            ]
             while not stop.is_set():
                 await asyncio.sleep(0.2)
             for task in tasks:

@@ -33,6 +33,7 @@ from local_site.console.config import ConsoleConfig
 from local_site.console.inbound import Control, Drive, Jog, TeleopInput
 from local_site.console.jog import LOWER_RAD, UPPER_RAD, ArmJog
 from local_site.console.lease import ControlLease, Holder
+from local_site.console.predict import BasePredictor
 from local_site.robot_client import RobotClient
 
 HALTED = "STOP was pressed: release the keys and buttons, then press again to move"
@@ -58,7 +59,9 @@ class Teleop:
         self._flush: asyncio.TimerHandle | None = None
         self._jog_ref: np.ndarray | None = None  # the jog's joint target, integrated from the held buttons
         self._jog_frame, self._jog_at_s = "", -math.inf
+        self._target: tuple[np.ndarray, float] | None = None  # the newest arm target sent, when
         self.halted = False
+        self.base_predictor = BasePredictor()  # the cmd_vels sent and the odometry back: the predictive display
         # Command round trip: a start from rest sent here until the remote reports it applied
         # (odometry's commanded twist, or the arm state's mode), measured on this clock.
         self.command_rtt_ms = Window(200)
@@ -163,6 +166,7 @@ class Teleop:
                 self._base_start_s = now
             elif not moving:
                 self._base_start_s = None  # stopped before the base applied it: no round trip to measure
+        self.base_predictor.sent(time.time(), (vx_m_s, vy_m_s, wz_rad_s))  # before its stamp: in force once applied
         self.robot.cmd_vel(vx_m_s, vy_m_s, wz_rad_s)
         self._drive_sent_s, self._moving = now, moving
 
@@ -179,11 +183,13 @@ class Teleop:
             dt_s = min(now - self._jog_at_s, c.jog_restart_s)  # real time, not message count, sets the distance
         self._jog_frame, self._jog_at_s = j.frame, now
         velocity = np.asarray(j.velocity, float)
-        step = (
-            self.jogger.joint(self._jog_ref, velocity * c.jog_joint_rad_s, dt_s)
-            if j.frame == "joint"
-            else self.jogger.tool(self._jog_ref, velocity * c.jog_tool_m_s, dt_s)
-        )
+        if j.frame == "joint":
+            step = self.jogger.joint(self._jog_ref, velocity * c.jog_joint_rad_s, dt_s)
+        else:
+            turn = velocity[3:5] * c.jog_tool_rad_s if len(velocity) == 5 else (0.0, 0.0)
+            step = self.jogger.tool(
+                self._jog_ref, velocity[:3] * c.jog_tool_m_s, dt_s, frame=j.frame, angular_rad_s=tuple(turn)
+            )
         self._jog_ref = step.q_rad
         if now - self._target_sent_s >= self._min_interval_s:  # the next message carries the newer target
             self._send_target(self._jog_ref, now)
@@ -194,7 +200,21 @@ class Teleop:
             if not self._arm_streaming and self._arm_start_s is None:
                 self._arm_start_s = now
         self.robot.stream_target(q_rad)
-        self._target_sent_s = now
+        self._target_sent_s, self._target = now, (np.array(q_rad, float), now)
+
+    def stream_target(self, q_rad: np.ndarray, *, final: bool = False) -> None:
+        """A target from the page in control's other input (the handheld device, imu_live.py),
+        on the jog's stream: at most ``teleop_max_hz``, newest wins; ``final`` goes out at once."""
+        now = time.monotonic()
+        self._jog_ref = None  # a jog held meanwhile starts again from the measured joints
+        if final or now - self._target_sent_s >= self._min_interval_s:
+            self._send_target(np.asarray(q_rad, float), now)
+
+    def arm_target(self, within_s: float = 1.0) -> np.ndarray | None:
+        """The joints the arm is heading for: the newest target streamed within ``within_s``
+        (the driver reaches it within its speed limits), else None (it stays where it is)."""
+        sent = self._target
+        return None if sent is None or time.monotonic() - sent[1] > within_s else sent[0].copy()
 
     def _end_jog(self) -> None:
         """The arm stops where the jog got to (then the driver's deadman holds it there)."""
@@ -215,7 +235,7 @@ class Teleop:
         """A STOP from any page: the stream is halted until the holder releases its keys."""
         self.halted = self.lease.holder is not None
         self.stop_motion("STOP pressed")
-        self._jog_ref = None
+        self._jog_ref = self._target = None  # the arm holds where it is
 
     def page_closed(self, who: Holder) -> None:
         if self.lease.release(who):
@@ -244,6 +264,7 @@ class Teleop:
     # --- the remote's answers (Zenoh threads) ----------------------------------------------
 
     def _on_odom(self, msg: Odometry) -> None:
+        self.base_predictor.on_odom(msg)
         applied = bool(np.any(np.abs(msg.commanded) > 1e-9))
         with self._rtt_lock:
             if applied and self._base_start_s is not None:

@@ -26,7 +26,7 @@ from common.messages import (
     TaughtPath,
 )
 from common.node import Node
-from common.transforms import invert, transform_points
+from common.transforms import invert, planar_pose, transform_points
 from local_site.robot_client import RobotClient
 
 MONITOR = "local/monitor"
@@ -39,6 +39,9 @@ class ConsoleView:
         self.path: TaughtPath | None = None
         self.intrinsics: dict[str, PinholeIntrinsics] = {}
         self.registration: dict[str, RegistrationResult] = {}
+        # Where the base stood (odometry) when each camera's registration arrived: the base
+        # stands still while it registers, so base_from_camera then is odom_from_camera.
+        self.registered_at: dict[str, np.ndarray] = {}
         self.health: dict[str, tuple[ServiceHealth, float]] = {}  # "site/service" -> (newest, monotonic arrival)
         self.alive: set[str] = set()
         self.objects: ObjectList | None = None
@@ -67,7 +70,13 @@ class ConsoleView:
             self.intrinsics[msg.camera] = PinholeIntrinsics(msg.width, msg.height, msg.fx, msg.fy, msg.cx, msg.cy)
 
     def _on_registration(self, msg: RegistrationResult) -> None:
+        odom = self.robot.odom
         with self._lock:
+            known = self.registration.get(msg.camera)
+            if known is None or known.stamp_ns != msg.stamp_ns or msg.camera not in self.registered_at:
+                self.registered_at[msg.camera] = (
+                    np.zeros(3) if odom is None else np.array([odom.x_m, odom.y_m, odom.yaw_rad])
+                )
             self.registration[msg.camera] = msg
 
     def _on_health(self, msg: ServiceHealth) -> None:
@@ -133,19 +142,31 @@ class ConsoleView:
         ]
         return {"revision": path.revision, "status": path.status, "speed_scale": path.speed_scale, "points": points}
 
+    def pixels_from_odom(self, points_in_odom_m: np.ndarray) -> dict[str, list]:
+        """Where odometry-frame points (e.g. a predicted base and arm) are in each registered
+        camera's image: through the camera's registration and the base pose it was made at."""
+        with self._lock:
+            intrinsics, registration, at = dict(self.intrinsics), dict(self.registration), dict(self.registered_at)
+        odom_from = {cam: planar_pose(*at[cam]) for cam in at}
+        return self._pixels(points_in_odom_m, intrinsics, registration, odom_from)
+
     def _pixels(
         self,
-        points_in_base_m: np.ndarray,
+        points_m: np.ndarray,
         intrinsics: dict[str, PinholeIntrinsics],
         registration: dict[str, RegistrationResult],
+        frame_from_base: dict[str, np.ndarray] | None = None,
     ) -> dict[str, list]:
-        """Where base-frame points are in each registered camera's image (None: behind it)."""
+        """Where base-frame points (or, with ``frame_from_base`` per camera, points in that
+        frame) are in each registered camera's image (None: behind it)."""
         pixels: dict[str, list] = {}
         for cam in self.cameras:
             intr, pose = intrinsics.get(cam), self.base_from_camera(cam, registration)
-            if intr is None or pose is None or not len(points_in_base_m):
+            if frame_from_base is not None and pose is not None:
+                pose = frame_from_base[cam] @ pose if cam in frame_from_base else None
+            if intr is None or pose is None or not len(points_m):
                 continue
-            uv = project(intr, transform_points(invert(pose), points_in_base_m))
+            uv = project(intr, transform_points(invert(pose), points_m))
             pixels[cam] = [
                 None if not np.all(np.isfinite(p)) else [round(float(p[0]), 2), round(float(p[1]), 2)] for p in uv
             ]

@@ -34,15 +34,13 @@ import numpy as np
 from common.messages import Odometry, ServiceHealth, SimTruth
 from common.node import Node
 from common.transforms import planar_of
+from local_site.console.predict import FOOTPRINT_HALF_M, BasePredictor
 from local_site.planning.occupancy import OccupancyGrid
 from local_site.planning.route import RouteError, plan_route
 from local_site.scenarios.runner import Pace, run_scenario
 
-ACCEL_M_S2, ANGULAR_ACCEL_RAD_S2 = 0.5, 1.0  # the base's envelope (remote_site/base_limits.py), as its manual states
-
 REMOTE = ("driver", "base")
 LOCAL = ("console",)
-FOOTPRINT_HALF_M = (0.29, 0.19)  # the youBot base, 0.58 x 0.38 m
 ARENA_M = (-0.8, -1.45, 3.5, 1.45)  # remote_site/scenario_world.py ARENA_M: the course the person sees
 BOTTLE_HALF_M = 0.02
 GOAL_BEFORE_BOX_M = 0.55  # the marked spot: the base's centre this far before the box, on the box's axis
@@ -147,40 +145,6 @@ def goal_of(truth: SimTruth) -> np.ndarray:
     return np.array([x - GOAL_BEFORE_BOX_M * math.cos(yaw), y - GOAL_BEFORE_BOX_M * math.sin(yaw)])
 
 
-def predict_pose(
-    pose: np.ndarray,
-    applied: np.ndarray,
-    sent: list[tuple[float, np.ndarray]],
-    from_s: float,
-    to_s: float,
-    delay_s: float,
-    dt_s: float = 0.01,
-) -> np.ndarray:
-    """Where the base will be at ``to_s``: from ``pose`` (world x, y, yaw) and the twist it
-    applied at ``from_s`` (its odometry's time), playing forward the commands ``sent`` (send
-    time, base-frame twist; oldest first), each taking effect ``delay_s`` after it was sent,
-    reached within the base's acceleration limits (the predictive display of time-delayed
-    teleoperation: steer by where the commands already sent will put the robot)."""
-    x, y, yaw = (float(v) for v in pose)
-    v = np.array(applied, float)
-    t = from_s
-    k = 0
-    wanted = np.array(applied, float)
-    while t < to_s:
-        while k < len(sent) and sent[k][0] + delay_s <= t:
-            wanted = sent[k][1]
-            k += 1
-        dv = wanted[:2] - v[:2]
-        n = float(np.hypot(*dv))
-        step = ACCEL_M_S2 * dt_s
-        v[:2] += dv if n <= step else dv * (step / n)
-        v[2] += float(np.clip(wanted[2] - v[2], -ANGULAR_ACCEL_RAD_S2 * dt_s, ANGULAR_ACCEL_RAD_S2 * dt_s))
-        c, s_ = math.cos(yaw), math.sin(yaw)
-        x, y, yaw = x + (c * v[0] - s_ * v[1]) * dt_s, y + (s_ * v[0] + c * v[1]) * dt_s, yaw + v[2] * dt_s
-        t += dt_s
-    return np.array([x, y, yaw])
-
-
 def carrot(path: np.ndarray, xy: np.ndarray, lookahead_m: float) -> tuple[np.ndarray, float]:
     """The point ``lookahead_m`` further along the polyline than the point nearest ``xy``,
     and the path's length left from there."""
@@ -216,9 +180,7 @@ class Drive:
         self.samples: list[SimTruth] = []
         self.latency_ms: list[float] = []
         self._events: list[int] = []  # input events (time.time_ns) still waiting for their command to apply
-        self._sent: list[
-            tuple[float, np.ndarray]
-        ] = []  # (time.time() s, twist) of each drive message, for the prediction
+        self.predictor = BasePredictor()  # the drive messages sent and the odometry back: the prediction
         self._lock = threading.Lock()
         self._recording = threading.Event()
         self.node.watch_liveliness(keys.alive_pattern("*"), self._on_alive)
@@ -242,6 +204,7 @@ class Drive:
     def _on_odom(self, msg: Odometry) -> None:
         """An input event's command is applied at the first base tick whose cmd_vel was sent after it."""
         self.odom = msg
+        self.predictor.on_odom(msg)
         with self._lock:
             while self._events and msg.cmd_vel_stamp_ns >= self._events[0]:
                 self.latency_ms.append((msg.stamp_ns - self._events.pop(0)) / 1e6)
@@ -290,31 +253,25 @@ class Drive:
         self.pace.stage = "driving"
         return asyncio.run(self._drive())
 
-    def seen_pose(self) -> tuple[np.ndarray, Odometry]:
-        """Where the person sees the base (world x, y, yaw): odometry, as late as the link makes it."""
-        o = self.odom
-        d = np.array([o.x_m, o.y_m]) - self.odom_at_start[:2]
+    def in_world(self, odom_pose: np.ndarray) -> np.ndarray:
+        """An odometry-frame pose (x, y, yaw) in the world, as the person sees the course."""
+        d = np.asarray(odom_pose[:2], float) - self.odom_at_start[:2]
         turn = self.start_pose[2] - self.odom_at_start[2]
         c, s = math.cos(turn), math.sin(turn)
         return np.array(
-            [self.start_pose[0] + c * d[0] - s * d[1], self.start_pose[1] + s * d[0] + c * d[1], o.yaw_rad + turn]
-        ), o
+            [self.start_pose[0] + c * d[0] - s * d[1], self.start_pose[1] + s * d[0] + c * d[1], odom_pose[2] + turn]
+        )
 
     def pose(self) -> np.ndarray:
-        """The pose the person steers by: the seen one or, with ``predict``, where the commands
-        already sent will have put the base once a command sent now takes effect."""
-        seen, o = self.seen_pose()
+        """The pose the person steers by: the seen odometry (as late as the link makes it) or,
+        with ``predict``, where the drive messages already sent will have put the base once a
+        command sent now takes effect (the predictive display the page draws, predict.py)."""
+        o = self.odom
         if not self.config.predict:
-            return seen
-        now_s = time.time()
-        with self._lock:
-            delay_s = (
-                float(np.median(self.latency_ms[-20:])) / 1000
-                if self.latency_ms
-                else max(0.0, now_s - o.stamp_ns / 1e9)
-            )
-            sent = list(self._sent)
-        return predict_pose(seen, o.commanded, sent, o.stamp_ns / 1e9, now_s + delay_s, delay_s)
+            return self.in_world(np.array([o.x_m, o.y_m, o.yaw_rad]))
+        with self._lock:  # the page's own latency (input event -> applied), not the console's
+            delay_s = float(np.median(self.latency_ms[-20:])) / 1000 if self.latency_ms else None
+        return self.in_world(self.predictor.predict(time.time(), delay_s=delay_s).predicted)
 
     async def _drive(self) -> dict[str, Any]:
         cfg = self.config
@@ -390,9 +347,7 @@ class Drive:
 
     async def _send_drive(self, page: _Page, held: set[str], scale: float) -> None:
         command = drive_command(held, scale, page.limits)
-        with self._lock:
-            self._sent.append((time.time(), np.array([command["vx"], command["vy"], command["wz"]])))
-            del self._sent[:-400]  # 20 s at 20 Hz: far longer than any link's delay
+        self.predictor.sent(time.time(), (command["vx"], command["vy"], command["wz"]))
         await page.send(command)
 
     def _tight(self, pose: np.ndarray) -> bool:

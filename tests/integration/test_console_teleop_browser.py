@@ -1,8 +1,11 @@
 """Direct teleoperation through the page, in headless Chromium, against both sites running
-for real: held keys drive the base, release, a lost focus or a hidden page stop it, a joint
-jog moves the arm and stops at the limit with the reason shown, one page at a time holds
-control, and STOP works from either page. The test reads the robot through its own Zenoh
-client (odometry, arm state, and every cmd_vel the console sends).
+for real: held keys drive the base, release, a lost focus or a hidden page stop it, the
+on-screen joystick drives and stops, a joint jog moves the arm and stops at the limit with
+the reason shown, the tool jogs in the base and the tool frame and refuses past the reach
+with the reason shown, one page at a time holds control, STOP works from either page, and
+the predictive display leads the odometry and is drawn where the base is in the image. The
+test reads the robot through its own Zenoh client (odometry, arm state, and every cmd_vel
+the console sends).
 """
 
 from __future__ import annotations
@@ -15,9 +18,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from common.messages import Twist
+from common.camera_model import PinholeIntrinsics, project
+from common.messages import RegistrationResult, Twist
 from common.node import wait_for
-from common.robot_model import ARM_LIMITS_RAD
+from common.robot_model import ARM_LIMITS_RAD, ArmKinematics
+from common.transforms import invert, transform_points
+from local_site.console.predict import footprint_in_odom
 from tests.integration.test_console_browser import PAGE_WAIT_MS, Console, Page, logged_in_console
 
 
@@ -155,6 +161,46 @@ def test_losing_focus_or_being_hidden_stops_the_base(teleop: Teleop) -> None:
     page.wait_for_function(f"window.farsideConsole.teleop.heartbeats > {beats} + 2", timeout=PAGE_WAIT_MS)
 
 
+def test_the_on_screen_joystick_drives_and_letting_go_stops(teleop: Teleop) -> None:
+    t, page = teleop, teleop.console.page
+    stick = page.locator("#joystick")
+    stick.scroll_into_view_if_needed()
+    box = stick.bounding_box()
+    centre = (box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    before = t.pose()
+    page.mouse.move(*centre)
+    page.mouse.down()
+    page.mouse.move(centre[0], centre[1] + 0.8 * box["height"] / 2, steps=4)  # pulled down: backwards
+    back = lambda: -(np.cos(before[2]) * (t.pose()[0] - before[0]) + np.sin(before[2]) * (t.pose()[1] - before[1]))  # noqa: E731
+    assert wait_for(lambda: back() > 0.03, 15.0, period_s=0.01), (
+        before,
+        t.pose(),
+        page.locator("#teleop-answer").inner_text(),
+    )
+    let_go = time.monotonic()
+    page.mouse.up()
+    _assert_stopped(t, let_go)
+    with t.cmd_vel.lock:
+        late = [(round(at - let_go, 3), m.vx_m_s, m.vy_m_s) for at, m in t.cmd_vel.seen if at >= let_go - 0.3]
+    assert t.cmd_vel.moving_after(let_go + 0.2) == 0, late
+
+
+def _jog_until(t: Teleop, page: Page, jog: str, done, timeout_s: float = 15.0) -> None:
+    button = page.locator(f'button[data-jog="{jog}"]')
+    button.scroll_into_view_if_needed()
+    button.hover()
+    page.mouse.down()
+    try:
+        assert wait_for(done, timeout_s, period_s=0.02), (
+            jog,
+            t.robot.arm_state.position_rad,
+            t.robot.arm_state.mode,
+            page.locator("#teleop-answer").inner_text(),
+        )
+    finally:
+        page.mouse.up()
+
+
 def test_a_joint_jog_moves_the_arm_and_stops_at_the_limit_with_the_reason(teleop: Teleop) -> None:
     t, page = teleop, teleop.console.page
     page.evaluate("() => { const s = document.getElementById('speed-scale'); s.value = 100; }")
@@ -186,6 +232,46 @@ def test_a_joint_jog_moves_the_arm_and_stops_at_the_limit_with_the_reason(teleop
     page.mouse.up()
     page.click('button[data-gripper="close"]')
     assert wait_for(lambda: t.robot.arm_state.gripper_target_m == 0.0, 10.0)
+    page.evaluate("() => { document.getElementById('speed-scale').value = 30; }")
+
+
+def test_the_tool_jogs_in_the_base_and_the_tool_frame_and_stops_past_the_reach_with_the_reason(teleop: Teleop) -> None:
+    t, page = teleop, teleop.console.page
+    page.evaluate("() => { document.getElementById('speed-scale').value = 100; }")
+    q = lambda: t.robot.arm_state.position_rad  # noqa: E731
+    # Bent into a working pose first (straight up is singular for a tool jog).
+    _jog_until(t, page, "joint:1:1", lambda: q()[1] > 0.5)
+    _jog_until(t, page, "joint:2:1", lambda: q()[2] > 0.9)
+    _jog_until(t, page, "joint:3:1", lambda: q()[3] > 0.7)
+    assert wait_for(lambda: t.robot.arm_state.mode == "hold", 5.0)
+    kin = ArmKinematics()
+    ee = lambda: kin.frame_in_base(q(), "ee")  # noqa: E731
+    start = ee()
+    _jog_until(t, page, "cart:2:1", lambda: ee()[2, 3] > start[2, 3] + 0.03)  # base frame: up
+    assert wait_for(lambda: t.robot.arm_state.mode == "hold", 5.0)
+    moved = ee()[:3, 3] - start[:3, 3]
+    assert moved[2] > 0.03 and np.hypot(moved[0], moved[1]) < 0.01, moved  # straight up
+    page.select_option("#tool-frame", "tool")
+    start = ee()
+    approach = start[:3, 2]  # the tool frame's z: out of the gripper
+    _jog_until(t, page, "cart:2:-1", lambda: float((ee()[:3, 3] - start[:3, 3]) @ approach) < -0.03)  # pulled back
+    assert wait_for(lambda: t.robot.arm_state.mode == "hold", 5.0)
+    moved = ee()[:3, 3] - start[:3, 3]
+    along = float(moved @ approach)
+    assert along < -0.03 and np.linalg.norm(moved - along * approach) < 0.01, (moved, approach)
+    # Forward in the base frame until the arm cannot follow: it stops there and the page says why.
+    page.select_option("#tool-frame", "base")
+    button = page.locator('button[data-jog="cart:0:1"]')
+    button.hover()
+    page.mouse.down()
+    try:
+        answer = _answer(page, "tool jog stopped")
+    finally:
+        page.mouse.up()
+    assert "tool jog stopped" in page.locator("#error").inner_text(), answer
+    position = q()
+    assert np.all(position >= ARM_LIMITS_RAD[:, 0] - 1e-3) and np.all(position <= ARM_LIMITS_RAD[:, 1] + 1e-3)
+    assert not any(k.endswith("arm/target: refused") for k in t.console.sites.rejected("remote/driver"))
     page.evaluate("() => { document.getElementById('speed-scale').value = 30; }")
 
 
@@ -320,3 +406,78 @@ def test_a_gamepad_drives_only_while_its_deadman_is_held(teleop: Teleop) -> None
         _pad(page, "p.buttons[1].pressed = false")
     finally:
         _pad(page, "p.connected = false")
+
+
+def test_the_predictive_display_leads_the_odometry_and_is_drawn_where_the_base_is(teleop: Teleop) -> None:
+    """The prediction runs ahead of the odometry in the direction the keys drive and meets
+    it at rest; through a registered camera its footprint lands on the base in the image
+    (the registration as the registration service publishes it, from the simulator's truth)."""
+    t, page = teleop, teleop.console.page
+    assert wait_for(t.at_rest, 10.0)
+    node, info = t.console.sites.node, t.console.info
+    base_from_camera = t.console.truth.base_from_camera("main")
+    registration = node.publisher(node.keys.registration("main"), drop=False)
+    registration.put(
+        RegistrationResult(
+            camera="main",
+            ok=True,
+            reason="from the simulator's truth (test)",
+            base_from_camera=base_from_camera,
+            marker_in_base_m=np.zeros((0, 3)),
+            marker_in_camera_m=np.zeros((0, 3)),
+            residuals_mm=np.zeros(0),
+            inliers=np.zeros(0, bool),
+            rms_mm=0.0,
+            sim_time_s=0.0,
+        )
+    )
+    page.wait_for_function(
+        "(window.farsideConsole.state.cameras.main.registration || {}).ok === true", timeout=PAGE_WAIT_MS
+    )
+    page.wait_for_function(
+        "(() => { const p = window.farsideConsole.teleop.prediction; return p && p.pixels.main && p.pending === 0; })()",
+        timeout=PAGE_WAIT_MS,
+    )
+    prediction = page.evaluate("window.farsideConsole.teleop.prediction")
+    assert np.allclose(prediction["predicted"], prediction["seen"], atol=0.005), prediction  # at rest
+    intr = PinholeIntrinsics(info.width, info.height, info.fx, info.fy, info.cx, info.cy)
+    truth = project(intr, transform_points(invert(base_from_camera), footprint_in_odom((0.0, 0.0, 0.0))))
+    shown = np.array(prediction["pixels"]["main"]["footprint"], float)
+    assert np.max(np.abs(shown - truth)) < 3.0, (shown, truth)  # on the base in the image
+    # Drawn on the overlay: the predicted footprint's edge is green there.
+    mid = (shown[0] + shown[1]) / 2
+    page.evaluate("() => { document.getElementById('show-points').checked = true; }")
+    green = page.wait_for_function(
+        """([u, v]) => { const c = document.getElementById('overlay').getContext('2d');
+             const d = c.getImageData(Math.round(u) - 2, Math.round(v) - 2, 5, 5).data;
+             for (let i = 0; i < d.length; i += 4) if (d[i + 1] > 200 && d[i] < 160 && d[i + 3] > 200) return true;
+             return false; }""",
+        arg=[float(mid[0]), float(mid[1])],
+        timeout=PAGE_WAIT_MS,
+    )
+    assert green.json_value()
+    # Driving backwards: the prediction is behind the odometry's pose (ahead of it in motion).
+    _focus(page)
+    before = t.pose()
+    page.keyboard.down("s")
+    try:
+        led = page.wait_for_function(
+            """() => { const p = window.farsideConsole.teleop.prediction;
+                 const back = (q) => -(Math.cos(p.seen[2]) * q[0] + Math.sin(p.seen[2]) * q[1]);
+                 const lead = back([p.predicted[0] - p.seen[0], p.predicted[1] - p.seen[1]]);
+                 return lead > 0.01 && p.command_delay_ms > 0 ? p : null; }""",
+            timeout=PAGE_WAIT_MS,
+        ).json_value()
+    finally:
+        page.keyboard.up("s")
+    print(
+        f"\nprediction while driving: {led['horizon_ms']} ms ahead (state {led['seen_age_ms']} ms old, command "
+        f"{led['command_delay_ms']} ms one way, {led['pending']} on the way)"
+    )
+    assert "predicted base" in page.locator("#prediction").inner_text()
+    assert wait_for(t.at_rest, 10.0) and np.hypot(*(t.pose() - before)[:2]) > 0.01
+    page.wait_for_function(
+        """() => { const p = window.farsideConsole.teleop.prediction;
+             return p.pending === 0 && Math.hypot(p.predicted[0] - p.seen[0], p.predicted[1] - p.seen[1]) < 0.005; }""",
+        timeout=PAGE_WAIT_MS,
+    )

@@ -22,7 +22,6 @@ from local_site.scenarios.drive import (
     drive_command,
     goal_of,
     keys_towards,
-    predict_pose,
 )
 
 LIMITS = {"max_linear_m_s": 0.8, "max_angular_rad_s": 1.0}
@@ -58,23 +57,6 @@ def test_carrot_runs_ahead_along_the_path() -> None:
     assert np.allclose(point, [0.7, 0.0]) and left == pytest.approx(1.3)
     point, left = carrot(path, np.array([1.0, 0.95]), 0.2)
     assert np.allclose(point, [1.0, 1.0]) and left == 0.0
-
-
-def test_prediction_plays_the_sent_commands_forward_after_their_delay() -> None:
-    rest = np.zeros(3)
-    assert np.allclose(predict_pose(rest, np.zeros(3), [], 0.0, 1.0, 0.3), rest)  # nothing sent: it stays
-    cruising = predict_pose(rest, np.array([0.4, 0.0, 0.0]), [(-5.0, np.array([0.4, 0.0, 0.0]))], 0.0, 1.0, 0.3)
-    assert cruising[0] == pytest.approx(0.4, abs=0.01) and abs(cruising[1]) < 1e-9
-    # A stop sent at 0.5 s takes effect at 0.8 s, then the base decelerates at 0.5 m/s² (0.16 m more).
-    stopping = predict_pose(
-        rest, np.array([0.4, 0.0, 0.0]), [(-5.0, np.array([0.4, 0, 0])), (0.5, np.zeros(3))], 0.0, 3.0, 0.3
-    )
-    assert stopping[0] == pytest.approx(0.8 * 0.4 + 0.4**2 / (2 * 0.5), abs=0.01)
-    # In the base frame: turned 90 degrees left, "forward" is world +y.
-    turned = predict_pose(
-        np.array([0.0, 0.0, math.pi / 2]), np.array([0.4, 0, 0]), [(-5.0, np.array([0.4, 0, 0]))], 0.0, 1.0, 0.3
-    )
-    assert turned[1] == pytest.approx(0.4, abs=0.01) and abs(turned[0]) < 0.01
 
 
 def _truth(boxes: list[tuple[str, float, float, float, float]]) -> SimTruth:

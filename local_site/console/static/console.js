@@ -105,6 +105,7 @@ function drawOverlay() {
   ctx.clearRect(0, 0, canvas.width, canvas.height);
   if (!$("show-points").checked) return;
   drawObjects(ctx);
+  drawPrediction(ctx);
   const points = pointPixels();
   ctx.lineWidth = 2;
   ctx.font = "12px sans-serif";
@@ -325,6 +326,8 @@ function connect() {
     } else if (msg.type === "state") {
       onState(msg);
       showControl(msg);
+    } else if (msg.type === "predict") {
+      onPrediction(msg);
     } else if (msg.type === "heartbeat") {
       onHeartbeat(msg);
     } else if (msg.type === "reply" && ["drive", "jog", "control"].includes(msg.kind)) {

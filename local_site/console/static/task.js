@@ -151,6 +151,16 @@ function drawMap() {
     ctx.lineTo(u + 14 * Math.cos(t.base[2]), v - 14 * Math.sin(t.base[2]));
     ctx.stroke();
   }
+  const p = console_.teleop && console_.teleop.prediction; // where the commands sent will put it (teleop.js)
+  if (p) {
+    const [u, v] = at(p.predicted);
+    ctx.strokeStyle = "rgb(120, 255, 120)";
+    ctx.beginPath();
+    ctx.arc(u, v, 8, 0, 2 * Math.PI);
+    ctx.moveTo(u, v);
+    ctx.lineTo(u + 14 * Math.cos(p.predicted[2]), v - 14 * Math.sin(p.predicted[2]));
+    ctx.stroke();
+  }
 }
 
 function mapPoint(event) {

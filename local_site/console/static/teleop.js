@@ -12,7 +12,8 @@ const DRIVE_KEYS = { // key code -> [vx, vy, wz] direction (base frame: x forwar
   KeyA: [0, 1, 0], ArrowLeft: [0, 1, 0], KeyD: [0, -1, 0], ArrowRight: [0, -1, 0],
   KeyQ: [0, 0, 1], KeyE: [0, 0, -1],
 };
-const JOG_AXES = { joint: 5, base: 3 };
+const JOG_AXES = { joint: 5, base: 5, tool: 5 }; // the tool: x, y, z, tilt (in the arm plane), roll
+const JOYSTICK_DEADZONE = 0.1; // of the joystick's radius
 const teleop = { held: new Set(), jog: null, limits: null, wsRttMs: null, driving: false };
 console_.teleop = teleop;
 
@@ -57,6 +58,7 @@ function releaseAll() { // what a lost focus, a hidden page, a STOP or a refused
   teleop.held.clear();
   sendDrive();
   endJog();
+  stickEnd();
 }
 
 function typing(event) { return ["INPUT", "SELECT", "TEXTAREA"].includes(event.target.tagName) && event.target.type !== "range"; }
@@ -78,16 +80,55 @@ window.addEventListener("pagehide", releaseAll);
 document.addEventListener("visibilitychange", () => { if (document.visibilityState !== "visible") releaseAll(); });
 
 document.querySelectorAll("[data-jog]").forEach((b) => {
-  const [frame, axis, direction] = b.dataset.jog.split(":");
+  const [kind, axis, direction] = b.dataset.jog.split(":");
   b.addEventListener("pointerdown", (event) => {
     if (event.button !== 0) return;
     b.setPointerCapture(event.pointerId);
+    const frame = kind === "cart" ? $("tool-frame").value : kind; // the tool's axes: in the base or the tool frame
     teleop.jog = { frame, axis: Number(axis), direction: Number(direction) };
     sendTeleop(jogCommand(teleop.jog));
   });
   for (const end of ["pointerup", "pointercancel", "lostpointercapture"]) b.addEventListener(end, endJog);
 });
 document.querySelectorAll("[data-gripper]").forEach((b) => b.addEventListener("click", () => send({ type: "gripper", command: b.dataset.gripper })));
+// The on-screen joystick (touch, or a mouse): drag from the centre to drive, up = forward,
+// left = left, the distance from the centre the share of the speed; letting go stops.
+const stick = { pointer: null, x: 0, y: 0 };
+teleop.stick = stick;
+
+function stickDrive() {
+  const lim = teleop.limits || { max_linear_m_s: 0, max_angular_rad_s: 0 };
+  const linear = speedScale() * lim.max_linear_m_s;
+  return { type: "drive", vx: stick.x * linear, vy: stick.y * linear, wz: 0 };
+}
+
+function stickMove(event) {
+  const pad = $("joystick").getBoundingClientRect();
+  const r = pad.width / 2;
+  let dx = (event.clientX - pad.left - r) / r, dy = (event.clientY - pad.top - r) / r;
+  const n = Math.hypot(dx, dy);
+  if (n > 1) { dx /= n; dy /= n; }
+  [stick.x, stick.y] = n < JOYSTICK_DEADZONE ? [0, 0] : [-dy, -dx]; // screen up = base x, screen left = base y
+  $("joystick-knob").style.transform = `translate(${dx * (r - 20)}px, ${dy * (r - 20)}px)`;
+}
+
+function stickEnd() {
+  if (stick.pointer === null) return;
+  stick.pointer = null;
+  stick.x = stick.y = 0;
+  $("joystick-knob").style.transform = "";
+  sendTeleop({ type: "drive", vx: 0, vy: 0, wz: 0 });
+}
+
+$("joystick").addEventListener("pointerdown", (event) => {
+  $("joystick").setPointerCapture(event.pointerId);
+  stick.pointer = event.pointerId;
+  stickMove(event);
+  sendTeleop(stickDrive());
+});
+$("joystick").addEventListener("pointermove", (event) => { if (event.pointerId === stick.pointer) stickMove(event); });
+for (const end of ["pointerup", "pointercancel", "lostpointercapture"]) $("joystick").addEventListener(end, stickEnd);
+
 $("take-control").addEventListener("click", () => sendTeleop({ type: "control", op: "take" }));
 $("release-control").addEventListener("click", () => { releaseAll(); sendTeleop({ type: "control", op: "release" }); });
 $("stop").addEventListener("click", releaseAll);
@@ -96,6 +137,7 @@ $("speed-scale").addEventListener("input", () => { $("speed-scale-value").textCo
 setInterval(() => {
   if (teleop.held.size) sendDrive();
   if (teleop.jog) sendTeleop(jogCommand(teleop.jog));
+  if (stick.pointer !== null) sendTeleop(stickDrive()); // zero in the deadzone: the base waits, the lease is kept
 }, STREAM_MS);
 setInterval(() => {
   if (document.visibilityState === "visible") sendTeleop({ type: "control", op: "heartbeat", sent_ms: performance.now() });
@@ -142,4 +184,49 @@ function showControl(state) {
   $("base-pose").textContent = odom ? `base x ${fmt(odom[0], 3)} m, y ${fmt(odom[1], 3)} m, yaw ${fmt(odom[2], 3)} rad` : "base: no odometry";
   const q = state.arm.position_rad;
   $("joints").textContent = q ? `joints ${q.map((x) => fmt(x, 3)).join(", ")} rad · gripper ${fmt(1000 * state.arm.gripper_width_m, 0)} mm` : "arm: no state";
+}
+
+// --- the predictive display -------------------------------------------------------------
+// Over the delayed video: where the base (its footprint on the floor) and the arm (its chain
+// to the tool point) will be once the commands already sent take effect. The console does
+// the maths (predictive.py) and sends pixels per registered camera; the page only draws.
+
+function onPrediction(msg) {
+  teleop.prediction = msg;
+  const [x, y, yaw] = msg.predicted;
+  $("prediction").textContent = `predicted base x ${fmt(x, 3)} m, y ${fmt(y, 3)} m, yaw ${fmt(yaw, 3)} rad ` +
+    `(${fmt(msg.horizon_ms, 0)} ms ahead of the odometry: state ${fmt(msg.seen_age_ms, 0)} ms old + command ` +
+    `${fmt(msg.command_delay_ms, 0)} ms one way, ${msg.pending} commands on the way)` +
+    (msg.tool_in_base_mm ? ` · tool ${msg.tool_in_base_mm.map((c) => fmt(c, 0)).join(", ")} mm` +
+      (msg.arm_target ? " (target)" : "") : "");
+  if (!drag) drawOverlay();
+}
+
+function polyline(ctx, pixels, closed) {
+  if (!pixels || pixels.some((p) => !p)) return false; // a point behind the camera: nothing to draw
+  ctx.beginPath();
+  pixels.forEach((p, i) => (i ? ctx.lineTo(p[0] + 0.5, p[1] + 0.5) : ctx.moveTo(p[0] + 0.5, p[1] + 0.5)));
+  if (closed) ctx.closePath();
+  ctx.stroke();
+  return true;
+}
+
+function drawPrediction(ctx) {
+  const msg = teleop.prediction;
+  const px = msg && msg.pixels[camera()];
+  if (!px || layer() !== "color") return;
+  ctx.lineWidth = 1;
+  ctx.setLineDash([4, 4]);
+  ctx.strokeStyle = "rgba(230, 230, 230, 0.8)"; // the newest odometry: as late as the link
+  polyline(ctx, px.footprint_seen, true);
+  ctx.setLineDash([]);
+  ctx.lineWidth = 2;
+  ctx.strokeStyle = "rgb(120, 255, 120)"; // where the commands sent will put it
+  polyline(ctx, px.footprint, true);
+  if (px.arm && polyline(ctx, px.arm, false)) {
+    const tool = px.arm[px.arm.length - 1];
+    ctx.beginPath();
+    ctx.arc(tool[0] + 0.5, tool[1] + 0.5, 5, 0, 2 * Math.PI);
+    ctx.stroke();
+  }
 }

@@ -38,8 +38,9 @@ def test_drive_jog_and_control_parse() -> None:
     [
         ({"type": "drive", "vx": "fast"}, "expected a number"),
         ({"type": "drive", "vx": 1e400}, "not finite"),
-        ({"type": "jog", "frame": "tool", "velocity": [0, 0, 1]}, "not one of"),
+        ({"type": "jog", "frame": "world", "velocity": [0, 0, 1]}, "not one of"),
         ({"type": "jog", "frame": "joint", "velocity": [0, 0, 1]}, "expected 5 numbers"),
+        ({"type": "jog", "frame": "tool", "velocity": [0, 0, 1, 0]}, "expected 3 or 5 numbers"),
         ({"type": "jog", "frame": "base", "velocity": [0, 2, 0]}, "in [-1, 1]"),
         ({"type": "jog", "frame": "base", "velocity": [0, True, 0]}, "finite numbers"),
         ({"type": "control", "op": "steal"}, "not one of"),
@@ -135,6 +136,40 @@ def test_tool_jog_moves_the_tool_point_along_the_base_axis(jog: ArmJog, axis: in
         q = step.q_rad
     moved = kin.frame_in_base(q, "ee")[:3, 3] - start
     assert np.allclose(moved, velocity * 0.5, atol=1e-3), moved
+
+
+def test_tool_frame_jog_moves_along_the_tools_own_axes(jog: ArmJog) -> None:
+    """z of the tool frame is the approach (out of the gripper): a jog along it moves the tool
+    point along the approach axis, wherever the tool points, and keeps its attitude."""
+    kin = jog.ik.kinematics
+    q, start = BENT.copy(), kin.frame_in_base(BENT, "ee")
+    for _ in range(10):  # 0.5 s at 2 cm/s
+        step = jog.tool(q, np.array([0.0, 0.0, 0.02]), 0.05, frame="tool")
+        assert step.reason == "", step.reason
+        q = step.q_rad
+    end = kin.frame_in_base(q, "ee")
+    assert np.allclose(end[:3, 3] - start[:3, 3], 0.01 * start[:3, 2], atol=1e-3)  # along the approach
+    assert np.allclose(end[:3, :3], start[:3, :3], atol=1e-3)
+    with pytest.raises(ValueError, match="not one of"):
+        jog.tool(q, np.zeros(3), 0.05, frame="world")
+
+
+def test_tool_tilt_and_roll_turn_the_attitude_the_arm_can_hold(jog: ArmJog) -> None:
+    """Tilt turns the approach axis in the arm plane (joints 2-4), roll turns about it (joint 5);
+    the tool point stays."""
+    kin = jog.ik.kinematics
+    for angular, moves in (((0.2, 0.0), (1, 2, 3)), ((0.0, 0.2), (4,))):
+        q, start = BENT.copy(), kin.frame_in_base(BENT, "ee")
+        for _ in range(10):  # 0.5 s at 0.2 rad/s: 0.1 rad
+            step = jog.tool(q, np.zeros(3), 0.05, angular_rad_s=angular)
+            assert step.reason == "", step.reason
+            q = step.q_rad
+        end = kin.frame_in_base(q, "ee")
+        assert np.allclose(end[:3, 3], start[:3, 3], atol=1e-3)
+        turned = np.degrees(np.arccos(np.clip((np.trace(start[:3, :3].T @ end[:3, :3]) - 1) / 2, -1, 1)))
+        assert turned == pytest.approx(np.degrees(0.1), abs=0.5)
+        moved = np.flatnonzero(np.abs(q - BENT) > 1e-3)
+        assert set(moved) <= set(moves), (angular, q - BENT)
 
 
 def test_tool_jog_out_of_reach_stops_at_the_boundary_and_says_why(jog: ArmJog) -> None:
