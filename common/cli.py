@@ -310,6 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     export.add_argument("dir", help="directory to write them to")
     export.add_argument("--force", action="store_true", help="replace files already in DIR")
+    graph = sub.add_parser("graph", help="the services of both sites and the keys between them (common/wiring.py)")
+    graph.add_argument(
+        "--format",
+        choices=("text", "mermaid", "table"),
+        default="text",
+        help="text, a Mermaid flowchart, or the README table",
+    )
     relay = sub.add_parser("relay", help="a plain router both sites dial, for when neither can reach the other")
     relay.add_argument(
         "--listen", action="append", required=True, help="where both sites dial in, e.g. tcp/0.0.0.0:7447"
@@ -406,6 +413,11 @@ def main(argv: list[str] | None = None) -> int:
                 zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None,
             )
             return run_relay(config, stop_on_signals())
+        if args.command == "graph":
+            from common.graph import render
+
+            print(render(args.format), end="")
+            return 0
         if args.command == "config":
             for path in export_config(Path(args.dir), force=args.force):
                 print(path)

@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import zenoh
 
+from common import wiring
 from common.keys import Keys, parse_alive_key
 from common.messages import OperatorHeartbeat, encode
 from common.node import Node
@@ -38,11 +39,12 @@ def publish_heartbeats(
     session: zenoh.Session, keys: Keys, stop: threading.Event, period_ms: float = HEARTBEAT_PERIOD_MS
 ) -> None:
     """Send heartbeats until ``stop`` (run it in a thread of the local site's supervisor)."""
+    qos = wiring.key_entry("operator/heartbeat").qos  # the supervisor is no Node: its QoS from the same table
     publisher = session.declare_publisher(
         keys.operator_heartbeat,
-        priority=zenoh.Priority.REAL_TIME,
-        express=True,
-        congestion_control=zenoh.CongestionControl.DROP,
+        priority=qos.zenoh_priority,
+        express=qos.express,
+        congestion_control=zenoh.CongestionControl.DROP if qos.drop else zenoh.CongestionControl.BLOCK,
     )
     seq = 0
     try:

@@ -1,38 +1,7 @@
-"""Every Zenoh key farside uses is built here, so the key space is one readable list.
+"""Every Zenoh key farside uses is built here, so a key is spelled in one place.
 
-farside/<robot>/camera/<cam>/{color,depth,info}   remote → local   frames, intrinsics
-farside/<robot>/camera/<cam>/feedback            local → remote   StreamFeedback (the camera fits the link)
-farside/<robot>/camera/<cam>/keyframe            local → remote   KeyframeRequest (an H.264 receiver joined or lost a picture)
-farside/<robot>/arm/state                        remote → local   ArmState
-farside/<robot>/arm/target                       local → remote   JointTarget (stream)
-farside/<robot>/arm/program                      local → remote   JointTrajectory (query)
-farside/<robot>/arm/program/status               remote → local   ProgramStatus
-farside/<robot>/arm/gripper                      local → remote   GripperCommand (query)
-farside/<robot>/stop                             local → remote   StopRequest (query)
-farside/<robot>/base/cmd_vel                     local → remote   Twist (stream)
-farside/<robot>/base/odom                        remote → local   Odometry
-farside/<robot>/base/wheel/{cmd,state}           remote only      wheel speeds ↔ simulator
-farside/<robot>/sim/world                        remote only      SimWorld (simulated sensors)
-farside/<robot>/sim/truth                        scoring only     SimTruth (no service reads it)
-farside/<robot>/imu/{attitude,buttons}           local only       ImuAttitude, ImuButtons
-farside/<robot>/registration/run                 any → local      RegistrationRequest (query)
-farside/<robot>/registration/camera/<cam>        local            RegistrationResult
-farside/<robot>/teach/edit                       any → local      PathEdit (query)
-farside/<robot>/teach/command                    any → local      TeachCommand (query)
-farside/<robot>/teach/path                       local            TaughtPath
-farside/<robot>/teach/preview/<cam>              local            ColorFrame (AR preview)
-farside/<robot>/operator/heartbeat               local → remote   OperatorHeartbeat (20 Hz)
-farside/<robot>/base/route                       local → remote   BaseRoute (query, refreshed)
-farside/<robot>/base/route/status                remote → local   RouteStatus
-farside/<robot>/perception/objects               local            ObjectList (tracked objects)
-farside/<robot>/perception/base_pose             local            BasePose (the base seen by the overhead camera)
-farside/<robot>/planning/task                    any → local      TaskRequest (query)
-farside/<robot>/planning/route                   local            PlannedRoute
-farside/<robot>/planning/status                  local            TaskStatus
-farside/<robot>/control/lease                    local → remote   ControlRequest (query: claim, renew, release)
-farside/<robot>/control/state                    remote → local   ControlState (who holds control)
-farside/<robot>/health/<site>/<service>          both             ServiceHealth
-farside/<robot>/alive/<site>/<service>           both             liveliness tokens
+What each key carries, who publishes and who subscribes it, and its QoS are in
+``common.wiring`` (``farside graph`` prints them, common/README.md tabulates them).
 """
 
 from __future__ import annotations
@@ -187,6 +156,10 @@ class Keys:
         return f"{self.root}/perception/base_pose"
 
     @property
+    def perception_calibration(self) -> str:
+        return f"{self.root}/perception/calibration"
+
+    @property
     def planning_task(self) -> str:
         return f"{self.root}/planning/task"
 
@@ -217,14 +190,12 @@ class Keys:
         return f"{self.root}/alive/{site if site == '*' else _site(site)}/*"
 
     def command_keys(self) -> dict[str, str]:
-        """Keys the local site writes to the remote robot, by name (used by robustness tests)."""
-        return {
-            "arm_target": self.arm_target,
-            "arm_program": self.arm_program,
-            "arm_gripper": self.arm_gripper,
-            "stop": self.stop,
-            "base_cmd_vel": self.base_cmd_vel,
-        }
+        """Key expressions the local site sends to the remote robot, by name: the streams and
+        requests that cross from a local service to a remote one in ``common.wiring`` (the
+        remote router's ACL admits exactly these; robustness tests attack each)."""
+        from common import wiring  # wiring builds on Keys
+
+        return {name: f"{self.root}/{wiring.as_expression(t)}" for name, t in wiring.command_names().items()}
 
 
 def _site(site: str) -> str:

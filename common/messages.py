@@ -793,6 +793,28 @@ class BasePose(Message):
         _require(cls, 0 <= self.fill <= 1.5, "fill", "must be in [0, 1.5]")
 
 
+@dataclass(kw_only=True)
+class FloorCalibration(Message):
+    """The overhead camera's pose over the floor, calibrated once by perception from the
+    surveyed floor markers (perception/calibration, repeated every 2 s for late joiners):
+    ``world_from_camera`` (OpenCV camera axes) lifts depth to the world, ``floor_from_image``
+    maps pixels to floor metres. Planning uses it instead of calibrating again."""
+
+    SCHEMA: ClassVar[str] = "farside.FloorCalibration"
+    camera: str = text(max_len=64)
+    world_from_camera: np.ndarray = array((4, 4))
+    floor_from_image: np.ndarray = array((3, 3))
+    rms_px: float = 0.0
+    marker_px: np.ndarray = array((None, 2), max_elems=64)
+
+    def check(self) -> None:
+        cls = type(self)
+        _require(
+            cls, np.allclose(self.world_from_camera[3], [0, 0, 0, 1]), "world_from_camera", "not a rigid transform"
+        )
+        _require(cls, 0 <= self.rms_px <= 100, "rms_px", "must be in [0, 100] px")
+
+
 TASK_OPS = ("plan", "confirm", "edit", "cancel")
 ROUTE_EDIT_OPS = ("insert", "move", "delete")
 

@@ -29,6 +29,7 @@ from typing import Generic, TypeVar
 
 import zenoh
 
+from common import wiring
 from common.codec import DEFAULT_MAX_BYTES
 from common.errors import WireError
 from common.keys import Keys
@@ -66,15 +67,26 @@ class Rejections:
             return sum(self.counts.values())
 
 
+class WiringError(RuntimeError):
+    """A service declared what common/wiring.py does not say it does: a programming error,
+    raised at once so the first test that starts the service names it."""
+
+
 class Outlet(Generic[M]):
     """A typed publisher that numbers what it sends."""
 
-    def __init__(self, publisher: zenoh.Publisher) -> None:
+    def __init__(self, publisher: zenoh.Publisher, key: str = "", message: str | None = None) -> None:
         self._publisher = publisher
         self._seq = 0
         self._lock = threading.Lock()
+        self._unchecked = (key, message) if message else None  # the first message's type, once
 
     def put(self, msg: M) -> None:
+        if self._unchecked is not None:
+            key, message = self._unchecked
+            if type(msg).__name__ != message:
+                raise WiringError(f"{key} carries {message}, not {type(msg).__name__} (common/wiring.py)")
+            self._unchecked = None
         with self._lock:
             self._seq += 1
             msg.seq = self._seq
@@ -236,6 +248,8 @@ class Node:
         self.notes: dict[str, str] = {}  # reasons in words beside the stats (e.g. the journal's state)
         self.rerun = rerun if rerun is not None else RerunLog.off()  # this process's Rerun logging
         self._rate_limits = rate_limits(keys)
+        self._wiring = wiring.service(site, name)  # None: a tool or a test, not checked
+        self._wiring_checked: dict[tuple[str, str, str | None], wiring.Key | None] = {}
         self._declared: list[object] = []
         self._fanouts: dict[str, _Fanout] = {}  # key -> its one Zenoh subscriber in this process
         self._fanout_lock = threading.Lock()
@@ -251,33 +265,47 @@ class Node:
         self,
         key: str,
         *,
-        priority: zenoh.Priority = zenoh.Priority.DATA,
-        express: bool = False,
-        drop: bool = True,
+        priority: zenoh.Priority | None = None,
+        express: bool | None = None,
+        drop: bool | None = None,
     ) -> Outlet:
-        """``drop`` picks DROP congestion control (state, frames) over BLOCK (must-arrive)."""
+        """A publisher with its key's QoS from common/wiring.py (``drop``: DROP congestion
+        control, newest wins, over BLOCK, must arrive). A tool may set what its key lacks;
+        a service may not differ from the wiring."""
+        entry = self._checked("publishes", key, None)
+        qos = entry.qos if entry is not None else wiring.Qos()
+        chosen = (
+            qos.zenoh_priority if priority is None else priority,
+            qos.express if express is None else express,
+            qos.drop if drop is None else drop,
+        )
+        if self._wiring is not None and entry is not None and chosen != (qos.zenoh_priority, qos.express, qos.drop):
+            raise WiringError(f"{key}: QoS {chosen} differs from common/wiring.py's {qos}")
         pub = self.session.declare_publisher(
             key,
-            priority=priority,
-            express=express,
-            congestion_control=zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK,
+            priority=chosen[0],
+            express=chosen[1],
+            congestion_control=zenoh.CongestionControl.DROP if chosen[2] else zenoh.CongestionControl.BLOCK,
         )
         self._declared.append(pub)
-        return Outlet(pub)
+        return Outlet(pub, key, None if entry is None else entry.message)
 
     def subscribe(self, key: str, msg_type: type[M], callback: Callable[[M], None]) -> Subscription:
         """Decode each sample and hand it to ``callback`` on Zenoh's thread (decoded once per
         sample for every callback of this type on ``key`` in this process)."""
+        self._checked("subscribes", key, msg_type.__name__)
         return self._register(key, callback, "typed", msg_type)
 
     def subscribe_raw(
         self, key: str, callback: Callable[[bytes], None], *, max_bytes: int = DEFAULT_MAX_BYTES
     ) -> Subscription:
         """Hand each sample's bytes to ``callback`` undecoded (for large payloads decoded later)."""
+        self._checked("subscribes", key, None)
         return self._register(key, callback, "raw", max_bytes)
 
     def latest(self, key: str, msg_type: type[M]) -> Latest[M]:
         """A newest-only subscription to pull from (video, world state); not rate-limited."""
+        self._checked("subscribes", key, msg_type.__name__)
         slot: Latest[M] = Latest(key, msg_type, self.rejections)
         self._register(key, slot, "slot")
         return slot
@@ -291,6 +319,7 @@ class Node:
 
     def watch_liveliness(self, pattern: str, callback: Callable[[str, bool], None]) -> None:
         """Call ``callback(key, alive)`` for each token matching ``pattern``, present ones first."""
+        self._checked("watches", pattern, None)
 
         def on_sample(sample: zenoh.Sample) -> None:
             self._guarded(pattern, lambda s: callback(str(s.key_expr), s.kind == zenoh.SampleKind.PUT), sample)
@@ -311,6 +340,7 @@ class Node:
         the session: a handler that may take long names a ``lane``, the executor a decoded
         request runs on (None: inline), and its Reply is sent from there when it is done.
         """
+        self._checked("serves", key, msg_type.__name__)
         bucket = self._bucket(key)
 
         def answer(query: zenoh.Query, msg: M) -> None:
@@ -357,7 +387,7 @@ class Node:
         msg: Message,
         *,
         timeout_s: float = 2.0,
-        priority: zenoh.Priority = zenoh.Priority.INTERACTIVE_HIGH,
+        priority: zenoh.Priority | None = None,
     ) -> Reply:
         """Send a request and wait for its Reply. No answer is a Reply with ok=False."""
         started = time.monotonic()
@@ -379,13 +409,16 @@ class Node:
         msg: Message,
         *,
         timeout_s: float = 2.0,
-        priority: zenoh.Priority = zenoh.Priority.INTERACTIVE_HIGH,
+        priority: zenoh.Priority | None = None,
         everyone: bool = True,
     ) -> list[Reply]:
         """Send a request to every service serving ``key`` and collect their Replies.
 
-        Requests (and so their replies, which take the query's priority) default to
-        INTERACTIVE_HIGH: the control link between the sites, never behind video."""
+        A request (and so its replies, which take the query's priority) goes at its key's
+        priority in common/wiring.py: INTERACTIVE_HIGH or REAL_TIME, never behind video."""
+        entry = self._checked("requests", key, type(msg).__name__)
+        if priority is None:
+            priority = entry.qos.zenoh_priority if entry is not None else zenoh.Priority.INTERACTIVE_HIGH
         replies = self.session.get(
             key,
             payload=encode(msg),
@@ -408,6 +441,20 @@ class Node:
             return Reply(ok=False, reason=f"malformed reply: {exc}")
 
     # --- internals -------------------------------------------------------------------
+
+    def _checked(self, direction: str, key: str, message: str | None) -> wiring.Key | None:
+        """The wiring's entry for ``key``, after checking that this service may declare it
+        (raises WiringError if not). Remembered: a request checks once per key and type."""
+        memo = (direction, key, message)
+        if memo in self._wiring_checked:
+            return self._wiring_checked[memo]
+        relative = key[len(self.keys.root) + 1 :] if key.startswith(self.keys.root + "/") else key
+        if self._wiring is not None:
+            reason = wiring.undeclared_reason(self._wiring, direction, relative, message)
+            if reason:
+                raise WiringError(reason)
+        entry = self._wiring_checked[memo] = wiring.key_entry(relative)
+        return entry
 
     def _bucket(self, key: str) -> TokenBucket | None:
         limit = limit_for(self._rate_limits, key)

@@ -8,12 +8,12 @@ or "" (obeyed only while nobody holds control).
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections.abc import Callable
 
 import numpy as np
-import zenoh
 
 from common.messages import (
     ArmState,
@@ -26,7 +26,7 @@ from common.messages import (
     StopRequest,
     Twist,
 )
-from common.node import NO_ANSWER, Node, new_request_id, wait_for
+from common.node import NO_ANSWER, Node, Outlet, new_request_id, wait_for
 from local_site.control_client import RemoteControl
 
 
@@ -55,9 +55,17 @@ class RobotClient:
         node.subscribe(keys.arm_state, ArmState, self._on_arm_state)
         node.subscribe(keys.base_odom, Odometry, self._on_odom)
         node.subscribe(keys.arm_program_status, ProgramStatus, self._on_status)
-        self._target_out = node.publisher(keys.arm_target, priority=zenoh.Priority.REAL_TIME, express=True)
-        self._cmd_vel_out = node.publisher(keys.base_cmd_vel, priority=zenoh.Priority.REAL_TIME, express=True)
         self.control = RemoteControl(node)
+
+    # Declared on first use: a service that never streams targets or cmd_vel declares no
+    # publisher for them (what common/wiring.py says it does, and `farside graph` shows).
+    @functools.cached_property
+    def _target_out(self) -> Outlet:
+        return self.node.publisher(self.node.keys.arm_target)
+
+    @functools.cached_property
+    def _cmd_vel_out(self) -> Outlet:
+        return self.node.publisher(self.node.keys.base_cmd_vel)
 
     def close(self) -> None:
         """Release control if this client holds it (before the node closes)."""
@@ -150,9 +158,7 @@ class RobotClient:
 
     def stop(self, reason: str = "operator stop", timeout_s: float = 1.0) -> list[Reply]:
         """Stop the arm and the base: every service serving the stop key answers."""
-        return self.node.request_all(
-            self.node.keys.stop, StopRequest(reason=reason), timeout_s=timeout_s, priority=zenoh.Priority.REAL_TIME
-        )
+        return self.node.request_all(self.node.keys.stop, StopRequest(reason=reason), timeout_s=timeout_s)
 
     def wait_arm_state(self, timeout_s: float) -> ArmState | None:
         self._wait(lambda: self.arm_state is not None, timeout_s)

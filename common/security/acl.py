@@ -9,6 +9,7 @@ egress is what the robot side sends to the peer.
 
 from __future__ import annotations
 
+from common import wiring
 from common.keys import Keys
 from common.security.certs import IDENTITIES
 
@@ -29,19 +30,14 @@ IN_SITE_PROTOCOL = "tcp"  # the remote router's only plain-TCP listener is on 12
 
 
 def command_puts(keys: Keys) -> list[str]:
-    """Streams only the operator's site may publish to the robot side."""
-    return [
-        keys.arm_target,
-        keys.base_cmd_vel,
-        keys.operator_heartbeat,
-        f"{keys.root}/camera/*/feedback",
-        keys.camera_keyframe_pattern,
-    ]
+    """Streams only the operator's site may publish to the robot side: those a local service
+    publishes and a remote one subscribes, in ``common.wiring``."""
+    return wiring.crossing(keys, kind="stream")
 
 
 def command_queries(keys: Keys) -> list[str]:
-    """Requests only the operator's site may send to the driver and the base."""
-    return [keys.arm_program, keys.arm_gripper, keys.stop, keys.base_route, keys.control_lease]
+    """Requests only the operator's site may send to the robot side (``common.wiring``)."""
+    return wiring.crossing(keys, kind="request")
 
 
 def monitor_reads(keys: Keys) -> list[str]:

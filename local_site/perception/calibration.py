@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from common.camera_model import PinholeIntrinsics
+from common.messages import FloorCalibration
 from local_site.perception.detector import HsvRange, blobs, colour_mask
 from local_site.planning.homography import floor_homography
 
@@ -32,6 +33,19 @@ class OverheadCalibration:
     floor_from_image: np.ndarray  # 3x3 homography pixels -> floor metres
     rms_px: float
     marker_px: np.ndarray  # (4, 2), in the order of the surveyed markers
+
+    def to_message(self, camera: str) -> FloorCalibration:
+        return FloorCalibration(
+            camera=camera,
+            world_from_camera=self.world_from_camera,
+            floor_from_image=self.floor_from_image,
+            rms_px=self.rms_px,
+            marker_px=self.marker_px,
+        )
+
+    @classmethod
+    def from_message(cls, msg: FloorCalibration) -> OverheadCalibration:
+        return cls(msg.world_from_camera, msg.floor_from_image, msg.rms_px, msg.marker_px)
 
 
 def marker_pixels(

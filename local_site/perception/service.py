@@ -2,17 +2,21 @@
 
 Listens:   camera/<camera>/{color,depth,info} (newest only), base/odom.
 Does:      calibrates the camera once from the surveyed floor markers (retrying on each
-           frame until it fits), then per frame: colour + depth detection, tracking with
+           frame until it fits; the one calibration of the overhead camera), then per frame: colour + depth detection, tracking with
            stable ids; the base's pose fitted in the depth (base_pose.py), searched near
            the odometry pose moved by the last good fit's correction.
 Publishes: perception/objects (ObjectList: ids, labels, world and base positions), per frame;
-           perception/base_pose (BasePose, ok or refused with the reason), per frame.
+           perception/base_pose (BasePose, ok or refused with the reason), per frame;
+           perception/calibration (FloorCalibration), every 2 s once calibrated (planning
+           builds its floor map on it).
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +40,7 @@ DEFAULT_CLASSES: dict[str, list] = {
     "magenta": [[[140, 120, 70], [165, 255, 255]]],
     "box": [[[105, 120, 60], [125, 255, 255]]],
 }
+CALIBRATION_REPEAT_S = 2.0
 MARKERS_XY_M = ((-0.5, -1.2), (3.0, -1.25), (3.1, 1.2), (-0.6, 1.0))  # as surveyed on the remote site
 MARKER_HSV: Ranges = (((80, 150, 100), (100, 255, 255)),)
 
@@ -92,13 +97,18 @@ class PerceptionService:
         self._world_from_odom = np.zeros(3)  # from the last good base fit: where to search next
         self.out = node.publisher(node.keys.perception_objects)
         self.base_out = node.publisher(node.keys.perception_base_pose)
+        self.calibration_out = node.publisher(node.keys.perception_calibration)
         self.fits = {"ok": 0, "refused": 0}
         self._last_fit_ok = True
         self._have_odom = False
 
     def run(self, stop: threading.Event) -> None:
         cal, frame = calibrate_from_stream(self.node, self.stream, self.config, stop)
+        published_s = -math.inf
         while not stop.is_set() and cal is not None:
+            if time.monotonic() - published_s >= CALIBRATION_REPEAT_S:  # for whoever joins later
+                self.calibration_out.put(cal.to_message(self.config.camera))
+                published_s = time.monotonic()
             if frame is not None:
                 self.process(frame, cal)
             frame = self.stream.next(timeout_s=1.0)

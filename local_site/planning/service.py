@@ -1,10 +1,11 @@
 """Mobile pick-and-place planning service (issue 4): the operator gives intent, this plans.
 
 Listens:   camera/<camera>/* (overhead RGB-D, newest only), base/odom, base/route/status,
-           perception/objects, perception/base_pose, arm state (through RobotClient),
+           perception/objects, perception/base_pose, perception/calibration (the overhead
+           camera's, which perception owns), arm state (through RobotClient),
            planning/task (TaskRequest, query).
 Does:      keeps a floor occupancy grid from the overhead camera, fused over its frames
-           (floor_map.py, calibrated from the surveyed floor markers); requests run on lanes
+           (floor_map.py, on perception's calibration of the camera); requests run on lanes
            off Zenoh's thread, one plan or edit at a time; on "plan": the stand point for the
            selected objects and the box (stand_point.py, ranked by clearance and reach, every
            pick and place target checked by IK from it; the task split over two stand points
@@ -40,6 +41,7 @@ from common.journal import service_journal
 from common.messages import (
     BasePose,
     BaseRoute,
+    FloorCalibration,
     ObjectList,
     Odometry,
     PlannedRoute,
@@ -53,7 +55,6 @@ from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
 from common.transforms import invert, invert_planar, planar_pose, transform_points
 from local_site.perception.calibration import OverheadCalibration
-from local_site.perception.service import MARKER_HSV, MARKERS_XY_M, PerceptionConfig, Ranges, calibrate_from_stream
 from local_site.planning.arm_task import ArmTask, ArmTaskConfig
 from local_site.planning.floor_map import FloorFusion, FloorMapConfig, raw_floor_grid, robot_mask
 from local_site.planning.occupancy import OccupancyGrid
@@ -90,8 +91,6 @@ from local_site.teaching.ik import ArmIk
 @dataclass(frozen=True)
 class PlanningConfig:
     camera: str = "overhead"
-    markers_xy_m: tuple[tuple[float, float], ...] = MARKERS_XY_M
-    marker_hsv: Ranges = MARKER_HSV
     floor: FloorMapConfig = FloorMapConfig()
     map_fusion_weight: float = 0.35  # a frame's weight in the fused floor map (FloorFusion)
     verify_frames: int = 3  # overhead frames looked at to confirm what is in the box
@@ -226,6 +225,7 @@ class PlanningService:
         node.subscribe(keys.base_odom, Odometry, self.correction.on_odom)
         node.subscribe(keys.perception_base_pose, BasePose, self._on_base_pose)
         node.subscribe(keys.perception_objects, ObjectList, lambda m: setattr(self, "objects", m))
+        self.calibration = node.latest(keys.perception_calibration, FloorCalibration)
         node.subscribe(keys.base_route_status, RouteStatus, lambda m: setattr(self, "route_status", m))
         # Requests run off Zenoh's thread (a plan takes seconds): plans and edits on their lane,
         # confirm and cancel on a quick one. The planner has its own kinematics and IK
@@ -258,13 +258,8 @@ class PlanningService:
 
     def map_worker(self, stop: threading.Event) -> None:
         cfg = self.config
-        cal: OverheadCalibration | None
-        cal, frame = calibrate_from_stream(
-            self.node,
-            self.stream,
-            PerceptionConfig(camera=cfg.camera, markers_xy_m=cfg.markers_xy_m, marker_hsv=cfg.marker_hsv),
-            stop,
-        )
+        cal = self.overhead_calibration(stop)
+        frame = None
         while not stop.is_set() and cal is not None:
             if frame is not None:
                 at = self.correction.odom_at(frame.sim_time_s)  # where the base was when the frame was taken
@@ -279,6 +274,19 @@ class PlanningService:
                 )
             frame = self.stream.next(timeout_s=1.0)
         self.stream.close()
+
+    def overhead_calibration(self, stop: threading.Event) -> OverheadCalibration | None:
+        """Perception's calibration of the overhead camera (it owns it), waited for; None on stop."""
+        logged = False
+        while not stop.is_set():
+            msg = self.calibration.take(timeout_s=1.0)
+            if msg is not None and msg.camera == self.config.camera:
+                self.node.log.info("floor map on perception's overhead calibration (%.2f px rms)", msg.rms_px)
+                return OverheadCalibration.from_message(msg)
+            if not logged:
+                self.node.log.info("waiting for perception's calibration of the %s camera", self.config.camera)
+                logged = True
+        return None
 
     def object_world(self, track_id: int) -> np.ndarray | None:
         objects = self.objects

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from common import wiring
 from common.image_codec import decode_depth
 from common.keys import Keys
 from common.messages import (
@@ -238,9 +239,11 @@ def test_malformed_bytes_on_every_command_key_leave_services_alive_and_the_arm_s
     before = robot.arm_state.position_rad.copy()
     odom_before = (robot.odom.x_m, robot.odom.y_m)
     replies = []
-    for name, key in keys.command_keys().items():
+    for key in keys.command_keys().values():
+        key = key.replace("*", "main")  # a camera's keys: the main camera's
+        request = wiring.key_entry(key.removeprefix(keys.root + "/")).kind == "request"
         for payload in _garbage():
-            if name in ("arm_program", "arm_gripper", "stop"):  # requests: each is answered
+            if request:  # each is answered
                 for reply in node.session.get(key, payload=payload, timeout=2.0):
                     replies.append(reply)
             else:

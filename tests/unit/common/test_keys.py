@@ -50,6 +50,7 @@ def _all_keys(keys: Keys) -> dict[str, str]:
             "base_route_status",
             "perception_objects",
             "perception_base_pose",
+            "perception_calibration",
             "planning_task",
             "planning_route",
             "planning_status",
@@ -104,6 +105,7 @@ def test_default_robot_and_root() -> None:
         (K.base_route_status, "farside/youbot/base/route/status"),
         (K.perception_objects, "farside/youbot/perception/objects"),
         (K.perception_base_pose, "farside/youbot/perception/base_pose"),
+        (K.perception_calibration, "farside/youbot/perception/calibration"),
         (K.planning_task, "farside/youbot/planning/task"),
         (K.planning_route, "farside/youbot/planning/route"),
         (K.planning_status, "farside/youbot/planning/status"),
@@ -233,6 +235,11 @@ def test_command_keys_are_exactly_the_local_to_remote_commands() -> None:
         "arm_gripper": "farside/youbot/arm/gripper",
         "stop": "farside/youbot/stop",
         "base_cmd_vel": "farside/youbot/base/cmd_vel",
+        "base_route": "farside/youbot/base/route",
+        "control_lease": "farside/youbot/control/lease",
+        "operator_heartbeat": "farside/youbot/operator/heartbeat",
+        "camera_feedback": "farside/youbot/camera/*/feedback",
+        "camera_keyframe": "farside/youbot/camera/*/keyframe",
     }
     assert Keys("r2").command_keys()["stop"] == "farside/r2/stop"
 

@@ -262,6 +262,18 @@ def _base_pose() -> m.BasePose:
     )
 
 
+def _floor_calibration() -> m.FloorCalibration:
+    world_from_camera = np.eye(4)
+    world_from_camera[:3, 3] = [1.2, 0.0, 3.2]
+    return m.FloorCalibration(
+        camera="overhead",
+        world_from_camera=world_from_camera,
+        floor_from_image=np.eye(3),
+        rms_px=0.4,
+        marker_px=np.array([[10.0, 20.0], [600.0, 20.0], [600.0, 460.0], [10.0, 460.0]]),
+    )
+
+
 def _task_request() -> m.TaskRequest:
     return m.TaskRequest(op="edit", plan_id="p-1", edit_op="insert", index=0, xy_m=np.array([0.5, 0.5]))
 
@@ -334,6 +346,7 @@ FACTORIES: dict[type[m.Message], Callable[[], m.Message]] = {
     m.RouteStatus: _route_status,
     m.ObjectList: _object_list,
     m.BasePose: _base_pose,
+    m.FloorCalibration: _floor_calibration,
     m.TaskRequest: _task_request,
     m.PlannedRoute: _planned_route,
     m.TaskStatus: _task_status,
