@@ -2,7 +2,8 @@
 
 Listens:   camera/<cam>/{color,depth,info} (newest only), arm/state, base/odom,
            the liveliness tokens of both sites.
-Does:      decodes every colour and depth frame it takes (each once), measures per
+Does:      decodes every colour and depth frame it takes (each once; an H.264 picture is
+           decoded, not turned into RGB, which no one here looks at), measures per
            stream the frame rate, frames lost and capture-to-decoded latency; notes
            services arriving and leaving.
 Publishes: camera/<cam>/feedback (StreamFeedback, 5 Hz per stream, colour and depth): how
@@ -56,7 +57,7 @@ class CameraStream:
 
     def pump_color(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            frame = self.stream.next_color(timeout_s=0.2)
+            frame = self.stream.next_color(timeout_s=0.2, rgb=False)  # it measures; nobody looks at the pixels
             if frame is not None:
                 self.color_rate.tick()
                 latency_ms = (frame.decoded_ns - frame.capture_ns) / 1e6
@@ -71,7 +72,7 @@ class CameraStream:
 
     def pump(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            frame = self.stream.next(timeout_s=0.2)
+            frame = self.stream.next(timeout_s=0.2, rgb=False)
             if frame is not None:
                 self.rate.tick()
                 latency_ms = (frame.decoded_ns - frame.capture_ns) / 1e6

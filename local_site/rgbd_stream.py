@@ -58,7 +58,7 @@ class RgbdFrame:
     sim_time_s: float
     capture_ns: int  # wall clock when the remote camera took the state it rendered
     decoded_ns: int  # wall clock when both images were decoded here
-    rgb: np.ndarray  # (H, W, 3) uint8
+    rgb: np.ndarray | None  # (H, W, 3) uint8; None only when taken with rgb=False (an H.264 picture left as decoded)
     depth_m: np.ndarray  # (H, W) float32 metres, 0 = no reading
     intrinsics: PinholeIntrinsics
 
@@ -76,7 +76,7 @@ class ColorImage:
     sim_time_s: float
     capture_ns: int
     decoded_ns: int
-    rgb: np.ndarray  # (H, W, 3) uint8
+    rgb: np.ndarray | None  # (H, W, 3) uint8; None only when taken with rgb=False (an H.264 picture left as decoded)
 
 
 class RgbdStream:
@@ -187,8 +187,10 @@ class RgbdStream:
             self._cond.wait(remaining)
         return True
 
-    def _rgb_of(self, color: _Color) -> np.ndarray:
-        """The decoded colour image of ``color`` (reused if decoded before); WireError if bad."""
+    def _rgb_of(self, color: _Color, rgb: bool = True) -> np.ndarray | None:
+        """The decoded colour image of ``color`` (reused if decoded before); WireError if bad.
+        ``rgb=False``: an H.264 picture (decoded already, in order) is only checked, not
+        turned into RGB (None)."""
         index = color.msg.frame_index
         with self._cond:
             rgb = self._rgb.get(index)
@@ -201,6 +203,8 @@ class RgbdStream:
                     f"H.264 picture is {color.picture.width}x{color.picture.height}, the camera's {k.width}x{k.height}",
                     cause="shape",
                 )
+            elif not rgb:
+                return None
             else:
                 rgb = to_rgb(color.picture)
             with self._cond:
@@ -209,18 +213,20 @@ class RgbdStream:
                     self._rgb.popitem(last=False)
         return rgb
 
-    def next_color(self, timeout_s: float = 1.0) -> ColorImage | None:
-        """The newest colour frame not yet returned here, decoded; None if none came in time."""
+    def next_color(self, timeout_s: float = 1.0, *, rgb: bool = True) -> ColorImage | None:
+        """The newest colour frame not yet returned here, decoded; None if none came in time.
+        ``rgb=False`` (a consumer that only measures, as the monitor): an H.264 picture is not
+        turned into RGB (~1 ms a picture), its ``rgb`` is None."""
         with self._taking():
-            return self._next_color(timeout_s)
+            return self._next_color(timeout_s, rgb)
 
-    def _next_color(self, timeout_s: float) -> ColorImage | None:
+    def _next_color(self, timeout_s: float, want_rgb: bool = True) -> ColorImage | None:
         with self._cond:
             if not self._wait(lambda: self._newest_color is not None, timeout_s):
                 return None
             color, self._newest_color = self._newest_color, None
         try:
-            rgb = self._rgb_of(color)
+            rgb = self._rgb_of(color, want_rgb)
         except WireError as exc:
             self.node.rejections.add(self.node.keys.camera_color(self.camera), exc)
             return None
@@ -247,19 +253,20 @@ class RgbdStream:
                 if time.monotonic() >= deadline:
                     return None
 
-    def next(self, timeout_s: float = 1.0) -> RgbdFrame | None:
-        """The newest complete (colour + depth) frame not yet returned, or None if none came in time."""
+    def next(self, timeout_s: float = 1.0, *, rgb: bool = True) -> RgbdFrame | None:
+        """The newest complete (colour + depth) frame not yet returned, or None if none came in
+        time. ``rgb=False``: as for ``next_color``, the depth decoded all the same."""
         with self._taking():
-            return self._next(timeout_s)
+            return self._next(timeout_s, rgb)
 
-    def _next(self, timeout_s: float) -> RgbdFrame | None:
+    def _next(self, timeout_s: float, want_rgb: bool = True) -> RgbdFrame | None:
         pair = self._take_pair(timeout_s)
         if pair is None:
             return None
         color, depth = pair
         k = self.intrinsics
         keys = self.node.keys
-        rgb = self._pool.submit(self._rgb_of, color)
+        rgb = self._pool.submit(self._rgb_of, color, want_rgb)
         try:
             depth_m = depth_mm_to_m(self._depth_mm(depth, k))
         except WireError as exc:
