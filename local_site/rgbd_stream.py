@@ -187,9 +187,9 @@ class RgbdStream:
             self._cond.wait(remaining)
         return True
 
-    def _rgb_of(self, color: _Color, rgb: bool = True) -> np.ndarray | None:
+    def _rgb_of(self, color: _Color, want_rgb: bool = True) -> np.ndarray | None:
         """The decoded colour image of ``color`` (reused if decoded before); WireError if bad.
-        ``rgb=False``: an H.264 picture (decoded already, in order) is only checked, not
+        ``want_rgb=False``: an H.264 picture (decoded already, in order) is only checked, not
         turned into RGB (None)."""
         index = color.msg.frame_index
         with self._cond:
@@ -203,7 +203,7 @@ class RgbdStream:
                     f"H.264 picture is {color.picture.width}x{color.picture.height}, the camera's {k.width}x{k.height}",
                     cause="shape",
                 )
-            elif not rgb:
+            elif not want_rgb:
                 return None
             else:
                 rgb = to_rgb(color.picture)
