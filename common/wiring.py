@@ -259,6 +259,8 @@ SERVICES: tuple[Service, ...] = (
             "planning/status",
             "health/**",
             *_ROBOT_STATE,
+            "imu/attitude",  # the handheld device's live mode (console/imu_live.py)
+            "imu/buttons",
         ),
         requests=(
             "teach/edit",
