@@ -48,6 +48,15 @@ MAX_LINKS = 4  # links one peer may open to a router: the priority links, and ro
 # without it no session lost, pings p50 86-118 ms (load 45-80). Stale frames are still dropped
 # in Zenoh's queue (DROP congestion control), as on TCP.
 UDP_LINK_OPTIONS = "rel=1;multistream=1"
+# How long one attempt to open a link may take before the router gives it up and dials again,
+# when it dials over UDP (QUIC). Zenoh's default is 10 s; QUIC's first packet is retransmitted
+# after 1 s, then 2 s, 4 s (quinn's initial RTT of 333 ms, not configurable through Zenoh), and
+# an attempt made while the path is down keeps backing off after the path is back. Measured in
+# the netns lab (two routers, veth down for 5 s, three cuts each, load 40-70): state flowed
+# again 2.8-3.2 s after the restore with the default, 1.1-1.4 s with 4 s. TCP fails at once on
+# an unreachable network and dials again within the retry period, so it keeps the default.
+# 4 s still fits a QUIC open over a satellite round trip (~3 round trips of 600 ms).
+UDP_OPEN_TIMEOUT_MS = 4000
 _UDP_OPTION_NAMES = ("rel", "multistream", "mixed_rel")  # ours to set on a udp/ or quic/ link
 
 
@@ -171,6 +180,8 @@ class ZenohConfig:
                 [e for c in self.connect for e in priority_links(c)] if self.mode == "router" else list(self.connect)
             )
             settings["connect/endpoints"] = links
+            if any(e.startswith(("udp/", "quic/")) for e in links):
+                settings["transport/unicast/open_timeout"] = UDP_OPEN_TIMEOUT_MS
         settings.update(self.extra)
         for path, value in settings.items():
             conf.insert_json5(path, json.dumps(value))

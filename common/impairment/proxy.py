@@ -16,8 +16,11 @@ The model of one direction, applied to a chunk of n bytes read at time t:
    are the bottleneck queue; when it holds more than ``queue_limit_ms`` of traffic the
    proxy stops reading, so TCP flow control pushes back on the sender (a router buffer that
    pushes back instead of dropping, since bytes cannot be dropped from a TCP stream).
-2. Propagation: ``latency_ms`` plus a jitter sample (normal with std dev ``jitter_ms``, or
-   uniform in ±``jitter_ms``), the total clipped at 0.
+2. Propagation: ``latency_ms`` plus the jitter at the chunk's departure, the total clipped
+   at 0. The jitter is a smooth process of time: a new target every 6 x ``jitter_ms``
+   (normal with std dev ``jitter_ms``, or uniform in ±``jitter_ms``), approached at half a
+   millisecond per millisecond, so the delays have the profile's median and spread and a
+   later chunk never overtakes an earlier one (see JITTER_STEP_SIGMAS).
 3. Loss: TCP delivers every byte, so loss shows as delay. The chunk is cut into virtual
    segments of MSS_BYTES; each transmission is lost with probability ``loss_pct``. A lost
    segment is retransmitted after RTO = max(200 ms, 2 × latency) (Linux's minimum RTO, and
@@ -25,8 +28,7 @@ The model of one direction, applied to a chunk of n bytes read at time t:
    (RFC 6298 backoff). The chunk waits for its slowest segment. This is the conservative
    case: with enough data in flight, fast retransmit recovers in about one round trip.
 4. Order: a TCP stream cannot reorder, so a chunk is never released before the previous
-   chunk of its connection and direction (head-of-line blocking behind a loss or a large
-   jitter sample).
+   chunk of its connection and direction (head-of-line blocking behind a loss).
 
 Known limit: the proxy acknowledges bytes at once (it is the sender's TCP peer), so under a
 rate cap the sender's own kernel send buffer fills with unsent bytes: on loopback at
@@ -71,6 +73,19 @@ READ_BYTES = 256 * 1024  # read size on an uncapped link
 SLICE_S = 0.002  # a capped link reads at most this much traffic at a time, so bytes flow smoothly
 WINDOW_BYTES = 4 * 1024 * 1024  # per connection and direction, like a TCP window: beyond it the proxy stops reading
 SAMPLES = 100_000  # delay samples kept per direction
+# Jitter is a smooth process of time, not an independent draw per chunk: a new target every
+# JITTER_STEP_SIGMAS x jitter (at least JITTER_MIN_STEP_S), approached at JITTER_SLEW ms of
+# delay per ms, so a later chunk or datagram never overtakes an earlier one and keeping the
+# order never pushes a delay up. Independent draws kept in order (the model before) made each
+# datagram wait for the largest draw ahead of it: with video's ~1000 datagrams/s the one-way
+# median became latency + 2.3 x jitter (lte +9 ms, satellite +29 ms, 150 ms/40 ms +68 ms), so
+# every round trip through the proxy was longer than its profile's.
+JITTER_STEP_SIGMAS = 6.0
+JITTER_MIN_STEP_S = 0.01
+JITTER_SLEW = 0.5
+# The slewed process spends part of each step between two targets (a variance below the
+# targets'): normal targets are drawn this much wider, so the delay's std dev is ``jitter_ms``.
+JITTER_NORMAL_SCALE = 1.17
 
 
 def retransmit_timeout_ms(link: LinkImpairment) -> float:
@@ -107,6 +122,9 @@ class LinkModel:
             self.free_s = 0.0
             if seed is not None:
                 self.rng = random.Random(f"farside-impairment/{seed}/{self.name}")
+            self._jitter: tuple[float, float, float, float] | None = (
+                None  # (time s, value ms, target ms, next target s)
+            )
 
     def reset_stats(self) -> None:
         with self.lock:
@@ -150,7 +168,7 @@ class LinkModel:
                 self.free_s = max(read_s - burst_s, self.free_s) + n_bytes / rate
                 sent_s = max(read_s, self.free_s)
                 self.max_queue_bytes = max(self.max_queue_bytes, (self.free_s - read_s) * rate)
-            delay_ms = max(0.0, link.latency_ms + self._jitter_ms(link)) + self._loss_delay_ms(link, n_bytes)
+            delay_ms = max(0.0, link.latency_ms + self._jitter_ms(link, sent_s)) + self._loss_delay_ms(link, n_bytes)
             self.held_bytes += n_bytes
             self.max_held_bytes = max(self.max_held_bytes, self.held_bytes)
             release_s = max(sent_s + delay_ms / 1000.0, after_s)
@@ -179,19 +197,37 @@ class LinkModel:
                 self.free_s = max(read_s, self.free_s) + n_bytes / rate
                 sent_s = self.free_s
                 self.max_queue_bytes = max(self.max_queue_bytes, (self.free_s - read_s) * rate)
-            release_s = max(sent_s + max(0.0, link.latency_ms + self._jitter_ms(link)) / 1000.0, self.last_release_s)
+            release_s = max(
+                sent_s + max(0.0, link.latency_ms + self._jitter_ms(link, sent_s)) / 1000.0, self.last_release_s
+            )
             self.last_release_s = release_s
             self.held_bytes += n_bytes
             self.max_held_bytes = max(self.max_held_bytes, self.held_bytes)
             self.planned_ms.append((release_s - read_s) * 1000.0)
             return release_s
 
-    def _jitter_ms(self, link: LinkImpairment) -> float:
+    def _jitter_ms(self, link: LinkImpairment, t_s: float) -> float:
+        """The jitter at time ``t_s``: the smooth process of JITTER_STEP_SIGMAS (its slope is
+        at least -JITTER_SLEW, so what departs later arrives later)."""
         if link.jitter_ms == 0:
             return 0.0
+        step_s = max(JITTER_MIN_STEP_S, JITTER_STEP_SIGMAS * link.jitter_ms / 1000.0)
+        if self._jitter is None or t_s - self._jitter[0] > 4 * step_s:  # the start, or after a silence
+            value = self._jitter_target(link)
+            self._jitter = (t_s, value, self._jitter_target(link), t_s + step_s)
+            return value
+        at_s, value, target, next_s = self._jitter
+        while next_s <= t_s:
+            value = _slew(value, target, next_s - at_s)
+            at_s, target, next_s = max(at_s, next_s), self._jitter_target(link), next_s + step_s
+        value = _slew(value, target, t_s - at_s)
+        self._jitter = (max(at_s, t_s), value, target, next_s)
+        return value
+
+    def _jitter_target(self, link: LinkImpairment) -> float:
         if link.jitter_dist == "uniform":
             return self.rng.uniform(-link.jitter_ms, link.jitter_ms)
-        return self.rng.gauss(0.0, link.jitter_ms)
+        return self.rng.gauss(0.0, link.jitter_ms * JITTER_NORMAL_SCALE)
 
     def _loss_delay_ms(self, link: LinkImpairment, n_bytes: int) -> float:
         segments = math.ceil(n_bytes / MSS_BYTES)
@@ -255,6 +291,12 @@ class LinkModel:
                 "held_bytes": self.held_bytes,
                 "max_held_bytes": self.max_held_bytes,
             }
+
+
+def _slew(value: float, target: float, dt_s: float) -> float:
+    """``value`` moved towards ``target`` for ``dt_s`` at JITTER_SLEW (ms per ms)."""
+    room = JITTER_SLEW * max(0.0, dt_s) * 1000.0
+    return value + max(-room, min(room, target - value))
 
 
 def _summary(values: np.ndarray) -> dict[str, float | int]:

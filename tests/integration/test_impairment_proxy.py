@@ -190,8 +190,8 @@ def test_blackhole_holds_bytes_until_restore():
 
 def test_seeded_runs_repeat_the_same_delays():
     def run(seed: int) -> tuple[np.ndarray, np.ndarray]:
-        # One random draw per chunk read: if a starved CPU let two frames arrive as one chunk,
-        # the draws shift; that run says nothing about seeding, so it is repeated (at most twice).
+        # One planned delay per chunk read: if a starved CPU let two frames arrive as one chunk,
+        # the samples shift; that run says nothing about seeding, so it is repeated (at most twice).
         for _attempt in range(3):
             with through_proxy(f"latency=20ms,jitter=8ms,seed={seed}") as (proxy, local, remote):
                 _, delays = one_way_ms(local, remote, count=20, spacing_s=0.04)
@@ -202,7 +202,10 @@ def test_seeded_runs_repeat_the_same_delays():
 
     (a, a_seen), (b, b_seen), (c, _) = run(3), run(3), run(4)
     assert len(a) == len(b) == 20
-    assert np.abs(a - b).max() <= 0.5, np.abs(a - b)  # same draws (frames 40 ms apart never queue)
+    # Same draws (frames 40 ms apart never queue). The jitter is a smooth process of time from
+    # the first chunk on (proxy.JITTER_SLEW), so a chunk read 1 ms later in one run sees it up to
+    # 0.5 ms further on: the same process, up to the readers' scheduling.
+    assert np.median(np.abs(a - b)) <= 0.5 and np.abs(a - b).max() <= 2.0, np.abs(a - b)
     assert np.median(np.abs(a_seen - b_seen)) <= 1.0  # as seen by the receiver, up to scheduling noise
     assert np.abs(a - c).max() > 3.0  # another seed, other draws
 

@@ -11,6 +11,7 @@ from common.processes import free_port
 from common.zenoh_session import (
     PRIORITY_LINKS,
     UDP_LINK_OPTIONS,
+    UDP_OPEN_TIMEOUT_MS,
     ZenohConfig,
     link_endpoint,
     open_session,
@@ -47,6 +48,15 @@ def test_only_a_router_dials_priority_links() -> None:
     client = ZenohConfig(mode="client", connect=("tcp/127.0.0.1:7448",)).to_zenoh()
     assert "prio=1-4" in router.get_json("connect/endpoints") and "prio=5-7" in router.get_json("connect/endpoints")
     assert "prio" not in client.get_json("connect/endpoints")
+
+
+def test_a_router_dialling_udp_gives_up_a_stuck_open_sooner() -> None:
+    # QUIC retransmits its first packet after 1 s, 2 s, 4 s: an attempt made while the path was
+    # down would hold the next one back for up to Zenoh's 10 s default (zenoh_session.UDP_OPEN_TIMEOUT_MS).
+    udp = ZenohConfig(mode="router", connect=(link_endpoint("tcp/10.0.0.2:7447", "udp"),)).to_zenoh()
+    tcp = ZenohConfig(mode="router", connect=("tcp/10.0.0.2:7447",)).to_zenoh()
+    assert udp.get_json("transport/unicast/open_timeout") == str(UDP_OPEN_TIMEOUT_MS)
+    assert tcp.get_json("transport/unicast/open_timeout") == "10000"  # Zenoh's default: TCP fails at once
 
 
 def test_two_routers_hold_one_connection_per_priority_range_through_the_link() -> None:
