@@ -559,7 +559,7 @@ class ImuAttitude(Message):
         )
 
 
-IMU_BUTTONS = ("start", "stop", "faster", "slower")
+IMU_BUTTONS = ("start", "stop", "faster", "slower", "clutch")  # clutch: held, the tool follows the device live
 
 
 @dataclass(kw_only=True)

@@ -5,13 +5,15 @@ Listens:   imu/attitude (ImuAttitude) and imu/buttons (ImuButtons, the ``clutch`
            from the MAVLink bridge (local_site/imu_bridge.py).
 Does:      on each clutch press, for the page holding control (the console's lease and the
            robot's), maps the device's attitude into the base frame as the paper's eq. 8,
-           ``q_w = Q * q_g`` (local_site/teaching/attitude.py), with ``Q`` taken at the press
-           from the tool's attitude then (the device's yaw re-indexed, as a mouse is lifted
-           and set down: the tool does not turn at the press; tilt is the device's own,
-           against gravity). While held, each attitude becomes the nearest attitude the 5-DOF
-           arm can hold at the tool point where it stands (the shared IK), reached at most at
-           the jog's joint speed, and streams as the jog's targets do. A stale or silent
-           device, STOP, or control passing away ends it; the driver's deadman then holds.
+           ``q_w = Q * q_g`` (local_site/teaching/attitude.py), and holds the tool as if it
+           were fixed in the hand from the press on: ``Q`` is the yaw offset that points the
+           device where the tool points then (a clutch re-indexes, as a mouse lifted and set
+           down), and the tool's attitude in the device is taken then, so the tool does not
+           move at the press and turns as the device turns after it. Each attitude becomes
+           the nearest attitude the 5-DOF arm can hold at the tool point where it stood (the
+           shared IK), reached at most at the jog's joint speed, and streams as the jog's
+           targets do. A stale or silent device, STOP, or control passing away ends it; the
+           driver's deadman then holds where it got to.
 Publishes: arm/target, through Teleop (the lease, the rate limit and the halt apply).
 """
 
@@ -27,10 +29,10 @@ import numpy as np
 from common.messages import ImuAttitude, ImuButtons
 from common.node import Node
 from common.robot_model import ARM_VELOCITY_LIMIT_RAD_S
-from common.transforms import quat_from_matrix
+from common.transforms import matrix_from_quat, quat_from_matrix
 from local_site.console.jog import LOWER_RAD, UPPER_RAD
 from local_site.console.teleop import Teleop
-from local_site.teaching.attitude import calibrate_yaw_offset, tool_from_device_reading
+from local_site.teaching.attitude import calibrate_yaw_offset, device_to_base, tool_from_device_reading
 from local_site.teaching.ik import IK_FRAME
 
 CLUTCH = "clutch"
@@ -41,6 +43,7 @@ STALE_S = 0.5  # no attitude for this long ends following (the bridge's own stal
 @dataclass
 class Following:
     yaw_offset_wxyz: np.ndarray  # Q of eq. 8, taken at the press
+    device_from_tool_wxyz: np.ndarray  # the tool in the hand, as it was at the press
     position_m: np.ndarray  # the tool point held while the attitude follows
     q_rad: np.ndarray  # the newest target
     at_s: float  # when it was last stepped (monotonic)
@@ -97,8 +100,10 @@ class ImuLive:
             return
         q = np.clip(state.position_rad, LOWER_RAD, UPPER_RAD)
         base_from_tool = teleop.jogger.ik.kinematics.frame_in_base(q, IK_FRAME)
-        offset = calibrate_yaw_offset(device.quat_wxyz, quat_from_matrix(base_from_tool[:3, :3]))
-        self.following = Following(offset, base_from_tool[:3, 3].copy(), q, now_s)
+        tool = base_from_tool[:3, :3]
+        offset = calibrate_yaw_offset(device.quat_wxyz, quat_from_matrix(tool))
+        in_hand = quat_from_matrix(matrix_from_quat(device_to_base(offset, device.quat_wxyz)).T @ tool)
+        self.following = Following(offset, in_hand, base_from_tool[:3, 3].copy(), q, now_s)
         self.status = f"handheld device: the tool follows it ({holder.label} in control)"
         self.node.log.info("imu live: clutch pressed, the tool follows the device for %s", holder.label)
 
@@ -111,7 +116,9 @@ class ImuLive:
         if holder is None or teleop.claim(holder):
             self.end("control passed or lapsed: the arm holds", send=False)
             return
-        wanted = tool_from_device_reading(f.yaw_offset_wxyz, self.attitude.quat_wxyz)
+        wanted = tool_from_device_reading(
+            f.yaw_offset_wxyz, self.attitude.quat_wxyz, device_from_tool_wxyz=f.device_from_tool_wxyz
+        )
         result = teleop.jogger.ik.solve(f.position_m, wanted, q_seed_rad=f.q_rad, restarts=False)
         if not result.converged:
             self.status = f"handheld device: holding, the arm cannot follow: {result.reason}"

@@ -1,7 +1,7 @@
 """A simulated handheld attitude device speaking real MAVLink (the paper's §3.3 teaching device).
 
 Sends, with pymavlink: HEARTBEAT at 1 Hz; ATTITUDE_QUATERNION and ATTITUDE at ``rate_hz``;
-MANUAL_CONTROL with the buttons bitmask (bit i = IMU_BUTTONS[i]: start, stop, faster, slower).
+MANUAL_CONTROL with the buttons bitmask (bit i = IMU_BUTTONS[i]: start, stop, faster, slower, clutch).
 
 What it does is a script, a JSON list of keyframes::
 

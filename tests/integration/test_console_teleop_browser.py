@@ -10,6 +10,10 @@ the console sends).
 
 from __future__ import annotations
 
+import json
+import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -25,6 +29,12 @@ from common.robot_model import ARM_LIMITS_RAD, ArmKinematics
 from common.transforms import invert, transform_points
 from local_site.console.predict import footprint_in_odom
 from tests.integration.test_console_browser import PAGE_WAIT_MS, Console, Page, logged_in_console
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 BASE_LINEAR_LIMIT_M_S, BASE_ACCEL_LIMIT_M_S2 = 0.8, 0.5  # seed 002; the base's own limits
@@ -57,6 +67,7 @@ class Teleop:
     console: Console
     second: Page  # another browser context: another login, another operator
     cmd_vel: CmdVelLog
+    imu_port: int  # where the local site's MAVLink bridge listens (udpin)
 
     @property
     def robot(self):
@@ -82,7 +93,10 @@ def _page_for(console: Console) -> Page:
 
 @pytest.fixture(scope="module")
 def teleop(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Teleop]:
-    for console in logged_in_console(tmp_path_factory.mktemp("teleop")):
+    imu_port = free_udp_port()
+    for console in logged_in_console(
+        tmp_path_factory.mktemp("teleop"), "--set", f"imu_bridge.device=udpin:127.0.0.1:{imu_port}"
+    ):
         log = CmdVelLog()
         node = console.sites.node
         node.subscribe(node.keys.base_cmd_vel, Twist, log.add)
@@ -90,7 +104,7 @@ def teleop(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Teleop]:
         console.page.wait_for_function(
             "window.farsideConsole.state && window.farsideConsole.teleop.limits", timeout=PAGE_WAIT_MS
         )
-        yield Teleop(console, _page_for(console), log)
+        yield Teleop(console, _page_for(console), log, imu_port)
 
 
 def _focus(page: Page) -> None:
@@ -481,3 +495,71 @@ def test_the_predictive_display_leads_the_odometry_and_is_drawn_where_the_base_i
              return p.pending === 0 && Math.hypot(p.predicted[0] - p.seen[0], p.predicted[1] - p.seen[1]) < 0.005; }""",
         timeout=PAGE_WAIT_MS,
     )
+
+
+# The handheld device: level, the clutch pressed (nothing moves), tilted while held (the
+# tool follows), the clutch let go, tilted again (nothing follows).
+CLUTCH_SCRIPT = [
+    {"t": 0.0, "rpy_deg": [0, 0, 0], "buttons": []},
+    {"t": 2.0, "buttons": ["clutch"]},
+    {"t": 5.0, "rpy_deg": [0, 0, 0]},
+    {"t": 7.0, "rpy_deg": [12, 12, 0]},
+    {"t": 9.0, "rpy_deg": [12, 12, 0], "buttons": []},
+    {"t": 11.0, "rpy_deg": [-12, 0, 0]},
+]
+IN_FRONT = (0.0, 0.2, 1.4, 0.8, 0.0)  # the tool 0.49 m in front of the base: room to turn it
+
+
+def _tool_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1, 1))))
+
+
+def test_the_tool_follows_the_handheld_device_while_its_clutch_is_held(teleop: Teleop) -> None:
+    """A simulated device speaking MAVLink (its own process, through the local site's bridge):
+    while the clutch is held the tool turns as the device does (q_w = Q * q_g, the tool as if
+    fixed in the hand from the press) at the tool point where it stood, as near as the 5-DOF
+    arm can hold it; once the clutch is let go it holds, however the device turns."""
+    t, page = teleop, teleop.console.page
+    page.evaluate("() => { document.getElementById('speed-scale').value = 100; }")
+    q = lambda: t.robot.arm_state.position_rad  # noqa: E731
+    for j, target in enumerate(IN_FRONT):  # a working pose first, by joint jogs
+        if abs(q()[j] - target) > 0.05:
+            sign = 1 if target > q()[j] else -1
+            _jog_until(
+                t, page, f"joint:{j}:{sign}", lambda j=j, target=target, sign=sign: sign * (q()[j] - target) > -0.03
+            )
+    page.evaluate("() => { document.getElementById('speed-scale').value = 30; }")
+    page.click("#take-control")
+    page.wait_for_function(
+        "window.farsideConsole.state.control.mine && window.farsideConsole.state.control.robot_granted",
+        timeout=PAGE_WAIT_MS,
+    )
+    assert wait_for(lambda: t.robot.arm_state.mode == "hold", 5.0)
+    kin = ArmKinematics()
+    ee = lambda: kin.frame_in_base(q(), "ee")  # noqa: E731
+    device = subprocess.Popen(
+        [sys.executable, "-m", "local_site.devices.sim_imu", "--target", f"udpout:127.0.0.1:{t.imu_port}",
+         "--script", json.dumps(CLUTCH_SCRIPT), "--rate-hz", "50", "--log-level", "warning"],
+    )  # fmt: skip
+    imu = "window.farsideConsole.state.control.imu"
+    try:
+        page.wait_for_function(f"{imu}.includes('follows it')", timeout=PAGE_WAIT_MS)
+        engaged, before = time.monotonic(), ee()  # the script's t = 2 s, give or take the link
+        time.sleep(2.5)  # still level: nothing moved at the press
+        pressed = ee()
+        still = _tool_angle_deg(before, pressed)
+        assert still < 1.0 and np.linalg.norm(pressed[:3, 3] - before[:3, 3]) < 0.003, (still, page.evaluate(imu))
+        time.sleep(max(0.0, engaged + 6.3 - time.monotonic()))  # tilted 12°, 12° while held
+        held = ee()
+        turned = _tool_angle_deg(pressed, held)
+        moved_mm = 1000 * np.linalg.norm(held[:3, 3] - pressed[:3, 3])
+        print(f"\nclutch held, the device tilted: the tool turned {turned:.1f}°, its point moved {moved_mm:.1f} mm")
+        assert turned > 5.0 and moved_mm < 15.0, (turned, moved_mm, page.evaluate(imu))
+        page.wait_for_function(f"{imu}.includes('clutch released')", timeout=PAGE_WAIT_MS)
+        assert wait_for(lambda: t.robot.arm_state.mode == "hold", 5.0)
+        released = q().copy()
+        time.sleep(max(0.0, engaged + 10.0 - time.monotonic()))  # the device turned again meanwhile
+        assert np.max(np.abs(q() - released)) < 0.01, q() - released
+    finally:
+        device.terminate()
+        device.wait(5.0)

@@ -174,6 +174,7 @@ function showControl(state) {
   status.className = c.mine ? "ok" : c.holder ? "stale" : "";
   status.dataset.holder = c.holder || "";
   status.dataset.mine = c.mine;
+  $("imu-status").textContent = c.imu || "handheld device: –";
   const cam = Object.values(state.link.cameras)[0] || {};
   const k = state.console || {};
   $("delay").textContent = `video delay (capture → on this screen) p50 ${fmt(k.shown_latency_p50_ms, 0)} ms, ` +
