@@ -140,6 +140,7 @@ class RunWatch:
         self.programs: dict[str, list[str]] = {}  # program id -> its states in order, repeats folded
         self.truth: SimTruth | None = None
         self.contact_samples = 0
+        self.contacts_by_state: dict[str, int] = {}  # contact samples per planning state (when they happened)
         self.inside: dict[str, bool] = {}  # object body -> in the box at the last truth sample
         self.left_box = 0  # an object that was in the box and left it (picked again, or knocked out)
         self.status: TaskStatus | None = None
@@ -188,7 +189,10 @@ class RunWatch:
         inside = objects_in_box(msg) if "obstacle_box_floor" in msg.box_names else {}
         with self._lock:
             self.truth = msg
-            self.contact_samples += msg.robot_obstacle_contacts > 0
+            if msg.robot_obstacle_contacts > 0:
+                self.contact_samples += 1
+                state = self.status.state if self.status is not None else "none"
+                self.contacts_by_state[state] = self.contacts_by_state.get(state, 0) + 1
             for name, (now, _) in inside.items():
                 self.left_box += self.inside.get(name, False) and not now
                 self.inside[name] = now
@@ -302,6 +306,9 @@ def _stop_reason(report: dict[str, Any], hung: bool) -> str:
     steps = report.get("steps", {})
     if hung:
         return f"not finished in time (in {report.get('interrupted_stage', '?')})"
+    if "failed_stage" not in steps and "interrupted_stage" not in report and report:  # ran through, scored short
+        scored = {k: report.get(k) for k in ("objects_placed", "objects_total", "collisions") if k in report}
+        return f"scored not a success: {scored}; {steps.get('task', '')}"[:300]
     stage = steps.get("failed_stage", report.get("interrupted_stage", "?"))
     return f"{stage}: {steps.get('reason', steps.get('task', report.get('error', '')))}"[:300]
 
@@ -408,6 +415,7 @@ def run_one(
             welds = [pid for pid, s in programs.items() if pid.startswith("teach-") and "running" in s]
             motion += [f"teaching program {pid} ran without an execute" for pid in welds[asked:]]
         contacts, left_box = watch.contact_samples, watch.left_box
+        contacts_when = dict(watch.contacts_by_state)
     completed = not stopped or bool(resume.get("completed"))
     outcome = "completed" if not stopped else "resumed" if completed else "hung" if hung else "stopped"
     out = {
@@ -424,6 +432,7 @@ def run_one(
         else len(programs),
         "program_executed_twice": twice,
         "collision_samples": contacts,
+        "collision_samples_by_task_state": contacts_when,
         "motion_without_operator": motion,
         "duration_s": round(time.monotonic() - t0, 1),
     }
