@@ -29,6 +29,8 @@ from common.supervisor import SiteSpec, Supervisor, load_site, with_overrides
 from common.impairment.for_link import link_proxy, through
 from common.config_export import export_config
 from common.zenoh_session import LINKS, ZenohConfig, link_endpoint, open_session, readdress, split_endpoint
+from common.zenoh_session import LEASE_MS, link_lease_ms
+from common.linked_sites import worst_one_way_ms
 
 log = logging.getLogger("farside")
 
@@ -146,12 +148,14 @@ def _serve_site(
     services_endpoint: str,
     extra: dict[str, object] | None = None,
 ) -> int:
+    profile = impairment_for(args)
     zconf = ZenohConfig(
         mode="router",
         listen=listen,
         connect=connect,
         config_file=Path(args.zenoh_config) if args.zenoh_config else spec.zenoh_config,
         extra=extra or {},
+        lease_ms=args.link_lease_ms or (link_lease_ms(worst_one_way_ms(profile)) if profile else LEASE_MS),
     )
     stop = stop_on_signals()
     rerun = RerunLauncher(
@@ -199,6 +203,14 @@ def _site_flags(p: argparse.ArgumentParser, *, listen_help: str) -> None:
         action="store_true",
         help="allow a plain (not TLS) --listen endpoint beyond loopback: no authentication, no access "
         "control; only on a network you trust (logged as a warning at every start)",
+    )
+    p.add_argument(
+        "--link-lease-ms",
+        type=int,
+        metavar="MS",
+        help="the lease this site's router announces: a link silent that long is closed (default 1000 ms, "
+        "or six round trips of the --impair profile; a satellite link needs ~4000: one TCP retransmission "
+        "stalls it for a round trip or more)",
     )
     p.add_argument(
         "--state-dir",

@@ -22,7 +22,7 @@ from common.impairment.for_link import LinkProxy, link_proxy, through
 from common.impairment.profile import ImpairmentProfile
 from common.processes import farside_command, free_port, start_child, stop_processes
 from common.security.certs import CertDir
-from common.zenoh_session import link_endpoint
+from common.zenoh_session import link_endpoint, link_lease_ms
 
 
 @dataclass
@@ -38,9 +38,17 @@ class LinkedSites:
     companions: dict[str, subprocess.Popen] = field(default_factory=dict)
 
 
-def site_link_args(*, link: str | None, secure: CertDir | None) -> tuple[str, ...]:
-    """The flags both sites of a pair take for their link."""
-    return (*(("--link", link) if link else ()), *(("--secure", str(secure.path)) if secure else ()))
+def site_link_args(
+    *, link: str | None, secure: CertDir | None, impairment: ImpairmentProfile | None = None
+) -> tuple[str, ...]:
+    """The flags both sites of a pair take for their link (its lease fits an impaired link's delays)."""
+    lease = ("--link-lease-ms", str(link_lease_ms(worst_one_way_ms(impairment)))) if impairment else ()
+    return (*(("--link", link) if link else ()), *(("--secure", str(secure.path)) if secure else ()), *lease)
+
+
+def worst_one_way_ms(impairment: ImpairmentProfile) -> float:
+    """The longer direction's delay, three jitters out."""
+    return max(d.latency_ms + 3 * d.jitter_ms for d in (impairment.to_remote, impairment.to_local))
 
 
 @contextmanager
@@ -63,7 +71,7 @@ def linked_sites(
     local_ep = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     state = tempfile.mkdtemp(prefix="farside-state-")  # each pair a new world: journals (issue 17) of its own
-    common = ("--seed", str(seed), *site_link_args(link=link, secure=secure))
+    common = ("--seed", str(seed), *site_link_args(link=link, secure=secure, impairment=impairment))
     remote = start_child(
         farside_command(
             "remote",

@@ -21,6 +21,13 @@ MODES = ("peer", "client", "router")
 # ~10 ms after a router comes back instead of up to 4 s; large frames under DROP
 # congestion control need more than the 1 ms default wait, or they are silently lost.
 LEASE_MS = 1000
+# The routers' lease on the link between the sites, on a long link: one TCP retransmission
+# stalls the stream for at least a round trip (RTO >= max(200 ms, RTT)), so over a satellite
+# (300 ms each way) a 1 s lease lapsed on ordinary loss and the session closed and re-opened
+# over and over (28 connections in 3 min, the robot's services never seen from the operator's
+# site, control never granted). The robot's own watches (the operator heartbeat's 200 ms,
+# the deadman, the cmd_vel timeout) do not depend on it.
+LINK_LEASE_ROUND_TRIPS = 6
 RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 WAIT_BEFORE_DROP_US = 50_000
 # A small kernel send buffer keeps the backlog in Zenoh's own queues, where DROP congestion
@@ -58,6 +65,12 @@ UDP_LINK_OPTIONS = "rel=1;multistream=1"
 # 4 s still fits a QUIC open over a satellite round trip (~3 round trips of 600 ms).
 UDP_OPEN_TIMEOUT_MS = 4000
 _UDP_OPTION_NAMES = ("rel", "multistream", "mixed_rel")  # ours to set on a udp/ or quic/ link
+
+
+def link_lease_ms(one_way_ms: float) -> int:
+    """The lease the routers announce on a link of ``one_way_ms`` worst one-way delay:
+    LEASE_MS, or LINK_LEASE_ROUND_TRIPS round trips if that is longer."""
+    return int(max(LEASE_MS, LINK_LEASE_ROUND_TRIPS * 2 * one_way_ms))
 
 
 def priority_links(endpoint: str) -> tuple[str, ...]:
