@@ -31,6 +31,7 @@ FOOTPRINT_HALF_M = (0.29, 0.19)  # the youBot base, 0.58 x 0.38 m
 # The arm drawn as its chain: the mount, each link's origin, the tool (frames of the shared model).
 ARM_FRAMES = ("arm_base", "arm_link_2", "arm_link_3", "arm_link_4", "arm_link_5", "ee")
 SENT_KEPT = 400  # 20 s of cmd_vels at 20 Hz: far longer than any link's delay
+REST_S = 0.8 / ACCEL_M_S2 + 0.1  # the longest stop from the base's top speed (its 1 rad/s turn stops sooner)
 
 
 def predict_pose(
@@ -70,6 +71,7 @@ def predict_pose(
 class BasePrediction:
     seen: np.ndarray  # (x, y, yaw) odometry frame: the newest odometry, as late as the link makes it
     predicted: np.ndarray  # (x, y, yaw) odometry frame: once a command sent now takes effect
+    rest: np.ndarray  # (x, y, yaw) odometry frame: where it comes to rest if a stop is sent now
     seen_age_s: float  # how old the odometry is (its stamp to now)
     command_delay_s: float  # a command's one-way delay used (sent -> applied at the base)
     pending: int  # commands sent that the odometry does not show applied yet
@@ -123,7 +125,9 @@ class BasePredictor:
         seen = np.array([odom.x_m, odom.y_m, odom.yaw_rad])
         plan = [(odom_s - delay_s - 1e-6, in_force[0][1])] if in_force else []
         predicted = predict_pose(seen, odom.commanded, plan + pending, odom_s, now_s + delay_s, delay_s)
-        return BasePrediction(seen, predicted, now_s - odom_s, delay_s, len(pending))
+        stop = [(max(now_s, pending[-1][0] if pending else now_s), np.zeros(3))]
+        rest = predict_pose(seen, odom.commanded, plan + pending + stop, odom_s, now_s + delay_s + REST_S, delay_s)
+        return BasePrediction(seen, predicted, rest, now_s - odom_s, delay_s, len(pending))
 
 
 def footprint_in_odom(pose: Sequence[float]) -> np.ndarray:

@@ -262,16 +262,19 @@ class Drive:
             [self.start_pose[0] + c * d[0] - s * d[1], self.start_pose[1] + s * d[0] + c * d[1], odom_pose[2] + turn]
         )
 
-    def pose(self) -> np.ndarray:
-        """The pose the person steers by: the seen odometry (as late as the link makes it) or,
-        with ``predict``, where the drive messages already sent will have put the base once a
-        command sent now takes effect (the predictive display the page draws, predict.py)."""
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pose the person steers by, and where the base would come to rest if it let go
+        now: the seen odometry (as late as the link makes it) for both or, with ``predict``,
+        where the drive messages already sent will have put the base once a command sent now
+        takes effect, and its stop from there (the predictive display the page draws, predict.py)."""
         o = self.odom
         if not self.config.predict:
-            return self.in_world(np.array([o.x_m, o.y_m, o.yaw_rad]))
+            seen = self.in_world(np.array([o.x_m, o.y_m, o.yaw_rad]))
+            return seen, seen
         with self._lock:  # the page's own latency (input event -> applied), not the console's
             delay_s = float(np.median(self.latency_ms[-20:])) / 1000 if self.latency_ms else None
-        return self.in_world(self.predictor.predict(time.time(), delay_s=delay_s).predicted)
+        p = self.predictor.predict(time.time(), delay_s=delay_s)
+        return self.in_world(p.predicted), self.in_world(p.rest)
 
     async def _drive(self) -> dict[str, Any]:
         cfg = self.config
@@ -307,9 +310,10 @@ class Drive:
         reached = False
         while time.monotonic() - self.start_s < cfg.drive_timeout_s:
             self.pace.check()
-            pose = self.pose()
+            pose, rest = self.poses()
             to_goal = float(np.linalg.norm(self.goal - pose[:2]))
-            if to_goal < cfg.goal_tolerance_m * 0.5 and not held:
+            stops_at = float(np.linalg.norm(self.goal - rest[:2]))  # letting go now, it stops this far off
+            if stops_at < cfg.goal_tolerance_m * 0.5 and not held:
                 reached = True
                 break
             target, left_m = carrot(self.path, pose[:2], cfg.lookahead_m)
@@ -319,7 +323,7 @@ class Drive:
             yaw_error = math.remainder(pose[2] - self.start_pose[2], math.tau)
             want = (
                 keys_towards(direction, yaw_error, cfg.heading_tolerance_rad)
-                if to_goal >= cfg.goal_tolerance_m * 0.5
+                if stops_at >= cfg.goal_tolerance_m * 0.5
                 else set()
             )
             want_scale = cfg.slow_scale if to_goal < 0.5 or self._tight(pose) else cfg.speed_scale

@@ -52,6 +52,8 @@ def test_predictor_measures_the_command_delay_and_plays_only_what_is_on_the_way(
     p.sent(100.0, (0.4, 0.0, 0.0))
     p.on_odom(_odom(100.3, 0.0, (0.4, 0.0, 0.0), 100.0))  # first applied 300 ms after it was sent
     assert p.delay_s() == pytest.approx(0.3)
+    cruising = p.predict(100.3)  # letting go now: 0.3 s more at 0.4 m/s, then 0.16 m of braking
+    assert cruising.rest[0] == pytest.approx(0.4 * 0.3 + 0.4**2 / (2 * 0.5), abs=0.005)
     p.sent(100.5, (0.0, 0.0, 0.0))  # a stop, not yet applied at the next odometry
     p.on_odom(_odom(100.6, 0.12, (0.4, 0.0, 0.0), 100.0))
     # From the odometry (100.6 s) to 100.6 s + 0.3 s: 0.2 s at 0.4 m/s, the stop takes
@@ -60,6 +62,7 @@ def test_predictor_measures_the_command_delay_and_plays_only_what_is_on_the_way(
     assert at.pending == 1 and at.command_delay_s == pytest.approx(0.3)
     assert at.seen[0] == pytest.approx(0.12)
     assert at.predicted[0] == pytest.approx(0.12 + 0.2 * 0.4 + 0.4 * 0.1 - 0.25 * 0.1**2, abs=0.005)
+    assert at.rest[0] == pytest.approx(0.12 + 0.2 * 0.4 + 0.4**2 / (2 * 0.5), abs=0.005)  # braked to rest
     # The stop applied: nothing on the way, the base already braking goes on braking.
     p.on_odom(_odom(100.85, 0.2, (0.3, 0.0, 0.0), 100.5))
     done = p.predict(100.85)
