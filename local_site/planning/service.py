@@ -12,7 +12,7 @@ Does:      keeps a floor occupancy grid from the overhead camera, fused over its
            when no one serves all) and a route there (route.py, A* or Dijkstra, footprint headings); on
            "edit": re-plans through the operator's via points (nothing changes if that
            fails); on "confirm": sends the route to the remote base and refreshes it while
-           it drives, re-plans when the fresh grid blocks what is left of it, then picks
+           it drives (route_drive.py), re-plans when the fresh grid blocks what is left of it, then picks
            and places each object (arm_task.py); on "cancel": cancels the route, stops.
            The base's pose is its odometry corrected by the camera's fits of the base
            (pose_correction.py); routes are planned in the world and sent in the odometry
@@ -53,25 +53,25 @@ from common.messages import (
 from common.node import NO_ANSWER, Node, new_request_id, wait_for
 from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
-from common.transforms import invert, invert_planar, planar_pose, transform_points
+from common.transforms import invert, planar_pose, transform_points
 from local_site.perception.calibration import OverheadCalibration
 from local_site.planning.arm_task import ArmTask, ArmTaskConfig
 from local_site.planning.floor_map import FloorFusion, FloorMapConfig, raw_floor_grid, robot_mask
 from local_site.planning.occupancy import OccupancyGrid
 from local_site.planning.pick_fsm import PickConfig, PickState
-from local_site.planning.pose_correction import PoseCorrection, PoseCorrectionConfig, route_in_odom
+from local_site.planning.pose_correction import PoseCorrection, PoseCorrectionConfig
 from local_site.planning.route import Route, RouteEdit, RouteEditError, RouteError, min_clearance_m
+from local_site.planning.route_drive import RouteDrive
 from local_site.planning.stand_point import StandPoint, StandPointError
 from local_site.planning.task_plan import (
     Item,
     Leg,
     TaskPlanConfig,
-    blocked_ahead,
     clutter_grid,
     items_of,
     keep_off_items,
+    leg_items,
     plan_legs,
-    replan_from,
     route_to,
 )
 from local_site.planning.task_journal import (
@@ -134,8 +134,7 @@ class Plan:
 
 
 VERIFY_TOP_M, VERIFY_TOP_BAND_M = 0.068, 0.012  # a bottle standing in the box: its top at the floor (8 mm) + 6 cm
-PLAN_OPS = ("plan", "edit")
-OPERATOR_GONE = "operator gone"  # how the robot says it ended a route for this site's silence  # the long requests: on the planning lane
+PLAN_OPS = ("plan", "edit")  # the long requests: on the planning lane
 STANDING_DZ_M = 0.008  # a top this close to its height on the floor is standing (the median of its face's depths)
 
 
@@ -161,12 +160,6 @@ def starved_before_grasp(reason: str) -> bool:
     return reason.startswith(PickState.MOVE_ABOVE_PICK.value) and any(
         why in reason for why in (NO_ANSWER, "Timeout", "ended as running")
     )
-
-
-def leg_items(items: list[Item], leg: Leg) -> list[Item]:
-    """The items of one leg: its objects and the box (the last item); the other objects
-    stay on the map as obstacles."""
-    return [items[i] for i in leg.objects] + [items[-1]]
 
 
 def seen_in_box(
@@ -216,8 +209,7 @@ class PlanningService:
         self.status = TaskStatus(state="idle")
         self._task_stop = threading.Event()
         self._task: threading.Thread | None = None
-        self._route_id = ""  # the route the base is (or was last) following
-        self._route_tag = ""  # route ids are <tag>-<k>: a resumed task's or a later leg's never repeat an ended one
+        self.route_drive = RouteDrive(self)  # to the stand point: route_drive.py
         self.journal = service_journal(config.state_dir, node.name, logger=node.log)
         self.progress = TaskProgress()  # of self.plan, as journaled
         self.awaiting = ""  # a restored task waiting for the operator's confirm: what they are told
@@ -584,7 +576,7 @@ class PlanningService:
                 )
             )
         self._task_stop.set()
-        route_id = self._route_id
+        route_id = self.route_drive.route_id
         if route_id:
             self.node.request(self.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0)
         self.robot.stop("task cancelled by the operator")
@@ -620,22 +612,24 @@ class PlanningService:
                 if n < progress.leg:
                     continue
                 # Route ids never repeat one the base has ended (it would answer "already ended").
-                self._route_tag = (
+                self.route_drive.route_tag = (
                     plan.plan_id + (f"-leg{n}" if n else "") + (f"-r{progress.resumes}" if resumed else "")
                 )
                 there = resumed and n == progress.leg and progress.at_stand
                 if (n > 0 or resumed) and not there:  # the stand point, from here, on the map as it is now
-                    why = self._next_leg(plan, leg, n)
+                    why = self.route_drive.plan_leg(plan, leg, n)
                     if why:
                         self._finish(status, "failed", "; ".join([*failures, why]))
                         return
                 if n != progress.leg:
                     progress.leg, progress.at_stand = n, False
                     self._keep_task(plan, progress)
-                why = "" if there else self._drive(plan, stop, status)
+                why = "" if there else self.route_drive.to_stand_point(plan, stop, status)
                 if why:
                     self.node.request(
-                        self.node.keys.base_route, BaseRoute(route_id=self._route_id, op="cancel"), timeout_s=2.0
+                        self.node.keys.base_route,
+                        BaseRoute(route_id=self.route_drive.route_id, op="cancel"),
+                        timeout_s=2.0,
                     )
                     self._finish(status, "cancelled" if stop.is_set() else "failed", "; ".join([*failures, why]))
                     return
@@ -667,199 +661,6 @@ class PlanningService:
             self.node.log.exception("task failed")
             self._finish(status, "failed", f"internal error: {exc}")
             self.robot.stop("planning task crashed")
-
-    def _send_route(
-        self, route_id: str, route: Route, goal_yaw: float, world_from_odom: np.ndarray, continues: str = ""
-    ) -> Reply:
-        """Send (or refresh) a world route, re-expressed in the base's odometry frame."""
-        points, headings, yaw = route_in_odom(
-            invert_planar(world_from_odom), route.waypoints_xy, route.headings_rad, goal_yaw
-        )
-        msg = BaseRoute(
-            route_id=route_id,
-            waypoints_xy_m=points,
-            headings_rad=headings,
-            has_goal_yaw=True,
-            goal_yaw_rad=yaw,
-            ttl_ms=2000.0,
-            continues=continues,
-        )
-        return self.node.request(self.node.keys.base_route, msg, timeout_s=2.0)
-
-    def _drive(self, plan: Plan, stop: threading.Event, status: TaskStatus) -> str:
-        """Drive to the stand point; "" when there, else why not."""
-        cfg = self.config
-        route, goal_yaw, k = plan.route, plan.stand.heading_rad, 0
-        route_id = self._route_id = f"{self._route_tag or plan.plan_id}-{k}"
-        sent_with = self.correction.world_from_odom  # the odometry correction the route was sent with
-        for _ in range(3):  # the first send may meet a busy link: retry a silence, never a refusal
-            reply = self._send_route(route_id, route, goal_yaw, sent_with)
-            if reply.ok or not reply.reason.startswith(NO_ANSWER):
-                break
-        if not reply.ok:
-            return f"the base refused the route: {reply.reason}"
-        self.node.log.info(
-            "route %s sent with the odometry correction (%.3f, %.3f, %.2f deg)",
-            route_id,
-            sent_with[0],
-            sent_with[1],
-            math.degrees(sent_with[2]),
-        )
-        deadline, answered = time.monotonic() + cfg.drive_timeout_s, time.monotonic()
-        last_check, checked_grid = time.monotonic(), self.grid_count
-        resumes = 0
-        while not stop.wait(cfg.route_refresh_s):
-            rs = self.route_status
-            ended = ""
-            if rs is not None and rs.route_id == route_id:
-                if rs.state == "done":
-                    self.node.log.info("at the stand point; camera fits of the base: %s", self.correction.counts)
-                    return ""
-                if rs.state == "cancelled":
-                    ended = f"the base cancelled the route: {rs.reason}"
-            if time.monotonic() > deadline:
-                return f"not at the stand point after {cfg.drive_timeout_s:.0f} s"
-            if not ended:
-                reply = self._send_route(route_id, route, goal_yaw, sent_with)  # the refresh that keeps the base going
-                if reply.ok:
-                    answered = time.monotonic()
-                elif not reply.reason.startswith(NO_ANSWER):
-                    ended = f"the base refused the route: {reply.reason}"
-            if ended:
-                # A starved host: the robot lost this site's heartbeat for seconds and ended the
-                # route. Pause and resume (a new route from where the base stands), not fail.
-                if OPERATOR_GONE not in ended or resumes >= cfg.max_resumes:
-                    return ended
-                resumes += 1
-                self.node.log.warning("%s: resuming from here (%d of %d)", ended, resumes, cfg.max_resumes)
-                if stop.wait(cfg.resume_wait_s):
-                    break
-                try:
-                    with self._lock:
-                        full = self.grid
-                    route = replan_from(
-                        full, self.pose(), plan.stand.xy_m, goal_yaw, plan.items, plan.algorithm, cfg.plan
-                    )
-                except RouteError as exc:
-                    return f"{ended}; no route from where the base stands: {exc.reason}"
-                k += 1
-                route_id = self._route_id = f"{self._route_tag or plan.plan_id}-{k}"
-                with self._lock:
-                    plan.route, plan.revision = route, plan.revision + 1
-                self.publish_route()
-                sent_with = self.correction.world_from_odom
-                reply = self._send_route(route_id, route, goal_yaw, sent_with)
-                answered = time.monotonic()
-                if not reply.ok and not reply.reason.startswith(NO_ANSWER) and OPERATOR_GONE not in reply.reason:
-                    return f"the base refused the resumed route: {reply.reason}"
-                continue
-            elif (
-                time.monotonic() - answered > cfg.base_silent_s
-            ):  # one lost refresh is not the end: the base rests meanwhile
-                return f"the base has not answered for {cfg.base_silent_s:.0f} s"
-            if time.monotonic() - last_check >= cfg.replan_check_s and self.grid_count != checked_grid:
-                last_check, checked_grid = time.monotonic(), self.grid_count
-                seg = rs.segment if rs is not None and rs.route_id == route_id else 0
-                new = self._replan_if_blocked(route, seg, plan)
-                if new is not None:
-                    k += 1
-                    self.node.request(
-                        self.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0
-                    )
-                    route, route_id = new, f"{self._route_tag or plan.plan_id}-{k}"
-                    self._route_id = route_id
-                    status.replans += 1
-                    status.path_length_m = float(new.length_m)
-                    with self._lock:
-                        plan.route, plan.revision = new, plan.revision + 1
-                    self.publish_route()
-                    self._set_status(status)
-                    sent_with = self.correction.world_from_odom
-                    reply = self._send_route(route_id, route, goal_yaw, sent_with)
-                    if not reply.ok:
-                        return f"the base refused the re-planned route: {reply.reason}"
-                    continue
-            if rs is not None and rs.route_id == route_id and self.correction.needs_resend(sent_with, self.odom_pose()):
-                k, sent_with = self._resend_corrected(plan, route, goal_yaw, route_id, k, status, sent_with)
-                route_id = self._route_id
-        return "cancelled by the operator"
-
-    def _resend_corrected(
-        self,
-        plan: Plan,
-        route: Route,
-        goal_yaw: float,
-        route_id: str,
-        k: int,
-        status: TaskStatus,
-        sent_with: np.ndarray,
-    ) -> tuple[int, np.ndarray]:
-        """The camera moved the odometry correction: the same world route, re-expressed, under
-        a new id that continues the old one (the base keeps its progress). (k, correction sent
-        with); unchanged if the base refused (the old route ended meanwhile: its status says how)."""
-        now = self.correction.world_from_odom
-        new_id = f"{self._route_tag or plan.plan_id}-{k + 1}"
-        reply = self._send_route(new_id, route, goal_yaw, now, continues=route_id)
-        if not reply.ok:
-            self.node.log.info("pose correction not sent: %s", reply.reason)
-            return k, sent_with
-        self._route_id = new_id
-        status.pose_corrections += 1
-        self.node.stats["pose_corrections"] = float(status.pose_corrections)
-        self._set_status(status)
-        self.node.log.info(
-            "odometry correction now (%.3f, %.3f, %.2f deg): route re-sent as %s (camera fits: %s)",
-            now[0],
-            now[1],
-            math.degrees(now[2]),
-            new_id,
-            self.correction.counts,
-        )
-        return k + 1, now
-
-    def _replan_if_blocked(self, route: Route, segment: int, plan: Plan) -> Route | None:
-        """A new route from here if the newest grid blocks what is left of the current one."""
-        with self._lock:
-            grid = clutter_grid(self.grid, plan.items, self.config.plan)
-        pose = self.pose()
-        hit = blocked_ahead(grid, route, segment, pose, plan.stand.heading_rad, self.config.plan)
-        if hit is None:
-            return None
-        self.node.log.warning("new obstacle on the route near (%.2f, %.2f): re-planning", hit[0], hit[1])
-        try:
-            with self._lock:
-                full = self.grid
-            return replan_from(
-                full, pose, plan.stand.xy_m, plan.stand.heading_rad, plan.items, plan.algorithm, self.config.plan
-            )
-        except RouteError as exc:
-            self.node.log.warning("re-plan failed (%s); keeping the route", exc.reason)
-            return None
-
-    def _next_leg(self, plan: Plan, leg: Leg, n: int) -> str:
-        """Plan the route to leg ``n``'s stand point from where the base is; "" or why not."""
-        with self._lock:
-            grid = self.grid
-        items = leg_items(
-            items_of(plan.tops_world, plan.box_world, self.config.arm, plan.items[-1][2] if plan.items else 0.0), leg
-        )
-        try:
-            route = replan_from(
-                grid, self.pose(), leg.stand.xy_m, leg.stand.heading_rad, items, plan.algorithm, self.config.plan
-            )
-        except RouteError as exc:
-            return f"no route to stand point {n + 1}: {exc.reason}"
-        with self._lock:
-            plan.stand, plan.route, plan.items, plan.revision = leg.stand, route, items, plan.revision + 1
-        self.publish_route()
-        self.node.log.info(
-            "leg %d: to (%.2f, %.2f) for objects %s",
-            n + 1,
-            leg.stand.xy_m[0],
-            leg.stand.xy_m[1],
-            [plan.object_ids[i] for i in leg.objects],
-        )
-        return ""
 
     def _pick_all(
         self,

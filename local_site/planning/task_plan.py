@@ -427,3 +427,9 @@ def plan_legs(
                 cause=whole.cause,
             ) from None
         return legs
+
+
+def leg_items(items: list[Item], leg: Leg) -> list[Item]:
+    """The items of one leg: its objects and the box (the last item); the other objects
+    stay on the map as obstacles."""
+    return [items[i] for i in leg.objects] + [items[-1]]
