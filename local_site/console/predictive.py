@@ -3,7 +3,8 @@
 Each tick the console predicts (predict.py) where the base will be once the cmd_vels it
 already sent take effect, and the arm at the newest target it streamed, and projects both
 through each registered camera (ConsoleView.pixels_from_odom): the base's footprint on the
-floor, seen (the newest odometry) and predicted, and the arm's chain to the tool point. The
+floor, seen (the newest odometry), predicted, and where it comes to rest if the keys are
+let go now, and the arm's chain to the tool point. The
 page only draws these pixels; all of the maths is here, in one place.
 """
 
@@ -35,20 +36,21 @@ class PredictiveDisplay:
         target = self.teleop.arm_target()
         q_now = None if arm is None else np.asarray(arm.position_rad, float)
         q_then = target if target is not None else q_now
-        points = [footprint_in_odom(base.seen), footprint_in_odom(base.predicted)]
+        points = [footprint_in_odom(base.seen), footprint_in_odom(base.predicted), footprint_in_odom(base.rest)]
         if q_then is not None:
             points.append(arm_in_odom(self.kinematics, q_then, base.predicted))
         pixels = self.view.pixels_from_odom(np.vstack(points))
         per_camera = {}
         for cam, px in pixels.items():
-            per_camera[cam] = {"footprint_seen": px[0:4], "footprint": px[4:8]}
+            per_camera[cam] = {"footprint_seen": px[0:4], "footprint": px[4:8], "footprint_rest": px[8:12]}
             if q_then is not None:
-                per_camera[cam]["arm"] = px[8 : 8 + len(ARM_FRAMES)]
+                per_camera[cam]["arm"] = px[12 : 12 + len(ARM_FRAMES)]
         tool = None if q_then is None else self.kinematics.frame_in_base(q_then, "ee")[:3, 3]
         return {
             "type": "predict",
             "seen": _rounded(base.seen, 4),
             "predicted": _rounded(base.predicted, 4),
+            "rest": _rounded(base.rest, 4),
             "seen_age_ms": round(1000 * base.seen_age_s, 1),
             "command_delay_ms": round(1000 * base.command_delay_s, 1),
             "horizon_ms": round(1000 * (base.seen_age_s + base.command_delay_s), 1),

@@ -222,6 +222,10 @@ function drawPrediction(ctx) {
   polyline(ctx, px.footprint_seen, true);
   ctx.setLineDash([]);
   ctx.lineWidth = 2;
+  ctx.strokeStyle = "rgba(120, 255, 120, 0.6)"; // where it stops if let go now
+  ctx.setLineDash([2, 3]);
+  polyline(ctx, px.footprint_rest, true);
+  ctx.setLineDash([]);
   ctx.strokeStyle = "rgb(120, 255, 120)"; // where the commands sent will put it
   polyline(ctx, px.footprint, true);
   if (px.arm && polyline(ctx, px.arm, false)) {
