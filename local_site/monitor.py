@@ -72,7 +72,7 @@ class CameraStream:
 
     def pump(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            frame = self.stream.next(timeout_s=0.2, rgb=False)
+            frame = self.stream.next(timeout_s=0.2, rgb=False, coarse=True)  # every depth frame, blocks too
             if frame is not None:
                 self.rate.tick()
                 latency_ms = (frame.decoded_ns - frame.capture_ns) / 1e6

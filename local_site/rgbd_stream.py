@@ -4,7 +4,7 @@ Colour and depth travel on separate keys at their own rates (the depth may come 
 fraction of the colour's rate, and later, being larger). ``next`` pairs the newest depth
 frame with the colour frame of the same index (both were rendered together) and decodes
 both (JPEG or H.264 colour; zstd or PNG depth, a thin link's coarser depth brought back to
-the camera's grid); ``next_color`` gives the newest colour alone (what an operator watches). Older
+the camera's grid, for the consumers that ask: ``coarse=True``); ``next_color`` gives the newest colour alone (what an operator watches). Older
 frames are dropped, never queued. Every local service that looks at images takes them
 from here. Arriving messages come from the Node's fan-out (decoded once per process,
 shared with e.g. the monitor's FeedbackMeter; ~15 µs for a 220 KB frame). JPEG and depth
@@ -88,7 +88,8 @@ class RgbdStream:
         # Recent colour by frame index: the message and, for H.264, its decoded picture.
         self._colors: OrderedDict[int, _Color] = OrderedDict()
         self._newest_color: _Color | None = None  # not yet taken by next_color
-        self._depth: DepthFrame | None = None  # newest, not yet taken by next
+        # Newest depth not yet taken by next: [False] at full resolution, [True] at any (coarse=True).
+        self._depth: dict[bool, DepthFrame | None] = {False: None, True: None}
         self._rgb: OrderedDict[int, np.ndarray] = OrderedDict()  # decoded colour, by frame index
         self.intrinsics: PinholeIntrinsics | None = None
         self.skipped = 0  # depth frames (so RGB-D frames) that arrived but were replaced by newer ones before use
@@ -136,7 +137,7 @@ class RgbdStream:
         with self._cond:  # nothing old is handed out when someone takes again
             self._colors.clear()
             self._rgb.clear()
-            self._newest_color, self._depth = None, None
+            self._newest_color, self._depth = None, {False: None, True: None}
 
     def _check_idle(self) -> None:
         if self.idle_after_s is not None and time.monotonic() - self._last_take_s >= self.idle_after_s:
@@ -173,9 +174,11 @@ class RgbdStream:
 
     def _on_depth(self, msg: DepthFrame) -> None:
         with self._cond:
-            if self._depth is not None:
+            if self._depth[True] is not None:
                 self.skipped += 1
-            self._depth = msg
+            self._depth[True] = msg
+            if msg.scale == 1:
+                self._depth[False] = msg
             self._cond.notify_all()
 
     def _wait(self, ready: Callable[[], bool], timeout_s: float) -> bool:
@@ -233,19 +236,19 @@ class RgbdStream:
         msg = color.msg
         return ColorImage(self.camera, msg.frame_index, msg.sim_time_s, msg.capture_ns, time.time_ns(), rgb)
 
-    def _take_pair(self, timeout_s: float) -> tuple[_Color, DepthFrame] | None:
+    def _take_pair(self, timeout_s: float, coarse: bool) -> tuple[_Color, DepthFrame] | None:
         deadline = time.monotonic() + timeout_s
         while True:
             with self._cond:
-                if not self._wait(lambda: self._depth is not None, deadline - time.monotonic()):
+                if not self._wait(lambda: self._depth[coarse] is not None, deadline - time.monotonic()):
                     return None
-                depth = self._depth
+                depth = self._depth[coarse]
                 color = self._colors.get(depth.frame_index)
                 if color is not None or (self._colors and next(reversed(self._colors)) > depth.frame_index + 2):
-                    self._depth = None  # paired, or its colour is not coming: the next depth then
+                    self._depth[coarse] = None  # paired, or its colour is not coming: the next depth then
                 if color is not None:
                     return color, depth
-                if self._depth is None:
+                if self._depth[coarse] is None:
                     self.unpaired += 1
                     continue
                 # Its colour may still be on its way (the two keys are not ordered): wait a little.
@@ -253,14 +256,20 @@ class RgbdStream:
                 if time.monotonic() >= deadline:
                     return None
 
-    def next(self, timeout_s: float = 1.0, *, rgb: bool = True) -> RgbdFrame | None:
+    def next(self, timeout_s: float = 1.0, *, rgb: bool = True, coarse: bool = False) -> RgbdFrame | None:
         """The newest complete (colour + depth) frame not yet returned, or None if none came in
-        time. ``rgb=False``: as for ``next_color``, the depth decoded all the same."""
-        with self._taking():
-            return self._next(timeout_s, rgb)
+        time. ``rgb=False``: as for ``next_color``, the depth decoded all the same.
 
-    def _next(self, timeout_s: float, want_rgb: bool = True) -> RgbdFrame | None:
-        pair = self._take_pair(timeout_s)
+        Only full-resolution depth unless ``coarse``: on a thin link the camera sends its depth
+        in pixel blocks, and one whole frame at least every 1 / ``min_depth_fps`` (2 s), which
+        is what registration, clicks and maps get (their accuracy is the full frame's). A
+        consumer that shows or measures the stream (the monitor) takes every frame, blocks
+        brought back to the camera's grid."""
+        with self._taking():
+            return self._next(timeout_s, rgb, coarse)
+
+    def _next(self, timeout_s: float, want_rgb: bool = True, coarse: bool = False) -> RgbdFrame | None:
+        pair = self._take_pair(timeout_s, coarse)
         if pair is None:
             return None
         color, depth = pair

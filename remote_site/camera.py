@@ -11,7 +11,8 @@ Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.p
            ``depth_fps`` of those frames also adds Kinect-like depth noise and encodes depth
            as uint16 millimetres, lossless (``depth_codec``: zstd or png). Colour and depth have their own rates: on a thin link
            the depth slows first (below ``depth_downscale_below_fps`` in 2x2, then 4x4 pixel
-           blocks instead, up to ``max_depth_scale``), then the H.264 bitrate (set live in x264, down to
+           blocks instead, up to ``max_depth_scale``, with a whole frame at least every
+           1 / ``min_depth_fps`` for the consumers that need it), then the H.264 bitrate (set live in x264, down to
            ``min_h264_bitrate_kbps``), and only then the colour's rate. Rendering and encoding run in two threads (OpenCV releases
            the GIL), newest frame only; the colour goes out before its depth is encoded.
 Publishes: camera/<cam>/color (ColorFrame, priority DATA), camera/<cam>/depth (DepthFrame,
@@ -176,6 +177,7 @@ class CameraService:
         self._last_sent_s = {"color": -float("inf"), "depth": -float("inf")}
         self._first_sent_s: dict[str, float] = {}
         self._last_depth_capture_ns = -(1 << 62)
+        self._last_whole_depth_ns = -(1 << 62)
         self.keyframe_requests = 0
         self._keyframe_asked = False
         self.keyframes = 0
@@ -302,8 +304,10 @@ class CameraService:
                 if frame is None:
                     continue
                 t0 = time.perf_counter()
-                scale = self.rates.depth_scale.scale
-                depth = depth_pool.submit(self._encode_depth, frame, scale) if self._depth_due(frame) else None
+                depth, scale = None, self.rates.depth_scale.scale
+                if self._depth_due(frame):
+                    scale = self._whole_now(frame, scale)
+                    depth = depth_pool.submit(self._encode_depth, frame, scale)
                 header = dict(
                     camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns
                 )
@@ -359,6 +363,14 @@ class CameraService:
             return False
         self._last_depth_capture_ns = frame.capture_ns
         return True
+
+    def _whole_now(self, frame: RawFrame, scale: int) -> int:
+        """``scale``, or 1 when the last whole depth frame is 1 / ``min_depth_fps`` old: the
+        consumers that need the full resolution (registration, clicks, maps) take only those."""
+        if scale == 1 or frame.capture_ns - self._last_whole_depth_ns >= 1e9 / self.config.min_depth_fps:
+            self._last_whole_depth_ns = frame.capture_ns
+            return 1
+        return scale
 
     def _encode_depth(self, frame: RawFrame, scale: int) -> tuple[np.ndarray, bytes]:
         """The sensor's depth at full resolution (for Rerun, here), and on the wire in ``scale``-pixel blocks."""

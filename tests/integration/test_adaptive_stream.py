@@ -39,8 +39,10 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
             arrivals = FeedbackMeter(node, "main")
             camera: dict[str, float] = {}
             node.subscribe(node.keys.health("remote", "camera_main"), ServiceHealth, lambda h: camera.update(h.stats))
-            scales: list[int] = []
-            node.subscribe(node.keys.camera_depth("main"), DepthFrame, lambda m: scales.append(m.scale))
+            scales: dict[int, int] = {}  # frame index -> the depth's block size
+            node.subscribe(
+                node.keys.camera_depth("main"), DepthFrame, lambda m: scales.__setitem__(m.frame_index, m.scale)
+            )
             rgbd = RgbdStream(node, "main")
             client = RobotClient(node)
             assert wait_for(lambda: arrivals.feedback().frames > 0 and client.arm_state is not None, 90.0)
@@ -52,10 +54,12 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
                 color_samples.append(arrivals.feedback("color"))
             coarse = None
             deadline = time.monotonic() + 20.0
-            while coarse is None and time.monotonic() < deadline:  # a frame of blocks, as a consumer takes it
-                frame = rgbd.next(timeout_s=2.0)
-                if frame is not None and scales and scales[-1] > 1:
+            while coarse is None and time.monotonic() < deadline:  # a frame of blocks, as the monitor takes it
+                frame = rgbd.next(timeout_s=2.0, coarse=True)
+                if frame is not None and scales.get(frame.frame_index, 1) > 1:
                     coarse = frame
+            # Registration, clicks and maps take only whole frames: one comes at least every 2 s.
+            whole = [rgbd.next(timeout_s=6.0) for _ in range(2)]
             rgbd.close()
             rtt_ms = []
             for _ in range(9):  # small replies ride the same congested direction as the frames
@@ -86,10 +90,13 @@ def test_under_a_bandwidth_cap_the_camera_slows_down_and_latency_does_not_build_
     # A full-resolution depth (~1.9 Mbit a frame) cannot keep 5 fps beside the colour in
     # 10 Mbit/s: the depth comes in blocks instead, and a consumer still gets it on the
     # camera's grid, aligned with the colour, with readings.
-    assert camera["depth_scale_changes"] >= 1 and max(scales) > 1, (camera, sorted(set(scales)))
+    assert camera["depth_scale_changes"] >= 1 and max(scales.values()) > 1, (camera, sorted(set(scales.values())))
     assert coarse is not None, "no RGB-D frame of a coarse depth was taken"
     assert coarse.depth_m.shape == coarse.rgb.shape[:2] == (480, 640)
     assert (coarse.depth_m > 0).mean() > 0.5
+    assert all(f is not None and scales[f.frame_index] == 1 for f in whole), [
+        None if f is None else scales.get(f.frame_index) for f in whole
+    ]
     # The depth gives way first (the order is pinned in test_stream_rate.py). On an idle host
     # the colour is never cut here; on a loaded one the CPU's delay reads as queueing and,
     # with the depth at its floor, the colour is cut too (seen at load average ~35), so its

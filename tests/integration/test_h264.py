@@ -225,6 +225,9 @@ def test_a_receiver_asks_for_a_keyframe_when_it_joins_and_after_a_lost_picture(n
         frame = stream.next_color(timeout_s=5.0)
         assert frame is not None and frame.rgb.shape == (H, W, 3)
         assert receiver.rejections.counts.get(f"{KEYS.camera_color('main')}: keyframe", 0) >= 1
+        assert deliver_until(stream.h264.decoded + 1)
+        bare = stream.next_color(timeout_s=5.0, rgb=False)  # as the monitor takes it: it only measures
+        assert bare is not None and bare.rgb is None and bare.frame_index > frame.frame_index
     finally:
         stream.close()
 
