@@ -20,7 +20,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import zenoh
 
 from common.control_lease import command_refusal
 from common.messages import (
@@ -105,13 +104,13 @@ class BaseService:
         self._status_every = max(1, round(config.rate_hz / config.route_status_hz))
         self._ticks = 0
         node.serve(keys.base_route, BaseRoute, self.on_route)
-        self.route_status_out = node.publisher(keys.base_route_status, priority=zenoh.Priority.DATA_HIGH)
+        self.route_status_out = node.publisher(keys.base_route_status)
         node.subscribe(keys.base_cmd_vel, Twist, self.on_cmd_vel)
         node.subscribe(keys.base_wheel_state, WheelState, self.on_wheel_state)
         node.subscribe(keys.control_state, ControlState, self.on_control_state)
         node.serve(keys.stop, StopRequest, self.on_stop)
-        self.wheel_out = node.publisher(keys.base_wheel_cmd, express=True)
-        self.odom_out = node.publisher(keys.base_odom, priority=zenoh.Priority.DATA_HIGH)  # state: the control link
+        self.wheel_out = node.publisher(keys.base_wheel_cmd)
+        self.odom_out = node.publisher(keys.base_odom)  # state: the control link
 
     # --- inputs ----------------------------------------------------------------------
 

@@ -24,7 +24,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import zenoh
 
 from common.messages import (
     ArmState,
@@ -105,14 +104,14 @@ class Driver:
         node.serve(keys.arm_gripper, GripperCommand, self.on_gripper)
         node.serve(keys.stop, StopRequest, self.on_stop)
         node.serve(keys.control_lease, ControlRequest, self.on_control)
-        self.control_out = node.publisher(keys.control_state, priority=zenoh.Priority.REAL_TIME, express=True)
-        self.state_out = node.publisher(keys.arm_state, priority=zenoh.Priority.DATA_HIGH)
-        # DROP, not BLOCK: a dead link must never stall the physics loop (it did, for the
+        self.control_out = node.publisher(keys.control_state)
+        self.state_out = node.publisher(keys.arm_state)
+        # DROP, not BLOCK (its key's QoS in common/wiring.py): a dead link must never stall the physics loop (it did, for the
         # ~1 s lease, with the arm's status stuck). A lost end of program is made good by
         # repeating the last one each second; the client treats an end as final.
-        self.status_out = node.publisher(keys.arm_program_status, priority=zenoh.Priority.DATA_HIGH)
+        self.status_out = node.publisher(keys.arm_program_status)
         self._last_end: ProgramStatus | None = None
-        self.wheel_state_out = node.publisher(keys.base_wheel_state, express=True)
+        self.wheel_state_out = node.publisher(keys.base_wheel_state)
         self.world_out = node.publisher(keys.sim_world)
         self.truth_out = node.publisher(keys.sim_truth)
 

@@ -113,7 +113,7 @@ class RegistrationService:
         self.arm_history = ArmHistory()
         node.subscribe(node.keys.arm_state, ArmState, self.arm_history.append)
         self.streams = {cam: RgbdStream(node, cam) for cam in config.cameras}
-        self.result_out = {cam: node.publisher(node.keys.registration(cam), drop=False) for cam in config.cameras}
+        self.result_out = {cam: node.publisher(node.keys.registration(cam)) for cam in config.cameras}
         self.last_results: dict[str, RegistrationResult] = {}
         self._lock = threading.Lock()
         self._pending: tuple[str, list[str]] | None = None

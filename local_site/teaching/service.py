@@ -9,9 +9,8 @@ Listens:   teach/edit (PathEdit, query), teach/command (TeachCommand, query), ea
 Does:      a click (camera, u, v) → a point in the base frame (depth window, fused over the
            last frames, through the registered camera pose), checked for reach; edits the
            taught path without ever half-applying, and checks every point that enters
-           it, by click or from a file, the same way (``_accept``); attitude teaching: the virtual robot runs
-           along the path at the buttons' speed and each point takes the handheld device's
-           attitude (eq. 8), projected onto what the 5-DOF arm can reach; plans the program
+           it, by click or from a file, the same way (``_accept``); attitude teaching with
+           the handheld device (handheld.py); plans the program
            (IK, timing, limits, collisions) and sends it with an idempotent id.
 Publishes: teach/path (TaughtPath) on every change and each second; teach/preview/<cam>
            (ColorFrame): the AR preview: virtual robot, taught points, planned path.
@@ -46,7 +45,7 @@ from common.messages import (
 )
 from common.messages import TaughtPath as TaughtPathMsg
 from common.messages import encode
-from common.node import Node, new_request_id, wait_for
+from common.node import Node, new_request_id
 from common.paths import user_data_dir
 from common.robot_model import ArmKinematics
 from common.service_main import run_service, start_workers
@@ -54,9 +53,9 @@ from local_site.rgbd_stream import RgbdFrame, RgbdStream
 from local_site.robot_client import RobotClient
 from local_site.teaching import durable, program_io
 from local_site.teaching.ar_preview import RobotOverlay, draw_path
-from local_site.teaching.attitude import calibrate_yaw_offset, tool_from_device_reading
+from local_site.teaching.handheld import HandheldTeaching
 from local_site.teaching.collision import CollisionChecker, workcell_obstacles
-from local_site.teaching.ik import ArmIk, project_attitude
+from local_site.teaching.ik import ArmIk
 from local_site.teaching.pixel_to_base import ClickError, fuse_points, point_from_click, reach_violation
 from local_site.teaching.reach import nearest_reachable
 from local_site.teaching.taught_path import MAX_POINTS, PathEditError, TaughtPath, TaughtPoint
@@ -112,7 +111,7 @@ class CameraView:
 MAX_FILE_NAME_BYTES = 255  # NAME_MAX of Linux file systems: a longer name is refused, not an OSError
 
 
-class TeachingService:
+class TeachingService(HandheldTeaching):
     def __init__(self, node: Node, config: TeachingConfig) -> None:
         self.node, self.config = node, config
         keys = node.keys
@@ -159,7 +158,7 @@ class TeachingService:
         node.subscribe(keys.imu_buttons, ImuButtons, self.on_buttons)
         node.serve(keys.teach_edit, PathEdit, self.on_edit, lane=lambda _msg: self._quick)
         node.serve(keys.teach_command, TeachCommand, self.on_command, lane=self._lane)
-        self.path_out = node.publisher(keys.teach_path, drop=False)
+        self.path_out = node.publisher(keys.teach_path)
         self.preview_out = node.publisher(keys.teach_preview(config.preview_camera))
 
     # --- inputs ------------------------------------------------------------------------
@@ -167,35 +166,6 @@ class TeachingService:
     def on_registration(self, msg: RegistrationResult) -> None:
         if msg.ok and msg.camera in self.views:
             self.views[msg.camera].base_from_camera = msg.base_from_camera.copy()
-
-    def on_imu(self, msg: ImuAttitude) -> None:
-        self.imu = msg
-
-    def on_buttons(self, msg: ImuButtons) -> None:
-        for button in msg.pressed:
-            with self._lock:
-                if button == "faster":
-                    self.speed_scale = min(self.speed_scale * self.config.speed_step, 4.0)
-                elif button == "slower":
-                    self.speed_scale = max(self.speed_scale / self.config.speed_step, 0.25)
-                elif button == "stop":
-                    self._paused.set()
-                    if self.executing:  # a program of ours is running on the real arm: stop it too
-                        threading.Thread(target=self._stop_robot, name="device-stop", daemon=True).start()
-                elif button == "start":
-                    self._paused.clear()
-                if button in ("faster", "slower"):
-                    self._keep_path()  # the speed is part of the path as saved
-            self.node.log.info(
-                "button %s: speed x%.2f%s", button, self.speed_scale, " (paused)" if self._paused.is_set() else ""
-            )
-        self.publish_path()
-
-    def _stop_robot(self) -> None:
-        """The device's stop button during execution: the robot's own STOP (highest priority),
-        on a thread of its own, never behind a plan or Zenoh's receive thread."""
-        replies = self.robot.stop(reason="stop button on the handheld device")
-        self.node.log.info("device stop: %s", "; ".join(r.reason for r in replies) or "no service answered")
 
     # --- editing the path ----------------------------------------------------------------
 
@@ -338,39 +308,6 @@ class TeachingService:
         except (PlanError, PathEditError, program_io.ProgramFileError, ValueError) as exc:
             return Reply(ok=False, reason=str(exc))
 
-    def cmd_calibrate_imu(self, _msg: TeachCommand) -> Reply:
-        # A device that was just switched on may need a moment: wait briefly for it.
-        wait_for(lambda: self.imu is not None and not self.imu.stale, 2.0)
-        imu = self.imu
-        if imu is None or imu.stale:
-            return Reply(ok=False, reason="no fresh attitude from the handheld device")
-        offset = calibrate_yaw_offset(imu.quat_wxyz, WELD_REFERENCE_WXYZ)
-        with self._lock:
-            self.yaw_offset = offset
-            kept = self.journal.write(durable.IMU_RECORD, durable.imu_record(offset), version=durable.IMU_VERSION)
-        unkept = (
-            ""
-            if kept or not self.journal.enabled
-            else f"; NOT kept on disk, a restart would lose it: {self.journal.fault(durable.IMU_RECORD)}"
-        )
-        return Reply(ok=True, reason=f"device calibrated: yaw offset {self._yaw_deg():.1f} deg{unkept}")
-
-    def _yaw_deg(self) -> float:
-        return float(np.degrees(2 * np.arctan2(self.yaw_offset[3], self.yaw_offset[0])))
-
-    def cmd_teach_attitude(self, _msg: TeachCommand) -> Reply:
-        with self._lock:
-            if len(self.path) < 2:
-                raise PathEditError("teach at least two points before teaching attitudes")
-            if self.yaw_offset is None:
-                raise PathEditError("calibrate the handheld device first (calibrate_imu)")
-            if self._teaching.is_set():
-                raise PathEditError("attitude teaching is already running")
-            self._teaching.set()
-            self._paused.clear()
-        threading.Thread(target=self._run_attitude_teaching, name="attitude-teaching", daemon=True).start()
-        return Reply(ok=True, reason="attitude teaching started: the virtual robot follows the path")
-
     def cmd_simulate(self, msg: TeachCommand) -> Reply:
         planned, _ = self._plan(msg.revision)
         return Reply(ok=True, reason=f"program ok: {len(planned.times_s)} waypoints, {planned.duration_s:.1f} s")
@@ -443,53 +380,6 @@ class TeachingService:
         return Reply(ok=True, reason=f"loaded {len(points)} points from {file}{unkept}")
 
     # --- attitude teaching and planning --------------------------------------------------
-
-    def _run_attitude_teaching(self) -> None:
-        """The virtual tip moves along the taught polyline; each point takes the device's
-        attitude (mapped, then projected to what the arm reaches) as the tip passes it."""
-        try:
-            positions = self.path.positions_m
-            quats, residuals = [], []
-            q_seed = self._current_q()
-            s_m, next_point = 0.0, 0
-            lengths = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
-            last = time.monotonic()
-            while next_point < len(positions):
-                time.sleep(1 / 30)
-                now, dt = time.monotonic(), time.monotonic() - last
-                last = now
-                imu = self.imu
-                if imu is None or imu.stale:
-                    self.status = "attitude teaching waiting: the handheld device is silent"
-                    continue
-                wanted = tool_from_device_reading(self.yaw_offset, imu.quat_wxyz)
-                if not self._paused.is_set():
-                    s_m = min(s_m + self.config.teach_speed_m_s * self.speed_scale * dt, lengths[-1])
-                tip = np.array([np.interp(s_m, lengths, positions[:, k]) for k in range(3)])
-                reachable, _ = project_attitude(tip, wanted)
-                result = self.ik.solve(*ee_pose_for_tip(tip, reachable), q_seed_rad=q_seed, restarts=False)
-                q_seed = result.q_rad
-                self._virtual_q = result.q_rad
-                while next_point < len(positions) and s_m >= lengths[next_point] - 1e-9:
-                    # At a taught point: the nearest attitude the arm can really hold there.
-                    found = nearest_reachable(self.ik, positions[next_point], wanted, q_seed_rad=q_seed)
-                    if found is None:
-                        raise PathEditError(f"no reachable attitude at point {next_point}")
-                    quats.append(found.quat_wxyz)
-                    residuals.append(found.residual_deg)
-                    next_point += 1
-                self.status = f"attitude teaching: {next_point}/{len(positions)} points, speed x{self.speed_scale:.2f}"
-            with self._lock:
-                self.path, self.planned = self.path.with_attitudes(np.array(quats), np.array(residuals)), None
-                self._keep_path()  # a fault is in the health; no one waits on a reply here
-            self.status = f"attitude taught for {len(quats)} points; max residual {max(residuals):.1f} deg"
-        except Exception:  # the thread must end cleanly, and say why
-            self.node.log.exception("attitude teaching failed")
-            self.status = "attitude teaching failed; see the teaching service log"
-        finally:
-            self._virtual_q = None
-            self._teaching.clear()
-            self.publish_path()
 
     def _plan(self, seen_revision: int = -1) -> tuple[PlannedProgram, int]:
         """Plan the path as it stands, if it is the revision the operator saw (-1: any);
