@@ -40,6 +40,7 @@ from common.stats import Window
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
 from local_site.scenarios.sweep import SweepConfig, sweep
+from local_site.performance_page import bench_markdown, load_average, prepend_block
 from local_site.scenarios.sweep import table as sweep_table
 
 log = logging.getLogger("farside.bench")
@@ -237,6 +238,8 @@ def bench_scenario(args: argparse.Namespace) -> int:
     )
     result = sweep(config, report_path=args.report or "")
     print(sweep_table(result["summary"]))
+    if args.performance:
+        prepend_block(args.performance, args.argv, sweep_table(result["summary"]), args.load_before)
     return 0 if all(s["success"] == s["runs"] for s in result["summary"].values()) else 1
 
 
@@ -255,6 +258,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", help="write the JSON here")
     add_rerun_flags(parser)
+    parser.add_argument(
+        "--performance", metavar="PAGE", help="also put the figures at the top of this page (PERFORMANCE.md)"
+    )
     scenario = parser.add_argument_group("scenario sweep (instead of the link profiles)")
     scenario.add_argument("--scenario", choices=("pick-place",), help="run this demo scenario over many seeds")
     scenario.add_argument(
@@ -264,7 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     scenario.add_argument("--objects", type=int, choices=(1, 2, 3, 4), default=3)
     args = parser.parse_args(argv)
     setup_logging("warning")
+    load_before, args.argv = load_average(), list(sys.argv[1:] if argv is None else argv)
     if args.scenario:
+        args.load_before = load_before
         return bench_scenario(args)
     profiles = args.impair or ["lan", "wifi", "lte", "lossy"]
     for spec in profiles:
@@ -280,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
             for link in (args.link or ["tcp"])
         ]
     print(table(results))
+    if args.performance:
+        prepend_block(args.performance, args.argv, bench_markdown(results), load_before)
     if args.report:
         with open(args.report, "w") as f:
             json.dump(results, f, indent=2)
