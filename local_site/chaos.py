@@ -122,6 +122,7 @@ def inject(fault: Fault, sites: LinkedSites) -> str:
     return f"{fault.target} (pid {pid}) SIGSTOPped for {fault.hold_s} s"
 
 
+RESUMES = 2  # the operator's tries after a stop
 HELD_AFTER_S = 2.0  # a base or arm still moving this long after the task stopped is moving on its own
 MOVING_M_S = 0.03  # base speed (m/s, plus 0.3 m per rad/s of turn) that counts as motion
 
@@ -354,8 +355,10 @@ def run_one(
     window_s: float = 60.0,
     timeout_s: float = 420.0,
     objects: int = 2,
+    remote_sets: tuple[str, ...] = (),
     log_level: str = "warning",
 ) -> dict[str, Any]:
+    """One seeded run; ``remote_sets`` are the remote site's ``--set KEY=VALUE`` overrides."""
     fault = Fault.draw(seed, scenario, window_s)
     log.info("chaos seed %d: %s", seed, fault)
     remote_args: tuple[str, ...] = ()
@@ -365,6 +368,7 @@ def run_one(
             a for o in pick_place_overrides(clutter="easy", objects=objects, seed=seed) for a in ("--set", o)
         )
         settings = {"clutter": "easy", "objects": objects, "task_timeout_s": timeout_s}
+    remote_args += tuple(a for o in remote_sets for a in ("--set", o))
     t0 = time.monotonic()
     resume: dict[str, Any] = {}
     with (
@@ -402,8 +406,11 @@ def run_one(
         report = json.loads(report_file.read_text()) if report_file.exists() else {}
         stopped = "" if report.get("success") and not hung else _stop_reason(report, hung)
         stop_confirming.set()  # from here the resume below is the operator's only word
-        if stopped:
+        for attempt in range(RESUMES if stopped else 0):  # a person reads the reason and tries again
             resume = _resume(scenario, node, watch, operator, seed, settings, sites, tmp, log_level, timeout_s)
+            resume["attempt"] = attempt + 1
+            if resume.get("completed") or "not resumed" in resume.get("how", ""):
+                break
         time.sleep(1.0)  # the last statuses and truth samples
         health.close()
         programs = watch.programs_copy()
@@ -417,10 +424,21 @@ def run_one(
         contacts, left_box = watch.contact_samples, watch.left_box
         contacts_when = dict(watch.contacts_by_state)
     completed = not stopped or bool(resume.get("completed"))
-    outcome = "completed" if not stopped else "resumed" if completed else "hung" if hung else "stopped"
+    # A restored task confirmed mid-run is a stop resumed on the operator's word, too.
+    paused = any(c["ok"] for c in operator.confirms)
+    outcome = (
+        ("resumed" if paused else "completed")
+        if not stopped
+        else "resumed"
+        if completed
+        else "hung"
+        if hung
+        else "stopped"
+    )
     out = {
         "seed": seed,
         "scenario": scenario,
+        "remote_sets": list(remote_sets),
         "fault": asdict(fault),
         "injected": done_fault or "the run ended before the fault's moment",
         "outcome": outcome,
@@ -505,6 +523,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--window", type=float, default=60.0, help="faults fall within this many seconds of the start")
     parser.add_argument("--timeout", type=float, default=420.0, help="a run not finished by then is stopped")
     parser.add_argument("--objects", type=int, default=2, help="pick-place: bottles in the easy world")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a remote site setting")
     parser.add_argument("--report", help="write the JSON results here")
     parser.add_argument("--log-level", default="warning")
     args = parser.parse_args(argv)
@@ -516,6 +535,7 @@ def main(argv: list[str] | None = None) -> int:
             window_s=args.window,
             timeout_s=args.timeout,
             objects=args.objects,
+            remote_sets=tuple(args.set),
             log_level=args.log_level,
         )
         for s in args.seeds
