@@ -25,7 +25,7 @@ from common.security.site import beyond_loopback, make_secure_dir, require_loopb
 from common.rerun import add_rerun_flags, parse_rerun
 from common.rerun.launcher import RerunLauncher, cameras_of, demo_rerun_spec
 from common.paths import DEPLOY_DIR
-from common.supervisor import SiteSpec, Supervisor, load_site, with_overrides
+from common.supervisor import SiteSpec, Supervisor, load_site, settings_errors, with_overrides
 from common.impairment.for_link import link_proxy, through
 from common.config_export import export_config
 from common.zenoh_session import LINKS, ZenohConfig, link_endpoint, open_session, readdress, split_endpoint
@@ -61,6 +61,9 @@ def run_site(site: str, args: argparse.Namespace) -> int:
     reach the router directly, unimpaired). Impair one side only, or the delays add up.
     """
     spec = with_overrides(load_site(Path(args.config) if args.config else DEPLOY_DIR / f"{site}_site.toml"), args.set)
+    errors = settings_errors(spec, {item.partition(".")[0] for item in args.set})  # what --set changed, checked now
+    if errors:
+        raise ValueError("; ".join(errors))
     listen = tuple(args.listen) if args.listen else spec.listen
     connect = tuple(args.connect) if getattr(args, "connect", None) else spec.connect
     if site == "local" and not connect and not beyond_loopback(listen):

@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 log = logging.getLogger("farside")
+EXIT_BAD_SETTINGS = 78  # EX_CONFIG: a service refused its settings; restarting it would not help
 
 _PR_SET_PDEATHSIG = 1  # from <sys/prctl.h>
 # Loaded here, in the parent: a dlopen between fork and exec can deadlock on the loader lock.

@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 from common.journal import default_state_dir
 from common.keys import Keys
 from common.node import Node
+from common.processes import EXIT_BAD_SETTINGS
 from common.rerun import add_rerun_flags, parse_rerun
 from common.rerun.stream import rerun_log_for
 from common.settings import from_settings
@@ -53,6 +54,9 @@ def service_args(argv: list[str] | None, *, default_name: str, default_site: str
         default="",
         help="the site's state directory (journals); default: under the user's data directory",
     )
+    parser.add_argument(
+        "--check-settings", action="store_true", help="only check the settings against the config type, then exit"
+    )
     add_rerun_flags(parser)
     return parser.parse_args(argv)
 
@@ -74,7 +78,13 @@ def run_service(
         settings.setdefault("seed", args.seed)
     if "state_dir" in fields:  # a service that journals: into the site's state directory
         settings.setdefault("state_dir", args.state_dir or str(default_state_dir(args.site)))
-    config = from_settings(config_type, settings)
+    try:
+        config = from_settings(config_type, settings)
+    except ValueError as exc:  # a typo in the site file or a --set: say which, once, and do not run
+        print(f"{args.site}/{args.name}: bad settings: {exc}", file=sys.stderr)
+        return EXIT_BAD_SETTINGS
+    if args.check_settings:
+        return 0
     stop = stop_on_signals(args.name)
     zconf = ZenohConfig(mode="client", connect=tuple(args.connect))
     rerun = rerun_log_for(parse_rerun(args.rerun, args.rerun_id), site=args.site, name=args.name)

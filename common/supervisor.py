@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import subprocess
 import sys
 import threading
@@ -19,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from common.keys import SITES
-from common.processes import start_child, stop_processes
+from common.processes import EXIT_BAD_SETTINGS, start_child, stop_processes
 
 log = logging.getLogger("farside.supervisor")
 
@@ -97,6 +98,24 @@ def with_overrides(spec: SiteSpec, overrides: list[str] | tuple[str, ...]) -> Si
     return replace(spec, services=tuple(services[s.name] for s in spec.services))
 
 
+def settings_errors(spec: SiteSpec, names: set[str], *, timeout_s: float = 120.0) -> list[str]:
+    """Why the named services would refuse their settings (each checks its own against its
+    config type, in a process of its own, as it would at start); empty if none would."""
+    errors = []
+    for service in spec.services:
+        if service.name not in names or not service.enabled:
+            continue
+        out = subprocess.run(
+            [sys.executable, "-m", service.module, "--connect", "tcp/127.0.0.1:0", "--site", spec.site,
+             "--name", service.name, "--settings", json.dumps(service.settings), "--check-settings"],
+            capture_output=True, text=True, timeout=timeout_s,
+        )  # fmt: skip
+        if out.returncode != 0:
+            lines = out.stderr.strip().splitlines()
+            errors.append(lines[-1] if lines else f"{service.name}: exited with code {out.returncode}")
+    return errors
+
+
 @dataclass
 class _Child:
     spec: ServiceSpec
@@ -156,6 +175,15 @@ class Supervisor:
                 continue
             code = child.process.poll()
             if code is None:
+                continue
+            if code == EXIT_BAD_SETTINGS:  # it would refuse them again: say so once, do not restart
+                log.error(
+                    "%s site: service %s refused its settings (its log says why); not restarted: "
+                    "fix the site file or the --set",
+                    self.spec.site,
+                    child.spec.name,
+                )
+                child.process, child.next_start_s = None, math.inf
                 continue
             child.restarts += 1
             delay_s = min(0.5 * 2 ** min(child.restarts - 1, 4), 5.0)

@@ -90,3 +90,30 @@ def test_a_burst_of_signals_still_stops_a_service():
         for _ in range(20):
             service.send_signal(signal.SIGTERM)
         assert service.wait(10.0) == 0
+
+
+def test_a_bad_set_is_refused_before_anything_starts():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = subprocess.run(
+        farside("remote", "--listen", ep, "--set", "base.rate_hz=fast"), capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "remote/base: bad settings" in out.stderr and "rate_hz" in out.stderr, out.stderr[-2000:]
+    assert "Traceback" not in out.stderr and "started" not in out.stderr
+
+
+def test_a_service_that_refuses_its_site_files_settings_is_not_restarted(tmp_path):
+    site = tmp_path / "site.toml"
+    site.write_text(
+        'site = "remote"\n[[service]]\nname = "base"\nmodule = "remote_site.base"\n'
+        "[service.settings]\nno_such_setting = 1\n"
+    )
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(farside("remote", "--config", str(site), "--listen", ep), stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(12.0)  # a restarted service would have been started again in 0.5 s, 1 s, 2 s ...
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    assert "remote/base: bad settings" in err and "no_such_setting" in err, err[-3000:]
+    assert err.count("refused its settings") == 1 and "restarting" not in err, err[-3000:]
