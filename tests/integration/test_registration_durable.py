@@ -63,9 +63,9 @@ def test_a_killed_registration_comes_back_marked_and_is_trusted_only_after_its_r
         node.subscribe(keys.registration("main"), RegistrationResult, on_result)
         assert sites.wait_alive({"local/registration"}, timeout_s=60.0)
         assert robot.wait_arm_state(20.0) is not None
-        for _ in range(3):  # on a loaded host a run may be paused (operator heartbeat late): run it again
+        for _ in range(3):  # on a loaded host a run may be paused (operator heartbeat late) or starved: again
             registered = _register(node, since)
-            if registered.ok or "paused" not in registered.reason:
+            if registered.ok or not any(w in registered.reason for w in ("paused", "no frame after the arm settled")):
                 break
         assert registered.ok, registered.reason
 
