@@ -25,7 +25,7 @@ from common.security.site import beyond_loopback, make_secure_dir, require_loopb
 from common.rerun import add_rerun_flags, parse_rerun
 from common.rerun.launcher import RerunLauncher, cameras_of, demo_rerun_spec
 from common.paths import DEPLOY_DIR
-from common.supervisor import SiteSpec, Supervisor, load_site, settings_errors, with_overrides
+from common.supervisor import SettingsRefused, SiteSpec, Supervisor, load_site, with_overrides
 from common.impairment.for_link import link_proxy, through
 from common.config_export import export_config
 from common.zenoh_session import LINKS, ZenohConfig, link_endpoint, open_session, readdress, split_endpoint
@@ -61,9 +61,6 @@ def run_site(site: str, args: argparse.Namespace) -> int:
     reach the router directly, unimpaired). Impair one side only, or the delays add up.
     """
     spec = with_overrides(load_site(Path(args.config) if args.config else DEPLOY_DIR / f"{site}_site.toml"), args.set)
-    errors = settings_errors(spec, {item.partition(".")[0] for item in args.set})  # what --set changed, checked now
-    if errors:
-        raise ValueError("; ".join(errors))
     listen = tuple(args.listen) if args.listen else spec.listen
     connect = tuple(args.connect) if getattr(args, "connect", None) else spec.connect
     if site == "local" and not connect and not beyond_loopback(listen):
@@ -186,6 +183,7 @@ def _serve_site(
             seed=args.seed,
             log_level=args.log_level,
             extra_args=(*rerun.child.args(), "--state-dir", str(state_dir)),
+            set_by_operator=frozenset(item.partition(".")[0] for item in args.set),
         ).run(stop)
         if beats is not None:
             beats.join(timeout=1.0)
@@ -452,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("register", "teach", "status"):
             rerun = parse_rerun(args.rerun, args.rerun_id)
         secure = CertDir(Path(args.secure)) if getattr(args, "secure", None) else None
-    except (ValueError, FileExistsError) as exc:  # a bad site file, flag or profile: say what, no traceback
+    except (ValueError, FileExistsError, SettingsRefused) as exc:  # a bad site file, flag or profile: say what
         print(f"farside {args.command}: error: {exc}", file=sys.stderr)
         return 2
     if args.command in ("register", "teach", "status"):

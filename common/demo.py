@@ -22,7 +22,7 @@ from typing import Any
 from common.health_watch import HealthWatch, stream_figures
 from common.keys import Keys
 from common.linked_sites import linked_sites
-from common.processes import free_port, start_child
+from common.processes import free_port, port_or_free, start_child
 from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile
 from common.rerun.launcher import RerunLauncher, cameras_of
@@ -95,6 +95,12 @@ def console_login(tmp: Path) -> tuple[tuple[str, ...], dict[str, str]]:
     )
 
 
+def _console_port() -> int:
+    """The console's port as the shipped local site file sets it."""
+    spec = load_site(DEPLOY_DIR / "local_site.toml")
+    return int(next((s.settings.get("port", 8080) for s in spec.services if s.name == "console"), 8080))
+
+
 def run_demo(*, rerun: RerunSpec | None = None, **kwargs: Any) -> int:
     """Both sites and the scenario, all logging into one Rerun recording (sent its blueprint
     here); with ``save``, the parts are merged once everything has stopped."""
@@ -128,7 +134,9 @@ def _run_demo(
     with tempfile.TemporaryDirectory() as tmp:
         check_report = Path(tmp) / "check.json"
         settings = {"report_path": str(check_report), **(scenario_settings or {})}
-        local_sets: tuple[str, ...] = ()
+        # The console on its usual port, or on a free one when that is taken (another demo):
+        # it prints its URL either way. A scenario that drives through the page logs in itself.
+        local_sets: tuple[str, ...] = ("--set", f"console.port={port_or_free(_console_port())}")
         if scenario == "drive":  # the person drives through the console's page
             local_sets, login = console_login(Path(tmp))
             settings.update(login)

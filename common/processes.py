@@ -33,6 +33,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def port_or_free(port: int, host: str = "127.0.0.1") -> int:
+    """``port`` if nothing listens on it now, else a free one (two demos on one machine)."""
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return free_port()
+    return port
+
+
 def farside_command(*args: str, log_level: str = "warning") -> list[str]:
     """The command line of ``farside ARGS`` with this interpreter."""
     return [sys.executable, "-m", "common.cli", "--log-level", log_level, *args]

@@ -54,9 +54,6 @@ def service_args(argv: list[str] | None, *, default_name: str, default_site: str
         default="",
         help="the site's state directory (journals); default: under the user's data directory",
     )
-    parser.add_argument(
-        "--check-settings", action="store_true", help="only check the settings against the config type, then exit"
-    )
     add_rerun_flags(parser)
     return parser.parse_args(argv)
 
@@ -83,8 +80,6 @@ def run_service(
     except ValueError as exc:  # a typo in the site file or a --set: say which, once, and do not run
         print(f"{args.site}/{args.name}: bad settings: {exc}", file=sys.stderr)
         return EXIT_BAD_SETTINGS
-    if args.check_settings:
-        return 0
     stop = stop_on_signals(args.name)
     zconf = ZenohConfig(mode="client", connect=tuple(args.connect))
     rerun = rerun_log_for(parse_rerun(args.rerun, args.rerun_id), site=args.site, name=args.name)

@@ -98,30 +98,16 @@ def with_overrides(spec: SiteSpec, overrides: list[str] | tuple[str, ...]) -> Si
     return replace(spec, services=tuple(services[s.name] for s in spec.services))
 
 
-def settings_errors(spec: SiteSpec, names: set[str], *, timeout_s: float = 120.0) -> list[str]:
-    """Why the named services would refuse their settings (each checks its own against its
-    config type, in a process of its own, as it would at start); empty if none would."""
-    errors = []
-    for service in spec.services:
-        if service.name not in names or not service.enabled:
-            continue
-        out = subprocess.run(
-            [sys.executable, "-m", service.module, "--connect", "tcp/127.0.0.1:0", "--site", spec.site,
-             "--name", service.name, "--settings", json.dumps(service.settings), "--check-settings"],
-            capture_output=True, text=True, timeout=timeout_s,
-        )  # fmt: skip
-        if out.returncode != 0:
-            lines = out.stderr.strip().splitlines()
-            errors.append(lines[-1] if lines else f"{service.name}: exited with code {out.returncode}")
-    return errors
-
-
 @dataclass
 class _Child:
     spec: ServiceSpec
     process: subprocess.Popen | None = None
     restarts: int = 0
     next_start_s: float = 0.0
+
+
+class SettingsRefused(RuntimeError):
+    """A service the operator set (``--set``) refused its settings: the site stops, and says so."""
 
 
 class Supervisor:
@@ -135,10 +121,12 @@ class Supervisor:
         seed: int = 0,
         log_level: str = "info",
         extra_args: tuple[str, ...] = (),
+        set_by_operator: frozenset[str] = frozenset(),
     ) -> None:
         self.spec, self.router_endpoint, self.seed, self.log_level = spec, router_endpoint, seed, log_level
         self.extra_args = extra_args
         self.children = [_Child(s) for s in spec.services if s.enabled]
+        self.set_by_operator = set_by_operator  # a bad --set ends the site; a bad site file leaves one service out
 
     def command(self, spec: ServiceSpec) -> list[str]:
         return [
@@ -176,6 +164,10 @@ class Supervisor:
             code = child.process.poll()
             if code is None:
                 continue
+            if code == EXIT_BAD_SETTINGS and child.spec.name in self.set_by_operator:
+                raise SettingsRefused(
+                    f"service {child.spec.name} refused its settings (above: which one and why); check the --set"
+                )
             if code == EXIT_BAD_SETTINGS:  # it would refuse them again: say so once, do not restart
                 log.error(
                     "%s site: service %s refused its settings (its log says why); not restarted: "

@@ -92,14 +92,14 @@ def test_a_burst_of_signals_still_stops_a_service():
         assert service.wait(10.0) == 0
 
 
-def test_a_bad_set_is_refused_before_anything_starts():
+def test_a_bad_set_stops_the_site_with_the_setting_named():
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = subprocess.run(
         farside("remote", "--listen", ep, "--set", "base.rate_hz=fast"), capture_output=True, text=True, timeout=120
     )
     assert out.returncode == 2, out.stderr[-2000:]
     assert "remote/base: bad settings" in out.stderr and "rate_hz" in out.stderr, out.stderr[-2000:]
-    assert "Traceback" not in out.stderr and "started" not in out.stderr
+    assert "check the --set" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_a_service_that_refuses_its_site_files_settings_is_not_restarted(tmp_path):
