@@ -142,25 +142,18 @@ function drawMap() {
     ctx.fillRect(u - 3, v - 3, 6, 6);
     ctx.fillText(`${o.id}`, u + 5, v + 12);
   }
-  if (t.base) {
-    const [u, v] = at(t.base);
-    ctx.strokeStyle = "rgb(230, 230, 230)";
-    ctx.beginPath();
-    ctx.arc(u, v, 8, 0, 2 * Math.PI);
-    ctx.moveTo(u, v);
-    ctx.lineTo(u + 14 * Math.cos(t.base[2]), v - 14 * Math.sin(t.base[2]));
-    ctx.stroke();
-  }
+  if (t.base) drawPose(ctx, at(t.base), t.base[2], "rgb(230, 230, 230)");
   const p = console_.teleop && console_.teleop.prediction; // where the commands sent will put it (teleop.js)
-  if (p) {
-    const [u, v] = at(p.predicted);
-    ctx.strokeStyle = "rgb(120, 255, 120)";
-    ctx.beginPath();
-    ctx.arc(u, v, 8, 0, 2 * Math.PI);
-    ctx.moveTo(u, v);
-    ctx.lineTo(u + 14 * Math.cos(p.predicted[2]), v - 14 * Math.sin(p.predicted[2]));
-    ctx.stroke();
-  }
+  if (p) drawPose(ctx, at(p.predicted), p.predicted[2], "rgb(120, 255, 120)");
+}
+
+function drawPose(ctx, [u, v], yaw, colour) { // a base on the map: a circle and its heading
+  ctx.strokeStyle = colour;
+  ctx.beginPath();
+  ctx.arc(u, v, 8, 0, 2 * Math.PI);
+  ctx.moveTo(u, v);
+  ctx.lineTo(u + 14 * Math.cos(yaw), v - 14 * Math.sin(yaw));
+  ctx.stroke();
 }
 
 function mapPoint(event) {
