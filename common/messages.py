@@ -497,11 +497,15 @@ class StreamFeedback(Message):
 @dataclass(kw_only=True)
 class KeyframeRequest(Message):
     """A receiver asks a camera for an H.264 keyframe: it joined the stream, or lost a
-    picture (or could not decode one) and refuses the rest until a keyframe comes."""
+    picture (or could not decode one) and refuses the rest until a keyframe comes. With
+    ``whole_depth`` it asks for a depth frame at full resolution instead (a consumer that
+    needs one waits while a thin link's depth comes in pixel blocks), not for a keyframe."""
 
     SCHEMA: ClassVar[str] = "farside.KeyframeRequest"
+    VERSION: ClassVar[int] = 2  # 2: ``whole_depth``
     camera: str = text(max_len=64)
     reason: str = text("", max_len=256)
+    whole_depth: bool = False
 
 
 # --- simulation (remote site internal) ------------------------------------------------

@@ -278,14 +278,14 @@ SERVICES: tuple[Service, ...] = (
         "local",
         "perception",
         "overhead RGB-D to tracked objects and the base's pose",
-        publishes=("perception/objects", "perception/base_pose", "perception/calibration"),
+        publishes=("perception/objects", "perception/base_pose", "perception/calibration", "camera/{camera}/keyframe"),
         subscribes=("camera/{camera}/color", "camera/{camera}/depth", "camera/{camera}/info", "base/odom"),
     ),
     Service(
         "local",
         "planning",
         "mobile pick-and-place: floor map, stand point, route, drive, pick, place",
-        publishes=("planning/route", "planning/status", "arm/target", "base/cmd_vel"),
+        publishes=("planning/route", "planning/status", "arm/target", "base/cmd_vel", "camera/{camera}/keyframe"),
         subscribes=(
             "camera/{camera}/color",
             "camera/{camera}/depth",

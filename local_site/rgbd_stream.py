@@ -39,7 +39,7 @@ import numpy as np
 from common.camera_model import PinholeIntrinsics
 from common.errors import WireError
 from common.image_codec import decode_color_jpeg, decode_depth, depth_mm_to_m, upscale_depth_mm
-from common.messages import CameraInfo, ColorFrame, DepthFrame
+from common.messages import CameraInfo, ColorFrame, DepthFrame, KeyframeRequest
 from common.node import Node, Subscription
 from common.video_codec import to_rgb
 from local_site.h264_receiver import H264Receiver
@@ -49,6 +49,7 @@ RECENT_COLOR_FRAMES = (
     32  # colour messages (with their H.264 pictures: ~0.46 MB each at 640x480) kept for a later depth (~1 s at 30 fps)
 )
 DECODED_COLOR_FRAMES = 4  # decoded colour images kept for reuse
+WHOLE_DEPTH_REQUEST_PERIOD_S = 0.5  # a take waiting for a whole depth frame asks the camera at most this often
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,10 @@ class RgbdStream:
         self.intrinsics: PinholeIntrinsics | None = None
         self.skipped = 0  # depth frames (so RGB-D frames) that arrived but were replaced by newer ones before use
         self.unpaired = 0  # depth frames whose colour never came (or came too long before)
+        self._newest_depth_scale = 1  # the last depth frame's block size: > 1, the link is thin
+        self._whole_out = None  # camera/<cam>/keyframe, made at the first wait for a whole depth frame
+        self._last_whole_request_s = -float("inf")
+        self.whole_depth_requests = 0
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"jpeg-{camera}")
         self.h264: H264Receiver | None = None  # made at the first H.264 frame
         self.pauses = 0  # times it stopped listening for want of takes
@@ -177,6 +182,7 @@ class RgbdStream:
             if self._depth[True] is not None:
                 self.skipped += 1
             self._depth[True] = msg
+            self._newest_depth_scale = msg.scale
             if msg.scale == 1:
                 self._depth[False] = msg
             self._cond.notify_all()
@@ -236,12 +242,32 @@ class RgbdStream:
         msg = color.msg
         return ColorImage(self.camera, msg.frame_index, msg.sim_time_s, msg.capture_ns, time.time_ns(), rgb)
 
+    def _ask_whole_depth(self) -> None:
+        """The depth comes in blocks and a take waits for a whole frame: ask the camera for one
+        (it sends the next frame due whole), at most every ``WHOLE_DEPTH_REQUEST_PERIOD_S``."""
+        now_s = time.monotonic()
+        if now_s - self._last_whole_request_s < WHOLE_DEPTH_REQUEST_PERIOD_S:
+            return
+        self._last_whole_request_s = now_s
+        if self._whole_out is None:
+            self._whole_out = self.node.publisher(self.node.keys.camera_keyframe(self.camera))
+        self.whole_depth_requests += 1
+        self._whole_out.put(
+            KeyframeRequest(camera=self.camera, reason="waiting for a whole depth frame", whole_depth=True)
+        )
+
     def _take_pair(self, timeout_s: float, coarse: bool) -> tuple[_Color, DepthFrame] | None:
         deadline = time.monotonic() + timeout_s
         while True:
             with self._cond:
-                if not self._wait(lambda: self._depth[coarse] is not None, deadline - time.monotonic()):
-                    return None
+                while True:  # a whole frame may be asked for again while waiting (the request may be lost)
+                    if not coarse and self._depth[False] is None and self._newest_depth_scale > 1:
+                        self._ask_whole_depth()
+                    left_s = deadline - time.monotonic()
+                    if self._wait(lambda: self._depth[coarse] is not None, min(left_s, WHOLE_DEPTH_REQUEST_PERIOD_S)):
+                        break
+                    if left_s <= WHOLE_DEPTH_REQUEST_PERIOD_S:
+                        return None
                 depth = self._depth[coarse]
                 color = self._colors.get(depth.frame_index)
                 if color is not None or (self._colors and next(reversed(self._colors)) > depth.frame_index + 2):
@@ -261,8 +287,10 @@ class RgbdStream:
         time. ``rgb=False``: as for ``next_color``, the depth decoded all the same.
 
         Only full-resolution depth unless ``coarse``: on a thin link the camera sends its depth
-        in pixel blocks, and one whole frame at least every 1 / ``min_depth_fps`` (2 s), which
-        is what registration, clicks and maps get (their accuracy is the full frame's). A
+        in pixel blocks, and one whole frame at least every 1 / ``min_depth_fps`` (2 s) and
+        whenever a take here waits for one (asked for on ``camera/<cam>/keyframe``, at most
+        twice a second), which is what registration, clicks and maps get (their accuracy is
+        the full frame's). A
         consumer that shows or measures the stream (the monitor) takes every frame, blocks
         brought back to the camera's grid."""
         with self._taking():

@@ -3,7 +3,8 @@
 Listens:   sim/world (SimWorld, newest only): the simulator's state, mirrored into this
            process's own MjData, so rendering never slows the physics;
            camera/<cam>/feedback (StreamFeedback): how the frames arrive at the local site.
-Listens:   camera/<cam>/keyframe (KeyframeRequest): an H.264 receiver joined or lost a picture.
+Listens:   camera/<cam>/keyframe (KeyframeRequest): an H.264 receiver joined or lost a picture,
+           or (``whole_depth``) a consumer waits for a depth frame at full resolution.
 Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.py), renders
            colour and metric depth in one pass and encodes colour (``codec``: H.264 with
            libx264, low latency, a keyframe at start, every ``keyframe_interval_s`` and when
@@ -71,6 +72,7 @@ STARTUP_S = 2.0
 # 10 µm: ~0.006 px at 1 m) shows the same picture: it is not rendered again. An idle scene
 # then costs the camera its encoding and depth noise, not ~14 ms of software GL per frame.
 STILL_QPOS = 1e-5
+WHOLE_DEPTH_GAP_S = 0.5  # whole depth frames asked for (while the depth is in blocks) go no closer than this
 
 
 @dataclass(frozen=True)
@@ -178,6 +180,8 @@ class CameraService:
         self._first_sent_s: dict[str, float] = {}
         self._last_depth_capture_ns = -(1 << 62)
         self._last_whole_depth_ns = -(1 << 62)
+        self.whole_depth_requests = 0
+        self._whole_depth_asked = False
         self.keyframe_requests = 0
         self._keyframe_asked = False
         self.keyframes = 0
@@ -225,6 +229,10 @@ class CameraService:
                 f"keyframe request for camera {req.camera!r}",
                 "camera",
             )
+            return
+        if req.whole_depth:  # a consumer waits for a whole depth frame: the next one due is
+            self.whole_depth_requests += 1
+            self._whole_depth_asked = True
             return
         self.keyframe_requests += 1
         self._keyframe_asked = True  # honoured by the encoder at its next picture (min_keyframe_gap_s apart)
@@ -304,10 +312,8 @@ class CameraService:
                 if frame is None:
                     continue
                 t0 = time.perf_counter()
-                depth, scale = None, self.rates.depth_scale.scale
-                if self._depth_due(frame):
-                    scale = self._whole_now(frame, scale)
-                    depth = depth_pool.submit(self._encode_depth, frame, scale)
+                scale = self._depth_scale_for(frame)
+                depth = None if scale is None else depth_pool.submit(self._encode_depth, frame, scale)
                 header = dict(
                     camera=cam, frame_index=frame.index, sim_time_s=frame.sim_time_s, capture_ns=frame.capture_ns
                 )
@@ -364,10 +370,20 @@ class CameraService:
         self._last_depth_capture_ns = frame.capture_ns
         return True
 
-    def _whole_now(self, frame: RawFrame, scale: int) -> int:
-        """``scale``, or 1 when the last whole depth frame is 1 / ``min_depth_fps`` old: the
-        consumers that need the full resolution (registration, clicks, maps) take only those."""
-        if scale == 1 or frame.capture_ns - self._last_whole_depth_ns >= 1e9 / self.config.min_depth_fps:
+    def _depth_scale_for(self, frame: RawFrame) -> int | None:
+        """The block size to send this frame's depth in, or None: no depth with this frame.
+
+        The depth's rate and block size are the link controller's; but a whole frame (1) goes
+        at least every 1 / ``min_depth_fps``, and when a consumer asked for one (registration,
+        clicks and maps take only whole frames) the next frame's depth goes whole, due or not,
+        at most every ``WHOLE_DEPTH_GAP_S``."""
+        since_whole_ns = frame.capture_ns - self._last_whole_depth_ns
+        asked = self._whole_depth_asked and since_whole_ns >= WHOLE_DEPTH_GAP_S * 1e9
+        if not asked and not self._depth_due(frame):
+            return None
+        scale = self.rates.depth_scale.scale
+        if asked or scale == 1 or since_whole_ns >= 1e9 / self.config.min_depth_fps:
+            self._whole_depth_asked = False  # any whole frame answers the request
             self._last_whole_depth_ns = frame.capture_ns
             return 1
         return scale
@@ -402,6 +418,7 @@ class CameraService:
                 "depth_scale": float(rates.depth_scale.scale), "depth_scale_changes": float(rates.depth_scale.changes),
                 "color_rate_decreases": float(rates.color.decreases), "depth_rate_decreases": float(rates.depth.decreases),
                 "keyframes": float(self.keyframes), "keyframe_requests": float(self.keyframe_requests),
+                "whole_depth_requests": float(self.whole_depth_requests),
                 "h264_bitrate_kbps": self.bitrate_kbps,
                 "bitrate_decreases": float(rates.bitrate.decreases if rates.bitrate else 0),
             })  # fmt: skip
