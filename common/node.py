@@ -518,18 +518,31 @@ class Node:
         with self._fanout_lock:
             subscribers = [f.subscriber for f in self._fanouts.values() if f.subscriber is not None]
             self._fanouts.clear()
-        for item in [*reversed(self._declared), *subscribers]:
-            try:
-                item.undeclare()
-            except zenoh.ZError:
-                pass  # already gone with the session
-        self._token.undeclare()
+        for item in [*reversed(self._declared), *subscribers, self._token]:
+            _undeclare(item)
 
     def __enter__(self) -> Node:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _undeclare(item: object, attempts: int = 5) -> None:
+    """Undeclare at shutdown. A declaration another thread is using right now (a put on the
+    way out, a callback running) is refused by the binding ("Already borrowed"): wait a
+    moment and try again; one still busy is left to the session's close."""
+    for attempt in range(attempts):
+        try:
+            item.undeclare()
+            return
+        except zenoh.ZError:
+            return  # already gone with the session
+        except RuntimeError:
+            if attempt == attempts - 1:
+                log.debug("left %r to the session's close: still in use", item)
+                return
+            time.sleep(0.01)
 
 
 def new_request_id() -> str:
