@@ -136,7 +136,7 @@ class Check:
         legs = [(-v, 0.0), (0.0, v), (v, 0.0), (0.0, -v)]  # backwards first: the table is in front
         corners = []
         for vx, vy in legs:
-            self._drive(vx, vy, side / v)
+            self._drive(vx, vy, side)
             corners.append((round(self.robot.odom.x_m, 3), round(self.robot.odom.y_m, 3)))
         self.pace.wait_for(lambda: abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) < 0.01, 3.0)
         back = math.hypot(self.robot.odom.x_m - odom0.x_m, self.robot.odom.y_m - odom0.y_m)
@@ -148,16 +148,25 @@ class Check:
             corners=corners,
         )
 
-    def _drive(self, vx: float, vy: float, seconds: float) -> None:
-        """Stream cmd_vel for the leg, including the acceleration ramp, then come to rest."""
-        accel = 0.5
-        ramp_s = abs(max(abs(vx), abs(vy))) / accel
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < seconds:  # the ramps up and down add and lose the same distance
+    def _drive(self, vx: float, vy: float, distance_m: float) -> None:
+        """Stream cmd_vel until the odometry has covered the leg less the braking distance,
+        then zeros until the base is at rest. Closed on the odometry, not the clock: a
+        starved host's pauses (the base stops a stale cmd_vel) make a leg longer in time,
+        not shorter in distance."""
+        accel = 0.5  # the base's limiter
+        speed = math.hypot(vx, vy)
+        braking_m = speed**2 / (2 * accel)
+        x0, y0 = self.robot.odom.x_m, self.robot.odom.y_m
+        deadline = time.monotonic() + 3 * distance_m / speed + 10.0
+
+        def moved() -> float:
+            return math.hypot(self.robot.odom.x_m - x0, self.robot.odom.y_m - y0)
+
+        while time.monotonic() < deadline and moved() < distance_m - braking_m:
             self.robot.cmd_vel(vx, vy, 0.0)
             self.pace.sleep(0.03)
-        t1 = time.monotonic()
-        while time.monotonic() - t1 < ramp_s + 0.3:
+        rest_by = time.monotonic() + speed / accel + 3.0
+        while time.monotonic() < rest_by and abs(self.robot.odom.vx_m_s) + abs(self.robot.odom.vy_m_s) > 0.005:
             self.robot.cmd_vel(0.0, 0.0, 0.0)
             self.pace.sleep(0.03)
 
