@@ -123,6 +123,8 @@ class BasePredictor:
         if delay_s is None:  # nothing measured yet: a command is at least as late as the state
             delay_s = max(0.0, now_s - odom_s)
         seen = np.array([odom.x_m, odom.y_m, odom.yaw_rad])
+        if not pending and not np.any(odom.commanded) and not (in_force and np.any(in_force[0][1])):
+            return BasePrediction(seen, seen, seen, now_s - odom_s, delay_s, 0)  # at rest, told to stay
         plan = [(odom_s - delay_s - 1e-6, in_force[0][1])] if in_force else []
         predicted = predict_pose(seen, odom.commanded, plan + pending, odom_s, now_s + delay_s, delay_s)
         stop = [(max(now_s, pending[-1][0] if pending else now_s), np.zeros(3))]
