@@ -21,7 +21,7 @@ from common.signals import stop_on_signals
 from common.impairment.profile import ImpairmentProfile, parse_profile
 from common.impairment.proxy import parse_hostport
 from common.security.certs import CertDir
-from common.security.site import beyond_loopback, make_secure_dir, require_loopback, router_settings
+from common.security.site import beyond_loopback, make_secure_dir, router_settings
 from common.rerun import add_rerun_flags, parse_rerun
 from common.rerun.launcher import RerunLauncher, cameras_of, demo_rerun_spec
 from common.paths import DEPLOY_DIR
@@ -82,9 +82,8 @@ def run_site(site: str, args: argparse.Namespace) -> int:
     link, secure = getattr(args, "link", None), certs is not None
     if site == "remote":
         listen = tuple(link_endpoint(e, link, secure=secure) for e in listen)
-    else:
-        listen = require_loopback(listen) if secure else listen
-        listen = tuple(link_endpoint(e, link) if beyond_loopback((e,)) else e for e in listen)
+    else:  # beyond loopback: where a robot dials in (TLS with --secure; the local ACL admits only it)
+        listen = tuple(link_endpoint(e, link, secure=secure) if beyond_loopback((e,)) else e for e in listen)
     connect = tuple(link_endpoint(e, link, secure=secure) for e in connect)
     if certs is not None:  # services stay on loopback TCP
         extra = router_settings(
@@ -336,12 +335,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     relay.add_argument("--zenoh-config", help="a Zenoh JSON5 file for the relay's router")
     relay.add_argument(
-        "--link", choices=("tcp", "udp"), help="the links the sites dial (default: the endpoint's scheme)"
+        "--link", choices=LINKS, help="the links the sites dial (default: the endpoint's scheme; quic needs --secure)"
+    )
+    relay.add_argument(
+        "--secure",
+        metavar="DIR",
+        help="TLS with the relay identity of `farside certs DIR`, mutual authentication, only the two sites admitted",
     )
     relay.add_argument(
         "--insecure",
         action="store_true",
-        help="allow a --listen endpoint beyond loopback (the relay is plain: no TLS, no access control)",
+        help="allow a plain --listen endpoint beyond loopback (no TLS, no access control)",
     )
     certs = sub.add_parser(
         "certs", help="make a certificate authority, site and monitor certificates and Zenoh TLS configs"
@@ -419,11 +423,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "relay":
             from common.relay import RelayConfig, run_relay
 
-            check_clear_listen("relay", tuple(args.listen), insecure=args.insecure)
+            if not args.secure:
+                check_clear_listen("relay", tuple(args.listen), insecure=args.insecure)
             config = RelayConfig(
                 listen=tuple(args.listen),
                 link=args.link,
                 zenoh_config=Path(args.zenoh_config) if args.zenoh_config else None,
+                secure=Path(args.secure) if args.secure else None,
             )
             return run_relay(config, stop_on_signals())
         if args.command == "graph":

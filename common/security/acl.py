@@ -69,7 +69,8 @@ def remote_acl(keys: Keys) -> dict[str, object]:
     ]
     subjects = [
         {"id": "in_site", "link_protocols": [IN_SITE_PROTOCOL]},
-        {"id": "local_site", "cert_common_names": [IDENTITIES["local"]]},
+        # The relay forwards the local site's traffic, and its own ACL admits only the two sites.
+        {"id": "local_site", "cert_common_names": [IDENTITIES["local"], IDENTITIES["relay"]]},
         {"id": "monitor", "cert_common_names": [IDENTITIES["monitor"]]},
     ]
     policies = [
@@ -81,6 +82,20 @@ def remote_acl(keys: Keys) -> dict[str, object]:
         },
         {"id": "monitor", "subjects": ["monitor"], "rules": ["monitor_reads", "monitor_out"]},
     ]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def peers_acl(peers: tuple[str, ...]) -> dict[str, object]:
+    """The ``access_control`` of a router that admits only ``peers`` (identity names) over TLS,
+    and its own services on loopback TCP: the local router (whom a robot dials out to, or the
+    relay forwards for) and the relay (the two sites). Default deny: any other certificate of
+    the CA, the monitor's among them, can send nothing through it to the robot."""
+    rules = [_rule("all", ALL_MESSAGES, ["ingress", "egress"], ["**"])]
+    subjects = [
+        {"id": "in_site", "link_protocols": [IN_SITE_PROTOCOL]},
+        {"id": "peers", "cert_common_names": [IDENTITIES[p] for p in peers]},
+    ]
+    policies = [{"id": "peers", "rules": ["all"], "subjects": ["in_site", "peers"]}]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

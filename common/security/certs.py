@@ -1,8 +1,8 @@
 """``farside certs DIR``: a small certificate authority and one certificate per identity.
 
-Identities are certificate common names, which the remote router's access control
-matches (``common.security.acl``): the remote site, the local site, and a monitoring
-identity that may only read. Keys are ECDSA P-256 in PKCS#8 PEM (what rustls, under
+Identities are certificate common names, which the routers' access control matches
+(``common.security.acl``): the remote site, the local site, a monitoring identity that may
+only read, and the relay both sites may dial. Keys are ECDSA P-256 in PKCS#8 PEM (what rustls, under
 Zenoh's TLS, accepts), made with the ``cryptography`` package.
 """
 
@@ -24,8 +24,9 @@ IDENTITIES = {
     "remote": "farside-remote",
     "local": "farside-local",
     "monitor": "farside-monitor",
-    "console": "farside-console",
-}  # the console's HTTPS server certificate; no Zenoh rights
+    "console": "farside-console",  # the console's HTTPS server certificate; no Zenoh rights
+    "relay": "farside-relay",  # `farside relay --secure`: forwards between the two sites only
+}
 CA_NAME = "farside-ca"
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")  # the remote router's names for one-host runs
 VALID_DAYS = 365

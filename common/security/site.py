@@ -20,23 +20,6 @@ def tls_endpoint(endpoint: str) -> str:
     return "tls/" + endpoint.split("/", 1)[1]
 
 
-LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "[::1]")
-
-
-def require_loopback(endpoints: tuple[str, ...]) -> tuple[str, ...]:
-    """The local site's own listeners in secure mode: loopback only. Whatever reaches the local
-    router travels on to the robot under the local site's identity, so it must not be open
-    to the network."""
-    for endpoint in endpoints:
-        host = host_port(endpoint).rsplit(":", 1)[0]
-        if host not in LOOPBACK_HOSTS:
-            raise ValueError(
-                f"--secure: the local site's router may listen on loopback only, not {endpoint!r} "
-                "(anything connecting there could command the robot as the local site)"
-            )
-    return endpoints
-
-
 def beyond_loopback(endpoints: tuple[str, ...]) -> tuple[str, ...]:
     """The listen endpoints (any link scheme) that other hosts can reach: not on loopback."""
     return tuple(e for e in endpoints if not _is_loopback(e))

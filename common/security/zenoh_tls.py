@@ -2,9 +2,10 @@
 
 The remote router listens on TLS for the other site (and monitors) and on a loopback
 plain-TCP endpoint for its own services; access control applies per identity
-(``common.security.acl``). The local router connects over TLS with the local identity.
-Both check the peer's certificate against the farside CA (``enable_mtls``), and the
-local router checks the remote's name against the endpoint it dialled.
+(``common.security.acl``). The local router connects over TLS with the local identity, or
+listens with it for a robot that dials out; a relay listens with its own. Every side checks
+the peer's certificate against the farside CA (``enable_mtls``), and the side that dials
+checks the name of the router it dialled.
 """
 
 from __future__ import annotations
@@ -13,39 +14,54 @@ import json
 from pathlib import Path
 
 from common.keys import Keys
-from common.security.acl import remote_acl
+from common.security.acl import peers_acl, remote_acl
 from common.security.certs import CertDir
 from common.zenoh_session import TCP_SNDBUF_BYTES
 
 TLS = "transport/link/tls"
 
 
-def _tls(certs: CertDir, identity: str, *, side: str) -> dict[str, object]:
-    """TLS settings presenting ``identity`` on the ``side`` ("listen" or "connect") of links."""
+def _tls(certs: CertDir, identity: str, *, sides: tuple[str, ...]) -> dict[str, object]:
+    """TLS settings presenting ``identity`` on the ``sides`` ("listen", "connect") of links."""
     ident = certs.identity(identity)
+    settings: dict[str, object] = {"root_ca_certificate": str(certs.ca_certificate.resolve())}
+    for side in sides:
+        settings[f"{side}_certificate"] = str(ident.certificate.resolve())
+        settings[f"{side}_private_key"] = str(ident.private_key.resolve())
     return {
-        "root_ca_certificate": str(certs.ca_certificate.resolve()),
-        f"{side}_certificate": str(ident.certificate.resolve()),
-        f"{side}_private_key": str(ident.private_key.resolve()),
+        **settings,
         "enable_mtls": True,
         "verify_name_on_connect": True,
         "so_sndbuf": TCP_SNDBUF_BYTES,  # the same small send buffer as plain TCP (zenoh_session)
     }
 
 
+# A site router presents its identity on both sides: it listens (dial-in to the robot, or a
+# robot dialling out to the operator) or dials (the operator, a robot dialling out, either to
+# a relay), and the other side checks the name and the CA either way.
+ROUTER_SIDES = ("listen", "connect")
+
+
 def remote_router_settings(certs: CertDir, keys: Keys) -> dict[str, object]:
     """``ZenohConfig.extra`` for the remote router: its TLS identity, mTLS, the ACL."""
-    return {TLS: _tls(certs, "remote", side="listen"), "access_control": remote_acl(keys)}
+    return {TLS: _tls(certs, "remote", sides=ROUTER_SIDES), "access_control": remote_acl(keys)}
 
 
 def local_router_settings(certs: CertDir) -> dict[str, object]:
-    """``ZenohConfig.extra`` for the local router: connects with the local identity."""
-    return {TLS: _tls(certs, "local", side="connect")}
+    """``ZenohConfig.extra`` for the local router: the local identity, mTLS, and access control
+    that admits only the robot (or the relay that forwards for it) and its own services."""
+    return {TLS: _tls(certs, "local", sides=ROUTER_SIDES), "access_control": peers_acl(("remote", "relay"))}
+
+
+def relay_router_settings(certs: CertDir) -> dict[str, object]:
+    """``ZenohConfig.extra`` for ``farside relay --secure``: the relay identity and access
+    control admitting the two sites only."""
+    return {TLS: _tls(certs, "relay", sides=("listen",)), "access_control": peers_acl(("remote", "local"))}
 
 
 def client_settings(certs: CertDir, identity: str) -> dict[str, object]:
     """``ZenohConfig.extra`` for a client dialling the remote router as ``identity`` (e.g. monitor)."""
-    return {TLS: _tls(certs, identity, side="connect")}
+    return {TLS: _tls(certs, identity, sides=("connect",))}
 
 
 def write_configs(certs: CertDir, keys: Keys) -> list[Path]:
@@ -55,6 +71,7 @@ def write_configs(certs: CertDir, keys: Keys) -> list[Path]:
         ("remote_router", remote_router_settings(certs, keys)),
         ("local_router", local_router_settings(certs)),
         ("monitor_client", client_settings(certs, "monitor")),
+        ("relay_router", relay_router_settings(certs)),
     ):
         path = certs.path / f"{name}.json5"
         path.write_text(

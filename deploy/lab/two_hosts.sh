@@ -36,7 +36,9 @@
 #   status                      namespaces, link state, addresses, reachability, processes
 #
 # LAB_LINK=udp runs the link over Zenoh's reliable UDP (udp/...?rel=1;multistream=1,
-# one stream per priority) instead of TCP; it has no TLS, so it goes with the remote's --insecure.
+# one stream per priority) instead of TCP; with LAB_SECURE it is QUIC with the certificates.
+# LAB_SECURE works in every topology: make the certificates with every address a site dials
+# (farside certs DIR --host 10.77.0.1 --host 10.77.0.2 --host 10.77.1.1 --host 10.77.2.1).
 #
 # LAB_TOPOLOGY says who dials whom (deploy/README.md, "Topologies"):
 #   dial-in   (default) the local site dials the remote's router on 10.77.0.1
@@ -186,8 +188,10 @@ site_command() {  # sets SITE_CMD: the farside command line of a site, with the 
                     [[ -n $LAB_SECURE ]] || link=(--insecure) ;;  # the local router listens beyond loopback
     relay/remote) topology=(--listen "tcp/127.0.0.1:$PORT" --connect "$(link_at "$ADDR_RELAY_R")") ;;
     relay/local) topology=(--connect "$(link_at "$ADDR_RELAY_L")") ;;
-    */relay) SITE_CMD=("${FARSIDE_CMD[@]}" relay --listen "$(link_at "$ADDR_RELAY_R")" --listen "$(link_at "$ADDR_RELAY_L")"
-                       --insecure "$@")
+    */relay) link=(--insecure)  # the relay has the lab's certificates too, or listens in the clear
+             [[ -z $LAB_SECURE ]] || link=(--secure "$LAB_SECURE")
+             SITE_CMD=("${FARSIDE_CMD[@]}" relay --listen "$(link_at "$ADDR_RELAY_R")" --listen "$(link_at "$ADDR_RELAY_L")"
+                       "${link[@]}" "$@")
              return ;;
   esac
   SITE_CMD=("${FARSIDE_CMD[@]}" "$site" "${topology[@]}" "${link[@]}" "$@")

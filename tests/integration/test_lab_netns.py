@@ -357,8 +357,16 @@ def test_real_sites_across_the_veth_hold_on_a_cut_and_resume_after_restore(tmp_p
 
 # Who dials whom (LAB_TOPOLOGY): the remote's namespace refuses every inbound connection in
 # both, so the robot must dial out; with the relay, the direct veth is down too, so every
-# byte goes through the relay's router in its own namespace.
-TOPOLOGIES = {"dial-out": {"relay": False}, "relay": {"relay": True}}
+# byte goes through the relay's router in its own namespace. Plain, and --secure: TLS with
+# mutual authentication on every link (the robot dialling out presents its identity, the local
+# router and the relay admit only the sites; the relay has an identity of its own).
+TOPOLOGIES = {
+    "dial-out": {"relay": False, "secure": False},
+    "relay": {"relay": True, "secure": False},
+    "dial-out-tls": {"relay": False, "secure": True},
+    "relay-tls": {"relay": True, "secure": True},
+}
+LAB_ADDRESSES = ("10.77.0.1", "10.77.0.2", "10.77.1.1", "10.77.2.1")  # every address a router dials in the lab
 
 
 @pytest.mark.parametrize("topology", list(TOPOLOGIES))
@@ -369,11 +377,14 @@ def test_topologies_stream_and_command_end_to_end(tmp_path, topology):
         **os.environ,
         "STATE_DIR": str(tmp_path / "state"),
         "PYTHON": sys.executable,
-        "LAB_TOPOLOGY": topology,
+        "LAB_TOPOLOGY": topology.removesuffix("-tls"),
         "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
     }
     env.pop("FARSIDE", None)
     env.pop("LAB_LINK", None)
+    certs = make_certs(tmp_path / "certs", hosts=LAB_ADDRESSES) if TOPOLOGIES[topology]["secure"] else None
+    if certs:
+        env["LAB_SECURE"] = str(certs.path)
 
     def run(*args: str) -> subprocess.CompletedProcess:
         done = subprocess.run([str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=30)
@@ -400,7 +411,13 @@ def test_topologies_stream_and_command_end_to_end(tmp_path, topology):
             run("run-relay", "-d")
         run("run-remote", "-d", "--set", "camera_main.fps=5")
         run("run-local", "-d")
-        robot = Probe(env, tmp_path, "remote", "tcp/127.0.0.1:7447", "watch")
+        # Beside the robot: its loopback listener is TLS too when secure (the services get a
+        # plain one of their own): there as the read-only monitor.
+        robot = (
+            Probe(env, tmp_path, "remote", "tls/127.0.0.1:7447", "watch", str(certs.path))
+            if certs
+            else Probe(env, tmp_path, "remote", "tcp/127.0.0.1:7447", "watch")
+        )
         operator = Probe(env, tmp_path, "local", "tcp/127.0.0.1:7448", "program")
         probes += [robot, operator]
         submitted = operator.first(lambda line: "program" in line, 150.0)
@@ -411,6 +428,7 @@ def test_topologies_stream_and_command_end_to_end(tmp_path, topology):
     finally:
         for p in probes:
             p.stop()
+        _keep_logs(env["STATE_DIR"], tmp_path / "logs")
         run("down")
     assert done, "the program never ended"
     assert {tuple(e)[2] for e in done["ends"] if e[0] == pid} == {"done"}

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -23,8 +24,10 @@ def test_a_plain_relay_beyond_loopback_is_refused_without_insecure():
 def test_the_relay_refuses_what_it_cannot_be():
     with pytest.raises(ValueError, match="at least one --listen"):
         RelayConfig(listen=())
-    with pytest.raises(ValueError, match="no TLS identity"):
-        RelayConfig(listen=("tcp/127.0.0.1:7447",), link="quic")
+    with pytest.raises(ValueError, match="needs the site certificates"):
+        RelayConfig(listen=("tcp/127.0.0.1:7447",), link="quic")  # UDP with TLS: only with --secure
+    with pytest.raises(ValueError, match="is missing"):
+        RelayConfig(listen=("tcp/127.0.0.1:7447",), secure=Path("/nonexistent")).zenoh()
     assert RelayConfig(listen=("tcp/127.0.0.1:7447",), link="udp").zenoh().listen == (
         f"udp/127.0.0.1:7447?{UDP_LINK_OPTIONS}",
     )

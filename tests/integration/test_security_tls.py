@@ -27,7 +27,7 @@ from common.node import Node, wait_for
 from common.processes import free_port
 from common.security.acl import command_puts, command_queries, remote_acl
 from common.security.certs import IDENTITIES, CertDir, make_certs
-from common.security.zenoh_tls import client_settings
+from common.security.zenoh_tls import client_settings, local_router_settings, relay_router_settings
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.robot_client import RobotClient
 from tests.sites import farside, stop_process
@@ -131,7 +131,8 @@ def test_acl_allows_every_key_the_local_site_commands() -> None:
     acl = remote_acl(KEYS)
     assert acl["default_permission"] == "deny" and acl["enabled"] is True
     names = {n for s in acl["subjects"] for n in s.get("cert_common_names", [])}
-    assert names == {IDENTITIES["local"], IDENTITIES["monitor"]}  # the remote's own cert grants nothing
+    # The remote's own cert grants nothing; the relay forwards for the local site (its ACL admits the sites only).
+    assert names == {IDENTITIES["local"], IDENTITIES["relay"], IDENTITIES["monitor"]}
 
 
 def test_authorised_local_site_runs_a_program_over_tls(sites: SecureSites) -> None:
@@ -229,12 +230,43 @@ def test_a_missing_certificate_is_a_clear_error(tmp_path: Path) -> None:
     assert result.returncode == 2 and "farside certs" in result.stderr
 
 
-def test_secure_local_site_refuses_to_listen_beyond_loopback(certs: CertDir) -> None:
-    """Whatever reaches the local router goes on to the robot as the local site: loopback only."""
-    result = subprocess.run(
-        farside("local", "--secure", str(certs.path), "--connect", "tls/127.0.0.1:1", "--listen", "tcp/0.0.0.0:7448"),
-        capture_output=True,
-        text=True,
-        timeout=60,
+@pytest.mark.parametrize("router", ["local", "relay"])
+def test_the_router_a_site_dials_admits_only_the_sites(certs: CertDir, router: str) -> None:
+    """A robot dialling out to the operator's router, or both sites dialling a relay: that router
+    listens on TLS and admits only the sites. The monitor's identity, from the same CA, sends
+    nothing through it to the robot and reads nothing of it."""
+    settings = local_router_settings(certs) if router == "local" else relay_router_settings(certs)
+    tls_ep, plain_ep = f"tls/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    listen = (tls_ep, plain_ep) if router == "local" else (tls_ep,)  # the local site's services: loopback TCP
+    # The operator: a local service on the plain listener, or the local site's identity at the relay.
+    operator_conf = (
+        ZenohConfig(mode="client", connect=(plain_ep,))
+        if router == "local"
+        else ZenohConfig(mode="client", connect=(tls_ep,), extra=client_settings(certs, "local"))
     )
-    assert result.returncode == 2 and "loopback only" in result.stderr
+    target, state = KEYS.arm_target, KEYS.arm_state
+    with (
+        open_session(ZenohConfig(mode="router", listen=listen, extra=settings)),
+        open_session(ZenohConfig(mode="client", connect=(tls_ep,), extra=client_settings(certs, "remote"))) as robot,
+        open_session(operator_conf) as operator,
+        open_session(
+            ZenohConfig(mode="client", connect=(tls_ep,), extra=client_settings(certs, "monitor"))
+        ) as intruder,
+    ):
+        to_robot: list[bytes] = []
+        robot.declare_subscriber(target, lambda smp: to_robot.append(smp.payload.to_bytes()))
+        seen = {"operator": 0, "intruder": 0}
+        operator.declare_subscriber(state, lambda _smp: seen.__setitem__("operator", seen["operator"] + 1))
+        intruder.declare_subscriber(state, lambda _smp: seen.__setitem__("intruder", seen["intruder"] + 1))
+
+        def both_ways() -> bool:
+            operator.put(target, b"operator")
+            intruder.put(target, b"intruder")
+            robot.put(state, b"state")
+            return b"operator" in to_robot and seen["operator"] > 0
+
+        assert wait_for(both_ways, 15.0, period_s=0.1), "the sites did not reach each other through the router"
+        for _ in range(20):  # the intruder keeps trying while the sites talk
+            both_ways()
+            time.sleep(0.05)
+    assert b"intruder" not in to_robot and seen["intruder"] == 0, (to_robot.count(b"intruder"), seen)
