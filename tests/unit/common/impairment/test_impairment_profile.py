@@ -17,6 +17,8 @@ def test_every_named_profile_loads_and_parses_by_name():
         assert parse_profile(name.upper()) == profile  # names are case-insensitive
     assert profiles["none"].to_remote.is_perfect and profiles["none"].to_local.is_perfect
     assert profiles["lossy"].to_remote.loss_pct == 10  # the issue's exactly-once stress rate
+    jittery = profiles["jittery"].to_local  # issue 12's 150 ms / 40 ms / 7 % case
+    assert (jittery.latency_ms, jittery.jitter_ms, jittery.loss_pct) == (150, 40, 7)
     congested = profiles["congested"]
     assert congested.to_local.rate_mbit is not None and congested.to_remote.rate_mbit is not None
     assert profiles["satellite"].to_local.latency_ms >= 240  # physics of a geostationary hop
