@@ -262,14 +262,17 @@ class Drive:
             [self.start_pose[0] + c * d[0] - s * d[1], self.start_pose[1] + s * d[0] + c * d[1], odom_pose[2] + turn]
         )
 
+    def _seen(self) -> np.ndarray:
+        o = self.odom
+        return self.in_world(np.array([o.x_m, o.y_m, o.yaw_rad]))
+
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         """The pose the person steers by, and where the base would come to rest if it let go
         now: the seen odometry (as late as the link makes it) for both or, with ``predict``,
         where the drive messages already sent will have put the base once a command sent now
         takes effect, and its stop from there (the predictive display the page draws, predict.py)."""
-        o = self.odom
         if not self.config.predict:
-            seen = self.in_world(np.array([o.x_m, o.y_m, o.yaw_rad]))
+            seen = self._seen()
             return seen, seen
         with self._lock:  # the page's own latency (input event -> applied), not the console's
             delay_s = float(np.median(self.latency_ms[-20:])) / 1000 if self.latency_ms else None
@@ -315,6 +318,7 @@ class Drive:
             stops_at = float(np.linalg.norm(self.goal - rest[:2]))  # letting go now, it stops this far off
             if stops_at < cfg.goal_tolerance_m * 0.5 and not held:
                 reached = True
+                self.steps["let_go"] = {"rest_xy_m": _xy(rest), "seen_xy_m": _xy(self._seen())}
                 break
             target, left_m = carrot(self.path, pose[:2], cfg.lookahead_m)
             d = target - pose[:2]
@@ -343,6 +347,7 @@ class Drive:
         self.drive_time_s = time.monotonic() - self.start_s
         await asyncio.sleep(1.5)  # the base comes to rest (its final pose is scored); the page stays in control
         self._recording.clear()
+        self.steps["seen_at_rest_xy_m"] = _xy(self._seen())  # by odometry: against the truth's final pose
         await page.send({"type": "control", "op": "release"})
         self.steps["refusals"] = [a for a in page.answers if not a.get("ok")][:5]
         if not reached:
@@ -398,6 +403,10 @@ class Drive:
             success and out.get("collisions", 1) == 0 and out.get("goal_error_m", math.inf) <= cfg.goal_tolerance_m
         )
         return out
+
+
+def _xy(pose: np.ndarray) -> list[float]:
+    return [round(float(v), 3) for v in pose[:2]]
 
 
 class _Page:
