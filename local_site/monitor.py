@@ -7,7 +7,8 @@ Does:      decodes every colour and depth frame it takes (each once; an H.264 pi
            stream the frame rate, frames lost and capture-to-decoded latency; notes
            services arriving and leaving.
 Publishes: camera/<cam>/feedback (StreamFeedback, 5 Hz per stream, colour and depth): how
-           each stream arrives, so the camera fits each rate to the link; its measurements
+           each stream arrives, so the camera fits each rate to the link (also for the
+           ``feedback_cameras``, measured but not decoded); its measurements
            in its health stats, and a status line in the log every ``report_period_s``:
            ``camera/<cam>/{fps,latency_p50_ms,...}`` for RGB-D frames (colour and depth
            decoded, at the depth's rate), ``camera/<cam>/color/{fps,latency_p50_ms,...}``
@@ -36,6 +37,10 @@ from local_site.stream_feedback import FeedbackMeter
 @dataclass(frozen=True)
 class MonitorConfig:
     cameras: tuple[str, ...] = ("main",)
+    # Cameras whose arrivals are only measured and fed back, never decoded here: without
+    # feedback a camera keeps its configured rates whatever the link (the overhead's 2 fps of
+    # ~1 MB depth in pick and place flooded LTE and took the main colour down to ~4 fps).
+    feedback_cameras: tuple[str, ...] = ()
     report_period_s: float = 5.0
     stale_ms: float = 500.0  # a stream with no frame for this long is flagged stale
 
@@ -142,10 +147,23 @@ class CameraStream:
         return out
 
 
+class FeedbackOnly:
+    """A camera's arrivals measured and fed back (so it fits its rates to the link), no decode."""
+
+    def __init__(self, node: Node, camera: str) -> None:
+        self.arrivals = FeedbackMeter(node, camera)
+        self.feedback_out = node.publisher(node.keys.camera_feedback(camera), priority=zenoh.Priority.DATA_HIGH)
+
+    def publish_feedback(self) -> None:
+        for stream in CAMERA_STREAMS:
+            self.feedback_out.put(self.arrivals.feedback(stream))
+
+
 class Monitor:
     def __init__(self, node: Node, config: MonitorConfig) -> None:
         self.node, self.config = node, config
         self.streams = [CameraStream(node, cam, config.stale_ms) for cam in config.cameras]
+        self.fed_back = [FeedbackOnly(node, cam) for cam in config.feedback_cameras if cam not in config.cameras]
         self.arm_rate, self.odom_rate = RateMeter(), RateMeter()
         self.alive: set[str] = set()
         node.subscribe(node.keys.arm_state, ArmState, lambda _m: self.arm_rate.tick())
@@ -170,6 +188,8 @@ class Monitor:
             for s in self.streams:
                 s.publish_feedback()
                 stats.update(s.stats())
+            for f in self.fed_back:
+                f.publish_feedback()
             self.node.stats.update(stats)
             self.node.rerun.scalars("", {k: v for k, v in stats.items() if k.startswith("camera/")})
             self.node.rerun.scalars(
