@@ -218,7 +218,22 @@ def table(results: list[dict[str, Any]]) -> str:
         for r in results
         if "safe_stop_error" in r
     ]
+    notes += [note for r in results if "error" not in r for note in _no_frame_notes(r)]
     return "\n".join(rows + notes)
+
+
+def _no_frame_notes(r: dict[str, Any]) -> list[str]:
+    """Why a stream's latency has no figure: nothing of it was decoded in the run (over UDP a
+    ~1 Mbit depth frame needs every datagram), with what did arrive."""
+    notes = []
+    for name, s in r["streams"].items():
+        if not s["fps"] > 0:
+            notes.append(
+                f"{r['profile']} over {r.get('link', 'tcp')}: no {'colour frame' if name == 'color' else 'RGB-D pair'} "
+                f"decoded, so no latency figure ({'colour' if name == 'color' else 'depth'} arriving at "
+                f"{s['arrived_fps']} frames/s, {s['mbit_s']} Mbit/s, queueing {s['queue_delay_ms']} ms)"
+            )
+    return notes
 
 
 def _stop_cell(r: dict[str, Any]) -> str:
