@@ -60,6 +60,15 @@ class RemoteControl:
         """The robot obeys ``holder`` now: it granted its claim, and that lease cannot have lapsed yet."""
         return self._granted and time.monotonic() < self._granted_until_s
 
+    def why_not(self) -> str:
+        """Why ``granted`` is False (the robot's answer, or a grant too old to count)."""
+        if self._granted and time.monotonic() >= self._granted_until_s:
+            return (
+                f"no fresh answer from the robot: its last grant could have lapsed ({self._lease_s():g} s lease); "
+                "waiting for its answer"
+            )
+        return self.reason
+
     @property
     def robot_holder(self) -> str:
         """Who the robot says holds control ("" = free or not heard from)."""

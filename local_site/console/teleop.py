@@ -104,9 +104,9 @@ class Teleop:
         if not control.granted:
             holder = control.robot_holder
             return (
-                f"the robot has not granted control yet: {control.reason}"
+                f"the robot has not granted control yet: {control.why_not()}"
                 if not holder or holder == who.robot_holder
-                else f"the robot is controlled by {holder!r}: {control.reason}"
+                else f"the robot is controlled by {holder!r}: {control.why_not()}"
             )
         return None
 
