@@ -31,11 +31,12 @@ from typing import Any
 import aiohttp
 import numpy as np
 
-from common.messages import Odometry, ServiceHealth, SimTruth
+from common.messages import BasePose, Odometry, ServiceHealth, SimTruth
 from common.node import Node
 from common.transforms import planar_of
 from local_site.console.predict import FOOTPRINT_HALF_M, BasePredictor
 from local_site.planning.occupancy import OccupancyGrid
+from local_site.planning.pose_correction import PoseCorrection
 from local_site.planning.route import RouteError, plan_route
 from local_site.scenarios.runner import Pace, run_scenario
 
@@ -181,11 +182,15 @@ class Drive:
         self.latency_ms: list[float] = []
         self._events: list[int] = []  # input events (time.time_ns) still waiting for their command to apply
         self.predictor = BasePredictor()  # the drive messages sent and the odometry back: the prediction
+        # The base as the overhead camera shows it (perception's fits), correcting the odometry's
+        # drift as the planner does: the person watches the picture, not only the numbers.
+        self.correction = PoseCorrection()
         self._lock = threading.Lock()
         self._recording = threading.Event()
         self.node.watch_liveliness(keys.alive_pattern("*"), self._on_alive)
         self.node.subscribe(keys.sim_truth, SimTruth, self._on_truth)
         self.node.subscribe(keys.base_odom, Odometry, self._on_odom)
+        self.node.subscribe(keys.perception_base_pose, BasePose, self.correction.on_fit)
         self.node.subscribe(keys.health("local", "console"), ServiceHealth, self._on_console_health)
 
     def _on_alive(self, key: str, up: bool) -> None:
@@ -205,6 +210,7 @@ class Drive:
         """An input event's command is applied at the first base tick whose cmd_vel was sent after it."""
         self.odom = msg
         self.predictor.on_odom(msg)
+        self.correction.on_odom(msg)
         with self._lock:
             while self._events and msg.cmd_vel_stamp_ns >= self._events[0]:
                 self.latency_ms.append((msg.stamp_ns - self._events.pop(0)) / 1e6)
@@ -254,7 +260,10 @@ class Drive:
         return asyncio.run(self._drive())
 
     def in_world(self, odom_pose: np.ndarray) -> np.ndarray:
-        """An odometry-frame pose (x, y, yaw) in the world, as the person sees the course."""
+        """An odometry-frame pose (x, y, yaw) in the world, as the person sees the course: by
+        the camera's fits of the base once one was used, else from where the base started."""
+        if self.correction.counts["used"] or self.correction.counts["resets"]:
+            return self.correction.world_pose(np.asarray(odom_pose, float))
         d = np.asarray(odom_pose[:2], float) - self.odom_at_start[:2]
         turn = self.start_pose[2] - self.odom_at_start[2]
         c, s = math.cos(turn), math.sin(turn)
@@ -347,7 +356,8 @@ class Drive:
         self.drive_time_s = time.monotonic() - self.start_s
         await asyncio.sleep(1.5)  # the base comes to rest (its final pose is scored); the page stays in control
         self._recording.clear()
-        self.steps["seen_at_rest_xy_m"] = _xy(self._seen())  # by odometry: against the truth's final pose
+        self.steps["seen_at_rest_xy_m"] = _xy(self._seen())  # odometry (corrected): against the truth's final pose
+        self.steps["camera_fits"] = dict(self.correction.counts)
         await page.send({"type": "control", "op": "release"})
         self.steps["refusals"] = [a for a in page.answers if not a.get("ok")][:5]
         if not reached:
