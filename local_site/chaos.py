@@ -36,6 +36,7 @@ import math
 import os
 import random
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -281,6 +282,12 @@ class WeldPathResume(WeldPath):
         return self.report(success=True, registration=registration, taught=taught, truth_points=truth_points)
 
 
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _operator(scenario: str, endpoint: str, seed: int, report: Path, log_level: str, settings: dict[str, Any]):
     return start_child(
         [
@@ -362,7 +369,12 @@ def run_one(
     fault = Fault.draw(seed, scenario, window_s)
     log.info("chaos seed %d: %s", seed, fault)
     remote_args: tuple[str, ...] = ()
+    local_args: tuple[str, ...] = ("--set", "console.port=0")
     settings: dict[str, Any] = {}
+    if scenario == "weld-path":  # the handheld device on a port of its own: another run's bridge takes none of it
+        imu = _free_udp_port()
+        local_args += ("--set", f"imu_bridge.device={json.dumps(f'udpin:127.0.0.1:{imu}')}")
+        settings = {"imu_target": f"udpout:127.0.0.1:{imu}"}
     if scenario == "pick-place":
         remote_args = tuple(
             a for o in pick_place_overrides(clutter="easy", objects=objects, seed=seed) for a in ("--set", o)
@@ -378,7 +390,7 @@ def run_one(
             seed=seed,
             log_level=log_level,
             remote_args=remote_args,
-            local_args=("--set", "console.port=0"),
+            local_args=local_args,
         ) as sites,
         open_session(ZenohConfig(mode="client", connect=(sites.local_endpoint,))) as session,
         Node(session, keys=Keys(load_site(DEPLOY_DIR / "local_site.toml").robot), site="local", name="chaos") as node,
@@ -506,7 +518,7 @@ def _resume(
     if any(pid.startswith("teach-") and "done" in s for pid, s in watch.programs_copy().items()):
         return {"completed": False, "how": "not resumed: the weld was done once already (a second would run it twice)"}
     stop = threading.Event()
-    weld = WeldPathResume(node, WeldPathConfig(seed=seed), Pace(stop))
+    weld = WeldPathResume(node, WeldPathConfig(seed=seed, imu_target=settings["imu_target"]), Pace(stop))
     try:
         report = weld.resume()
     except Exception as exc:  # a harness fault must not hide the other runs
