@@ -287,10 +287,9 @@ class RgbdStream:
         time. ``rgb=False``: as for ``next_color``, the depth decoded all the same.
 
         Only full-resolution depth unless ``coarse``: on a thin link the camera sends its depth
-        in pixel blocks, and one whole frame at least every 1 / ``min_depth_fps`` (2 s) and
-        whenever a take here waits for one (asked for on ``camera/<cam>/keyframe``, at most
-        twice a second), which is what registration, clicks and maps get (their accuracy is
-        the full frame's). A
+        in pixel blocks, and a whole frame whenever a take here waits for one (asked for on
+        ``camera/<cam>/keyframe``, at most twice a second; the camera paces them to the link),
+        which is what registration, clicks and maps get (their accuracy is the full frame's). A
         consumer that shows or measures the stream (the monitor) takes every frame, blocks
         brought back to the camera's grid."""
         with self._taking():

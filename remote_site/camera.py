@@ -12,8 +12,8 @@ Does:      at up to ``fps`` (lower while the link cannot carry it: stream_rate.p
            ``depth_fps`` of those frames also adds Kinect-like depth noise and encodes depth
            as uint16 millimetres, lossless (``depth_codec``: zstd or png). Colour and depth have their own rates: on a thin link
            the depth slows first (below ``depth_downscale_below_fps`` in 2x2, then 4x4 pixel
-           blocks instead, up to ``max_depth_scale``, with a whole frame at least every
-           1 / ``min_depth_fps`` for the consumers that need it), then the H.264 bitrate (set live in x264, down to
+           blocks instead, up to ``max_depth_scale``, with whole frames when a consumer that
+           needs them asks, paced to the link), then the H.264 bitrate (set live in x264, down to
            ``min_h264_bitrate_kbps``), and only then the colour's rate. Rendering and encoding run in two threads (OpenCV releases
            the GIL), newest frame only; the colour goes out before its depth is encoded.
 Publishes: camera/<cam>/color (ColorFrame, priority DATA), camera/<cam>/depth (DepthFrame,
@@ -72,7 +72,6 @@ STARTUP_S = 2.0
 # 10 µm: ~0.006 px at 1 m) shows the same picture: it is not rendered again. An idle scene
 # then costs the camera its encoding and depth noise, not ~14 ms of software GL per frame.
 STILL_QPOS = 1e-5
-WHOLE_DEPTH_GAP_S = 0.5  # whole depth frames asked for (while the depth is in blocks) go no closer than this
 
 
 @dataclass(frozen=True)
@@ -373,16 +372,16 @@ class CameraService:
     def _depth_scale_for(self, frame: RawFrame) -> int | None:
         """The block size to send this frame's depth in, or None: no depth with this frame.
 
-        The depth's rate and block size are the link controller's; but a whole frame (1) goes
-        at least every 1 / ``min_depth_fps``, and when a consumer asked for one (registration,
-        clicks and maps take only whole frames) the next frame's depth goes whole, due or not,
-        at most every ``WHOLE_DEPTH_GAP_S``."""
+        The depth's rate and block size are the link controller's; but when a consumer asked
+        for a whole frame (registration, clicks and maps take only whole frames) the next
+        frame's depth goes whole, due or not, at most every ``DepthScale.whole_gap_s`` (0.5 s,
+        longer on a link that queues them)."""
         since_whole_ns = frame.capture_ns - self._last_whole_depth_ns
-        asked = self._whole_depth_asked and since_whole_ns >= WHOLE_DEPTH_GAP_S * 1e9
+        asked = self._whole_depth_asked and since_whole_ns >= self.rates.depth_scale.whole_gap_s * 1e9
         if not asked and not self._depth_due(frame):
             return None
         scale = self.rates.depth_scale.scale
-        if asked or scale == 1 or since_whole_ns >= 1e9 / self.config.min_depth_fps:
+        if asked or scale == 1:
             self._whole_depth_asked = False  # any whole frame answers the request
             self._last_whole_depth_ns = frame.capture_ns
             return 1

@@ -158,13 +158,25 @@ class DepthScaleConfig:
     downscale_below_fps: float = 5.0  # a cut below this halves the resolution instead (issue 11: depth >= 5 fps on lte)
     probe_after_s: float = 10.0  # at 4x that rate (or its top) this long: try twice the resolution
     max_probe_after_s: float = 80.0  # a probe cut back at once waits twice as long before the next, up to this
+    # Whole frames asked for while in blocks (registration, clicks) go at most this often;
+    # the gap doubles (up to max_whole_gap_s) whenever the depth queues, and shrinks back while it does not.
+    min_whole_gap_s: float = 0.5
+    max_whole_gap_s: float = 8.0
 
     def __post_init__(self) -> None:
         if self.max_scale not in (1, 2, 4):
             raise ValueError(f"max_scale must be 1, 2 or 4, got {self.max_scale}")
-        values = (self.downscale_below_fps, self.probe_after_s, self.max_probe_after_s)
+        values = (
+            self.downscale_below_fps,
+            self.probe_after_s,
+            self.max_probe_after_s,
+            self.min_whole_gap_s,
+            self.max_whole_gap_s,
+        )
         if not all(math.isfinite(v) and v > 0 for v in values) or self.max_probe_after_s < self.probe_after_s:
             raise ValueError("depth scale settings must be positive, max_probe_after_s >= probe_after_s")
+        if self.max_whole_gap_s < self.min_whole_gap_s:
+            raise ValueError("max_whole_gap_s must be >= min_whole_gap_s")
 
 
 class DepthScale:
@@ -183,6 +195,8 @@ class DepthScale:
         self.config = config
         self.scale = 1
         self.changes = 0
+        self.whole_gap_s = config.min_whole_gap_s  # asked-for whole frames go no closer than this
+        self._last_gap_growth_s = -math.inf
         self._wait_s = config.probe_after_s
         self._probed_s = -math.inf
         self._top_since_s: float | None = None
@@ -200,6 +214,17 @@ class DepthScale:
             min(self.config.max_probe_after_s, 2 * self._wait_s) if failed_probe else self.config.probe_after_s
         )
         self._top_since_s = None
+
+    def pace_whole_frames(self, depth_congested: bool, now_s: float, hold_s: float) -> None:
+        """Whole frames cost scale^2 blocks: a link that queues them gets them ever less often
+        (twice the gap per ``hold_s`` while the depth queues; x0.9 per feedback while it does not)."""
+        cfg = self.config
+        if depth_congested:
+            if now_s - self._last_gap_growth_s >= hold_s:
+                self.whole_gap_s = min(cfg.max_whole_gap_s, 2.0 * self.whole_gap_s)
+                self._last_gap_growth_s = now_s
+        else:
+            self.whole_gap_s = max(cfg.min_whole_gap_s, 0.9 * self.whole_gap_s)
 
     def maybe_up(self, depth: StreamRate, now_s: float, *, congested: bool) -> None:
         """After each feedback: once the depth has kept a rate at which the finer depth would
@@ -276,6 +301,8 @@ class ColorDepthRates:
         self._last_feedback_s[fb.stream] = now_s
         self._arrived_fps[fb.stream] = fb.frames / fb.window_s
         self._congested[fb.stream] = own.congested = own.judge(fb, sending=sending)
+        if fb.stream == "depth":
+            self.depth_scale.pace_whole_frames(self._congested["depth"], now_s, self.depth.config.hold_s)
         if now_s - self._last_decrease_s >= max(self.color.config.hold_s, self.depth.config.hold_s):
             self._adjust(fb, now_s, dt, sending=sending)
         self.depth_scale.maybe_up(self.depth, now_s, congested=self.congested)

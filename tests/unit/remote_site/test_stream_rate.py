@@ -331,3 +331,20 @@ def test_bad_depth_scale_settings_are_refused():
     for kwargs in (dict(max_scale=3), dict(downscale_below_fps=0.0), dict(probe_after_s=20, max_probe_after_s=10)):
         with pytest.raises(ValueError):
             DepthScaleConfig(**kwargs)
+
+
+def test_whole_frames_asked_for_are_paced_to_a_link_that_queues_them():
+    """A whole frame is 16 of 4x4 blocks: on a satellite link teaching's constant asking
+    (twice a second) flooded the 3 Mbit/s and the colour was cut for it."""
+    rates = scaled_rates()
+    gap = rates.depth_scale.whole_gap_s
+    assert gap == 0.5
+    t = 0.0
+    for _ in range(20):  # the depth queues
+        t += 0.2
+        rates.on_feedback(stream_feedback("depth", frames=2, queue_ms=400), now_s=t)
+    assert rates.depth_scale.whole_gap_s == 8.0
+    for _ in range(50):  # it no longer does: back to twice a second
+        t += 0.2
+        rates.on_feedback(stream_feedback("depth", frames=2, queue_ms=0), now_s=t)
+    assert rates.depth_scale.whole_gap_s == 0.5
