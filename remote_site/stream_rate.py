@@ -254,7 +254,8 @@ class ColorDepthRates:
     A depth at its floor whose frames only queue (behind the colour, at a lower priority; a
     0.5 fps stream's latency is its own serialisation) cuts nothing: cutting the colour for
     it ratcheted the colour down to ~1 fps on LTE. A depth at its floor that is lost or does
-    not arrive at all still makes the colour give way, so the colour cannot starve it. While the colour
+    not arrive at all still makes the colour's bitrate give way, so the colour cannot starve
+    it, but never the colour's rate. While the colour
     keeps up it climbs back, its rate first and then its bitrate, whatever the depth says;
     the depth climbs only once nothing is congested and the colour is whole. One decrease
     per ``hold_s`` for all of them, so the feedback of one can show before the next.
@@ -318,6 +319,11 @@ class ColorDepthRates:
                 return  # at its floor and only queued: that is the depth's own wait; the colour is not cut for it
             elif bitrate is not None and not bitrate.at_floor:
                 bitrate.decrease()
+            elif fb.stream == "depth":
+                # Starved at its floor, the colour's bitrate at its own: the colour's rate is cut
+                # only for the colour's congestion (over satellite udp QUIC carries ~0.3 Mbit/s,
+                # the depth never fits, and cutting the colour for it took it to ~1 fps).
+                return
             else:
                 self.color.decrease(self._arrived_fps["color"], now_s)
             self._last_decrease_s = now_s

@@ -250,6 +250,10 @@ def test_a_depth_at_its_floor_that_is_lost_still_makes_the_colour_give_way():
     t += 1.0
     rates.on_feedback(stream_feedback("depth", frames=0), now_s=t)  # sent, none arrived
     assert rates.bitrate.kbps == pytest.approx(1280) and rates.color.fps == 30
+    for _ in range(30):  # a link that never carries the depth (satellite over udp): the bitrate
+        t += 1.0  # gives way to its floor, the colour's rate never does
+        rates.on_feedback(stream_feedback("depth", frames=0), now_s=t)
+    assert rates.bitrate.at_floor and rates.color.fps == 30 and rates.color.decreases == 0
 
 
 # --- the depth's resolution (DepthScale) --------------------------------------------------
