@@ -304,10 +304,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--disturb",
         action="append",
-        choices=("slip",),
+        choices=("slip", "nudge", "obstacle"),
         default=[],
         help="pick-place: disturbances, seeded (repeatable): slip = odometry drift (a few %% scale "
-        "error and a yaw bias while moving), which the camera-corrected odometry must absorb",
+        "error and a yaw bias while moving), which the camera-corrected odometry must absorb; nudge = "
+        "an object slides 3-4.5 cm once the base drives; obstacle = a box lands on the route ahead of the base",
     )
     _impair_flag(demo)
     _rerun_flags(

@@ -53,7 +53,8 @@ def pick_place_overrides(*, clutter: str, objects: int, seed: int, disturb: tupl
     builds the same seeded world; the overhead camera streams faster, the side camera
     (which sees nothing of this task) slower, to leave the CPU to the task. ``disturb``
     "slip": the base's odometry drifts, seeded: a 2-4 % scale error and a 0.005-0.015 rad/s
-    yaw bias while moving, either sign (constant through the run)."""
+    yaw bias while moving, either sign (constant through the run); "nudge": an object slides
+    a few cm once the base drives; "obstacle": a box lands ahead of the base on its route."""
     world = json.dumps(f"pick-place:{clutter}:{objects}:{seed}")
     out = (
         f"driver.world={world}",
@@ -62,6 +63,8 @@ def pick_place_overrides(*, clutter: str, objects: int, seed: int, disturb: tupl
         "camera_overhead.fps=2.0",
         "camera_main.fps=5.0",
     )
+    if {"nudge", "obstacle"} & set(disturb):  # the world changes under the planner (remote_site/disturbances.py)
+        out += (f"driver.disturb={json.dumps([d for d in disturb if d in ('nudge', 'obstacle')])}",)
     if "slip" in disturb:
         rng = random.Random(f"slip:{seed}")
         scale = rng.uniform(0.02, 0.04) * rng.choice((-1, 1))

@@ -49,6 +49,8 @@ from remote_site.arm_control import PROGRAM, STREAMING, ArmController, ArmLimits
 from remote_site.base_limits import BaseLimits, step_towards
 from remote_site.mecanum import MecanumGeometry
 from remote_site.sim import YoubotSim
+from remote_site.disturbances import Disturbances
+from remote_site.scenario_world import layout, parse_world
 from remote_site.world import load_scene
 
 GRIPPER_WIDTH_M = {"open": 2 * GRIPPER_OPEN_M, "close": 0.0}
@@ -68,8 +70,12 @@ class DriverConfig:
     world: str = ""  # a generated scenario world (remote_site.scenario_world), same in every service
     control_timeout_ms: float = 2000.0  # the control lease lapses after this long without a claim or renew
     control_state_hz: float = 5.0
+    disturb: tuple[str, ...] = ()  # pick-place worlds: "nudge", "obstacle" (remote_site/disturbances.py)
+    seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.disturb and not self.world:
+            raise ValueError("disturb needs a generated world (world = pick-place:...)")
         for name in ("state_rate_hz", "world_rate_hz", "truth_rate_hz"):
             rate = getattr(self, name)
             if not 0 < rate <= self.physics_rate_hz:
@@ -84,6 +90,11 @@ class Driver:
     def __init__(self, node: Node, config: DriverConfig) -> None:
         self.node, self.config = node, config
         self.sim = YoubotSim(load_scene(world=config.world), timestep_s=1.0 / config.physics_rate_hz)
+        self.disturbances = (
+            Disturbances(self.sim, layout(parse_world(config.world)), config.disturb, config.seed, node.log, node.notes)
+            if config.disturb
+            else None
+        )
         limits = ArmLimits(ARM_LIMITS_RAD[:, 0].copy(), ARM_LIMITS_RAD[:, 1].copy(), ARM_VELOCITY_LIMIT_RAD_S.copy())
         self.arm = ArmController(limits, deadman_s=config.deadman_ms / 1000.0)
         self.arm.reset(self.sim.arm_position)
@@ -281,6 +292,8 @@ class Driver:
         self.sim.gripper_reference(gripper)
         self.sim.base_velocity(self._base_applied)
         self.sim.step()
+        if self.disturbances is not None:
+            self.disturbances.update()
         if aborted is not None:
             self.report_status(
                 ProgramStatus(

@@ -52,6 +52,12 @@ HARD_PASSAGE_M = 0.7  # every gap in the hard walls
 HARD_WALL_X_M, HARD_WALL_HALF_M = (0.75, 1.85), (0.08, 0.12)
 HARD_CORRIDOR_M = HARD_WALL_X_M[1] - HARD_WALL_X_M[0] - 2 * HARD_WALL_HALF_M[1]  # the least: 0.86 m
 OVERHEAD_FOVY_DEG = 62.0
+# The box that --disturb obstacle drops into the route (remote_site/disturbances.py): in every
+# pick-place world, so the driver and the cameras build the same model; parked on the floor
+# far outside the arena and every camera's view until then.
+DROPPED_OBSTACLE = "obstacle_dropped"
+DROPPED_OBSTACLE_HALF_M = (0.12, 0.12, 0.15)
+DROPPED_PARK_XY_M = (0.0, 40.0)
 _REMOVED_BODIES = (
     "table",
     "workpiece",
@@ -100,10 +106,26 @@ class Layout:
     obstacles: tuple[tuple[float, float, float, float, float], ...]  # (x, y, hx, hy, hz)
 
 
-def _planar(pose: tuple[float, float, float], local_xy: tuple[float, float]) -> tuple[float, float]:
+def planar(pose: tuple[float, float, float], local_xy: tuple[float, float]) -> tuple[float, float]:
     x, y, yaw = pose
     c, s = math.cos(yaw), math.sin(yaw)
     return (x + c * local_xy[0] - s * local_xy[1], y + s * local_xy[0] + c * local_xy[1])
+
+
+def bottle_spot_ok(
+    p: tuple[float, float], others: list[tuple[float, float]], reach_m: tuple[float, float] = (0.20, 0.27)
+) -> bool:
+    """A bottle at ``p`` (in the stand pose's frame) is within the arm's top-down reach,
+    ahead of the base's front edge with room for the map's growth, clear of the box and
+    of the ``others``."""
+    r = math.hypot(p[0] - ARM_AXIS_AHEAD_M, p[1])
+    clear_box = (
+        abs(p[0] - BOX_AHEAD_M) > BOX_OUTER_HALF_M + BOTTLE_RADIUS_M + 0.02
+        or abs(p[1]) > BOX_OUTER_HALF_M + BOTTLE_RADIUS_M + 0.02
+    )
+    return (
+        reach_m[0] <= r <= reach_m[1] and p[0] >= 0.35 and clear_box and all(math.dist(p, q) >= 0.065 for q in others)
+    )
 
 
 def _task_site(rng: np.random.Generator, k: int) -> tuple[tuple[float, float, float], list[tuple[float, float]]]:
@@ -114,19 +136,14 @@ def _task_site(rng: np.random.Generator, k: int) -> tuple[tuple[float, float, fl
         for _ in range(200):
             r, phi = rng.uniform(0.20, 0.27), math.radians(rng.uniform(15, 60)) * rng.choice((-1, 1))
             p = (ARM_AXIS_AHEAD_M + r * math.cos(phi), r * math.sin(phi))
-            clear_box = (
-                abs(p[0] - BOX_AHEAD_M) > BOX_OUTER_HALF_M + BOTTLE_RADIUS_M + 0.02
-                or abs(p[1]) > BOX_OUTER_HALF_M + BOTTLE_RADIUS_M + 0.02
-            )
-            # ahead of the base's front edge, with room for the map's growth
-            if p[0] >= 0.35 and clear_box and all(math.dist(p, q) >= 0.065 for q in local):
+            if bottle_spot_ok(p, local):
                 local.append(p)
                 if len(local) == k:
                     return pose, local
     raise RuntimeError("could not place the bottles")  # not reached for k <= 4
 
 
-def _gap_ok(a: tuple[float, ...], b: tuple[float, ...], gap_m: float) -> bool:
+def gap_ok(a: tuple[float, ...], b: tuple[float, ...], gap_m: float) -> bool:
     """Axis-aligned boxes (x, y, hx, hy) at least ``gap_m`` apart along some axis."""
     return abs(a[0] - b[0]) - a[2] - b[2] >= gap_m or abs(a[1] - b[1]) - a[3] - b[3] >= gap_m
 
@@ -159,7 +176,7 @@ def _obstacles(rng: np.random.Generator, clutter: str) -> list[tuple[float, floa
             float(rng.uniform(0.1, 0.3)),
             float(rng.uniform(0.12, 0.3)),
         )
-        if all(_gap_ok(cand, o, gap) for o in out):
+        if all(gap_ok(cand, o, gap) for o in out):
             out.append(cand)
             if len(out) == count:
                 break
@@ -170,7 +187,7 @@ def layout(world: WorldSpec) -> Layout:
     rng = np.random.default_rng(world.seed)
     pose, local = _task_site(rng, world.objects)
     obstacles = _obstacles(rng, world.clutter)
-    return Layout(pose, _planar(pose, (BOX_AHEAD_M, 0.0)), tuple(_planar(pose, p) for p in local), tuple(obstacles))
+    return Layout(pose, planar(pose, (BOX_AHEAD_M, 0.0)), tuple(planar(pose, p) for p in local), tuple(obstacles))
 
 
 def apply(spec: mujoco.MjSpec, world: WorldSpec) -> Layout:
@@ -223,4 +240,10 @@ def apply(spec: mujoco.MjSpec, world: WorldSpec) -> Layout:
             condim=4,
             rgba=[*rgb, 1.0],
         )
+    hx, hy, hz = DROPPED_OBSTACLE_HALF_M
+    dropped = wb.add_body(name=DROPPED_OBSTACLE, pos=[*DROPPED_PARK_XY_M, hz])
+    dropped.add_freejoint(name=f"{DROPPED_OBSTACLE}_joint")
+    dropped.add_geom(
+        name=DROPPED_OBSTACLE, type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, hz], mass=5.0, rgba=list(OBSTACLE_RGBA)
+    )
     return plan

@@ -57,8 +57,12 @@ class YoubotSim:
                 for g in range(model.ngeom)
                 if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
                 and not robot_geoms[g]
-                and model.body_dofnum[model.geom_bodyid[g]] == 0
                 and mujoco.mj_id2name(model, J.mjOBJ_GEOM, g)
+                # fixed, or an obstacle that moves (the box --disturb obstacle drops)
+                and (
+                    model.body_dofnum[model.geom_bodyid[g]] == 0
+                    or mujoco.mj_id2name(model, J.mjOBJ_GEOM, g).startswith("obstacle")
+                )
             ],
             dtype=int,
         )
@@ -125,6 +129,20 @@ class YoubotSim:
             -1, 4, 4
         )
         return poses, self.model.geom_size[ids].copy().reshape(-1, 3)
+
+    def place_free_body(
+        self, name: str, position_m: tuple[float, float, float | None], *, yaw_rad: float | None = None
+    ) -> None:
+        """Move a free body (a disturbance): to ``position_m`` (z None: its height now), at
+        rest, upright at ``yaw_rad`` if given, else as it was turned."""
+        joint = self.model.body_jntadr[_ids(self.model, mujoco.mjtObj.mjOBJ_BODY, (name,))[0]]
+        q, v = self.model.jnt_qposadr[joint], self.model.jnt_dofadr[joint]
+        x, y, z = position_m
+        self.data.qpos[q : q + 3] = [x, y, self.data.qpos[q + 2] if z is None else z]
+        if yaw_rad is not None:
+            self.data.qpos[q + 3 : q + 7] = [math.cos(yaw_rad / 2), 0.0, 0.0, math.sin(yaw_rad / 2)]
+        self.data.qvel[v : v + 6] = 0.0
+        mujoco.mj_forward(self.model, self.data)
 
     def robot_obstacle_contacts(self) -> int:
         """Contacts between any robot geom and any obstacle geom right now."""

@@ -2,7 +2,8 @@
 
 The route goes to the base in its odometry frame and is refreshed while it drives (the base
 stops a route nobody refreshes). On the way: a route the newest floor map blocks is planned
-again from where the base stands; a route the camera's correction of the odometry has moved
+again from where the base stands (when no re-plan avoids an obstacle close ahead, the base
+stops and the next few maps are tried; then the drive fails with the reason); a route the camera's correction of the odometry has moved
 is re-sent under an id that continues the old one; a route the robot ended because this
 site's heartbeat lapsed (a starved host) is resumed from here, a few times, not failed.
 Route ids are ``<tag>-<k>`` and never repeat one the base has ended.
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from common.messages import BaseRoute, Reply, TaskStatus
-from common.node import NO_ANSWER
+from common.node import NO_ANSWER, wait_for
 from common.transforms import invert_planar
 from local_site.planning.pose_correction import route_in_odom
 from local_site.planning.route import Route, RouteError
@@ -28,6 +29,11 @@ if TYPE_CHECKING:
     from local_site.planning.service import Plan, PlanningService
 
 OPERATOR_GONE = "operator gone"  # how the robot says it ended a route for this site's silence
+STOP_AHEAD_M = 1.0  # a new obstacle this close ahead that no re-plan avoids stops the base
+
+
+class NoWayAround(Exception):
+    """A new obstacle close ahead on the route, and no route around it from here."""
 
 
 class RouteDrive:
@@ -132,7 +138,17 @@ class RouteDrive:
             if time.monotonic() - last_check >= cfg.replan_check_s and self.svc.grid_count != checked_grid:
                 last_check, checked_grid = time.monotonic(), self.svc.grid_count
                 seg = rs.segment if rs is not None and rs.route_id == route_id else 0
-                new = self.replan_if_blocked(route, seg, plan)
+                try:
+                    new = self.replan_if_blocked(route, seg, plan)
+                except NoWayAround as blocked:
+                    # Stop short of it rather than drive on: the base rests once its route is
+                    # cancelled; then a few newer maps may show a way around (or that it was noise).
+                    self.svc.node.request(
+                        self.svc.node.keys.base_route, BaseRoute(route_id=route_id, op="cancel"), timeout_s=2.0
+                    )
+                    new = self.replan_while_stopped(plan, stop)
+                    if new is None:
+                        return f"{blocked}; the base stopped, and no way around it appeared"
                 if new is not None:
                     k += 1
                     self.svc.node.request(
@@ -209,8 +225,36 @@ class RouteDrive:
                 full, pose, plan.stand.xy_m, plan.stand.heading_rad, plan.items, plan.algorithm, self.svc.config.plan
             )
         except RouteError as exc:
-            self.svc.node.log.warning("re-plan failed (%s); keeping the route", exc.reason)
+            ahead_m = math.dist(hit[:2], pose[:2])
+            if ahead_m <= STOP_AHEAD_M:
+                raise NoWayAround(
+                    f"an obstacle appeared on the route at ({hit[0]:.2f}, {hit[1]:.2f}), {ahead_m:.2f} m ahead, "
+                    f"with no way around it from here ({exc.reason})"
+                ) from None
+            self.svc.node.log.warning("re-plan failed (%s); keeping the route for now", exc.reason)
             return None
+
+    def replan_while_stopped(self, plan: Plan, stop: threading.Event, maps: int = 5) -> Route | None:
+        """A route from where the base stands, tried on each of the next few floor maps."""
+        for _ in range(maps):
+            seen = self.svc.grid_count
+            if not wait_for(lambda: self.svc.grid_count != seen or stop.is_set(), 5.0) or stop.is_set():
+                return None
+            try:
+                with self.svc._lock:
+                    full = self.svc.grid
+                return replan_from(
+                    full,
+                    self.svc.pose(),
+                    plan.stand.xy_m,
+                    plan.stand.heading_rad,
+                    plan.items,
+                    plan.algorithm,
+                    self.svc.config.plan,
+                )
+            except RouteError as exc:
+                self.svc.node.log.warning("stopped before an obstacle: still no route (%s)", exc.reason)
+        return None
 
     def plan_leg(self, plan: Plan, leg: Leg, n: int) -> str:
         """Plan the route to leg ``n``'s stand point from where the base is; "" or why not."""

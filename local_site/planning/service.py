@@ -101,7 +101,7 @@ class PlanningConfig:
     route_refresh_s: float = 0.4  # the base stops if refreshes stop (its route_timeout_ms)
     replan_check_s: float = 1.0
     drive_timeout_s: float = 240.0
-    track_gate_m: float = 0.04  # a live object track farther than this from the planned position is not trusted
+    track_gate_m: float = 0.06  # a live object track farther than this from the planned position is not trusted (the objects stand >= 6.5 cm apart)
     lift_rise_m: float = 0.015  # after the ascent (7 cm up) a track this much higher was lifted (a track moves half
     # way to each detection, and the fingers hide part of the top face: it may read low)
     lift_check_timeout_s: float = 1.5  # wait for an overhead frame taken after the ascent (the camera runs at 2 fps)

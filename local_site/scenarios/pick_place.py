@@ -28,6 +28,7 @@ from common.messages import (
     Odometry,
     PlannedRoute,
     Reply,
+    ServiceHealth,
     SimTruth,
     TaskRequest,
     TaskStatus,
@@ -42,6 +43,7 @@ LOCAL = ("perception", "planning")
 FOOTPRINT_M = (0.58, 0.38)
 STILL_PLANNING = "still planning"  # the planner's refusal while it works on an earlier request
 BOX_INNER_HALF_M = 0.042  # what the world generator builds (the operator knows the box)
+DROPPED_OBSTACLE = "obstacle_dropped"  # the box --disturb obstacle drops, as the truth names it
 
 
 @dataclass(frozen=True)
@@ -196,6 +198,11 @@ class PickPlace:
             maxlen=60_000
         )  # (t, x, y, yaw), to score them
         self.node.subscribe(keys.perception_base_pose, BasePose, self._on_base_pose)
+        self.disturbances: dict[str, str] = {}
+        self.node.subscribe(keys.health("remote", "driver"), ServiceHealth, self._on_driver_health)
+
+    def _on_driver_health(self, msg: ServiceHealth) -> None:
+        self.disturbances.update({k: v for k, v in msg.notes.items() if k.startswith("disturb_")})
 
     def _on_alive(self, key: str, up: bool) -> None:
         name = "/".join(key.split("/")[-2:])
@@ -378,6 +385,7 @@ class PickPlace:
             "objects_total": cfg.objects,
             "algorithm": cfg.algorithm,
             "disturb": list(cfg.disturb),
+            "disturbances": dict(self.disturbances),  # what the remote site did (its driver's health notes)
             "steps": self.steps,
         }
         final = self.truth
@@ -389,9 +397,12 @@ class PickPlace:
         samples = self.samples
         if samples:
             poses = np.array([s.base_pose for s in samples])
+            # The clutter as it stood at the start, and a dropped box (--disturb obstacle) where it
+            # came to rest: it lands ahead of the base, so the poses before it land are farther.
             clutter = obstacle_prisms(
-                samples[0], lambda n: n.startswith("obstacle_") and not n.startswith("obstacle_box")
-            )
+                samples[0],
+                lambda n: n.startswith("obstacle_") and not n.startswith("obstacle_box") and n != DROPPED_OBSTACLE,
+            ) + obstacle_prisms(samples[-1], lambda n: n == DROPPED_OBSTACLE and "obstacle" in cfg.disturb)
             out["min_clearance_m"] = round(clearance_along(poses, clutter), 4)
             out["min_box_clearance_m"] = round(
                 clearance_along(poses, obstacle_prisms(samples[0], lambda n: n.startswith("obstacle_box"))), 4

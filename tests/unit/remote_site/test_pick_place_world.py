@@ -23,16 +23,17 @@ def test_the_same_spec_builds_the_same_world_and_another_seed_another() -> None:
 def test_the_world_has_the_objects_the_box_the_obstacles_and_the_markers() -> None:
     spec = sw.WorldSpec("easy", 3, 1)
     sim = YoubotSim(load_scene(world=spec.text()), timestep_s=0.002)
-    assert sim.free_bodies == ("object_red", "object_yellow", "object_green")
+    assert sim.free_bodies == ("object_red", "object_yellow", "object_green", sw.DROPPED_OBSTACLE)  # parked
     names = sim.static_box_names
     assert sum(n.startswith("obstacle_box") for n in names) == 5  # floor and four walls
-    assert sum(n.startswith("obstacle_") and not n.startswith("obstacle_box") for n in names) == len(
+    assert sum(n.startswith("obstacle_") and not n.startswith("obstacle_box") for n in names) == 1 + len(
         sw.layout(spec).obstacles
     )
     for _ in range(300):  # everything rests where it was put, the robot touches nothing
         sim.step()
     positions, _ = sim.free_body_poses()
-    assert np.allclose(positions[:, :2], sw.layout(spec).objects_xy, atol=1e-3)
+    assert np.allclose(positions[:3, :2], sw.layout(spec).objects_xy, atol=1e-3)
+    assert np.allclose(positions[3, :2], sw.DROPPED_PARK_XY_M, atol=1e-3)
     assert sim.robot_obstacle_contacts() == 0
 
 
