@@ -249,7 +249,11 @@ def _stream_cell(s: dict[str, float]) -> str:
 def bench_scenario(args: argparse.Namespace) -> int:
     """The pick-place sweep: a table per clutter level; exit 0 only if every run succeeded."""
     config = SweepConfig(
-        clutter=tuple(args.clutter), seeds=tuple(range(args.seed, args.seed + args.seeds)), objects=args.objects
+        clutter=tuple(args.clutter),
+        seeds=tuple(range(args.seed, args.seed + args.seeds)),
+        objects=args.objects,
+        disturb=tuple(args.disturb),
+        load=args.load,
     )
     result = sweep(config, report_path=args.report or "")
     print(sweep_table(result["summary"]))
@@ -283,6 +287,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     scenario.add_argument("--seeds", type=int, default=20, help="seeds per clutter level, from --seed on")
     scenario.add_argument("--objects", type=int, choices=(1, 2, 3, 4), default=3)
+    scenario.add_argument(
+        "--disturb", action="append", default=[], choices=("slip", "nudge", "obstacle"), help="as farside demo's"
+    )
+    scenario.add_argument("--load", type=int, default=0, help="busy processes beside every run (a starved host)")
     args = parser.parse_args(argv)
     setup_logging("warning")
     load_before, args.argv = load_average(), list(sys.argv[1:] if argv is None else argv)

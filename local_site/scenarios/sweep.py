@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -21,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from common.processes import farside_command, run_child
+from common.processes import farside_command, run_child, start_child, stop_processes
 
 log = logging.getLogger("farside.bench.sweep")
 
@@ -32,9 +33,19 @@ class SweepConfig:
     seeds: tuple[int, ...] = tuple(range(20))
     objects: int = 3
     timeout_s: float = 900.0  # one run, startup included
+    disturb: tuple[str, ...] = ()  # farside demo --disturb, each run
+    load: int = 0  # busy processes beside each run (a starved host: issue 15's --load)
 
 
-def run_one(clutter: str, seed: int, *, objects: int, timeout_s: float, log_path: Path | None = None) -> dict[str, Any]:
+def run_one(
+    clutter: str,
+    seed: int,
+    *,
+    objects: int,
+    timeout_s: float,
+    log_path: Path | None = None,
+    disturb: tuple[str, ...] = (),
+) -> dict[str, Any]:
     """One pick-place demo run's report (or why there is none); its log to ``log_path``."""
     with tempfile.TemporaryDirectory(prefix="farside-sweep-") as tmp:
         report_path = Path(tmp) / "report.json"
@@ -54,6 +65,7 @@ def run_one(clutter: str, seed: int, *, objects: int, timeout_s: float, log_path
             "off",
             "--report",
             str(report_path),
+            *(a for d in disturb for a in ("--disturb", d)),
             log_level="info" if log_path else "warning",
         )
         started = time.monotonic()
@@ -99,6 +111,15 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
         "path_length_m_mean": round(float(paths.mean()), 2) if paths.size else None,
         "replans": int(values("replans").sum()),
         "grasp_retries": int(values("grasp_retries").sum()),
+        # what the system believes beside the truth: runs where the camera's count differs
+        "verified_differs": sum(
+            1 for r in runs if "verified_placed" in r and r.get("verified_placed") != r.get("objects_placed")
+        ),
+        "plan_refusals": int(values("plan_refusals").sum()),
+        # issue 19: a refusal of a selection the generator's stand pose serves is a planner failure
+        "refusals_of_feasible": sum(
+            1 for r in runs if r.get("plan_refusals", 0) and r.get("stand_point_feasible_truth") is True
+        ),
         "failed": {
             str(r["seed"]): r.get("steps", {}).get("failed_stage") or r.get("task_state") or r.get("error", "?")
             for r in runs
@@ -111,15 +132,16 @@ def table(summary: dict[str, dict[str, Any]]) -> str:
     """The per-level figures as a Markdown table."""
     rows = [
         "| clutter | success | objects placed | collisions | min clearance m | task time s mean / max "
-        "| path m mean | replans | grasp retries | failed seeds |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| path m mean | replans | grasp retries | refusals (of feasible) | camera count differs | failed seeds |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for level, s in summary.items():
         failed = ", ".join(f"{seed} ({why})" for seed, why in s["failed"].items()) or "-"
         rows.append(
             f"| {level} | {s['success']}/{s['runs']} | {s['objects_placed']}/{s['objects_total']} "
             f"| {s['collisions']} | {s['min_clearance_m']} | {s['task_time_s_mean']} / {s['task_time_s_max']} "
-            f"| {s['path_length_m_mean']} | {s['replans']} | {s['grasp_retries']} | {failed} |"
+            f"| {s['path_length_m_mean']} | {s['replans']} | {s['grasp_retries']} "
+            f"| {s.get('plan_refusals', 0)} ({s.get('refusals_of_feasible', 0)}) | {s.get('verified_differs', 0)} | {failed} |"
         )
     return "\n".join(rows)
 
@@ -132,6 +154,20 @@ def sweep(config: SweepConfig, *, report_path: str = "") -> dict[str, Any]:
     logs = Path(f"{report_path}.logs") if report_path else None  # each run's log, beside the report
     if logs:
         logs.mkdir(exist_ok=True)
+    hogs = [start_child([sys.executable, "-c", "while True: pass"]) for _ in range(config.load)]
+    try:
+        return _sweep(config, runs, result, logs, report_path)
+    finally:
+        stop_processes({f"load {i}": hog for i, hog in enumerate(hogs)}, timeout_s=2.0)
+
+
+def _sweep(
+    config: SweepConfig,
+    runs: dict[str, list[dict[str, Any]]],
+    result: dict[str, Any],
+    logs: Path | None,
+    report_path: str,
+) -> dict[str, Any]:
     for level in config.clutter:
         for seed in config.seeds:
             run = run_one(
@@ -140,6 +176,7 @@ def sweep(config: SweepConfig, *, report_path: str = "") -> dict[str, Any]:
                 objects=config.objects,
                 timeout_s=config.timeout_s,
                 log_path=logs / f"{level}-{seed}.log" if logs else None,
+                disturb=config.disturb,
             )
             runs[level].append(run)
             log.warning(
@@ -151,7 +188,13 @@ def sweep(config: SweepConfig, *, report_path: str = "") -> dict[str, Any]:
                 run.get("task_time_s", run.get("error", "")),
             )
             result = {
-                "config": {"clutter": list(config.clutter), "seeds": list(config.seeds), "objects": config.objects},
+                "config": {
+                    "clutter": list(config.clutter),
+                    "seeds": list(config.seeds),
+                    "objects": config.objects,
+                    "disturb": list(config.disturb),
+                    "load": config.load,
+                },
                 "summary": {lv: summarise(rs) for lv, rs in runs.items() if rs},
                 "runs": runs,
             }

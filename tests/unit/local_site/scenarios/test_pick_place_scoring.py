@@ -52,10 +52,22 @@ def test_the_sweep_summary_counts_successes_and_names_each_failure_with_its_stag
         "path_length_m": 2.5,
         "replans": 1,
         "grasp_retries": 0,
+        "verified_placed": 2,  # the camera saw one fewer than the truth
+        "plan_refusals": 0,
+        "stand_point_feasible_truth": True,
     }
-    failed = {"success": False, "seed": 1, "objects_total": 3, "objects_placed": 0, "steps": {"failed_stage": "plan"}}
+    failed = {
+        "success": False,
+        "seed": 1,
+        "objects_total": 3,
+        "objects_placed": 0,
+        "steps": {"failed_stage": "plan"},
+        "plan_refusals": 1,
+        "stand_point_feasible_truth": True,  # a planner failure (issue 19)
+    }
     lost = {"success": False, "seed": 2, "error": "no report after 900 s"}
     s = summarise([ok, failed, lost])
     assert (s["runs"], s["success"], s["objects_placed"], s["objects_total"]) == (3, 1, 3, 6)
     assert s["min_clearance_m"] == 0.2 and s["task_time_s_mean"] == 50.0 and s["path_length_m_mean"] == 2.5
     assert s["failed"] == {"1": "plan", "2": "no report after 900 s"}
+    assert (s["plan_refusals"], s["refusals_of_feasible"], s["verified_differs"]) == (1, 1, 1)
