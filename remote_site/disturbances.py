@@ -7,9 +7,10 @@ operator has confirmed a plan by then):
   arm can still reach it from the generator's stand pose, clear of the box and the others.
   Perception must see it move; the planner must pick it where it is, not where it was.
 - ``obstacle``: a box (``scenario_world.DROPPED_OBSTACLE``, parked far outside the arena
-  until then) lands 1.6-2.3 m ahead of the base on its way to the stand point (4 s at the
-  base's 0.5 m/s: the overhead camera sends 2 frames a second), clear of the clutter and
-  0.5 m from the objects and the box; the planner must see it in the floor map and re-plan
+  until then) lands 1.5-1.8 m ahead of the base on its way to the stand point (about 4 s
+  at the base's ramp and 0.5 m/s: the overhead camera sends 2 frames a second), clear of
+  the clutter, 0.6 m from the objects and the box and 0.75 m from the stand point (the
+  route is to change, not the task); the planner must see it in the floor map and re-plan
   the route around it, or stop the base short of it.
 
 The driver runs this after each physics step: a few comparisons until the base moves.
@@ -102,11 +103,12 @@ class Disturbances:
         side = np.array([-ahead[1], ahead[0]])
         hx, hy, hz = DROPPED_OBSTACLE_HALF_M
         for _ in range(200):
-            at = base[:2] + self.rng.uniform(1.6, 2.3) * ahead + self.rng.uniform(-0.25, 0.25) * side
+            at = base[:2] + self.rng.uniform(1.5, 1.8) * ahead + self.rng.uniform(-0.2, 0.2) * side
             extent = (at[0], at[1], hx * 1.5, hy * 1.5)  # its footprint at any yaw, inside this square
             clear = all(gap_ok(extent, o[:4], 0.05) for o in self.layout.obstacles)
             far = min(np.linalg.norm(at - np.array(p)) for p in (*self.layout.objects_xy, self.layout.box_xy))
-            if clear and far > 0.5:
+            # not on the stand point: the route is to change, not the task
+            if clear and far > 0.6 and np.linalg.norm(at - stand) >= 0.75:
                 yaw = math.atan2(ahead[1], ahead[0])
                 self.sim.place_free_body(DROPPED_OBSTACLE, (at[0], at[1], hz + 0.002), yaw_rad=yaw)
                 return f"a {2 * hx:.2f} x {2 * hy:.2f} m box dropped at ({at[0]:.2f}, {at[1]:.2f}) ahead of the base"

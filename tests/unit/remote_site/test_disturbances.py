@@ -74,7 +74,8 @@ def test_the_box_lands_ahead_of_the_base_clear_of_the_clutter_and_counts_as_an_o
     base = sim.base_pose[:2]
     to_stand = np.array(plan.stand_pose[:2]) - base
     along = float(np.dot(at - base, to_stand / np.linalg.norm(to_stand)))
-    assert 1.5 <= along <= 2.4, (at, base)
+    assert 1.4 <= along <= 1.9, (at, base)
+    assert np.linalg.norm(at - np.array(plan.stand_pose[:2])) >= 0.7
     assert all(gap_ok((at[0], at[1], 0.12 * 1.5, 0.12 * 1.5), o[:4], 0.04) for o in plan.obstacles)
     drive(sim, d, 500, vx=0.0)  # it rests where it landed
     assert np.linalg.norm(body_xy(sim, DROPPED_OBSTACLE) - at) < 0.01
