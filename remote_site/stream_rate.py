@@ -159,7 +159,7 @@ class DepthScaleConfig:
     probe_after_s: float = 10.0  # at 4x that rate (or its top) this long: try twice the resolution
     max_probe_after_s: float = 80.0  # a probe cut back at once waits twice as long before the next, up to this
     # Whole frames asked for while in blocks (registration, clicks) go at most this often;
-    # the gap doubles (up to max_whole_gap_s) whenever the depth queues, and shrinks back while it does not.
+    # the gap doubles (up to max_whole_gap_s) whenever the depth starves, and shrinks back while it does not.
     min_whole_gap_s: float = 0.5
     max_whole_gap_s: float = 8.0
 
@@ -215,11 +215,13 @@ class DepthScale:
         )
         self._top_since_s = None
 
-    def pace_whole_frames(self, depth_congested: bool, now_s: float, hold_s: float) -> None:
-        """Whole frames cost scale^2 blocks: a link that queues them gets them ever less often
-        (twice the gap per ``hold_s`` while the depth queues; x0.9 per feedback while it does not)."""
+    def pace_whole_frames(self, depth_starved: bool, now_s: float, hold_s: float) -> None:
+        """Whole frames cost scale^2 blocks: a link that loses them, or carries none, gets them
+        ever less often (twice the gap per ``hold_s`` while the depth starves; x0.9 per feedback
+        while it does not). A queue alone does not: a whole frame on LTE queues behind its own
+        ~190 ms, and pacing them for it failed the weld path's registration there."""
         cfg = self.config
-        if depth_congested:
+        if depth_starved:
             if now_s - self._last_gap_growth_s >= hold_s:
                 self.whole_gap_s = min(cfg.max_whole_gap_s, 2.0 * self.whole_gap_s)
                 self._last_gap_growth_s = now_s
@@ -303,7 +305,8 @@ class ColorDepthRates:
         self._arrived_fps[fb.stream] = fb.frames / fb.window_s
         self._congested[fb.stream] = own.congested = own.judge(fb, sending=sending)
         if fb.stream == "depth":
-            self.depth_scale.pace_whole_frames(self._congested["depth"], now_s, self.depth.config.hold_s)
+            starved = self.depth.starved(fb, sending=sending)
+            self.depth_scale.pace_whole_frames(starved, now_s, self.depth.config.hold_s)
         if now_s - self._last_decrease_s >= max(self.color.config.hold_s, self.depth.config.hold_s):
             self._adjust(fb, now_s, dt, sending=sending)
         self.depth_scale.maybe_up(self.depth, now_s, congested=self.congested)

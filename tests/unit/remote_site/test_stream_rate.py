@@ -337,16 +337,20 @@ def test_bad_depth_scale_settings_are_refused():
             DepthScaleConfig(**kwargs)
 
 
-def test_whole_frames_asked_for_are_paced_to_a_link_that_queues_them():
+def test_whole_frames_asked_for_are_paced_to_a_link_that_starves_them():
     """A whole frame is 16 of 4x4 blocks: on a satellite link teaching's constant asking
     (twice a second) flooded the 3 Mbit/s and the colour was cut for it."""
     rates = scaled_rates()
     gap = rates.depth_scale.whole_gap_s
     assert gap == 0.5
     t = 0.0
-    for _ in range(20):  # the depth queues
+    for _ in range(20):  # the depth queues (a whole frame's own serialisation on LTE): no pacing
         t += 0.2
         rates.on_feedback(stream_feedback("depth", frames=2, queue_ms=400), now_s=t)
+    assert rates.depth_scale.whole_gap_s == 0.5
+    for _ in range(30):  # none arrives
+        t += 0.2
+        rates.on_feedback(stream_feedback("depth", frames=0), now_s=t)
     assert rates.depth_scale.whole_gap_s == 8.0
     for _ in range(50):  # it no longer does: back to twice a second
         t += 0.2
