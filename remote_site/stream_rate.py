@@ -257,7 +257,7 @@ class ColorDepthRates:
     0.5 fps stream's latency is its own serialisation) cuts nothing: cutting the colour for
     it ratcheted the colour down to ~1 fps on LTE. A depth at its floor that is lost or does
     not arrive at all still makes the colour's bitrate give way, so the colour cannot starve
-    it, but never the colour's rate. While the colour
+    it, but never an H.264 colour's rate (a JPEG colour, which has no bitrate, gives its rate). While the colour
     keeps up it climbs back, its rate first and then its bitrate, whatever the depth says;
     the depth climbs only once nothing is congested and the colour is whole. One decrease
     per ``hold_s`` for all of them, so the feedback of one can show before the next.
@@ -322,10 +322,12 @@ class ColorDepthRates:
                 return  # at its floor and only queued: that is the depth's own wait; the colour is not cut for it
             elif bitrate is not None and not bitrate.at_floor:
                 bitrate.decrease()
-            elif fb.stream == "depth":
-                # Starved at its floor, the colour's bitrate at its own: the colour's rate is cut
-                # only for the colour's congestion (over satellite udp QUIC carries ~0.3 Mbit/s,
-                # the depth never fits, and cutting the colour for it took it to ~1 fps).
+            elif fb.stream == "depth" and bitrate is not None:
+                # Starved at its floor, the H.264 colour's bitrate at its own: the colour the
+                # operator steers by is cut in rate only for its own congestion (over satellite
+                # udp QUIC carries ~0.3 Mbit/s, the depth never fits, and cutting the colour for
+                # it took it to ~1 fps). A JPEG colour (the overhead map camera) still gives its
+                # rate: over lte its 2 fps of stills kept its depth from ever arriving whole.
                 return
             else:
                 self.color.decrease(self._arrived_fps["color"], now_s)

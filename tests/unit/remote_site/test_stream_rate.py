@@ -254,6 +254,10 @@ def test_a_depth_at_its_floor_that_is_lost_still_makes_the_colour_give_way():
         t += 1.0  # gives way to its floor, the colour's rate never does
         rates.on_feedback(stream_feedback("depth", frames=0), now_s=t)
     assert rates.bitrate.at_floor and rates.color.fps == 30 and rates.color.decreases == 0
+    jpeg = ColorDepthRates(StreamRateConfig(max_fps=2, min_fps=0.5), StreamRateConfig(max_fps=2, min_fps=0.5))
+    for k in range(10):  # the overhead's JPEG stills (no bitrate) give their rate for a starved depth
+        jpeg.on_feedback(stream_feedback("depth", frames=0), now_s=float(k))
+    assert jpeg.color.fps < 2
 
 
 # --- the depth's resolution (DepthScale) --------------------------------------------------
