@@ -64,7 +64,8 @@ def test_rgbd_frames_arrive_decode_and_match_camera_info(sites):
     c, d = color.take(timeout_s=5.0), depth.take(timeout_s=5.0)
     assert c is not None and d is not None
     assert c.codec == "h264" and c.data  # the main camera's colour, as deployed
-    depth_mm = decode_depth(d.data, d.codec, (infos[0].height, infos[0].width))
+    # In blocks (DepthFrame.scale) when the camera found the link or the CPU short: the same checks hold.
+    depth_mm = decode_depth(d.data, d.codec, (infos[0].height // d.scale, infos[0].width // d.scale))
     valid = depth_mm[depth_mm > 0]
     assert valid.size > 0.5 * depth_mm.size  # the floor and the robot fill most of the view
     assert 300 < np.median(valid) < 6000  # millimetres, within the sensor's range
