@@ -40,15 +40,14 @@ TCP_SNDBUF_BYTES = 131_072
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 # A router dials the other site's router on one link per priority range, so a command never
 # waits behind video in one TCP stream's bytes (head-of-line blocking, and the kernel send
-# buffer full of frames): priorities 0-4 (CONTROL: Zenoh's own declarations, interests and
-# link state; REAL_TIME .. DATA_HIGH: STOP, heartbeats, targets, requests and their replies,
-# robot state) and 5-7 (DATA .. BACKGROUND: frames, health, paths). CONTROL is named: in no
-# range, Zenoh sends it on the first link it holds (io/zenoh-transport universal/tx.rs
-# `select`: a partial match), which after the command link was re-made is the video's, where
-# declarations (a queryable, a subscriber) would wait behind frames.
+# buffer full of frames): priorities 1-4 (REAL_TIME .. DATA_HIGH: STOP, heartbeats, targets,
+# requests and their replies, robot state) and 5-7 (DATA .. BACKGROUND: frames, health, paths).
 # Measured through the `congested` proxy (4 Mbit/s, 40 ms) with ~10 Mbit/s of video offered:
 # command round trip p50 1535 ms on one link, 213 ms on two (load average ~23, both runs).
-PRIORITY_LINKS = ("0-4", "5-7")
+# Not 0-4: CONTROL (Zenoh's declarations, interests, link state) is in no range, so Zenoh sends
+# it on the first link it holds; naming it in the command link's range looked tidier, but two
+# routers dialling a relay then never exchanged data in 4 of 24 trials (0 of 24 with 1-4).
+PRIORITY_LINKS = ("1-4", "5-7")
 MAX_LINKS = 4  # links one peer may open to a router: the priority links, and room for a reconnect
 # Reliable UDP (QUIC without TLS; ``quic/`` with it): one stream per priority on one link, so
 # no head-of-line blocking between priorities. Not ``mixed_rel=1`` (best-effort samples as QUIC

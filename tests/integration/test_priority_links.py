@@ -23,19 +23,19 @@ from common.zenoh_session import (
 @pytest.mark.parametrize(
     ("endpoint", "expected"),
     [
-        ("tcp/10.0.0.2:7447", ("tcp/10.0.0.2:7447?prio=0-4", "tcp/10.0.0.2:7447?prio=5-7")),
+        ("tcp/10.0.0.2:7447", ("tcp/10.0.0.2:7447?prio=1-4", "tcp/10.0.0.2:7447?prio=5-7")),
         (
             "tls/robot.example:7447?so_sndbuf=65536",
-            ("tls/robot.example:7447?so_sndbuf=65536;prio=0-4", "tls/robot.example:7447?so_sndbuf=65536;prio=5-7"),
+            ("tls/robot.example:7447?so_sndbuf=65536;prio=1-4", "tls/robot.example:7447?so_sndbuf=65536;prio=5-7"),
         ),
-        ("tcp/[::1]:7447#iface=lo", ("tcp/[::1]:7447?prio=0-4#iface=lo", "tcp/[::1]:7447?prio=5-7#iface=lo")),
+        ("tcp/[::1]:7447#iface=lo", ("tcp/[::1]:7447?prio=1-4#iface=lo", "tcp/[::1]:7447?prio=5-7#iface=lo")),
         ("tcp/10.0.0.2:7447?prio=1-7", ("tcp/10.0.0.2:7447?prio=1-7",)),  # the caller's own choice stands
         # Streams per priority already, but one congestion window per link: split too.
         (
             f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS}",
-            (f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS};prio=0-4", f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS};prio=5-7"),
+            (f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS};prio=1-4", f"udp/10.0.0.2:7447?{UDP_LINK_OPTIONS};prio=5-7"),
         ),
-        ("quic/10.0.0.2:7447", ("quic/10.0.0.2:7447?prio=0-4", "quic/10.0.0.2:7447?prio=5-7")),
+        ("quic/10.0.0.2:7447", ("quic/10.0.0.2:7447?prio=1-4", "quic/10.0.0.2:7447?prio=5-7")),
         ("ws/10.0.0.2:7447", ("ws/10.0.0.2:7447",)),  # other links as given
     ],
 )
@@ -46,7 +46,7 @@ def test_a_stream_endpoint_becomes_one_link_per_priority_range(endpoint: str, ex
 def test_only_a_router_dials_priority_links() -> None:
     router = ZenohConfig(mode="router", connect=("tcp/10.0.0.2:7447",)).to_zenoh()
     client = ZenohConfig(mode="client", connect=("tcp/127.0.0.1:7448",)).to_zenoh()
-    assert "prio=0-4" in router.get_json("connect/endpoints") and "prio=5-7" in router.get_json("connect/endpoints")
+    assert "prio=1-4" in router.get_json("connect/endpoints") and "prio=5-7" in router.get_json("connect/endpoints")
     assert "prio" not in client.get_json("connect/endpoints")
 
 
