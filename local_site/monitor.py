@@ -23,7 +23,6 @@ import threading
 import time
 from dataclasses import dataclass
 
-import zenoh
 
 from common.keys import parse_alive_key
 from common.messages import CAMERA_STREAMS, ArmState, Odometry, StreamFeedback
@@ -53,7 +52,7 @@ class CameraStream:
         self.stream = RgbdStream(node, camera)
         self.arrivals = FeedbackMeter(node, camera)
         # The camera's rate control acts on this: it rides the control link, not behind the video it steers.
-        self.feedback_out = node.publisher(node.keys.camera_feedback(camera), priority=zenoh.Priority.DATA_HIGH)
+        self.feedback_out = node.publisher(node.keys.camera_feedback(camera))
         self.feedback: dict[str, StreamFeedback] = {}
         self.rate, self.color_rate = RateMeter(), RateMeter()
         self.latency_ms, self.color_latency_ms = Window(), Window()
@@ -152,7 +151,7 @@ class FeedbackOnly:
 
     def __init__(self, node: Node, camera: str) -> None:
         self.arrivals = FeedbackMeter(node, camera)
-        self.feedback_out = node.publisher(node.keys.camera_feedback(camera), priority=zenoh.Priority.DATA_HIGH)
+        self.feedback_out = node.publisher(node.keys.camera_feedback(camera))
 
     def publish_feedback(self) -> None:
         for stream in CAMERA_STREAMS:

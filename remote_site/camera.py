@@ -35,7 +35,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; befor
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-import zenoh  # noqa: E402
 
 from common.image_codec import depth_m_to_mm, downscale_depth_mm, encode_color_jpeg, encode_depth  # noqa: E402
 from common.messages import (  # noqa: E402
@@ -155,8 +154,8 @@ class CameraService:
         self.node, self.config = node, config
         keys, cam = node.keys, config.camera
         self.world = node.latest(keys.sim_world, SimWorld)
-        self.color_out = node.publisher(keys.camera_color(cam), priority=zenoh.Priority.DATA)
-        self.depth_out = node.publisher(keys.camera_depth(cam), priority=zenoh.Priority.DATA_LOW)
+        self.color_out = node.publisher(keys.camera_color(cam))
+        self.depth_out = node.publisher(keys.camera_depth(cam))
         self.info_out = node.publisher(keys.camera_info(cam))
         self.sensor: DepthSensor | None = None  # made by the render thread, which knows the focal length
         self.model = load_scene(world=config.world)
