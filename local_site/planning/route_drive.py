@@ -2,8 +2,9 @@
 
 The route goes to the base in its odometry frame and is refreshed while it drives (the base
 stops a route nobody refreshes). On the way: a route the newest floor map blocks is planned
-again from where the base stands (when no re-plan avoids an obstacle close ahead, the base
-stops and the next few maps are tried; then the drive fails with the reason); a route the camera's correction of the odometry has moved
+again from where the base stands (when no re-plan avoids an obstacle on the segment the
+base drives, the base stops and the next few maps are tried; then the drive fails with the
+reason; one further on is driven towards while later maps may clear it); a route the camera's correction of the odometry has moved
 is re-sent under an id that continues the old one; a route the robot ended because this
 site's heartbeat lapsed (a starved host) is resumed from here, a few times, not failed.
 Route ids are ``<tag>-<k>`` and never repeat one the base has ended.
@@ -29,11 +30,10 @@ if TYPE_CHECKING:
     from local_site.planning.service import Plan, PlanningService
 
 OPERATOR_GONE = "operator gone"  # how the robot says it ended a route for this site's silence
-STOP_AHEAD_M = 1.0  # a new obstacle this close ahead that no re-plan avoids stops the base
 
 
 class NoWayAround(Exception):
-    """A new obstacle close ahead on the route, and no route around it from here."""
+    """A new obstacle on the segment the base drives, and no route around it from here."""
 
 
 class RouteDrive:
@@ -225,10 +225,12 @@ class RouteDrive:
                 full, pose, plan.stand.xy_m, plan.stand.heading_rad, plan.items, plan.algorithm, self.svc.config.plan
             )
         except RouteError as exc:
-            ahead_m = math.dist(hit[:2], pose[:2])
-            if ahead_m <= STOP_AHEAD_M:
+            # The hit is where the first blocked motion ends: the base's own turn (here) or
+            # the segment it drives now (its end): then it would run into the obstacle.
+            ends = (pose[:2], route.waypoints_xy[min(segment + 1, len(route.waypoints_xy) - 1)])
+            if any(math.dist(hit[:2], end) < 1e-3 for end in ends):
                 raise NoWayAround(
-                    f"an obstacle appeared on the route at ({hit[0]:.2f}, {hit[1]:.2f}), {ahead_m:.2f} m ahead, "
+                    f"an obstacle appeared on the segment the base drives (towards ({hit[0]:.2f}, {hit[1]:.2f})), "
                     f"with no way around it from here ({exc.reason})"
                 ) from None
             self.svc.node.log.warning("re-plan failed (%s); keeping the route for now", exc.reason)

@@ -4,6 +4,10 @@ the check that re-plans when an obstacle appears on the route."""
 
 from __future__ import annotations
 
+import logging
+import threading
+from types import SimpleNamespace
+
 import itertools
 import math
 import os
@@ -26,6 +30,7 @@ from local_site.planning.occupancy import OccupancyGrid, footprint_free  # noqa:
 from local_site.planning.route import RouteEdit, RouteError, footprint_collision  # noqa: E402
 from local_site.planning.service import rose_with_gripper  # noqa: E402
 from local_site.planning.stand_point import StandPointError  # noqa: E402
+from local_site.planning.route_drive import NoWayAround, RouteDrive
 from local_site.planning.task_plan import (
     TaskPlanConfig,
     blocked_ahead,
@@ -291,3 +296,38 @@ def test_a_grasp_is_confirmed_lifted_only_by_a_track_seen_to_rise_and_refuted_by
     assert (
         rose_with_gripper(_objects([2.7, 0.1, 0.06], 11), 8, planned, hits_before=0, rise_m=0.015, gate_m=0.04) is None
     )
+
+
+class _Svc:
+    """What RouteDrive reads of its planning service: the map, the pose, the config, a log."""
+
+    def __init__(self, grid, pose: np.ndarray) -> None:
+        self.grid, self._pose, self._lock = grid, pose, threading.Lock()
+        self.config = SimpleNamespace(plan=PLAN)
+        self.node = SimpleNamespace(log=logging.getLogger("test.route_drive"))
+
+    def pose(self) -> np.ndarray:
+        return self._pose
+
+
+@pytest.mark.parametrize("wall_x_m, stops", [(0.7, True), (2.0, False)])  # on the first segment, or beyond it
+def test_a_new_obstacle_no_re_plan_avoids_stops_the_base_only_when_it_is_close(
+    easy_scene: dict, ik: ArmIk, wall_x_m: float, stops: bool
+) -> None:
+    scene = easy_scene
+    items = items_of(scene["tops"], scene["box"], ARM, scene["box_yaw"])
+    stand, route = plan_task(
+        scene["grid"], scene["tops"], scene["box"], np.zeros(3), algorithm="astar", config=PLAN, arm=ARM, ik=ik,
+        box_yaw_rad=scene["box_yaw"],
+    )  # fmt: skip
+    grid = scene["grid"]
+    cells = grid.cells.copy()
+    column = grid.cell_of(np.array([[wall_x_m, 0.0]]))[0][1]
+    cells[:, column - 2 : column + 3] = True  # a wall across the whole arena: no way around
+    drive = RouteDrive(_Svc(grid.with_cells(cells), np.zeros(3)))
+    plan = SimpleNamespace(items=items, stand=stand, algorithm="astar")
+    if stops:
+        with pytest.raises(NoWayAround, match="the segment the base drives"):
+            drive.replan_if_blocked(route, 0, plan)
+    else:
+        assert drive.replan_if_blocked(route, 0, plan) is None  # further on: drive on, a later map may clear it
