@@ -11,10 +11,13 @@ lease timeout, until ``drop()`` releases it. Nothing here blocks the caller exce
 Renewals go out on a fixed period and never wait for the previous answer: over a satellite
 (300 ms each way, up to a second more in the modem's queue) an answer takes longer than a
 renewal period, and renewals that each waited for theirs went out less often than the
-driver's lease needs, so it lapsed between them. Control counts as granted until the
-driver's lease could have lapsed: from the *send* time of the newest claim it granted (the
-driver's lease runs from that claim's arrival, which is later), so a lost answer or a
-stalled link never makes this client believe it holds control longer than the robot does.
+driver's lease needs, so it lapsed between them. Control counts as granted for one lease
+after the newest granting answer *arrived*, however late: the robot is the authority (it
+checks the holder of every command), and a command of ours that reaches it travels behind
+the renewals sent before it on the same ordered link, so it finds the lease renewed. Timing
+the grant from the claim's send time instead refused the operator's keys whenever the
+answers lagged more than a lease behind on a congested downlink (satellite hard: answers
+2.5 s late while the renewals reached the robot in 0.3 s).
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ class RemoteControl:
         self.reason = ""  # that answer's reason
         self.state: ControlState | None = None  # the driver's newest control/state
         self._release: str = ""  # a holder to release at the next turn of the thread
-        self._granted_until_s = -float("inf")  # the granted claim's send time + the lease
+        self._granted_until_s = -float("inf")  # the newest granting answer's arrival + the lease
         self._answered_s = -float("inf")  # send time of the newest answer taken (older ones arriving late are not)
         self._in_flight = 0
         self._pool = ThreadPoolExecutor(max_workers=IN_FLIGHT_MAX, thread_name_prefix=f"{node.name}-control")
@@ -123,7 +126,7 @@ class RemoteControl:
                     self._answered_s = sent_s
                     self._granted, self.reason = reply.ok, reply.reason
                     if reply.ok:
-                        self._granted_until_s = max(self._granted_until_s, sent_s + self._lease_s())
+                        self._granted_until_s = now + self._lease_s()
                 else:  # a lost renewal: still held until the driver's lease could have lapsed
                     self._granted = self._granted and now < self._granted_until_s
                     self.reason = reply.reason
