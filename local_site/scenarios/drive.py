@@ -271,6 +271,11 @@ class Drive:
             [self.start_pose[0] + c * d[0] - s * d[1], self.start_pose[1] + s * d[0] + c * d[1], odom_pose[2] + turn]
         )
 
+    def _at_rest(self) -> bool:
+        """The odometry shows the base standing, told to stand, with nothing more on the way."""
+        p = self.predictor.predict(time.time())
+        return p is not None and p.pending == 0 and not np.any(self.odom.commanded)
+
     def _seen(self) -> np.ndarray:
         o = self.odom
         return self.in_world(np.array([o.x_m, o.y_m, o.yaw_rad]))
@@ -325,7 +330,9 @@ class Drive:
             pose, rest = self.poses()
             to_goal = float(np.linalg.norm(self.goal - pose[:2]))
             stops_at = float(np.linalg.norm(self.goal - rest[:2]))  # letting go now, it stops this far off
-            if stops_at < cfg.goal_tolerance_m * 0.5 and not held:
+            # Let go, it waits for the base to stop and looks again: a stream stalled on the link
+            # stops the base early (its own stale-cmd_vel stop), and then it drives on.
+            if stops_at < cfg.goal_tolerance_m * 0.5 and not held and self._at_rest():
                 reached = True
                 self.steps["let_go"] = {"rest_xy_m": _xy(rest), "seen_xy_m": _xy(self._seen())}
                 break
