@@ -239,8 +239,17 @@ class Node:
     """A service's Zenoh declarations. Close it (or use ``with``) to undeclare everything."""
 
     def __init__(
-        self, session: zenoh.Session, *, keys: Keys, site: str, name: str, rerun: RerunLog | None = None
+        self,
+        session: zenoh.Session,
+        *,
+        keys: Keys,
+        site: str,
+        name: str,
+        rerun: RerunLog | None = None,
+        announce: bool = True,
     ) -> None:
+        """``announce=False``: no liveliness token until ``announce()``, so a service is seen
+        alive only once it has declared what it serves (``run_service`` does that)."""
         self.session, self.keys, self.site, self.name = session, keys, site, name
         self.log = logging.getLogger(f"farside.{site}.{name}")
         self.rejections = Rejections(self.log)
@@ -253,11 +262,18 @@ class Node:
         self._declared: list[object] = []
         self._fanouts: dict[str, _Fanout] = {}  # key -> its one Zenoh subscriber in this process
         self._fanout_lock = threading.Lock()
-        self._token = session.liveliness().declare_token(keys.alive(site, name))
+        self._token: zenoh.LivelinessToken | None = None
+        if announce:
+            self.announce()
         self._health = self.publisher(keys.health(site, name))
         self._stop = threading.Event()
         self._health_thread = threading.Thread(target=self._publish_health, name=f"{name}-health", daemon=True)
         self._health_thread.start()
+
+    def announce(self) -> None:
+        """Declare this service's liveliness token (once): others see it alive from now on."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.keys.alive(self.site, self.name))
 
     # --- declarations ----------------------------------------------------------------
 
@@ -518,7 +534,7 @@ class Node:
         with self._fanout_lock:
             subscribers = [f.subscriber for f in self._fanouts.values() if f.subscriber is not None]
             self._fanouts.clear()
-        for item in [*reversed(self._declared), *subscribers, self._token]:
+        for item in [*reversed(self._declared), *subscribers, *([self._token] if self._token else [])]:
             _undeclare(item)
 
     def __enter__(self) -> Node:

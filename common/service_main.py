@@ -4,7 +4,9 @@
 ``python -m <module> --connect <site router> --robot R --site S --name N --settings JSON
 --state-dir DIR``;
 this module parses those flags once, builds the service's typed config, opens the Zenoh
-session and the Node, turns SIGTERM/SIGINT into a stop event, and closes all on the way out.
+session and the Node, builds the service (one object with ``run(stop)``), announces it alive,
+turns SIGTERM/SIGINT into a stop event, and closes all on the way out. A service's ``main``
+is the one call ``run_service(argv, TheService, config_type=..., default_name=..., default_site=...)``.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import logging
 import sys
 import threading
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Protocol, TypeVar
 
 from common.journal import default_state_dir
 from common.keys import Keys
@@ -28,8 +30,6 @@ from common.signals import stop_on_signals
 from common.zenoh_session import ZenohConfig, open_session
 
 C = TypeVar("C")
-
-ServiceBody = Callable[[Node, Any, threading.Event], None]
 
 
 def setup_logging(level: str) -> None:
@@ -58,15 +58,24 @@ def service_args(argv: list[str] | None, *, default_name: str, default_site: str
     return parser.parse_args(argv)
 
 
+class Service(Protocol):
+    """A service process's one object: built on its Node and config (declaring what it listens
+    to, serves and publishes), then run until ``stop``."""
+
+    def run(self, stop: threading.Event) -> None: ...
+
+
 def run_service(
     argv: list[str] | None,
+    service: Callable[[Node, C], Service],
     *,
     config_type: type[C],
-    body: Callable[[Node, C, threading.Event], None],
     default_name: str,
     default_site: str,
 ) -> int:
-    """Parse flags, build the config, open Zenoh, run ``body`` until stopped."""
+    """A service process's ``main``, one call: parse flags, build the config, open Zenoh,
+    build the ``service`` and only then announce it alive (what it serves is declared by the
+    time anyone sees it), run it until stopped."""
     args = service_args(argv, default_name=default_name, default_site=default_site)
     setup_logging(args.log_level)
     settings = json.loads(args.settings)
@@ -86,10 +95,12 @@ def run_service(
     with (
         rerun,
         open_session(zconf) as session,
-        Node(session, keys=Keys(args.robot), site=args.site, name=args.name, rerun=rerun) as node,
+        Node(session, keys=Keys(args.robot), site=args.site, name=args.name, rerun=rerun, announce=False) as node,
     ):
+        running = service(node, config)
+        node.announce()
         node.log.info("started")
-        body(node, config, stop)
+        running.run(stop)
         node.log.info("stopped")
     return 0
 

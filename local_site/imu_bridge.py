@@ -243,8 +243,8 @@ class ImuBridge:
     def __init__(self, node: Node, config: ImuBridgeConfig) -> None:
         self.node, self.config = node, config
         self.link = DeviceLink(config.device, baud=config.baud, log=node.log)
-        self.attitude_out = node.publisher(node.keys.imu_attitude, express=True)
-        self.buttons_out = node.publisher(node.keys.imu_buttons, express=True, drop=False)  # edges must arrive
+        self.attitude_out = node.publisher(node.keys.imu_attitude)
+        self.buttons_out = node.publisher(node.keys.imu_buttons)  # edges: at once, every one (common/wiring.py)
         self._lock = threading.Lock()
         self._quat: np.ndarray | None = None
         self._attitude_at_s = -math.inf
@@ -402,6 +402,10 @@ class ImuBridge:
             device_component_id=float(self.followed.ids[1] if self.followed else -1),
         )  # fmt: skip
 
+    def run(self, stop: threading.Event) -> None:
+        """Read the device and publish what it says, each in its thread, until ``stop``."""
+        start_workers(stop, self.read_device, self.publish)()
+
     def publish(self, stop: threading.Event) -> None:
         period_s = 1.0 / self.config.publish_rate_hz
         next_s = time.monotonic()
@@ -411,13 +415,8 @@ class ImuBridge:
             stop.wait(max(0.0, next_s - time.monotonic()))
 
 
-def body(node: Node, config: ImuBridgeConfig, stop: threading.Event) -> None:
-    bridge = ImuBridge(node, config)
-    start_workers(stop, bridge.read_device, bridge.publish)()
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=ImuBridgeConfig, body=body, default_name="imu_bridge", default_site="local")
+    return run_service(argv, ImuBridge, config_type=ImuBridgeConfig, default_name="imu_bridge", default_site="local")
 
 
 if __name__ == "__main__":

@@ -214,12 +214,8 @@ class Monitor:
         join()
 
 
-def body(node: Node, config: MonitorConfig, stop: threading.Event) -> None:
-    Monitor(node, config).run(stop)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=MonitorConfig, body=body, default_name="monitor", default_site="local")
+    return run_service(argv, Monitor, config_type=MonitorConfig, default_name="monitor", default_site="local")
 
 
 if __name__ == "__main__":

@@ -256,12 +256,8 @@ class BaseService:
             stop.wait(max(0.0, next_s - time.monotonic()))
 
 
-def body(node: Node, config: BaseConfig, stop: threading.Event) -> None:
-    BaseService(node, config).run(stop)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=BaseConfig, body=body, default_name="base", default_site="remote")
+    return run_service(argv, BaseService, config_type=BaseConfig, default_name="base", default_site="remote")
 
 
 if __name__ == "__main__":

@@ -423,12 +423,8 @@ class CameraService:
         join()
 
 
-def body(node: Node, config: CameraConfig, stop: threading.Event) -> None:
-    CameraService(node, config).run(stop)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=CameraConfig, body=body, default_name="camera_main", default_site="remote")
+    return run_service(argv, CameraService, config_type=CameraConfig, default_name="camera_main", default_site="remote")
 
 
 if __name__ == "__main__":

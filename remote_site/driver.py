@@ -397,12 +397,8 @@ class Driver:
             stop.wait(max(0.0, start_s + (steps + dropped + 1) * dt_s - time.monotonic()))
 
 
-def body(node: Node, config: DriverConfig, stop: threading.Event) -> None:
-    Driver(node, config).run(stop)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=DriverConfig, body=body, default_name="driver", default_site="remote")
+    return run_service(argv, Driver, config_type=DriverConfig, default_name="driver", default_site="remote")
 
 
 if __name__ == "__main__":

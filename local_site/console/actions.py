@@ -17,7 +17,7 @@ class Actions:
         self.node, self.robot, self.config = node, robot, config
         # The console is a second set of the handheld device's four buttons: the teaching
         # service takes presses from either the same way.
-        self._buttons_out = node.publisher(node.keys.imu_buttons, drop=False)
+        self._buttons_out = node.publisher(node.keys.imu_buttons)
 
     def run(self, request: ServiceRequest) -> list[Reply]:
         """Send one request; every answer (the stop key has two repliers), or why there is none."""

@@ -448,15 +448,21 @@ async def _security_headers(_request: web.Request, response: web.StreamResponse)
     response.headers.update(SECURITY_HEADERS)
 
 
-def body(node: Node, config: ConsoleConfig, stop: threading.Event) -> None:
-    async def main() -> None:
-        await Console(node, config, asyncio.get_running_loop()).serve(stop)
+class ConsoleService:
+    """The console as a service process: its web server and Node on one asyncio loop."""
 
-    asyncio.run(main())
+    def __init__(self, node: Node, config: ConsoleConfig) -> None:
+        self.node, self.config = node, config
+
+    def run(self, stop: threading.Event) -> None:
+        async def serve() -> None:
+            await Console(self.node, self.config, asyncio.get_running_loop()).serve(stop)
+
+        asyncio.run(serve())
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=ConsoleConfig, body=body, default_name="console", default_site="local")
+    return run_service(argv, ConsoleService, config_type=ConsoleConfig, default_name="console", default_site="local")
 
 
 if __name__ == "__main__":

@@ -174,12 +174,10 @@ class PerceptionService:
         )
 
 
-def body(node: Node, config: PerceptionConfig, stop: threading.Event) -> None:
-    PerceptionService(node, config).run(stop)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=PerceptionConfig, body=body, default_name="perception", default_site="local")
+    return run_service(
+        argv, PerceptionService, config_type=PerceptionConfig, default_name="perception", default_site="local"
+    )
 
 
 if __name__ == "__main__":

@@ -912,12 +912,8 @@ class PlanningService:
             lane.shutdown(wait=False, cancel_futures=True)
 
 
-def body(node: Node, config: PlanningConfig, stop: threading.Event) -> None:
-    PlanningService(node, config).run(stop)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=PlanningConfig, body=body, default_name="planning", default_site="local")
+    return run_service(argv, PlanningService, config_type=PlanningConfig, default_name="planning", default_site="local")
 
 
 if __name__ == "__main__":

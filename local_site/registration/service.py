@@ -471,13 +471,9 @@ def _result_from_record(body: object) -> RegistrationResult:
     return result
 
 
-def body(node: Node, config: RegistrationConfig, stop: threading.Event) -> None:
-    RegistrationService(node, config).run(stop)
-
-
 def main(argv: list[str] | None = None) -> int:
     return run_service(
-        argv, config_type=RegistrationConfig, body=body, default_name="registration", default_site="local"
+        argv, RegistrationService, config_type=RegistrationConfig, default_name="registration", default_site="local"
     )
 
 

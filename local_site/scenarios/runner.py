@@ -110,11 +110,15 @@ def run_scenario(
 ) -> int:
     """The scenario's ``main``: a local-site process whose config has a ``report_path``."""
 
-    def body(node: Node, config: C, stop: threading.Event) -> None:
-        pace = Pace(stop)
-        report = run_until_stopped(scenario(node, config, pace), pace)
-        write_report(report, config.report_path)
-        if report["interrupted"]:
-            node.log.warning("interrupted in %s; report written", pace.stage)
+    class Operator:  # the simulated operator, as a service: run until done or stopped, then report
+        def __init__(self, node: Node, config: C) -> None:
+            self.node, self.config = node, config
 
-    return run_service(argv, config_type=config_type, body=body, default_name=name, default_site="local")
+        def run(self, stop: threading.Event) -> None:
+            pace = Pace(stop)
+            report = run_until_stopped(scenario(self.node, self.config, pace), pace)
+            write_report(report, self.config.report_path)
+            if report["interrupted"]:
+                self.node.log.warning("interrupted in %s; report written", pace.stage)
+
+    return run_service(argv, Operator, config_type=config_type, default_name=name, default_site="local")

@@ -525,12 +525,8 @@ class TeachingService(HandheldTeaching):
             lane.shutdown(wait=wait, cancel_futures=True)
 
 
-def body(node: Node, config: TeachingConfig, stop: threading.Event) -> None:
-    TeachingService(node, config).run(stop)
-
-
 def main(argv: list[str] | None = None) -> int:
-    return run_service(argv, config_type=TeachingConfig, body=body, default_name="teaching", default_site="local")
+    return run_service(argv, TeachingService, config_type=TeachingConfig, default_name="teaching", default_site="local")
 
 
 if __name__ == "__main__":

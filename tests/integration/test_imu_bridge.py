@@ -30,7 +30,7 @@ from common.node import Node
 from common.transforms import matrix_from_quat, rotation_angle_rad
 from common.zenoh_session import ZenohConfig, open_session
 from local_site.devices.sim_imu import Timeline, buttons_mask, parse_script, quat_from_rpy_deg
-from local_site.imu_bridge import ImuBridgeConfig, body, held_from_mask, quat_from_device, quat_from_rpy_rad
+from local_site.imu_bridge import ImuBridge, ImuBridgeConfig, held_from_mask, quat_from_device, quat_from_rpy_rad
 from tests.paths import REPO_ROOT
 
 REPO = REPO_ROOT
@@ -149,7 +149,7 @@ def running_bridge(router: str, config: ImuBridgeConfig) -> Iterator[Bridge]:
 
         test_node.subscribe(test_node.keys.imu_attitude, ImuAttitude, keep(bridge.attitudes))
         test_node.subscribe(test_node.keys.imu_buttons, ImuButtons, keep(bridge.buttons))
-        thread = threading.Thread(target=body, args=(bridge_node, config, stop), name="bridge", daemon=True)
+        thread = threading.Thread(target=ImuBridge(bridge_node, config).run, args=(stop,), name="bridge", daemon=True)
         thread.start()
         try:
             yield bridge

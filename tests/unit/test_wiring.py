@@ -105,3 +105,16 @@ def test_the_graph_names_every_service_and_key() -> None:
     assert '-->|"arm/target"| remote_driver' in chart
     with pytest.raises(ValueError, match="format"):
         render("dot")
+
+
+def test_services_take_their_publishers_qos_from_the_wiring() -> None:
+    """A key's priority, express flag and congestion control live in common/wiring.py only:
+    no publisher in the sites' code repeats (and so could contradict) them."""
+    offenders = [
+        f"{path.relative_to(REPO_ROOT)}:{n}"
+        for package in ("remote_site", "local_site")
+        for path in (REPO_ROOT / package).rglob("*.py")
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        if re.search(r"\.publisher\([^)]*\b(priority|express|drop)=", line)
+    ]
+    assert offenders == [], "set the key's QoS in common/wiring.py instead"
