@@ -29,7 +29,7 @@ from common.supervisor import SettingsRefused, SiteSpec, Supervisor, load_site, 
 from common.impairment.for_link import link_proxy, through
 from common.config_export import export_config
 from common.zenoh_session import LINKS, ZenohConfig, link_endpoint, open_session, readdress, split_endpoint
-from common.zenoh_session import LEASE_MS, link_lease_ms
+from common.zenoh_session import link_lease_ms
 from common.linked_sites import worst_one_way_ms
 
 log = logging.getLogger("farside")
@@ -154,7 +154,7 @@ def _serve_site(
         connect=connect,
         config_file=Path(args.zenoh_config) if args.zenoh_config else spec.zenoh_config,
         extra=extra or {},
-        lease_ms=args.link_lease_ms or (link_lease_ms(worst_one_way_ms(profile)) if profile else LEASE_MS),
+        lease_ms=args.link_lease_ms or link_lease_ms(worst_one_way_ms(profile) if profile else 0.0),
     )
     stop = stop_on_signals()
     rerun = RerunLauncher(

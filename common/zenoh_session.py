@@ -28,6 +28,11 @@ LEASE_MS = 1000
 # site, control never granted). The robot's own watches (the operator heartbeat's 200 ms,
 # the deadman, the cmd_vel timeout) do not depend on it.
 LINK_LEASE_ROUND_TRIPS = 6
+# ...and never below this: TCP backs off a segment lost twice or three times to 3 or 7 RTOs
+# (RTO >= 200 ms), so at 10 % loss a video link stalled past a 1 s lease every few seconds
+# even on a LAN, and the whole session between the sites closed (all of the robot's services
+# "gone", programs unanswered). A cut is still seen at once by the robot's 200 ms heartbeat.
+LINK_LEASE_MIN_MS = 3000
 RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}
 WAIT_BEFORE_DROP_US = 50_000
 # A small kernel send buffer keeps the backlog in Zenoh's own queues, where DROP congestion
@@ -72,8 +77,8 @@ _UDP_OPTION_NAMES = ("rel", "multistream", "mixed_rel")  # ours to set on a udp/
 
 def link_lease_ms(one_way_ms: float) -> int:
     """The lease the routers announce on a link of ``one_way_ms`` worst one-way delay:
-    LEASE_MS, or LINK_LEASE_ROUND_TRIPS round trips if that is longer."""
-    return int(max(LEASE_MS, LINK_LEASE_ROUND_TRIPS * 2 * one_way_ms))
+    LINK_LEASE_MIN_MS, or LINK_LEASE_ROUND_TRIPS round trips if that is longer."""
+    return int(max(LINK_LEASE_MIN_MS, LINK_LEASE_ROUND_TRIPS * 2 * one_way_ms))
 
 
 def priority_links(endpoint: str) -> tuple[str, ...]:
