@@ -344,26 +344,22 @@ def crossing(keys: Keys, *, kind: str) -> list[str]:
     """Key expressions the local site sends to the remote one: streams a local service
     publishes and a remote one subscribes (kind="stream"), or requests a local service
     sends and a remote one serves (kind="request"). The remote router's ACL admits these."""
-    send, take = ("publishes", "subscribes") if kind == "stream" else ("requests", "serves")
-    out: list[str] = []
-    for key in KEYS:
-        if key.kind != kind:
-            continue
-        sent = any(_intersects(p, key.template) for s in SERVICES if s.site == "local" for p in s.ports(send))
-        taken = any(_intersects(p, key.template) for s in SERVICES if s.site == "remote" for p in s.ports(take))
-        if sent and taken:
-            out.append(f"{keys.root}/{as_expression(key.template)}")
-    return out
+    return [f"{keys.root}/{as_expression(key.template)}" for key in _crossing_keys(kind)]
 
 
 def command_names() -> dict[str, str]:
     """Name → template of every key the local site sends to the remote one (``Keys.command_keys``)."""
-    out: dict[str, str] = {}
-    for key in KEYS:
-        for kind in ("stream", "request"):
-            if key.kind == kind and f"{Keys('x').root}/{as_expression(key.template)}" in crossing(Keys("x"), kind=kind):
-                out[re.sub(r"/?\{[a-z]+\}", "", key.template).replace("/", "_")] = key.template
-    return out
+    crossing_keys = _crossing_keys("stream") + _crossing_keys("request")
+    return {re.sub(r"/?\{[a-z]+\}", "", k.template).replace("/", "_"): k.template for k in KEYS if k in crossing_keys}
+
+
+def _crossing_keys(kind: str) -> list[Key]:
+    send, take = ("publishes", "subscribes") if kind == "stream" else ("requests", "serves")
+
+    def ported(site: str, direction: str, key: Key) -> bool:
+        return any(_intersects(p, key.template) for s in SERVICES if s.site == site for p in s.ports(direction))
+
+    return [k for k in KEYS if k.kind == kind and ported("local", send, k) and ported("remote", take, k)]
 
 
 def producers(key: Key) -> list[str]:

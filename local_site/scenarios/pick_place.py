@@ -399,13 +399,13 @@ class PickPlace:
             poses = np.array([s.base_pose for s in samples])
             # The clutter as it stood at the start, and a dropped box (--disturb obstacle) where it
             # came to rest: it lands ahead of the base, so the poses before it land are farther.
+            dropped = obstacle_prisms(samples[-1], lambda n: n == DROPPED_OBSTACLE) if "obstacle" in cfg.disturb else []
             clutter = obstacle_prisms(
                 samples[0],
                 lambda n: n.startswith("obstacle_") and not n.startswith("obstacle_box") and n != DROPPED_OBSTACLE,
-            ) + obstacle_prisms(samples[-1], lambda n: n == DROPPED_OBSTACLE and "obstacle" in cfg.disturb)
-            out["min_clearance_m"] = round(clearance_along(poses, clutter), 4)
-            if "obstacle" in cfg.disturb:  # the dropped box alone: was it the one touched?
-                dropped = obstacle_prisms(samples[-1], lambda n: n == DROPPED_OBSTACLE)
+            )
+            out["min_clearance_m"] = round(clearance_along(poses, clutter + dropped), 4)
+            if dropped:  # the dropped box alone: was it the one touched?
                 out["min_clearance_dropped_m"] = round(clearance_along(poses, dropped), 4)
             out["min_box_clearance_m"] = round(
                 clearance_along(poses, obstacle_prisms(samples[0], lambda n: n.startswith("obstacle_box"))), 4
